@@ -1,0 +1,53 @@
+# FarSight data. Every target works on a fresh machine: `make setup` is idempotent.
+SHELL := /bin/bash
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# Debian packages headless OpenGL needs (EGL on Mesa, and OSMesa as the fallback).
+# `import pyrender` also needs libGL.so.1 and libX11 even headless (its viewer imports pyglet).
+DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1 libosmesa6 libx11-6 libglu1-mesa
+DEMO_DIR ?= out/demo
+PYTEST_ARGS ?=
+
+.PHONY: help setup system-deps demo test lint bench clean
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
+
+setup: system-deps $(STAMP)  ## install system packages (if missing), create .venv, install pinned dependencies
+
+system-deps:  ## apt-get the headless OpenGL libraries that are missing (no-op when all are present)
+	@missing=""; for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+
+$(STAMP): pyproject.toml requirements.lock requirements-dev.lock requirements-build.lock
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements-build.lock
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps -r requirements.lock -r requirements-dev.lock
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+	$(PY) -c "import farsight_data, pyrender, OpenEXR, torch, trimesh, pyproj, webdataset"
+	touch $(STAMP)
+
+demo: setup  ## build a procedural city, render its trajectories, write the dataset and a contact sheet
+	$(VENV)/bin/farsight procedural-city --out $(DEMO_DIR)/city --style highrise --seed 0
+	$(VENV)/bin/farsight render-trajectory --city $(DEMO_DIR)/city --all --steps 12 --out $(DEMO_DIR)/dataset --seed 0
+	$(VENV)/bin/farsight inspect $(DEMO_DIR)/dataset --out $(DEMO_DIR)/contact_sheet.png
+	@echo "demo: city in $(DEMO_DIR)/city, dataset in $(DEMO_DIR)/dataset, contact sheet $(DEMO_DIR)/contact_sheet.png"
+
+test: setup  ## run the test suite (CPU only)
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+lint: setup  ## ruff
+	$(VENV)/bin/ruff check farsight_data tests
+	$(VENV)/bin/ruff format --check farsight_data tests
+
+bench: setup  ## run the benchmarks; writes docs/benchmarks.md and bench.json
+	$(PY) -m farsight_data.bench --out-md docs/benchmarks.md --out-json bench.json
+
+clean:  ## remove generated data (keeps .venv)
+	rm -rf out .bench bench.json .pytest_cache

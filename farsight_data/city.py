@@ -1,0 +1,172 @@
+"""The city directory contract ("farsight-city/1"): a mesh in its model frame plus the similarity that
+maps it to the local East-North-Up world frame (metres), named reference points and trajectories.
+
+Written by the procedural generator (and later by `farsight build-city`); read by the renderer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import FarsightError
+from .fileio import read_json, write_json_atomic
+from .semantics import UNKNOWN
+
+CITY_FORMAT = "farsight-city/1"
+
+
+@dataclass(frozen=True)
+class Seed:
+    """A named reference point (a street intersection)."""
+
+    name: str
+    world: tuple[float, float, float]
+    """ENU position in metres"""
+    model: tuple[float, float, float] | None = None
+    """position in the mesh's model frame"""
+    lat: float | None = None
+    lon: float | None = None
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """A camera path from one seed to another in a fixed number of steps."""
+
+    start: str
+    end: str
+    steps: int = 100
+    height_m: float = 1.7
+
+    @property
+    def name(self) -> str:
+        return f"{self.start}-{self.end}"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"from": self.start, "to": self.end, "steps": self.steps, "height_m": self.height_m}
+
+
+@dataclass(frozen=True)
+class City:
+    directory: Path
+    name: str
+    mesh_path: Path
+    model_to_world: np.ndarray
+    """(4, 4) similarity (rotation * scale, translation) from model units to ENU metres"""
+    scale_m_per_unit: float
+    geo_origin: dict[str, float] | None
+    seeds: dict[str, Seed]
+    trajectories: tuple[TrajectorySpec, ...]
+    alignment: dict[str, Any] | None = None
+    reconstruction: dict[str, Any] | None = None
+    semantics: dict[str, Any] | None = None
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def alignment_residual_m(self) -> float | None:
+        return None if not self.alignment else self.alignment.get("residual_rms_m")
+
+    def geometry_class(self, geometry_name: str) -> int:
+        """Semantic class of a named geometry in the mesh file, 255 when the city has no labels for it."""
+        if not self.semantics:
+            return UNKNOWN
+        return int(self.semantics.get("geometry_classes", {}).get(geometry_name, UNKNOWN))
+
+
+def load_city(directory: Path) -> City:
+    """Read and validate `directory/city.json`; errors name the file and the field."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FarsightError(f"city directory {directory} does not exist")
+    path = directory / "city.json"
+    if not path.exists():
+        raise FarsightError(f"{directory} is not a city directory: city.json is missing")
+    data = read_json(path, "city")
+    where = str(path)
+    if data.get("format") != CITY_FORMAT:
+        raise FarsightError(f"{where}: format must be {CITY_FORMAT!r}, got {data.get('format')!r}")
+    for key in ("name", "mesh", "model_to_world", "scale_m_per_unit", "seeds", "trajectories"):
+        if key not in data:
+            raise FarsightError(f"{where}: missing field '{key}'")
+    m2w = np.asarray(data["model_to_world"], dtype=np.float64)
+    if m2w.shape != (4, 4) or not np.allclose(m2w[3], [0, 0, 0, 1]):
+        raise FarsightError(f"{where}: field 'model_to_world' must be a 4x4 affine matrix")
+    mesh_path = directory / data["mesh"]
+    if not mesh_path.exists():
+        raise FarsightError(f"{where}: mesh file {mesh_path} does not exist")
+    seeds = {}
+    for name, s in data["seeds"].items():
+        if "world" not in s:
+            raise FarsightError(f"{where}: seed '{name}' has no field 'world'")
+        seeds[name] = Seed(
+            name=name,
+            world=tuple(float(v) for v in s["world"]),
+            model=None if s.get("model") is None else tuple(float(v) for v in s["model"]),
+            lat=s.get("lat"),
+            lon=s.get("lon"),
+        )
+    trajectories = []
+    for i, t in enumerate(data["trajectories"]):
+        for key in ("from", "to"):
+            if t.get(key) not in seeds:
+                raise FarsightError(
+                    f"{where}: trajectory {i} field '{key}' names unknown seed {t.get(key)!r}"
+                )
+        trajectories.append(
+            TrajectorySpec(t["from"], t["to"], int(t.get("steps", 100)), float(t.get("height_m", 1.7)))
+        )
+    return City(
+        directory=directory,
+        name=str(data["name"]),
+        mesh_path=mesh_path,
+        model_to_world=m2w,
+        scale_m_per_unit=float(data["scale_m_per_unit"]),
+        geo_origin=data.get("geo_origin"),
+        seeds=seeds,
+        trajectories=tuple(trajectories),
+        alignment=data.get("alignment"),
+        reconstruction=data.get("reconstruction"),
+        semantics=data.get("semantics"),
+        provenance=data.get("provenance", {}),
+    )
+
+
+def city_json(city: City) -> dict[str, Any]:
+    """The contract's JSON form of `city` (mesh path relative to the directory)."""
+    return {
+        "format": CITY_FORMAT,
+        "name": city.name,
+        "mesh": str(city.mesh_path.relative_to(city.directory)),
+        "model_to_world": np.asarray(city.model_to_world).tolist(),
+        "scale_m_per_unit": city.scale_m_per_unit,
+        "geo_origin": city.geo_origin,
+        "seeds": {
+            s.name: {
+                "model": None if s.model is None else list(s.model),
+                "world": list(s.world),
+                "lat": s.lat,
+                "lon": s.lon,
+            }
+            for s in city.seeds.values()
+        },
+        "trajectories": [t.to_json() for t in city.trajectories],
+        "alignment": city.alignment,
+        "reconstruction": city.reconstruction,
+        "semantics": city.semantics,
+        "provenance": city.provenance,
+    }
+
+
+def write_city(city: City) -> Path:
+    """Write city.json (atomically, last: the mesh must already be in place)."""
+    path = city.directory / "city.json"
+    write_json_atomic(path, city_json(city))
+    return path
+
+
+def replace_fields(city: City, **changes: Any) -> City:
+    return dataclasses.replace(city, **changes)

@@ -1,0 +1,158 @@
+"""The `farsight` command: a thin click layer over the stages (no heavy imports at module level)."""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from .errors import FarsightError
+
+
+def _user_errors(fn):
+    """Turn FarsightError into one clear line on stderr and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except FarsightError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="farsight-data")
+@click.option("-v", "--verbose", is_flag=True, help="Log progress details.")
+def main(verbose: bool) -> None:
+    """FarSight data: long-range (to 1000 m) metric depth datasets from cities."""
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
+
+
+@main.command("procedural-city")
+@click.option(
+    "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="City directory to write."
+)
+@click.option("--seed", default=0, show_default=True, help="Seed of the layout and textures.")
+@click.option(
+    "--style",
+    default="highrise",
+    show_default=True,
+    type=click.Choice(["highrise", "sprawl", "garden", "oldtown"]),
+    help="Look and structure of the city.",
+)
+@click.option(
+    "--size-m", default=2400.0, show_default=True, help="Side of the square city in metres (300: tiny)."
+)
+@click.option(
+    "--steps", default=100, show_default=True, help="Steps of each trajectory recorded in city.json."
+)
+@click.option("--overwrite", is_flag=True, help="Replace an existing directory.")
+@_user_errors
+def procedural_city(out_dir: Path, seed: int, style: str, size_m: float, steps: int, overwrite: bool) -> None:
+    """Build a textured, labelled procedural city directory (mesh.glb + city.json)."""
+    from .render.procedural import ProceduralCityConfig, generate_city
+
+    city = generate_city(
+        ProceduralCityConfig(style=style, size_m=size_m, seed=seed, steps=steps), out_dir, overwrite
+    )
+    click.echo(
+        f"city {city.name}: {city.provenance['triangles']} triangles, seeds {', '.join(city.seeds)}, "
+        f"{len(city.trajectories)} trajectories -> {out_dir}"
+    )
+
+
+@main.command("render-trajectory")
+@click.option("--city", "city_dir", required=True, type=click.Path(path_type=Path), help="City directory.")
+@click.option("--from", "start", help="Seed the trajectory starts at.")
+@click.option("--to", "end", help="Seed the trajectory goes towards (not included).")
+@click.option("--all", "all_", is_flag=True, help="Render every trajectory listed in city.json.")
+@click.option("--steps", type=int, help="Frames per trajectory (default: the city's, or 100).")
+@click.option("--height-m", type=float, help="Camera height above the ground (default: the city's, or 1.7).")
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Dataset directory.")
+@click.option(
+    "--backend",
+    default="egl",
+    show_default=True,
+    type=click.Choice(["egl", "osmesa"]),
+    help="Headless OpenGL platform.",
+)
+@click.option("--seed", default=0, show_default=True, help="Seed of the pose jitter.")
+@click.option("--yaw-jitter-deg", default=0.0, show_default=True, help="Std. dev. of heading jitter.")
+@click.option("--pitch-jitter-deg", default=0.0, show_default=True, help="Std. dev. of pitch jitter.")
+@click.option("--near-m", default=0.1, show_default=True)
+@click.option("--far-m", default=1000.0, show_default=True)
+@click.option("--samples-per-shard", default=100, show_default=True)
+@click.option(
+    "--range/--no-range",
+    "write_range",
+    default=False,
+    show_default=True,
+    help="Also write range.exr (distance along the ray).",
+)
+@click.option("--overwrite", is_flag=True, help="Discard an existing dataset at --out.")
+@_user_errors
+def render_trajectory(
+    city_dir,
+    start,
+    end,
+    all_,
+    steps,
+    height_m,
+    out_dir,
+    backend,
+    seed,
+    yaw_jitter_deg,
+    pitch_jitter_deg,
+    near_m,
+    far_m,
+    samples_per_shard,
+    write_range,
+    overwrite,
+) -> None:
+    """Render RGB, metric depth and semantics along trajectories into WebDataset shards.
+
+    Rerunning an interrupted render resumes it; the result is identical to an uninterrupted run.
+    """
+    from .city import load_city
+    from .render.render_trajectory import RenderTrajectoryConfig, render_trajectories, resolve_trajectories
+    from .render.renderer import RenderConfig
+    from .render.trajectory import JitterConfig
+
+    city = load_city(city_dir)
+    specs = resolve_trajectories(city, start, end, steps, height_m, all_)
+    config = RenderTrajectoryConfig(
+        render=RenderConfig(near_m=near_m, far_m=far_m, backend=backend),
+        jitter=JitterConfig(yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg),
+        seed=seed,
+        samples_per_shard=samples_per_shard,
+        write_range=write_range,
+    )
+    summary = render_trajectories(city_dir, out_dir, specs, config, overwrite=overwrite)
+    click.echo(summary.line())
+
+
+@main.command("inspect")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--out", "out_png", type=click.Path(path_type=Path), help="Contact sheet PNG to write.")
+@click.option("-n", "n_samples", default=6, show_default=True, help="Samples on the contact sheet.")
+@_user_errors
+def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
+    """Print dataset statistics and write a contact sheet."""
+    from .dataset.inspect import inspect_dataset
+
+    stats = inspect_dataset(dataset, out_png, n_samples)
+    click.echo(stats.text())
+    if out_png:
+        click.echo(f"contact sheet: {out_png}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Datasets: depth EXR files, WebDataset shards (writer and reader), statistics and contact sheets."""

@@ -1,0 +1,198 @@
+"""WebDataset shards: sample encoding, deterministic tar writing and a plain-numpy reader.
+
+A sample keyed `<city>-<from>-<to>-<step:05d>` has members `<key>.rgb.png` (uint8 RGB),
+`<key>.depth.exr` (float32 channel Z, metres, ZIP), `<key>.sem.png` (uint8 class ids), optionally
+`<key>.range.exr`, and `<key>.json` (camera and provenance). Tars are written with a fixed mtime and
+owner so the same frames give the same bytes.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import tarfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import FarsightError
+from ..fileio import read_json
+from .exr import decode_depth_exr, encode_depth_exr
+
+DATASET_FORMAT = "farsight-dataset/1"
+SHARD_MTIME = 0.0  # fixed tar member time: reproducible bytes
+FORBIDDEN_IN_KEYS = "./\\ "
+
+
+def check_key_part(value: str, what: str) -> None:
+    """WebDataset splits member names at the first dot, so keys must not contain one."""
+    bad = [c for c in FORBIDDEN_IN_KEYS if c in value]
+    if not value or bad:
+        raise FarsightError(f"{what} {value!r} cannot be used in sample keys (no dots, slashes or spaces)")
+
+
+def sample_key(city: str, trajectory: str, step: int) -> str:
+    return f"{city}-{trajectory}-{step:05d}"
+
+
+def shard_name(city: str, trajectory: str, index: int) -> str:
+    return f"{city}-{trajectory}-{index:05d}.tar"
+
+
+def _png(array: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(array).save(buf, format="PNG", compress_level=6)
+    return buf.getvalue()
+
+
+def encode_sample(
+    rgb: np.ndarray,
+    depth_m: np.ndarray,
+    semantics: np.ndarray,
+    meta: dict[str, Any],
+    range_m: np.ndarray | None = None,
+) -> dict[str, bytes]:
+    """Tar member payloads (extension -> bytes) of one sample."""
+    members = {
+        "rgb.png": _png(np.ascontiguousarray(rgb, dtype=np.uint8)),
+        "depth.exr": encode_depth_exr(depth_m),
+        "sem.png": _png(np.ascontiguousarray(semantics, dtype=np.uint8)),
+        "json": json.dumps(meta, sort_keys=True).encode(),
+    }
+    if range_m is not None:
+        members["range.exr"] = encode_depth_exr(range_m)
+    return members
+
+
+def write_shard(path: Path, samples: list[tuple[str, dict[str, bytes]]]) -> None:
+    """Write (key, members) samples into one tar at `path` with WebDataset's TarWriter."""
+    from webdataset import TarWriter
+
+    with (
+        open(path, "wb") as f,
+        TarWriter(f, user="farsight", group="farsight", mtime=SHARD_MTIME, encoder=False) as w,
+    ):
+        for key, members in samples:
+            w.write({"__key__": key, **members})
+
+
+@dataclass
+class Sample:
+    key: str
+    rgb: np.ndarray
+    """(H, W, 3) uint8"""
+    depth_m: np.ndarray
+    """(H, W) float32 z-depth, metres, 0 = no surface"""
+    semantics: np.ndarray
+    """(H, W) uint8 class ids"""
+    meta: dict[str, Any]
+    range_m: np.ndarray | None = None
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.asarray(self.meta["K"], dtype=np.float64)
+
+    @property
+    def cam_to_world(self) -> np.ndarray:
+        return np.asarray(self.meta["cam_to_world"], dtype=np.float64)
+
+
+def decode_sample(key: str, members: dict[str, bytes]) -> Sample:
+    from PIL import Image
+
+    def png(name: str) -> np.ndarray:
+        return np.asarray(Image.open(io.BytesIO(members[name])))
+
+    return Sample(
+        key=key,
+        rgb=png("rgb.png"),
+        depth_m=decode_depth_exr(members["depth.exr"]),
+        semantics=png("sem.png"),
+        meta=json.loads(members["json"]),
+        range_m=decode_depth_exr(members["range.exr"]) if "range.exr" in members else None,
+    )
+
+
+def read_shard_members(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """(key, {extension: bytes}) per sample, in tar order."""
+    current, members = None, {}
+    with tarfile.open(path, "r") as tar:
+        for info in tar:
+            if not info.isfile():
+                continue
+            name = info.name.rsplit("/", 1)[-1]
+            key, _, ext = name.partition(".")
+            if current is not None and key != current:
+                yield current, members
+                members = {}
+            current = key
+            members[ext] = tar.extractfile(info).read()
+    if current is not None:
+        yield current, members
+
+
+@dataclass
+class DatasetReader:
+    """Iterate a finished dataset directory's samples, or fetch one by key (plain numpy, no torch)."""
+
+    directory: Path
+    info: dict[str, Any] = field(init=False)
+    _index: dict[str, Path] | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        self.directory = Path(self.directory)
+        path = self.directory / "dataset.json"
+        if not path.exists():
+            if (self.directory / "progress.json").exists():
+                raise FarsightError(
+                    f"{self.directory} is an unfinished dataset (no dataset.json); rerun to resume it"
+                )
+            raise FarsightError(f"{self.directory} is not a dataset: dataset.json is missing")
+        self.info = read_json(path, "dataset")
+        if self.info.get("format") != DATASET_FORMAT:
+            raise FarsightError(f"{path}: format must be {DATASET_FORMAT!r}")
+
+    @property
+    def shard_paths(self) -> list[Path]:
+        return [self.directory / s["file"] for s in self.info["shards"]]
+
+    def __len__(self) -> int:
+        return int(sum(s["samples"] for s in self.info["shards"]))
+
+    def __iter__(self) -> Iterator[Sample]:
+        for path in self.shard_paths:
+            for key, members in read_shard_members(path):
+                yield decode_sample(key, members)
+
+    def keys(self) -> list[str]:
+        return list(self._build_index())
+
+    def _build_index(self) -> dict[str, Path]:
+        if self._index is None:
+            index = {}
+            for path in self.shard_paths:
+                with tarfile.open(path, "r") as tar:
+                    for info in tar:
+                        key = info.name.rsplit("/", 1)[-1].partition(".")[0]
+                        index.setdefault(key, path)
+            self._index = index
+        return self._index
+
+    def get(self, key: str) -> Sample:
+        index = self._build_index()
+        if key not in index:
+            raise KeyError(f"no sample {key!r} in {self.directory}")
+        path = index[key]
+        members = {}
+        with tarfile.open(path, "r") as tar:
+            for info in tar:
+                name = info.name.rsplit("/", 1)[-1]
+                k, _, ext = name.partition(".")
+                if k == key:
+                    members[ext] = tar.extractfile(info).read()
+        return decode_sample(key, members)

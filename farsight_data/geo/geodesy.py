@@ -1,0 +1,67 @@
+"""WGS84 geodesy with pyproj: latitude/longitude/ellipsoidal height <-> a local East-North-Up frame.
+
+Heights are ellipsoidal (WGS84, EPSG:4979) unless a caller converts them first. The ENU frame is the
+tangent frame at `origin` (x east, y north, z up, metres), reached through Earth-centred Earth-fixed
+coordinates (EPSG:4978), so it is exact rather than a flat-earth approximation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GeoPoint:
+    lat: float
+    """latitude, WGS84 degrees"""
+    lon: float
+    """longitude, WGS84 degrees"""
+    alt: float = 0.0
+    """ellipsoidal height, metres"""
+
+
+@lru_cache(maxsize=2)
+def _transformers():
+    from pyproj import Transformer
+
+    to_ecef = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+    from_ecef = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+    return to_ecef, from_ecef
+
+
+def _enu_rotation(origin: GeoPoint) -> np.ndarray:
+    """(3, 3) rows are the east, north, up unit vectors in ECEF at `origin`."""
+    lat, lon = np.radians(origin.lat), np.radians(origin.lon)
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    return np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
+
+
+def geodetic_to_enu(lat, lon, alt, origin: GeoPoint) -> np.ndarray:
+    """(N, 3) ENU metres of points given as arrays (or scalars) of lat, lon (degrees) and alt (m)."""
+    to_ecef, _ = _transformers()
+    lat, lon, alt = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (lat, lon, alt))
+    x, y, z = to_ecef.transform(lon, lat, alt)
+    ox, oy, oz = to_ecef.transform(origin.lon, origin.lat, origin.alt)
+    d = np.stack([x - ox, y - oy, z - oz], axis=-1)
+    return d @ _enu_rotation(origin).T
+
+
+def enu_to_geodetic(enu, origin: GeoPoint) -> np.ndarray:
+    """(N, 3) array of lat, lon (degrees), alt (m) for (N, 3) ENU points."""
+    to_ecef, from_ecef = _transformers()
+    enu = np.atleast_2d(np.asarray(enu, dtype=np.float64))
+    ox, oy, oz = to_ecef.transform(origin.lon, origin.lat, origin.alt)
+    ecef = enu @ _enu_rotation(origin) + np.array([ox, oy, oz])
+    lon, lat, alt = from_ecef.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+    return np.stack([lat, lon, alt], axis=-1)
+
+
+def geodesic_distance_m(a: GeoPoint, b: GeoPoint) -> float:
+    """Distance on the WGS84 ellipsoid (pyproj Geod.inv), metres; heights are ignored."""
+    from pyproj import Geod
+
+    _, _, dist = Geod(ellps="WGS84").inv(a.lon, a.lat, b.lon, b.lat)
+    return float(dist)

@@ -1,0 +1,1 @@
+"""Rendering: procedural cities, the off-screen backend, cameras, trajectories and render-trajectory."""

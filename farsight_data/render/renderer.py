@@ -1,0 +1,180 @@
+"""Render a city: RGB, metric z-depth and semantic ids for an OpenCV `cam_to_world` pose.
+
+The scene (mesh, lights, camera) is uploaded once per city; each frame only moves the camera node.
+The mesh nodes carry `model_to_world`, so the camera, depth and near/far are all in world metres.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..city import City
+from ..errors import FarsightError
+from ..semantics import UNKNOWN
+from .backend import BackendName, make_offscreen
+from .camera import Intrinsics, opencv_to_opengl
+
+log = logging.getLogger(__name__)
+
+SKY_RGB = (0.62, 0.76, 0.92)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    width: int = 640
+    height: int = 480
+    fx: float = 420.0
+    fy: float = 420.0
+    cx: float = 320.0
+    cy: float = 240.0
+    near_m: float = 0.1
+    """near clipping plane, metres"""
+    far_m: float = 1000.0
+    """far clipping plane, metres; nothing beyond it has depth"""
+    backend: BackendName = "egl"
+    """headless OpenGL platform: egl (Mesa or NVIDIA) or osmesa"""
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+
+    def validate(self) -> None:
+        if self.width < 1 or self.height < 1:
+            raise FarsightError(f"image size must be positive, got {self.width}x{self.height}")
+        if not 0 < self.near_m < self.far_m:
+            raise FarsightError(f"need 0 < near < far, got near={self.near_m} far={self.far_m}")
+
+
+@dataclass
+class Frame:
+    rgb: np.ndarray
+    """(H, W, 3) uint8"""
+    depth_m: np.ndarray
+    """(H, W) float32 z-depth along the optical axis, metres; 0 = no surface in [near, far]"""
+    semantics: np.ndarray
+    """(H, W) uint8 class ids (0 sky/none ... 4 object, 255 unknown)"""
+
+
+@dataclass(frozen=True)
+class LabelledMesh:
+    name: str
+    mesh: object
+    """trimesh.Trimesh in the model frame"""
+    class_id: int
+
+
+def load_city_meshes(city: City) -> list[LabelledMesh]:
+    """The city's mesh file as named geometries in the model frame, each with its semantic class."""
+    import trimesh
+
+    try:
+        loaded = trimesh.load(city.mesh_path, force="scene", process=False)
+    except Exception as exc:
+        raise FarsightError(f"mesh {city.mesh_path} does not load: {exc}") from None
+    meshes = []
+    for node in loaded.graph.nodes_geometry:
+        transform, geom_name = loaded.graph[node]
+        geom = loaded.geometry[geom_name]
+        if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+            continue
+        if not np.allclose(transform, np.eye(4)):
+            geom = geom.copy()
+            geom.apply_transform(transform)
+        meshes.append(LabelledMesh(str(geom_name), geom, city.geometry_class(str(geom_name))))
+    if not meshes:
+        raise FarsightError(f"mesh {city.mesh_path} has no triangles")
+    return meshes
+
+
+class CityRenderer:
+    """Holds one city's scene on the GPU (or llvmpipe) and renders frames from OpenCV poses."""
+
+    def __init__(self, city: City, config: RenderConfig, meshes: list[LabelledMesh] | None = None) -> None:
+        config.validate()
+        self.city, self.config = city, config
+        self._offscreen, self.platform = make_offscreen(config.width, config.height, config.backend)
+        import pyrender
+
+        meshes = meshes if meshes is not None else load_city_meshes(city)
+        self.triangles = sum(len(m.mesh.faces) for m in meshes)
+        self.scene = pyrender.Scene(bg_color=[*SKY_RGB, 1.0], ambient_light=[0.45, 0.45, 0.48])
+        self.seg_node_map = {}
+        m2w = np.asarray(city.model_to_world, dtype=np.float64)
+        for m in meshes:
+            pm = pyrender.Mesh.from_trimesh(m.mesh, smooth=_has_texture(m.mesh))
+            node = self.scene.add(pm, name=m.name, pose=m2w)
+            class_id = m.class_id if m.class_id is not None else UNKNOWN
+            self.seg_node_map[node] = [class_id] * 3
+        # daylight: a warm sun from the south-east, a cool fill from the opposite side
+        sun = pyrender.DirectionalLight(color=[1.0, 0.97, 0.9], intensity=3.2)
+        fill = pyrender.DirectionalLight(color=[0.8, 0.85, 1.0], intensity=1.0)
+        self.scene.add(sun, pose=_light_pose(azimuth_deg=135.0, elevation_deg=50.0))
+        self.scene.add(fill, pose=_light_pose(azimuth_deg=-45.0, elevation_deg=30.0))
+        c = config
+        camera = pyrender.IntrinsicsCamera(c.fx, c.fy, c.cx, c.cy, znear=c.near_m, zfar=c.far_m)
+        self._camera_node = self.scene.add(camera, pose=np.eye(4))
+        self._pyrender = pyrender
+        self.gl_info = self._query_gl()
+
+    def _query_gl(self) -> dict[str, str]:
+        """Which OpenGL implementation renders (llvmpipe and an NVIDIA driver differ in the last bits)."""
+        from OpenGL import GL
+
+        platform = self._offscreen._platform
+        platform.make_current()
+        try:
+            info = {
+                k: GL.glGetString(v).decode()
+                for k, v in (
+                    ("vendor", GL.GL_VENDOR),
+                    ("renderer", GL.GL_RENDERER),
+                    ("version", GL.GL_VERSION),
+                )
+            }
+        finally:
+            platform.make_uncurrent()
+        return {"platform": self.platform, **info}
+
+    def render(self, cam_to_world: np.ndarray) -> Frame:
+        """Render one frame from an OpenCV (4, 4) `cam_to_world` in world metres."""
+        flags = self._pyrender.RenderFlags
+        self.scene.set_pose(self._camera_node, opencv_to_opengl(cam_to_world))
+        rgb, depth = self._offscreen.render(self.scene, flags=flags.NONE)
+        seg, _ = self._offscreen.render(self.scene, flags=flags.SEG, seg_node_map=self.seg_node_map)
+        depth = np.ascontiguousarray(depth, dtype=np.float32)
+        # pyrender returns 0 beyond far already; clip the rounding at the far plane itself
+        depth[(depth < self.config.near_m) | (depth > self.config.far_m)] = 0.0
+        return Frame(
+            rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg[..., 0])
+        )
+
+    def close(self) -> None:
+        if self._offscreen is not None:
+            self._offscreen.delete()
+            self._offscreen = None
+
+    def __enter__(self) -> CityRenderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _has_texture(mesh) -> bool:
+    return getattr(mesh.visual, "kind", None) == "texture"
+
+
+def _light_pose(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """Pose whose -z axis points along the light direction (from the sky towards the ground)."""
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    to_sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    z = to_sun
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, y, z
+    return pose

@@ -1,0 +1,103 @@
+"""Camera paths between seeds: fixed steps from A towards B at a height above the ground.
+
+Step i of N sits at A + (i / N) (B - A), for i = 0 .. N-1: B itself is not included, so the paths
+A->B and B->C chain without a duplicate frame. The camera's height is `height_m` above the ground
+under it, found by casting a ray straight down onto the mesh (onto the ground class when the city
+has labels). It looks horizontally from A towards B; optional yaw and pitch jitter (degrees, normal
+with that standard deviation) comes from an explicit generator seeded by the trajectory's seed.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..city import City, TrajectorySpec
+from ..errors import FarsightError
+from ..semantics import GROUND, UNKNOWN
+from .camera import look_pose
+
+PROBE_TOP_M = 10_000.0
+
+
+@dataclass(frozen=True)
+class JitterConfig:
+    yaw_deg: float = 0.0
+    """standard deviation of heading jitter, degrees"""
+    pitch_deg: float = 0.0
+    """standard deviation of pitch jitter, degrees"""
+
+
+class GroundProbe:
+    """Height of the ground under (x, y) world points, by ray casting down onto the mesh."""
+
+    def __init__(self, city: City, meshes) -> None:
+        import trimesh
+
+        labelled = [m for m in meshes if m.class_id == GROUND]
+        chosen = labelled if labelled else [m for m in meshes if m.class_id in (UNKNOWN, GROUND)] or meshes
+        world = []
+        for m in chosen:
+            g = m.mesh.copy()
+            g.apply_transform(np.asarray(city.model_to_world))
+            world.append(trimesh.Trimesh(vertices=g.vertices, faces=g.faces, process=False))
+        self.mesh = trimesh.util.concatenate(world)
+        self.uses_labels = bool(labelled)
+
+    def heights(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) ground z under (N, 2) points; NaN where the ray misses the mesh."""
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+        origins = np.column_stack([xy, np.full(len(xy), PROBE_TOP_M)])
+        dirs = np.tile([0.0, 0.0, -1.0], (len(xy), 1))
+        locations, index_ray, _ = self.mesh.ray.intersects_location(origins, dirs, multiple_hits=True)
+        z = np.full(len(xy), np.nan)
+        if len(index_ray):
+            # the topmost hit is the surface "under" the point
+            order = np.lexsort((-locations[:, 2], index_ray))
+            first = np.unique(index_ray[order], return_index=True)[1]
+            z[index_ray[order][first]] = locations[order][first, 2]
+        return z
+
+
+def trajectory_seed(seed: int, city_name: str, trajectory: str) -> np.random.SeedSequence:
+    """A generator seed per (run seed, city, trajectory), stable across processes and orderings."""
+    return np.random.SeedSequence([seed, zlib.crc32(city_name.encode()), zlib.crc32(trajectory.encode())])
+
+
+def trajectory_poses(
+    city: City, spec: TrajectorySpec, probe: GroundProbe, seed: int, jitter: JitterConfig = JitterConfig()
+) -> np.ndarray:
+    """(steps, 4, 4) OpenCV cam_to_world poses in world metres."""
+    if spec.steps < 1:
+        raise FarsightError(f"trajectory {spec.name}: steps must be >= 1, got {spec.steps}")
+    for name in (spec.start, spec.end):
+        if name not in city.seeds:
+            raise FarsightError(
+                f"unknown seed {name!r} in city {city.name}; seeds are: {', '.join(sorted(city.seeds))}"
+            )
+    a = np.asarray(city.seeds[spec.start].world)
+    b = np.asarray(city.seeds[spec.end].world)
+    if np.linalg.norm((b - a)[:2]) < 1e-6:
+        raise FarsightError(f"trajectory {spec.name}: the two seeds are at the same place")
+    for name, p in ((spec.start, a), (spec.end, b)):
+        if np.isnan(probe.heights(p[None, :2]))[0]:
+            raise FarsightError(
+                f"seed {name!r} is outside the mesh: no ground under ({p[0]:.1f}, {p[1]:.1f})"
+            )
+    t = np.arange(spec.steps) / spec.steps
+    xy = a[:2] + t[:, None] * (b - a)[:2]
+    ground = probe.heights(xy)
+    missing = np.flatnonzero(np.isnan(ground))
+    if len(missing):
+        raise FarsightError(
+            f"trajectory {spec.name}: no ground under step {missing[0]} at ({xy[missing[0], 0]:.1f}, "
+            f"{xy[missing[0], 1]:.1f}); the path leaves the mesh"
+        )
+    heading = np.arctan2(*(b - a)[1::-1])
+    rng = np.random.default_rng(trajectory_seed(seed, city.name, spec.name))
+    yaw = heading + np.radians(jitter.yaw_deg) * rng.standard_normal(spec.steps)
+    pitch = np.radians(jitter.pitch_deg) * rng.standard_normal(spec.steps)
+    positions = np.column_stack([xy, ground + spec.height_m])
+    return np.stack([look_pose(p, y, q) for p, y, q in zip(positions, yaw, pitch, strict=True)])
