@@ -96,8 +96,7 @@ def contact_sheet(samples: list[Sample], out_png: Path, title: str = "") -> Path
         lut[c] = CLASS_COLOURS[c]
     n = len(samples)
     fig, axes = plt.subplots(n, 3, figsize=(13.5, 3.4 * n + 1.2), squeeze=False, layout="constrained")
-    cmap = matplotlib.colormaps["turbo"].copy()
-    cmap.set_bad("black")
+    cmap = matplotlib.colormaps["turbo"].with_extremes(bad="black")
     norm = LogNorm(vmin=1.0, vmax=1000.0)
     im = None
     for row, s in zip(axes, samples, strict=True):

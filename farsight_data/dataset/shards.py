@@ -106,7 +106,7 @@ def decode_sample(key: str, members: dict[str, bytes]) -> Sample:
     from PIL import Image
 
     def png(name: str) -> np.ndarray:
-        return np.asarray(Image.open(io.BytesIO(members[name])))
+        return np.array(Image.open(io.BytesIO(members[name])))
 
     return Sample(
         key=key,

@@ -3,7 +3,8 @@
 The platform must be chosen before PyOpenGL is first imported, so it is fixed per process. pyrender
 always renders into a 4x MSAA framebuffer; depth resolved from it comes from one sample off the pixel
 centre (errors of several per cent at range, mixed depths at edges), so our renderer subclass
-allocates that framebuffer single-sampled: every pixel is then sampled at its centre.
+allocates that framebuffer single-sampled: every pixel is then sampled at its centre. The subclass
+also renders every pass double-sided (see SingleSampleRenderer).
 """
 
 from __future__ import annotations
@@ -54,14 +55,16 @@ def make_offscreen(width: int, height: int, backend: BackendName):
     """An off-screen pyrender renderer with single-sampled framebuffers."""
     platform = select_platform(backend)
     pyrender = import_pyrender()
+    import pyrender.renderer as module
     from OpenGL import GL
 
     class SingleSampleRenderer(pyrender.Renderer):
+        """pyrender's renderer with single-sampled framebuffers and no back-face culling in any pass."""
+
         def _configure_main_framebuffer(self):
             # pyrender hard-codes 4 samples; 0 makes the "multisample" buffers ordinary ones, so
             # the blit in _read_main_framebuffer copies exact per-pixel-centre values.
-            original = GL.glRenderbufferStorageMultisample
-            import pyrender.renderer as module
+            original = module.glRenderbufferStorageMultisample
 
             def single(target, _samples, fmt, w, h):
                 return original(target, 0, fmt, w, h)
@@ -71,6 +74,30 @@ def make_offscreen(width: int, height: int, backend: BackendName):
                 super()._configure_main_framebuffer()
             finally:
                 module.glRenderbufferStorageMultisample = original
+
+        def _sorted_mesh_nodes(self, scene):
+            # pyrender draws the nodes of a set, in an order that changes between runs; where two
+            # surfaces tie in depth the first drawn wins, so a fixed order (by name) keeps the
+            # pixels the same from run to run.
+            nodes = sorted(scene.mesh_nodes, key=lambda n: (n.mesh.is_transparent, n.name or ""))
+            return nodes
+
+        def _bind_and_draw_primitive(self, primitive, pose, program, flags):
+            # Ground truth sees a surface from both sides (reconstructed meshes have no consistent
+            # winding). pyrender always culls back faces in its SEG and DEPTH_ONLY passes, so the
+            # colour, depth and label passes would disagree; keep culling off in all of them.
+            original = module.glEnable
+
+            def enable_except_culling(cap):
+                if cap != GL.GL_CULL_FACE:
+                    original(cap)
+
+            module.glEnable = enable_except_culling
+            try:
+                GL.glDisable(GL.GL_CULL_FACE)
+                super()._bind_and_draw_primitive(primitive, pose, program, flags)
+            finally:
+                module.glEnable = original
 
     class Offscreen(pyrender.OffscreenRenderer):
         def _create(self):

@@ -103,9 +103,10 @@ class CityRenderer:
         self.scene = pyrender.Scene(bg_color=[*SKY_RGB, 1.0], ambient_light=[0.45, 0.45, 0.48])
         self.seg_node_map = {}
         m2w = np.asarray(city.model_to_world, dtype=np.float64)
-        for m in meshes:
+        for i, m in enumerate(meshes):
             pm = pyrender.Mesh.from_trimesh(m.mesh, smooth=_has_texture(m.mesh))
-            node = self.scene.add(pm, name=m.name, pose=m2w)
+            # unique, ordered names: the backend draws nodes sorted by name (deterministic ties)
+            node = self.scene.add(pm, name=f"{i:06d}-{m.name}", pose=m2w)
             class_id = m.class_id if m.class_id is not None else UNKNOWN
             self.seg_node_map[node] = [class_id] * 3
         # daylight: a warm sun from the south-east, a cool fill from the opposite side

@@ -1,0 +1,81 @@
+import os
+import subprocess
+import sys
+
+import numpy as np
+from click.testing import CliRunner
+from PIL import Image
+
+from farsight_data.cli import main
+from farsight_data.dataset.inspect import dataset_stats
+from farsight_data.dataset.shards import DatasetReader
+
+
+def test_inspect_writes_a_contact_sheet_and_stats(tiny_dataset, tmp_path):
+    out = tmp_path / "sheet.png"
+    result = CliRunner().invoke(main, ["inspect", str(tiny_dataset), "--out", str(out), "-n", "3"])
+    assert result.exit_code == 0, result.output
+    assert (
+        "frames: 24" in result.output and "depth > 100 m" in result.output and "sky fraction" in result.output
+    )
+    img = np.asarray(Image.open(out))
+    assert img.shape[0] > 600 and img.shape[1] > 800 and img.std() > 20
+
+
+def test_stats_agree_with_the_pixels(tiny_dataset):
+    samples = list(DatasetReader(tiny_dataset))
+    stats = dataset_stats(samples)
+    depth = np.stack([s.depth_m for s in samples])
+    assert stats.frames == 24
+    assert np.isclose(stats.frac_depth_over_100m, (depth > 100).mean())
+    assert np.isclose(stats.frac_no_depth, (depth == 0).mean())
+    assert np.isclose(sum(stats.histogram_fractions), 1.0)
+
+
+def test_help_is_instant_and_imports_no_heavy_module():
+    heavy = "('torch', 'pyrender', 'trimesh', 'OpenGL')"
+    code = f"import sys; from farsight_data import cli; print(sorted(m for m in {heavy} if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    result = CliRunner().invoke(main, ["render-trajectory", "--help"])
+    assert result.exit_code == 0 and "--samples-per-shard" in result.output
+
+
+def test_osmesa_backend_renders_the_same_geometry(tiny_city, tmp_path):
+    """OSMesa needs its own process (the OpenGL platform is fixed at import)."""
+    env = {**os.environ, "PYOPENGL_PLATFORM": "osmesa"}
+    for backend in ("osmesa", "egl"):
+        args = [
+            sys.executable,
+            "-m",
+            "farsight_data.cli",
+            "render-trajectory",
+            "--city",
+            str(tiny_city),
+            "--from",
+            "south",
+            "--to",
+            "center",
+            "--steps",
+            "1",
+            "--backend",
+            backend,
+            "--out",
+            str(tmp_path / backend),
+        ]
+        run_env = env if backend == "osmesa" else {**os.environ, "PYOPENGL_PLATFORM": "egl"}
+        done = subprocess.run(args, capture_output=True, text=True, env=run_env)
+        assert done.returncode == 0, done.stderr
+    a = next(iter(DatasetReader(tmp_path / "osmesa")))
+    b = next(iter(DatasetReader(tmp_path / "egl")))
+    assert np.array_equal(a.semantics, b.semantics)
+    both = (a.depth_m > 0) & (b.depth_m > 0)
+    assert np.array_equal(a.depth_m > 0, b.depth_m > 0)
+    # both rasterise the same triangles; depth agrees to the 24-bit buffer's resolution (z^2 / near * 2^-24)
+    # except on a few grazing-angle edge pixels, where depth changes fast within the pixel
+    d = b.depth_m[both].astype(np.float64)
+    err = np.abs(a.depth_m[both] - d)
+    assert np.mean(err <= 3 * 2.0**-24 / 0.1 * d**2 + 1e-6 * d) > 0.9999
+    assert np.all(err <= 1e-3 * d)
+    shard = DatasetReader(tmp_path / "osmesa").info["shards"][0]
+    assert shard["opengl"]["platform"] == "osmesa"
