@@ -23,7 +23,7 @@ from ..fileio import read_json
 from .exr import decode_depth_exr, encode_depth_exr
 
 DATASET_FORMAT = "farsight-dataset/1"
-SHARD_MTIME = 0.0  # fixed tar member time: reproducible bytes
+SHARD_MTIME = 0  # fixed tar member time: reproducible bytes
 FORBIDDEN_IN_KEYS = "./\\ "
 
 
@@ -70,15 +70,20 @@ def encode_sample(
 
 
 def write_shard(path: Path, samples: list[tuple[str, dict[str, bytes]]]) -> None:
-    """Write (key, members) samples into one tar at `path` with WebDataset's TarWriter."""
-    from webdataset import TarWriter
+    """Write (key, members) samples into one WebDataset tar at `path`.
 
-    with (
-        open(path, "wb") as f,
-        TarWriter(f, user="farsight", group="farsight", mtime=SHARD_MTIME, encoder=False) as w,
-    ):
+    Members are `<key>.<extension>` in sorted extension order, as webdataset's TarWriter writes them;
+    we write with tarfile directly because importing webdataset imports torch (1.5 s, ~200 MB) in a
+    stage that does not need it. Tests read these shards back with webdataset itself.
+    """
+    with tarfile.open(path, "w", format=tarfile.GNU_FORMAT) as tar:
         for key, members in samples:
-            w.write({"__key__": key, **members})
+            for ext in sorted(members):
+                data = members[ext]
+                info = tarfile.TarInfo(f"{key}.{ext}")
+                info.size, info.mtime, info.mode = len(data), SHARD_MTIME, 0o444
+                info.uname = info.gname = "farsight"
+                tar.addfile(info, io.BytesIO(data))
 
 
 @dataclass

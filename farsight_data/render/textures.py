@@ -126,7 +126,7 @@ def brick_facade(rng: np.random.Generator, size: int = 512, floors: int = 4, bay
 
 
 def concrete_facade(rng: np.random.Generator, size: int = 512, floors: int = 4, bays: int = 4) -> np.ndarray:
-    base = np.array((0.72, 0.70, 0.66)) * (0.85 + 0.3 * rng.random(3))
+    base = np.array((0.72, 0.70, 0.66)) * (0.85 + 0.2 * rng.random()) * (0.96 + 0.08 * rng.random(3))
     img = _tint(tuple(base), fractal_noise(rng, (size, size), 1.6), 0.2)
     stains = fractal_noise(rng, (size, size), 2.8)
     img *= (0.85 + 0.15 * stains)[..., None]

@@ -1,0 +1,167 @@
+"""`make bench`: speed and memory of the pipeline as ratios against a bare reference in the same run.
+
+Each case runs in a fresh subprocess (so peak RSS is its own) and prints one JSON line; the parent
+collects them into bench.json and docs/benchmarks.md. These machines are shared and noisy: the
+ratio between the pipeline and the bare pyrender loop over the same scene and poses, measured back
+to back, is the figure that counts, not the absolute frames/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+CASES = {
+    # name: (style, size_m, steps per trajectory)
+    "tiny": ("highrise", 300.0, 10),
+    "full": ("highrise", 2400.0, 10),
+}
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _case_pipeline(name: str, work: Path) -> dict:
+    """render-trajectory end to end (load, upload, ground probe, render, encode, write, hash)."""
+    from .render.procedural import ProceduralCityConfig, generate_city
+    from .render.render_trajectory import RenderTrajectoryConfig, render_trajectories
+
+    style, size, steps = CASES[name]
+    city_dir = work / f"city-{name}"
+    if not (city_dir / "city.json").exists():
+        generate_city(ProceduralCityConfig(style=style, size_m=size, seed=0, steps=steps), city_dir)
+    t0 = time.perf_counter()
+    summary = render_trajectories(city_dir, work / f"ds-{name}", None, RenderTrajectoryConfig(), overwrite=True,
+                                  progress=False)
+    seconds = time.perf_counter() - t0
+    return {"frames": summary.frames_rendered, "seconds": seconds, "fps": summary.frames_rendered / seconds,
+            "peak_rss_mb": _peak_rss_mb()}
+
+
+def _case_bare(name: str, work: Path) -> dict:
+    """The bare reference: pyrender's two passes (colour+depth, labels) over the same scene and poses,
+    nothing else. Setup (mesh load and upload) is timed apart."""
+    from .city import load_city
+    from .render.camera import opencv_to_opengl
+    from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
+    from .render.trajectory import GroundProbe, trajectory_poses
+
+    city = load_city(work / f"city-{name}")
+    t0 = time.perf_counter()
+    meshes = load_city_meshes(city)
+    renderer = CityRenderer(city, RenderConfig(), meshes)
+    setup = time.perf_counter() - t0
+    probe = GroundProbe(city, meshes)
+    poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
+    flags = renderer._pyrender.RenderFlags
+    offscreen, scene, node = renderer._offscreen, renderer.scene, renderer._camera_node
+    t0 = time.perf_counter()
+    for pose in poses:
+        scene.set_pose(node, opencv_to_opengl(pose))
+        offscreen.render(scene, flags=flags.NONE)
+        offscreen.render(scene, flags=flags.SEG, seg_node_map=renderer.seg_node_map)
+    seconds = time.perf_counter() - t0
+    return {"frames": len(poses), "seconds": seconds, "fps": len(poses) / seconds, "setup_seconds": setup,
+            "fps_with_setup": len(poses) / (seconds + setup), "triangles": renderer.triangles,
+            "peak_rss_mb": _peak_rss_mb(), "opengl": renderer.gl_info}
+
+
+def _run_one(kind: str, name: str, work: Path) -> dict:
+    out = subprocess.run([sys.executable, "-m", "farsight_data.bench", "--one", kind, name, "--work", str(work)],
+                         capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmark {kind} {name} failed:\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def machine() -> str:
+    return f"{platform.node()} ({os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()})"
+
+
+def run_all(work: Path) -> list[dict]:
+    rows = []
+    for name in CASES:
+        # pipeline first also builds the city; bare then pipeline again, so both run warm
+        _run_one("pipeline", name, work)
+        bare = _run_one("bare", name, work)
+        pipe = _run_one("pipeline", name, work)
+        rows.append({
+            "what": f"render-trajectory, {name} city ({bare['triangles']} triangles, {bare['frames']} frames)",
+            "figure": f"{pipe['fps']:.2f} frames/s, peak RSS {pipe['peak_rss_mb']:.0f} MB",
+            "reference": f"bare pyrender loop {bare['fps']:.2f} frames/s "
+                         f"({bare['fps_with_setup']:.2f} with {bare['setup_seconds']:.1f} s mesh load+upload), "
+                         f"peak RSS {bare['peak_rss_mb']:.0f} MB",
+            "ratio": pipe["fps"] / bare["fps"],
+            "ratio_with_setup": pipe["fps"] / bare["fps_with_setup"],
+            "pipeline": pipe, "bare": bare,
+        })
+    return rows
+
+
+def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
+    date = dt.date.today().isoformat()
+    who = machine()
+    gl = rows[0]["bare"]["opengl"] if rows else {}
+    data = {"date": date, "machine": who, "opengl": gl, "results": rows}
+    out_json.write_text(json.dumps(data, indent=2) + "\n")
+    lines = [
+        "# Benchmarks",
+        "",
+        "Written by `make bench` (farsight_data/bench.py); rerun it to refresh. Ratios compare the pipeline",
+        "with a bare reference measured in the same run, on the same machine: these machines are shared",
+        "and noisy, so the ratio is the figure, not the absolute rate.",
+        "",
+        f"Machine: {who}; OpenGL: {gl.get('renderer', '?')} via {gl.get('platform', '?')}; date {date}.",
+        "",
+        "| what | machine | date | figure | reference | ratio |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        lines.append(f"| {r['what']} | {who} | {date} | {r['figure']} | {r['reference']} | "
+                     f"{r['ratio']:.2f} ({r['ratio_with_setup']:.2f} vs. loop + setup) |")
+    lines += [
+        "",
+        "- *figure*: `render_trajectories` end to end: city load, scene upload, ground ray casts, both",
+        "  render passes, PNG/EXR encoding (on a worker thread), tar writing, sha256, progress records.",
+        "- *reference*: pyrender's colour+depth pass and label pass over the same scene and poses, nothing else.",
+        "- *ratio* = pipeline frames/s / reference frames/s (1.0 = no overhead).",
+        "",
+    ]
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    out_md.write_text("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--one", nargs=2, metavar=("KIND", "CASE"), help=argparse.SUPPRESS)
+    parser.add_argument("--work", type=Path, default=Path(".bench"))
+    parser.add_argument("--out-md", type=Path, default=Path("docs/benchmarks.md"))
+    parser.add_argument("--out-json", type=Path, default=Path("bench.json"))
+    args = parser.parse_args(argv)
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    if args.one:
+        kind, name = args.one
+        result = {"pipeline": _case_pipeline, "bare": _case_bare}[kind](name, args.work)
+        print(json.dumps(result))
+        return
+    args.work.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=args.work):
+        rows = run_all(args.work)
+    write_reports(rows, args.out_md, args.out_json)
+    for r in rows:
+        print(f"{r['what']}: {r['figure']}; {r['reference']}; ratio {r['ratio']:.2f}")
+    print(f"wrote {args.out_md} and {args.out_json}")
+
+
+if __name__ == "__main__":
+    main()
