@@ -41,11 +41,16 @@ def _case_pipeline(name: str, work: Path) -> dict:
     if not (city_dir / "city.json").exists():
         generate_city(ProceduralCityConfig(style=style, size_m=size, seed=0, steps=steps), city_dir)
     t0 = time.perf_counter()
-    summary = render_trajectories(city_dir, work / f"ds-{name}", None, RenderTrajectoryConfig(), overwrite=True,
-                                  progress=False)
+    summary = render_trajectories(
+        city_dir, work / f"ds-{name}", None, RenderTrajectoryConfig(), overwrite=True, progress=False
+    )
     seconds = time.perf_counter() - t0
-    return {"frames": summary.frames_rendered, "seconds": seconds, "fps": summary.frames_rendered / seconds,
-            "peak_rss_mb": _peak_rss_mb()}
+    return {
+        "frames": summary.frames_rendered,
+        "seconds": seconds,
+        "fps": summary.frames_rendered / seconds,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
 
 
 def _case_bare(name: str, work: Path) -> dict:
@@ -71,21 +76,70 @@ def _case_bare(name: str, work: Path) -> dict:
         offscreen.render(scene, flags=flags.NONE)
         offscreen.render(scene, flags=flags.SEG, seg_node_map=renderer.seg_node_map)
     seconds = time.perf_counter() - t0
-    return {"frames": len(poses), "seconds": seconds, "fps": len(poses) / seconds, "setup_seconds": setup,
-            "fps_with_setup": len(poses) / (seconds + setup), "triangles": renderer.triangles,
-            "peak_rss_mb": _peak_rss_mb(), "opengl": renderer.gl_info}
+    return {
+        "frames": len(poses),
+        "seconds": seconds,
+        "fps": len(poses) / seconds,
+        "setup_seconds": setup,
+        "fps_with_setup": len(poses) / (seconds + setup),
+        "triangles": renderer.triangles,
+        "peak_rss_mb": _peak_rss_mb(),
+        "opengl": renderer.gl_info,
+    }
+
+
+def _case_depth_cost(name: str, work: Path) -> dict:
+    """Cost of the precise depth: RGB pass + precise depth pass vs. pyrender's plain RGB+depth pass,
+    per frame, interleaved over the same poses so that both see the same machine load."""
+    from .city import load_city
+    from .render.camera import opencv_to_opengl
+    from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
+    from .render.trajectory import GroundProbe, trajectory_poses
+
+    city = load_city(work / f"city-{name}")
+    meshes = load_city_meshes(city)
+    renderer = CityRenderer(city, RenderConfig(), meshes)
+    probe = GroundProbe(city, meshes)
+    poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
+    flags = renderer._pyrender.RenderFlags
+    offscreen, scene, node = renderer._offscreen, renderer.scene, renderer._camera_node
+    plain = precise = 0.0
+    for _ in range(2):
+        for pose in poses:
+            gl = opencv_to_opengl(pose)
+            scene.set_pose(node, gl)
+            t0 = time.perf_counter()
+            offscreen.render(scene, flags=flags.NONE)
+            t1 = time.perf_counter()
+            offscreen.render_eye_depth(scene, gl)
+            t2 = time.perf_counter()
+            plain += t1 - t0
+            precise += t2 - t1
+    n = 2 * len(poses)
+    return {
+        "frames": n,
+        "plain_ms": 1000 * plain / n,
+        "depth_pass_ms": 1000 * precise / n,
+        "added": precise / plain,
+        "triangles": renderer.triangles,
+    }
 
 
 def _run_one(kind: str, name: str, work: Path) -> dict:
-    out = subprocess.run([sys.executable, "-m", "farsight_data.bench", "--one", kind, name, "--work", str(work)],
-                         capture_output=True, text=True, check=False)
+    out = subprocess.run(
+        [sys.executable, "-m", "farsight_data.bench", "--one", kind, name, "--work", str(work)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     if out.returncode != 0:
         raise RuntimeError(f"benchmark {kind} {name} failed:\n{out.stderr}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def machine() -> str:
-    return f"{platform.node()} ({os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()})"
+    cores, arch, py = os.cpu_count(), platform.machine(), platform.python_version()
+    return f"{platform.node()} ({cores} cores, {arch}, Python {py})"
 
 
 def run_all(work: Path) -> list[dict]:
@@ -95,16 +149,35 @@ def run_all(work: Path) -> list[dict]:
         _run_one("pipeline", name, work)
         bare = _run_one("bare", name, work)
         pipe = _run_one("pipeline", name, work)
-        rows.append({
-            "what": f"render-trajectory, {name} city ({bare['triangles']} triangles, {bare['frames']} frames)",
-            "figure": f"{pipe['fps']:.2f} frames/s, peak RSS {pipe['peak_rss_mb']:.0f} MB",
-            "reference": f"bare pyrender loop {bare['fps']:.2f} frames/s "
-                         f"({bare['fps_with_setup']:.2f} with {bare['setup_seconds']:.1f} s mesh load+upload), "
-                         f"peak RSS {bare['peak_rss_mb']:.0f} MB",
-            "ratio": pipe["fps"] / bare["fps"],
-            "ratio_with_setup": pipe["fps"] / bare["fps_with_setup"],
-            "pipeline": pipe, "bare": bare,
-        })
+        rows.append(
+            {
+                "what": f"render-trajectory, {name} city "
+                f"({bare['triangles']} triangles, {bare['frames']} frames)",
+                "figure": f"{pipe['fps']:.2f} frames/s, peak RSS {pipe['peak_rss_mb']:.0f} MB",
+                "reference": f"bare pyrender loop {bare['fps']:.2f} frames/s "
+                f"({bare['fps_with_setup']:.2f} with {bare['setup_seconds']:.1f} s mesh load+upload), "
+                f"peak RSS {bare['peak_rss_mb']:.0f} MB",
+                "ratio": pipe["fps"] / bare["fps"],
+                "ratio_with_setup": pipe["fps"] / bare["fps_with_setup"],
+                "pipeline": pipe,
+                "bare": bare,
+            }
+        )
+    cost = _run_one("depth-cost", "full", work)
+    rows.append(
+        {
+            "what": f"precise depth, full city ({cost['triangles']} triangles, {cost['frames']} frames): "
+            "RGB pass + precise depth pass",
+            "figure": f"{cost['plain_ms'] + cost['depth_pass_ms']:.1f} ms/frame "
+            f"(depth pass {cost['depth_pass_ms']:.1f} ms)",
+            "reference": f"plain pyrender RGB+depth pass {cost['plain_ms']:.1f} ms/frame",
+            "ratio": 1.0 + cost["added"],
+            "ratio_with_setup": 1.0 + cost["added"],
+            "target": "<= 1.5 (precise depth adds at most 50%)",
+            "pipeline": cost,
+            "bare": {"opengl": rows[0]["bare"]["opengl"]},
+        }
+    )
     return rows
 
 
@@ -127,14 +200,22 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
-        lines.append(f"| {r['what']} | {who} | {date} | {r['figure']} | {r['reference']} | "
-                     f"{r['ratio']:.2f} ({r['ratio_with_setup']:.2f} vs. loop + setup) |")
+        ratio = f"{r['ratio']:.2f}"
+        if "target" in r:
+            ratio += f" (target {r['target']})"
+        elif r["ratio_with_setup"] != r["ratio"]:
+            ratio += f" ({r['ratio_with_setup']:.2f} vs. loop + setup)"
+        lines.append(f"| {r['what']} | {who} | {date} | {r['figure']} | {r['reference']} | {ratio} |")
     lines += [
         "",
         "- *figure*: `render_trajectories` end to end: city load, scene upload, ground ray casts, both",
         "  render passes, PNG/EXR encoding (on a worker thread), tar writing, sha256, progress records.",
-        "- *reference*: pyrender's colour+depth pass and label pass over the same scene and poses, nothing else.",
-        "- *ratio* = pipeline frames/s / reference frames/s (1.0 = no overhead).",
+        "- *reference*: pyrender's colour+depth pass and label pass over the same scene and poses,",
+        "  nothing else.",
+        "- *ratio* = pipeline frames/s / reference frames/s (1.0 = no overhead); for the precise depth row,",
+        "  (RGB pass + precise depth pass) time / plain RGB+depth pass time, measured interleaved per frame.",
+        "- The pipeline renders three passes per frame (RGB, labels, precise depth); the bare loop renders",
+        "  pyrender's RGB+depth pass and the label pass, so the precise depth pass is part of the overhead.",
         "",
     ]
     out_md.parent.mkdir(parents=True, exist_ok=True)
@@ -151,7 +232,8 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     if args.one:
         kind, name = args.one
-        result = {"pipeline": _case_pipeline, "bare": _case_bare}[kind](name, args.work)
+        cases = {"pipeline": _case_pipeline, "bare": _case_bare, "depth-cost": _case_depth_cost}
+        result = cases[kind](name, args.work)
         print(json.dumps(result))
         return
     args.work.mkdir(parents=True, exist_ok=True)

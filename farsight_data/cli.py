@@ -154,5 +154,31 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
         click.echo(f"contact sheet: {out_png}")
 
 
+@main.command("verify-depth")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option(
+    "--city", "city_dir", required=True, type=click.Path(path_type=Path), help="The dataset's city."
+)
+@click.option("--frames", default=5, show_default=True, help="Random frames to check.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the frame choice.")
+@click.option("--rel-tol", default=3e-5, show_default=True, help="Largest relative error on interior pixels.")
+@_user_errors
+def verify_depth(dataset: Path, city_dir: Path, frames: int, seed: int, rel_tol: float) -> None:
+    """Re-compute depth of random frames by ray casting and compare; exit 1 if a frame disagrees."""
+    from .render.verify_depth import VerifyDepthConfig, report
+    from .render.verify_depth import verify_depth as run
+
+    config = VerifyDepthConfig(frames=frames, seed=seed, rel_tol=rel_tol)
+    checks = run(dataset, city_dir, config)
+    click.echo(report(checks, rel_tol))
+    bad = [c.key for c in checks if not c.ok(rel_tol)]
+    if bad:
+        click.echo(
+            f"error: {len(bad)} of {len(checks)} frames disagree with ray casting: {', '.join(bad)}", err=True
+        )
+        sys.exit(1)
+    click.echo(f"all {len(checks)} frames agree with ray casting")
+
+
 if __name__ == "__main__":
     main()

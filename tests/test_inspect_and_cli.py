@@ -71,11 +71,11 @@ def test_osmesa_backend_renders_the_same_geometry(tiny_city, tmp_path):
     assert np.array_equal(a.semantics, b.semantics)
     both = (a.depth_m > 0) & (b.depth_m > 0)
     assert np.array_equal(a.depth_m > 0, b.depth_m > 0)
-    # both rasterise the same triangles; depth agrees to the 24-bit buffer's resolution (z^2 / near * 2^-24)
-    # except on a few grazing-angle edge pixels, where depth changes fast within the pixel
+    # both rasterise the same triangles with the precise depth pass: agreement to the depth target,
+    # except on a few grazing-angle edge pixels where the two rasterisers' coverage differs
     d = b.depth_m[both].astype(np.float64)
     err = np.abs(a.depth_m[both] - d)
-    assert np.mean(err <= 3 * 2.0**-24 / 0.1 * d**2 + 1e-6 * d) > 0.9999
+    assert np.mean(err <= 3e-5 * d) > 0.9999
     assert np.all(err <= 1e-3 * d)
     shard = DatasetReader(tmp_path / "osmesa").info["shards"][0]
     assert shard["opengl"]["platform"] == "osmesa"

@@ -1,4 +1,9 @@
-"""Rendered depth against exact ray-plane intersections computed from the written K and cam_to_world."""
+"""Rendered depth against exact ray-plane intersections computed from the written K and cam_to_world.
+
+Targets (issue "Depth you can trust to 1000 m"): over interior pixels (more than 1 px from a
+silhouette), relative error median <= 1e-5 and max <= 3e-5 for surfaces from 0.15 m to 999.9 m; a
+surface at 999.9 m is present, one at 1000.1 m is not; no pixel mixes two surfaces.
+"""
 
 from __future__ import annotations
 
@@ -8,11 +13,13 @@ from conftest import grid_quad, make_city_dir
 
 from farsight_data.dataset.shards import DatasetReader
 from farsight_data.render.render_trajectory import RenderTrajectoryConfig, render_trajectories
+from farsight_data.render.renderer import RenderConfig
 
-WALL_DISTANCES_M = (1.0, 10.0, 100.0, 500.0, 900.0)
+WALL_DISTANCES_M = (0.15, 1.0, 10.0, 100.0, 500.0, 900.0, 999.9, 1000.1)
+FAR_M = 1000.0
 CAMERA_HEIGHT_M = 1.7
 NEAR_M = 0.1
-DEPTH_BUFFER_BITS = 24
+MEDIAN_TARGET, MAX_TARGET = 1e-5, 3e-5
 
 
 def _similarity(scale: float, yaw_rad: float, t) -> np.ndarray:
@@ -23,47 +30,73 @@ def _similarity(scale: float, yaw_rad: float, t) -> np.ndarray:
     return m
 
 
-def _walls_scene():
-    """Camera at (0, 0, 1.7) looking east; wall k faces it at x = d_k in its own fifth of the image."""
-    geometries = {"ground": (grid_quad([-5, -700, 0], [1010, 0, 0], [0, 1400, 0]), 1)}
-    walls = []
+class Plane:
+    """A bounded plane: points o + s u + t v, s, t in [0, 1] (u, v orthogonal)."""
+
+    def __init__(self, origin, u, v, class_id: int) -> None:
+        self.o, self.u, self.v = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
+        self.n = np.cross(self.u, self.v)
+        self.class_id = class_id
+
+    def mesh(self):
+        return grid_quad(self.o, self.u, self.v)
+
+    def intersect(self, o: np.ndarray, dirs: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Ray parameter t (z-depth for camera rays scaled to z = 1), inf where the ray misses."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((self.o - o) @ self.n) / (dirs @ self.n)
+            p = o + t[:, None] * dirs - self.o
+            s = p @ self.u / (self.u @ self.u)
+            r = p @ self.v / (self.v @ self.v)
+            hit = (t > 0) & (s >= -margin) & (s <= 1 + margin) & (r >= -margin) & (r <= 1 + margin)
+        return np.where(hit, t, np.inf)
+
+
+def walls_scene() -> list[Plane]:
+    """Camera at (0, 0, 1.7) looking east; wall k faces it at x = d_k in its own eighth of the image."""
+    planes = [Plane([-5, -1200, 0], [1205, 0, 0], [0, 2400, 0], 1)]  # ground
+    w = 640 // len(WALL_DISTANCES_M)
     for k, d in enumerate(WALL_DISTANCES_M):
-        # image columns [128k, 128(k+1)) <-> lateral offsets; image right is -y (south)
-        y_left = -(128 * k - 320) / 420.0 * d
-        y_right = -(128 * (k + 1) - 320) / 420.0 * d
+        # image columns [w k, w (k + 1)) <-> lateral offsets; image right is -y (south)
+        y_left = -(w * k - 320) / 420.0 * d
+        y_right = -(w * (k + 1) - 320) / 420.0 * d
         top = CAMERA_HEIGHT_M + 0.4 * d  # rows above v = 72 see sky
-        walls.append((d, y_right, y_left, top))
-        geometries[f"wall{k}"] = (grid_quad([d, y_right, 0], [0, y_left - y_right, 0], [0, 0, top]), 2)
-    return geometries, walls
+        planes.append(Plane([d, y_right, 0], [0, y_left - y_right, 0], [0, 0, top], 2))
+    return planes
 
 
-def _expected(walls, K, cam_to_world, shape):
-    """Exact z-depth and surface id (0 none, 1 ground, 2 + k wall k) for every pixel centre."""
+def tilted_scene() -> list[Plane]:
+    """Planes turned away from the camera by 30-80 degrees at 3 m to 950 m, each in a fifth of the image."""
+    planes = [Plane([-5, -1200, 0], [1205, 0, 0], [0, 2400, 0], 1)]
+    for k, (d, tilt_deg) in enumerate(
+        [(3.0, 30.0), (40.0, 60.0), (250.0, 75.0), (600.0, 45.0), (950.0, 80.0)]
+    ):
+        u_px = 64 + 128 * k
+        az = -np.arctan((u_px - 320) / 420.0)  # direction of the sector's central ray
+        centre = np.array([d, d * np.tan(az), CAMERA_HEIGHT_M])
+        half = 0.12 * d / np.cos(np.radians(tilt_deg))
+        yaw = az + np.radians(tilt_deg)  # turn the plane about the vertical through its centre
+        along = np.array([-np.sin(yaw), np.cos(yaw), 0.0]) * 2 * half
+        up = np.array([0.0, 0.0, 0.5 * d])
+        planes.append(Plane(centre - along / 2 - up / 2, along, up, 2))
+    return planes
+
+
+def expected_depth(planes: list[Plane], K, cam_to_world, shape, margin: float = 0.0):
+    """Exact z-depth and surface index (0 none, i + 1 plane i) for every pixel centre, and every plane's t."""
     h, w = shape
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rays_cam = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-    dirs = (cam_to_world[:3, :3] @ rays_cam).T  # scaled so camera z = 1: t is z-depth
-    o = cam_to_world[:3, 3]
-    depth = np.full(u.size, np.inf)
-    surface = np.zeros(u.size, dtype=int)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = -o[2] / dirs[:, 2]
-        hit = (t > 0) & (dirs[:, 2] < 0)
-        p = o + t[:, None] * dirs
-        hit &= (p[:, 0] > -5) & (p[:, 0] < 1005) & (np.abs(p[:, 1]) < 700)
-        take = hit & (t < depth)
-        depth[take], surface[take] = t[take], 1
-        for k, (d, y0, y1, top) in enumerate(walls):
-            t = (d - o[0]) / dirs[:, 0]
-            p = o + t[:, None] * dirs
-            hit = (t > 0) & (p[:, 1] > y0) & (p[:, 1] < y1) & (p[:, 2] > 0) & (p[:, 2] < top)
-            take = hit & (t < depth)
-            depth[take], surface[take] = t[take], 2 + k
-    depth[~np.isfinite(depth)] = 0.0
-    return depth.reshape(h, w), surface.reshape(h, w)
+    dirs = (cam_to_world[:3, :3] @ rays_cam).T  # scaled so camera z = 1: t is the z-depth
+    ts = np.stack([p.intersect(cam_to_world[:3, 3], dirs, margin) for p in planes])
+    nearest = np.argmin(ts, axis=0)
+    depth = ts[nearest, np.arange(u.size)]
+    surface = np.where(np.isfinite(depth), nearest + 1, 0)
+    depth = np.where(np.isfinite(depth), depth, 0.0)
+    return depth.reshape(h, w), surface.reshape(h, w), ts.reshape(len(planes), h, w)
 
 
-def _interior(surface: np.ndarray) -> np.ndarray:
+def interior(surface: np.ndarray) -> np.ndarray:
     """Pixels more than 1 px from a silhouette: their 3x3 neighbourhood sees one surface."""
     pad = np.pad(surface, 1, mode="edge")
     same = np.ones_like(surface, dtype=bool)
@@ -73,47 +106,107 @@ def _interior(surface: np.ndarray) -> np.ndarray:
     return same
 
 
-@pytest.fixture(scope="module")
-def walls_dataset(tmp_path_factory):
-    geometries, walls = _walls_scene()
-    m2w = _similarity(scale=2.5, yaw_rad=0.4, t=[30.0, -12.0, 5.0])  # mesh stored in non-metric model units
-    root = tmp_path_factory.mktemp("walls")
+def _render(root, planes, depth_mode="precise", model_to_world=None):
+    geometries = {f"plane{i}": (p.mesh(), p.class_id) for i, p in enumerate(planes)}
     make_city_dir(
-        root / "city", geometries, {"a": (0.0, 0.0, 0.0), "b": (0.5, 0.0, 0.0)}, [("a", "b", 1)], m2w
+        root / "city",
+        geometries,
+        {"a": (0.0, 0.0, 0.0), "b": (0.5, 0.0, 0.0)},
+        [("a", "b", 1)],
+        model_to_world,
     )
-    render_trajectories(root / "city", root / "ds", None, RenderTrajectoryConfig(), progress=False)
-    sample = next(iter(DatasetReader(root / "ds")))
-    return sample, walls
+    config = RenderTrajectoryConfig(render=RenderConfig(depth=depth_mode))
+    render_trajectories(root / "city", root / "ds", None, config, progress=False)
+    return next(iter(DatasetReader(root / "ds")))
 
 
-def test_depth_matches_ray_plane_intersections(walls_dataset):
-    sample, walls = walls_dataset
+# the mesh stored in non-metric model units, rotated and shifted: depth must still come out in metres
+MODEL_FRAMES = {"metric": None, "similarity": _similarity(scale=2.5, yaw_rad=0.4, t=[30.0, -12.0, 5.0])}
+
+
+@pytest.fixture(scope="module", params=sorted(MODEL_FRAMES))
+def walls_sample(request, tmp_path_factory):
+    planes = walls_scene()
+    return _render(
+        tmp_path_factory.mktemp("walls"), planes, model_to_world=MODEL_FRAMES[request.param]
+    ), planes
+
+
+def test_walls_from_015_to_9999_m_meet_the_precision_target(walls_sample):
+    sample, planes = walls_sample
     assert np.allclose(sample.cam_to_world[:3, 3], [0, 0, CAMERA_HEIGHT_M], atol=1e-6)
-    expected, surface = _expected(walls, sample.K, sample.cam_to_world, sample.depth_m.shape)
-    interior = _interior(surface)
+    expected, surface, _ = expected_depth(planes, sample.K, sample.cam_to_world, sample.depth_m.shape)
+    inside = interior(surface)
     got = sample.depth_m.astype(np.float64)
-    # a 24-bit buffer resolves z to about z^2 / near * 2^-24: relative z / near * 2^-24
-    quantum = 2.0**-DEPTH_BUFFER_BITS / NEAR_M
     for k, d in enumerate(WALL_DISTANCES_M):
-        m = interior & (surface == 2 + k)
-        assert m.sum() > 1000, f"wall at {d} m barely visible"
+        m = inside & (surface == 2 + k)
+        assert m.sum() > 5000, f"wall at {d} m barely in view"
+        if d > FAR_M:
+            assert np.all(got[m] == 0), f"wall at {d} m is beyond far and must have no depth"
+            continue
+        assert np.all(got[m] > 0), f"wall at {d} m lost"
         rel = np.abs(got[m] - expected[m]) / expected[m]
-        allowed = 3.0 * quantum * d + 2e-6
-        assert np.median(rel) < allowed, (d, np.median(rel), allowed)
-        assert rel.max() < 2 * allowed, (d, rel.max(), allowed)
-    ground = interior & (surface == 1) & (expected < 100)
+        assert np.median(rel) <= MEDIAN_TARGET and rel.max() <= MAX_TARGET, (d, np.median(rel), rel.max())
+    ground = inside & (surface == 1)
     rel = np.abs(got[ground] - expected[ground]) / expected[ground]
-    assert ground.sum() > 10000 and rel.max() < 2 * (3.0 * quantum * 100 + 2e-6)
+    assert ground.sum() > 10000 and np.median(rel) <= MEDIAN_TARGET and rel.max() <= MAX_TARGET
 
 
-def test_sky_has_zero_depth_and_classes_follow_surfaces(walls_dataset):
-    sample, walls = walls_dataset
-    expected, surface = _expected(walls, sample.K, sample.cam_to_world, sample.depth_m.shape)
-    interior = _interior(surface)
-    none = interior & (surface == 0)
+def test_no_pixel_mixes_two_surfaces(walls_sample):
+    """Every pixel with depth, silhouettes included, carries the exact depth of a surface its ray meets."""
+    sample, planes = walls_sample
+    _, _, ts = expected_depth(planes, sample.K, sample.cam_to_world, sample.depth_m.shape, margin=1e-3)
+    got = sample.depth_m.astype(np.float64)
+    has = got > 0
+    rel_to_each = np.abs(ts - got[None]) / np.where(np.isfinite(ts), ts, 1.0)
+    best = np.min(np.where(np.isfinite(ts), rel_to_each, np.inf), axis=0)
+    assert has.sum() > 100000
+    assert np.all(best[has] <= MAX_TARGET), np.max(best[has])
+
+
+def test_sky_classes_and_depth_agree(walls_sample):
+    sample, planes = walls_sample
+    expected, surface, _ = expected_depth(planes, sample.K, sample.cam_to_world, sample.depth_m.shape)
+    inside = interior(surface)
+    none = inside & (surface == 0)
     assert none.sum() > 1000
-    assert np.all(sample.depth_m[none] == 0)
-    assert np.all(sample.semantics[none] == 0)
-    assert np.all(sample.semantics[interior & (surface == 1)] == 1)
-    assert np.all(sample.semantics[interior & (surface >= 2)] == 2)
-    assert sample.meta["depth_type"] == "z" and sample.meta["scale_m_per_unit"] == pytest.approx(2.5)
+    assert np.all(sample.depth_m[none] == 0) and np.all(sample.semantics[none] == 0)
+    assert np.all(sample.semantics[inside & (surface == 1)] == 1)
+    assert np.all(sample.semantics[inside & (surface >= 2)] == 2)
+    # the same pixels are covered in every pass: depth exists exactly where a surface is labelled,
+    # except the wall beyond far, which is labelled (it is a building) but has no depth
+    beyond = surface == 1 + len(WALL_DISTANCES_M)
+    assert np.array_equal(sample.depth_m[~beyond] > 0, sample.semantics[~beyond] != 0)
+    assert sample.meta["depth_type"] == "z"
+
+
+def test_tilted_planes(tmp_path):
+    planes = tilted_scene()
+    sample = _render(tmp_path, planes)
+    expected, surface, _ = expected_depth(planes, sample.K, sample.cam_to_world, sample.depth_m.shape)
+    inside = interior(surface)
+    got = sample.depth_m.astype(np.float64)
+    for k in range(1, len(planes)):
+        m = inside & (surface == k + 1)
+        beyond = m & (expected > FAR_M)  # the 80-degree plane at 950 m reaches past the far plane
+        assert np.all(got[beyond] == 0)
+        m &= expected <= FAR_M
+        assert m.sum() > 500, k
+        rel = np.abs(got[m] - expected[m]) / expected[m]
+        assert np.median(rel) <= MEDIAN_TARGET and rel.max() <= MAX_TARGET, (k, np.median(rel), rel.max())
+
+
+def test_zbuffer_mode_is_what_a_24_bit_buffer_allows(tmp_path):
+    """The plain depth-buffer path, kept for comparison: error ~ z / near * 2^-24, and 999.9 m is lost."""
+    planes = walls_scene()
+    sample = _render(tmp_path, planes, depth_mode="zbuffer")
+    expected, surface, _ = expected_depth(planes, sample.K, sample.cam_to_world, sample.depth_m.shape)
+    inside = interior(surface)
+    quantum = 2.0**-24 / NEAR_M
+    for k, d in enumerate(WALL_DISTANCES_M):
+        m = inside & (surface == 2 + k)
+        if d > 999.0:
+            assert np.all(sample.depth_m[m] == 0)
+            continue
+        rel = np.abs(sample.depth_m[m] - expected[m]) / expected[m]
+        assert rel.max() <= 6.0 * quantum * d + 2e-6, (d, rel.max())

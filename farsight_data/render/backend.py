@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 from typing import Literal
+
+import numpy as np
 
 from ..errors import FarsightError
 
 BackendName = Literal["egl", "osmesa", "auto"]
+SHADER_DIR = Path(__file__).parent / "shaders"
 
 
 def select_platform(backend: BackendName) -> str:
@@ -37,8 +41,6 @@ def select_platform(backend: BackendName) -> str:
 
 def import_pyrender():
     """Import pyrender with a clear error when the system OpenGL libraries are missing."""
-    import numpy as np
-
     if not hasattr(np, "infty"):
         # pyrender 0.1.45's Mesh.bounds uses np.infty, which numpy 2 removed.
         np.infty = np.inf
@@ -58,8 +60,33 @@ def make_offscreen(width: int, height: int, backend: BackendName):
     import pyrender.renderer as module
     from OpenGL import GL
 
+    class LinearDepthShaders(pyrender.shader_program.ShaderProgramCache):
+        """Answers every program request with the linear-depth shaders (keeping pyrender's defines)."""
+
+        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+            return super().get_program("linear_depth.vert", "linear_depth.frag", None, defines)
+
     class SingleSampleRenderer(pyrender.Renderer):
-        """pyrender's renderer with single-sampled framebuffers and no back-face culling in any pass."""
+        """pyrender's renderer with single-sampled framebuffers, no back-face culling in any pass,
+        a fixed draw order, and a precise linear-depth pass (`render_eye_depth`)."""
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self._depth_shaders = LinearDepthShaders(shader_dir=str(SHADER_DIR))
+            self._depth_pass_view = None  # (4, 4) float64 world-to-camera while the depth pass runs
+
+        def _get_primitive_program(self, primitive, flags, program_flags):
+            if self._depth_pass_view is None:
+                return super()._get_primitive_program(primitive, flags, program_flags)
+            pyrender_shaders, self._program_cache = self._program_cache, self._depth_shaders
+            try:
+                return super()._get_primitive_program(primitive, flags, program_flags)
+            finally:
+                self._program_cache = pyrender_shaders
+
+        def delete(self):
+            self._depth_shaders.clear()
+            super().delete()
 
         def _configure_main_framebuffer(self):
             # pyrender hard-codes 4 samples; 0 makes the "multisample" buffers ordinary ones, so
@@ -86,15 +113,29 @@ def make_offscreen(width: int, height: int, backend: BackendName):
             # Ground truth sees a surface from both sides (reconstructed meshes have no consistent
             # winding). pyrender always culls back faces in its SEG and DEPTH_ONLY passes, so the
             # colour, depth and label passes would disagree; keep culling off in all of them.
+            # In the depth pass, blending is off too (materials with alphaMode BLEND would mix the
+            # depth bits with the cleared background).
             original = module.glEnable
+            depth_pass = self._depth_pass_view is not None
+            blocked = (GL.GL_CULL_FACE, GL.GL_BLEND) if depth_pass else (GL.GL_CULL_FACE,)
 
-            def enable_except_culling(cap):
-                if cap != GL.GL_CULL_FACE:
+            def enable_except_blocked(cap):
+                if cap not in blocked:
                     original(cap)
 
-            module.glEnable = enable_except_culling
+            module.glEnable = enable_except_blocked
             try:
-                GL.glDisable(GL.GL_CULL_FACE)
+                for cap in blocked:
+                    GL.glDisable(cap)
+                if depth_pass:
+                    # model-to-camera composed in float64 and handed over as a float32 pair (hi + lo
+                    # carries ~48 bits); PyOpenGL finds no glUniformMatrix4dv under OSMesa.
+                    mv = self._depth_pass_view @ pose
+                    hi = mv.astype(np.float32)
+                    lo = (mv - hi).astype(np.float32)
+                    for name, m in (("model_to_camera_hi", hi), ("model_to_camera_lo", lo)):
+                        loc = GL.glGetUniformLocation(program._program_id, name)
+                        GL.glUniformMatrix4fv(loc, 1, GL.GL_TRUE, np.ascontiguousarray(m))
                 super()._bind_and_draw_primitive(primitive, pose, program, flags)
             finally:
                 module.glEnable = original
@@ -103,6 +144,32 @@ def make_offscreen(width: int, height: int, backend: BackendName):
         def _create(self):
             super()._create()
             self._renderer = SingleSampleRenderer(self.viewport_width, self.viewport_height)
+
+        def render_eye_depth(self, scene, camera_pose_gl: np.ndarray) -> np.ndarray:
+            """(H, W) float32 eye-space z-depth (metres when the scene is), 0 where nothing was drawn.
+
+            Runs pyrender's FLAT pass with the linear-depth shaders: same geometry, same coverage
+            and same depth test as the colour pass, but the value written is the float32 depth.
+            """
+            renderer = self._renderer
+            background = scene.bg_color.copy()
+            scene.bg_color = np.zeros(4)  # cleared pixels decode to 0.0 (no surface)
+            renderer._depth_pass_view = np.linalg.inv(np.asarray(camera_pose_gl, dtype=np.float64))
+            flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA
+            self._platform.make_current()
+            try:
+                if self._platform.supports_framebuffers():  # EGL
+                    rgba, _ = renderer.render(scene, flags | pyrender.RenderFlags.OFFSCREEN)
+                else:  # OSMesa renders into its own buffer; pyrender would read it back as RGB only
+                    renderer.render(scene, flags)
+                    w, h = self.viewport_width, self.viewport_height
+                    data = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
+                    rgba = np.flip(np.frombuffer(data, dtype=np.uint8).reshape(h, w, 4), axis=0)
+            finally:
+                renderer._depth_pass_view = None
+                scene.bg_color = background
+                self._platform.make_uncurrent()
+            return np.ascontiguousarray(rgba).view("<f4")[..., 0].copy()
 
     try:
         return Offscreen(width, height), platform

@@ -174,6 +174,8 @@ def _prepare_out_dir(out_dir: Path, identity: dict[str, Any], overwrite: bool) -
             return progress.get("shards", {}), False
     check_writable_dir(out_dir, "output")
     (out_dir / "shards").mkdir(exist_ok=True)
+    # mark the directory as ours (an unfinished dataset) before any shard exists
+    write_json_atomic(out_dir / PROGRESS, {"identity": identity, "shards": {}})
     return {}, False
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -20,6 +21,10 @@ from .camera import Intrinsics, opencv_to_opengl
 log = logging.getLogger(__name__)
 
 SKY_RGB = (0.62, 0.76, 0.92)
+# The precise pass still needs the 24-bit depth test to accept a fragment; a surface at 999.9 m
+# quantises to 1.0 (= the cleared value) with far = 1000, so the raster far plane sits 10% further
+# out and the [near, far] cut is made on the exact depth instead.
+RASTER_FAR_MARGIN = 1.1
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,9 @@ class RenderConfig:
     """far clipping plane, metres; nothing beyond it has depth"""
     backend: BackendName = "egl"
     """headless OpenGL platform: egl (Mesa or NVIDIA) or osmesa"""
+    depth: Literal["precise", "zbuffer"] = "precise"
+    """precise: float32 eye-space z from a dedicated pass (relative error ~1e-7 to 1000 m);
+    zbuffer: pyrender's 24-bit depth buffer (relative error ~ z / near * 2^-24; loses z >= 999.5 m)"""
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -115,7 +123,8 @@ class CityRenderer:
         self.scene.add(sun, pose=_light_pose(azimuth_deg=135.0, elevation_deg=50.0))
         self.scene.add(fill, pose=_light_pose(azimuth_deg=-45.0, elevation_deg=30.0))
         c = config
-        camera = pyrender.IntrinsicsCamera(c.fx, c.fy, c.cx, c.cy, znear=c.near_m, zfar=c.far_m)
+        zfar = c.far_m * RASTER_FAR_MARGIN if c.depth == "precise" else c.far_m
+        camera = pyrender.IntrinsicsCamera(c.fx, c.fy, c.cx, c.cy, znear=c.near_m, zfar=zfar)
         self._camera_node = self.scene.add(camera, pose=np.eye(4))
         self._pyrender = pyrender
         self.gl_info = self._query_gl()
@@ -142,11 +151,14 @@ class CityRenderer:
     def render(self, cam_to_world: np.ndarray) -> Frame:
         """Render one frame from an OpenCV (4, 4) `cam_to_world` in world metres."""
         flags = self._pyrender.RenderFlags
-        self.scene.set_pose(self._camera_node, opencv_to_opengl(cam_to_world))
+        pose_gl = opencv_to_opengl(cam_to_world)
+        self.scene.set_pose(self._camera_node, pose_gl)
         rgb, depth = self._offscreen.render(self.scene, flags=flags.NONE)
         seg, _ = self._offscreen.render(self.scene, flags=flags.SEG, seg_node_map=self.seg_node_map)
+        if self.config.depth == "precise":
+            depth = self._offscreen.render_eye_depth(self.scene, pose_gl)
         depth = np.ascontiguousarray(depth, dtype=np.float32)
-        # pyrender returns 0 beyond far already; clip the rounding at the far plane itself
+        # 0 = no surface in [near, far]: the cut is made on the depth we report
         depth[(depth < self.config.near_m) | (depth > self.config.far_m)] = 0.0
         return Frame(
             rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg[..., 0])
