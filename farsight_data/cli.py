@@ -79,10 +79,10 @@ def procedural_city(out_dir: Path, seed: int, style: str, size_m: float, steps: 
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Dataset directory.")
 @click.option(
     "--backend",
-    default="egl",
+    default="auto",
     show_default=True,
-    type=click.Choice(["egl", "osmesa"]),
-    help="Headless OpenGL platform.",
+    type=click.Choice(["auto", "egl", "osmesa"]),
+    help="Headless OpenGL platform (auto: EGL if it works, else OSMesa).",
 )
 @click.option("--seed", default=0, show_default=True, help="Seed of the pose jitter.")
 @click.option("--yaw-jitter-deg", default=0.0, show_default=True, help="Std. dev. of heading jitter.")

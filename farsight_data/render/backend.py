@@ -9,6 +9,7 @@ also renders every pass double-sided (see SingleSampleRenderer).
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from pathlib import Path
@@ -18,17 +19,47 @@ import numpy as np
 
 from ..errors import FarsightError
 
+log = logging.getLogger(__name__)
+
 BackendName = Literal["egl", "osmesa", "auto"]
 SHADER_DIR = Path(__file__).parent / "shaders"
 
 
+_PROBE_EGL = """
+import os
+os.environ["PYOPENGL_PLATFORM"] = "egl"
+from pyrender.platforms import egl
+p = egl.EGLPlatform(8, 8, device=egl.get_device_by_index(int(os.environ.get("EGL_DEVICE_ID", "0"))))
+p.init_context()
+p.make_current()
+"""
+
+
+def _egl_works() -> bool:
+    """Try an EGL context in a child process (a failed EGL import would pin this process to EGL)."""
+    import subprocess
+
+    try:
+        done = subprocess.run([sys.executable, "-c", _PROBE_EGL], capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
 def select_platform(backend: BackendName) -> str:
-    """Set PYOPENGL_PLATFORM for this process and return the platform name."""
+    """Set PYOPENGL_PLATFORM for this process and return the platform name.
+
+    auto: PYOPENGL_PLATFORM if set, else EGL when an EGL context can be made, else OSMesa.
+    """
     wanted = backend
     if backend == "auto":
-        wanted = os.environ.get("PYOPENGL_PLATFORM", "egl")
+        wanted = os.environ.get("PYOPENGL_PLATFORM", "")
+        if wanted not in ("egl", "osmesa"):
+            wanted = "egl" if _egl_works() else "osmesa"
+            if wanted == "osmesa":
+                log.warning("EGL is not available here; falling back to OSMesa")
     if wanted not in ("egl", "osmesa"):
-        raise FarsightError(f"unknown render backend {wanted!r}; use egl or osmesa")
+        raise FarsightError(f"unknown render backend {wanted!r}; use egl, osmesa or auto")
     current = os.environ.get("PYOPENGL_PLATFORM")
     if "OpenGL" in sys.modules and current and current != wanted:
         raise FarsightError(

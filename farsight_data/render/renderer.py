@@ -39,8 +39,8 @@ class RenderConfig:
     """near clipping plane, metres"""
     far_m: float = 1000.0
     """far clipping plane, metres; nothing beyond it has depth"""
-    backend: BackendName = "egl"
-    """headless OpenGL platform: egl (Mesa or NVIDIA) or osmesa"""
+    backend: BackendName = "auto"
+    """headless OpenGL platform: egl (Mesa or NVIDIA), osmesa, or auto (EGL if it works, else OSMesa)"""
     depth: Literal["precise", "zbuffer"] = "precise"
     """precise: float32 eye-space z from a dedicated pass (relative error ~1e-7 to 1000 m);
     zbuffer: pyrender's 24-bit depth buffer (relative error ~ z / near * 2^-24; loses z >= 999.5 m)"""
