@@ -79,3 +79,28 @@ def test_osmesa_backend_renders_the_same_geometry(tiny_city, tmp_path):
     assert np.all(err <= 1e-3 * d)
     shard = DatasetReader(tmp_path / "osmesa").info["shards"][0]
     assert shard["opengl"]["platform"] == "osmesa"
+
+
+def test_auto_backend_falls_back_to_osmesa_when_egl_fails(tiny_city, tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
+    env["EGL_DEVICE_ID"] = "99"  # no such EGL device: the EGL probe fails
+    args = [
+        sys.executable,
+        "-m",
+        "farsight_data.cli",
+        "render-trajectory",
+        "--city",
+        str(tiny_city),
+        "--from",
+        "south",
+        "--to",
+        "center",
+        "--steps",
+        "1",
+        "--out",
+        str(tmp_path / "auto"),
+    ]
+    done = subprocess.run(args, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert "falling back to OSMesa" in done.stderr
+    assert DatasetReader(tmp_path / "auto").info["shards"][0]["opengl"]["platform"] == "osmesa"
