@@ -677,3 +677,43 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dataclasses.replace(city, directory=out_dir, mesh_path=out_dir / "mesh.glb")
+
+
+def seeds_toml(style_name: str, size_m: float = 2400.0, steps: int = 100, height_m: float = 1.7) -> str:
+    """The city_seeds/<style>.toml text of a procedural city: exact by construction (model = world)."""
+    style = STYLES[style_name]
+    origin = GeoPoint(*style.geo_origin)
+    seeds_xy = seed_layout(style, size_m)
+    world = np.array([[*xy, 0.0] for xy in seeds_xy.values()])
+    geo = enu_to_geodetic(world, origin)
+    lines = [
+        f"# Seeds of the procedural {style_name!r} city (farsight procedural-city --style {style_name}"
+        f" --size-m {size_m:g}).",
+        "# Exact by construction: the model frame is the ENU frame, so `model` = ENU metres, and lat/lon",
+        "# come from the style's geographic origin through pyproj (ellipsoidal heights).",
+        f'city = "{style_name}"',
+        "",
+        "[origin]",
+        f"lat = {origin.lat!r}",
+        f"lon = {origin.lon!r}",
+        f"alt = {origin.alt!r}",
+    ]
+    for (name, _), (lat, lon, _alt), w in zip(seeds_xy.items(), geo, world, strict=True):
+        lines += [
+            "",
+            "[[seeds]]",
+            f'name = "{name}"',
+            f"lat = {round(float(lat), 9)!r}",
+            f"lon = {round(float(lon), 9)!r}",
+            f"model = [{float(w[0])!r}, {float(w[1])!r}, {float(w[2])!r}]",
+        ]
+    for a, b in TRAJECTORY_PAIRS:
+        lines += [
+            "",
+            "[[trajectories]]",
+            f'from = "{a}"',
+            f'to = "{b}"',
+            f"steps = {steps}",
+            f"height_m = {height_m!r}",
+        ]
+    return "\n".join(lines) + "\n"
