@@ -154,6 +154,36 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
         click.echo(f"contact sheet: {out_png}")
 
 
+@main.command("check-seeds")
+@click.argument("seeds_file", type=click.Path(path_type=Path))
+@_user_errors
+def check_seeds(seeds_file: Path) -> None:
+    """Validate a city_seeds/<city>.toml file and print its seeds in the local ENU frame."""
+    import numpy as np
+
+    from .geo.geodesy import GeoPoint, geodesic_distance_m
+    from .geo.seeds import load_seeds
+
+    seeds = load_seeds(seeds_file)
+    o = seeds.origin
+    click.echo(
+        f"city {seeds.city}: {len(seeds.seeds)} seeds, {len(seeds.trajectories)} trajectories"
+        + (f", ENU origin lat {o.lat:.7f} lon {o.lon:.7f} alt {o.alt:g} m" if o else "")
+    )
+    for name, s in seeds.seeds.items():
+        e, n, u = seeds.world(name)
+        where = s.location or "GPS only"
+        height = "" if seeds.has_height(name) else " (on the ground)"
+        click.echo(f"  {name:20s} E {e:10.2f}  N {n:10.2f}  U {u:8.2f} m{height}  located by {where}")
+    for t in seeds.trajectories:
+        a, b = seeds.seeds[t.start], seeds.seeds[t.end]
+        if a.lat is not None and b.lat is not None:
+            d = f"{geodesic_distance_m(GeoPoint(a.lat, a.lon), GeoPoint(b.lat, b.lon)):.1f} m geodesic"
+        else:
+            d = f"{float(np.linalg.norm(seeds.world(t.end) - seeds.world(t.start))):.1f} m"
+        click.echo(f"  trajectory {t.name}: {t.steps} steps at {t.height_m:g} m, {d}")
+
+
 @main.command("verify-depth")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option(

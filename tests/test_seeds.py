@@ -178,3 +178,18 @@ def test_gps_csv(tmp_path):
     p.write_text("t,lat\n1,2\n")
     with pytest.raises(FarsightError, match="time_s,lat,lon,alt"):
         read_gps_csv(p)
+
+
+def test_check_seeds_command(tmp_path):
+    from click.testing import CliRunner
+
+    from farsight_data.cli import main
+
+    ok = CliRunner().invoke(main, ["check-seeds", str(ROOT / "city_seeds" / "highrise.toml")])
+    assert ok.exit_code == 0 and "west" in ok.output and "1540.0 m geodesic" not in ok.output
+    assert "trajectory west-center: 100 steps" in ok.output
+    bad = _write(tmp_path, GOOD.replace("lat = 41.001", "lat = 95.0"))
+    result = CliRunner().invoke(main, ["check-seeds", str(bad)])
+    assert (
+        result.exit_code == 2 and result.output.count("\n") == 1 and "seed 'b': field 'lat'" in result.output
+    )
