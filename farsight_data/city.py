@@ -65,6 +65,9 @@ class City:
     reconstruction: dict[str, Any] | None = None
     semantics: dict[str, Any] | None = None
     provenance: dict[str, Any] = field(default_factory=dict)
+    ground_plane: tuple[float, float, float] | None = None
+    """(a, b, c) of z = a x + b y + c in the world frame: the ground where the mesh has none
+    (reconstructed cities); None for complete meshes"""
 
     @property
     def alignment_residual_m(self) -> float | None:
@@ -132,6 +135,9 @@ def load_city(directory: Path) -> City:
         reconstruction=data.get("reconstruction"),
         semantics=data.get("semantics"),
         provenance=data.get("provenance", {}),
+        ground_plane=None
+        if data.get("ground_plane") is None
+        else tuple(float(v) for v in data["ground_plane"]),
     )
 
 
@@ -157,6 +163,7 @@ def city_json(city: City) -> dict[str, Any]:
         "alignment": city.alignment,
         "reconstruction": city.reconstruction,
         "semantics": city.semantics,
+        "ground_plane": None if city.ground_plane is None else list(city.ground_plane),
         "provenance": city.provenance,
     }
 

@@ -154,6 +154,102 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
         click.echo(f"contact sheet: {out_png}")
 
 
+@main.command("build-city")
+@click.option(
+    "--video", type=click.Path(path_type=Path), help="A video of the city (Google Earth, drone, street)."
+)
+@click.option("--images", type=click.Path(path_type=Path), help="A folder of photographs of one camera.")
+@click.option(
+    "--mesh", type=click.Path(path_type=Path), help="An existing mesh in the reconstruction's frame."
+)
+@click.option(
+    "--seeds",
+    "seeds_path",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="city_seeds/<city>.toml: reference points with latitude/longitude.",
+)
+@click.option(
+    "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="City directory to write."
+)
+@click.option("--fps", default=2.0, show_default=True, help="Frames per second taken from the video.")
+@click.option("--max-frames", type=int, help="Stop after this many frames.")
+@click.option(
+    "--gps", "gps_csv", type=click.Path(path_type=Path), help="CSV of time_s,lat,lon,alt for the video."
+)
+@click.option(
+    "--matcher",
+    default="auto",
+    show_default=True,
+    type=click.Choice(["auto", "sequential", "exhaustive", "spatial"]),
+)
+@click.option(
+    "--mapper", default="auto", show_default=True, type=click.Choice(["auto", "global", "incremental"])
+)
+@click.option("--max-image-size", default=1024, show_default=True, help="Longest image side for SIFT.")
+@click.option("--focal-px", type=float, help="Known focal length in pixels (fixed); default: estimated.")
+@click.option(
+    "--up",
+    default="auto",
+    show_default=True,
+    type=click.Choice(["auto", "cameras", "ground"]),
+    help="How the reconstruction's up direction is found.",
+)
+@click.option(
+    "--labels",
+    default="heuristic",
+    show_default=True,
+    type=click.Choice(["heuristic", "none"]),
+    help="Semantic labels of the mesh faces.",
+)
+@click.option("--seed", default=0, show_default=True, help="Seed of pycolmap and RANSAC.")
+@click.option(
+    "--resume/--overwrite",
+    default=True,
+    show_default=True,
+    help="Reuse finished stages whose inputs are unchanged, or start again.",
+)
+@_user_errors
+def build_city(
+    video,
+    images,
+    mesh,
+    seeds_path,
+    out_dir,
+    fps,
+    max_frames,
+    gps_csv,
+    matcher,
+    mapper,
+    max_image_size,
+    focal_px,
+    up,
+    labels,
+    seed,
+    resume,
+) -> None:
+    """Reconstruct a metric city directory from a video, an image folder or a mesh, and seeds."""
+    from .geo.align import AlignConfig
+    from .reconstruct.build_city import BuildCityConfig
+    from .reconstruct.build_city import build_city as run
+    from .reconstruct.frames import FramesConfig
+    from .reconstruct.sfm import SfmConfig
+
+    config = BuildCityConfig(
+        frames=FramesConfig(fps=fps, max_frames=max_frames),
+        sfm=SfmConfig(
+            matcher=matcher, mapper=mapper, max_image_size=max_image_size, focal_px=focal_px, seed=seed
+        ),
+        align=AlignConfig(seed=seed),
+        up=up,
+        labels=labels,
+    )
+    summary = run(out_dir, seeds_path, video, images, mesh, gps_csv, config, overwrite=not resume)
+    for line in summary.lines:
+        click.echo(line)
+    click.echo(f"city {summary.city.name} -> {out_dir}")
+
+
 @main.command("check-seeds")
 @click.argument("seeds_file", type=click.Path(path_type=Path))
 @_user_errors

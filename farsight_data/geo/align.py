@@ -311,3 +311,79 @@ def up_from_ground(
     if (np.asarray(camera_centres).mean(0) - p[inl].mean(0)) @ normal < 0:
         normal = -normal
     return normal
+
+
+def find_ground(
+    points: np.ndarray,
+    cameras: np.ndarray,
+    up_hint: np.ndarray,
+    tol: float,
+    max_angle_deg: float = 20.0,
+    clearance: float = 0.0,
+    min_points: int = 30,
+    seed: int = 0,
+    iterations: int = 1000,
+    radius: float | None = None,
+):
+    """The ground plane of a street-level or aerial reconstruction, in any frame.
+
+    RANSAC over planes whose normal is within `max_angle_deg` of `up_hint` and that pass below every
+    camera by more than `clearance`; the one with the most points within `tol` wins, refined by least
+    squares. Returns (unit normal towards the cameras, a point on the plane) or None when fewer than
+    `min_points` support it (and the number of supporting points, as the third value). Why: the
+    cameras' mean down vector is biased by how the camera was held
+    (a phone pitched 3 degrees on a one-way walk tilts the whole world 3 degrees); the road is not.
+    Only points within `radius` of a camera take part (far points are the least accurate).
+    """
+    p = np.asarray(points, np.float64)
+    cams = np.asarray(cameras, np.float64)
+    if radius is not None:
+        from scipy.spatial import cKDTree
+
+        p = p[cKDTree(cams).query(p)[0] < radius]
+    hint = np.asarray(up_hint, np.float64) / np.linalg.norm(up_hint)
+    if len(p) < max(min_points, 3):
+        return None
+    rng = np.random.default_rng(seed)
+    best, best_count = None, 0
+    cos_max = np.cos(np.radians(max_angle_deg))
+    for _ in range(iterations):
+        a, b, c = p[rng.choice(len(p), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        if n @ hint < 0:
+            n = -n
+        if n @ hint < cos_max or np.any((cams - a) @ n <= clearance):
+            continue
+        inl = np.abs((p - a) @ n) < tol
+        if inl.sum() > best_count:
+            best, best_count = inl, int(inl.sum())
+    if best is None or best_count < min_points:
+        return None
+    q = p[best]
+    centre = q.mean(0)
+    n = np.linalg.svd(q - centre)[2][-1]
+    if n @ hint < 0:
+        n = -n
+    return n, centre, best_count
+
+
+def plane_support(
+    points: np.ndarray, cameras: np.ndarray, normal: np.ndarray, tol: float, radius: float | None = None
+) -> int:
+    """Most points within a slab of thickness 2 tol perpendicular to `normal`, below every camera."""
+    p = np.asarray(points, np.float64)
+    cams = np.asarray(cameras, np.float64)
+    if radius is not None:
+        from scipy.spatial import cKDTree
+
+        p = p[cKDTree(cams).query(p)[0] < radius]
+    h = np.sort(p @ normal)
+    h = h[h < (cams @ normal).min()]
+    if len(h) == 0:
+        return 0
+    right = np.searchsorted(h, h + 2 * tol, side="right")
+    return int((right - np.arange(len(h))).max())

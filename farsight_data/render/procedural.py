@@ -397,7 +397,10 @@ class _Layout:
             )
             corners = np.concatenate([corners, np.zeros(corners.shape[:2] + (1,))], axis=2)
             tile = 4.0 if material == "ground_sidewalk" else 16.0
-            self.builder.add_quads(material, corners, corners[..., :2] / tile)
+            # a random texture offset per cell: identical tiles repeating down a street make feature
+            # matchers pair the wrong repetitions, which triangulate to phantom planes in SfM
+            offset = self.rng.uniform(0.0, 1.0, (len(corners), 1, 2))
+            self.builder.add_quads(material, corners, corners[..., :2] / tile + offset)
 
     # -- buildings --------------------------------------------------------------------------------
     def buildings(self, park_blocks: set[tuple[int, int]]) -> None:

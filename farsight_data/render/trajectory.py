@@ -16,7 +16,7 @@ import numpy as np
 
 from ..city import City, TrajectorySpec
 from ..errors import FarsightError
-from ..semantics import GROUND, UNKNOWN
+from ..semantics import GROUND
 from .camera import look_pose
 
 PROBE_TOP_M = 10_000.0
@@ -31,33 +31,58 @@ class JitterConfig:
 
 
 class GroundProbe:
-    """Height of the ground under (x, y) world points, by ray casting down onto the mesh."""
+    """Height of the ground under (x, y) world points, by ray casting down onto the mesh.
+
+    The topmost hit on the ground-class geometry counts; where that misses (reconstructed meshes have
+    patchy ground labels) or the city has no labels, the topmost hit on the whole mesh; where that
+    misses too, the city's fitted ground plane (if it has one) within the mesh's extent.
+    """
 
     def __init__(self, city: City, meshes) -> None:
         import trimesh
 
-        labelled = [m for m in meshes if m.class_id == GROUND]
-        chosen = labelled if labelled else [m for m in meshes if m.class_id in (UNKNOWN, GROUND)] or meshes
-        world = []
-        for m in chosen:
-            g = m.mesh.copy()
-            g.apply_transform(np.asarray(city.model_to_world))
-            world.append(trimesh.Trimesh(vertices=g.vertices, faces=g.faces, process=False))
-        self.mesh = trimesh.util.concatenate(world)
-        self.uses_labels = bool(labelled)
+        def world(parts):
+            out = []
+            for m in parts:
+                g = trimesh.Trimesh(vertices=m.mesh.vertices, faces=m.mesh.faces, process=False)
+                g.apply_transform(np.asarray(city.model_to_world))
+                out.append(g)
+            return trimesh.util.concatenate(out) if out else None
+
+        self.ground = world([m for m in meshes if m.class_id == GROUND])
+        self.mesh = world(meshes)
+        self.uses_labels = self.ground is not None
+        self.plane = city.ground_plane
+        lo, hi = self.mesh.bounds
+        margin = 25.0  # metres: a reconstructed mesh stops short of where the cameras stood
+        self._extent = (lo[:2] - margin, hi[:2] + margin)
+
+    @staticmethod
+    def _topmost(mesh, xy: np.ndarray) -> np.ndarray:
+        origins = np.column_stack([xy, np.full(len(xy), PROBE_TOP_M)])
+        dirs = np.tile([0.0, 0.0, -1.0], (len(xy), 1))
+        locations, index_ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=True)
+        z = np.full(len(xy), np.nan)
+        if len(index_ray):
+            order = np.lexsort((-locations[:, 2], index_ray))
+            first = np.unique(index_ray[order], return_index=True)[1]
+            z[index_ray[order][first]] = locations[order][first, 2]
+        return z
 
     def heights(self, xy: np.ndarray) -> np.ndarray:
         """(N,) ground z under (N, 2) points; NaN where the ray misses the mesh."""
         xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
-        origins = np.column_stack([xy, np.full(len(xy), PROBE_TOP_M)])
-        dirs = np.tile([0.0, 0.0, -1.0], (len(xy), 1))
-        locations, index_ray, _ = self.mesh.ray.intersects_location(origins, dirs, multiple_hits=True)
-        z = np.full(len(xy), np.nan)
-        if len(index_ray):
-            # the topmost hit is the surface "under" the point
-            order = np.lexsort((-locations[:, 2], index_ray))
-            first = np.unique(index_ray[order], return_index=True)[1]
-            z[index_ray[order][first]] = locations[order][first, 2]
+        z = self._topmost(self.ground, xy) if self.ground is not None else np.full(len(xy), np.nan)
+        miss = np.isnan(z)
+        if miss.any():
+            z[miss] = self._topmost(self.mesh, xy[miss])
+        miss = np.isnan(z)
+        if miss.any() and self.plane is not None:
+            # holes of a reconstructed mesh: the fitted ground plane, within the mesh's extent
+            lo, hi = self._extent
+            inside = miss & np.all((xy >= lo) & (xy <= hi), axis=1)
+            a, b, c = self.plane
+            z[inside] = a * xy[inside, 0] + b * xy[inside, 1] + c
         return z
 
 

@@ -1,0 +1,388 @@
+"""`farsight build-city`: a video, an image folder or an existing mesh + seeds -> a metric city directory.
+
+Stages, each in its own folder under the output with a manifest; a rerun skips a stage whose inputs
+and settings are unchanged (`resume`), `overwrite` starts again:
+
+1. frames/   PyAV decoding at --fps (video), or the image folder listed in place; frames.csv with GPS
+2. sfm/      pycolmap (database.db, sparse/ in COLMAP format, undistorted/ for external densifiers)
+3. align     seeds located in the model (model, frame centre, triangulated pixels) -> similarity to ENU;
+             per-frame GPS when fewer than two seeds can be placed
+4. mesh      --mesh (in the reconstruction's frame), else Poisson of the sparse points (CPU)
+5. city      mesh.glb (one geometry per semantic class) + city.json, written last
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ..city import City, Seed, write_city
+from ..config import to_dict
+from ..errors import FarsightError
+from ..fileio import package_versions, read_json, sha256_file, write_json_atomic
+from ..geo.align import AlignConfig, align, find_ground, plane_support, up_from_cameras, up_from_ground
+from ..geo.geodesy import GeoPoint, enu_to_geodetic, geodetic_to_enu
+from ..geo.locate import locate_seed
+from ..geo.seeds import SeedsFile, load_seeds
+from .frames import FramesConfig, extract_video_frames, list_image_folder
+from .sfm import SfmConfig, load_views, run_sfm
+
+log = logging.getLogger(__name__)
+
+ASSUMED_CAMERA_HEIGHT_M = 1.7  # eye height of street footage, when the road did not reconstruct
+
+
+@dataclass(frozen=True)
+class BuildCityConfig:
+    frames: FramesConfig = field(default_factory=FramesConfig)
+    sfm: SfmConfig = field(default_factory=SfmConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    up: Literal["auto", "cameras", "ground"] = "auto"
+    """the reconstruction's up: the cameras' mean down vector (cameras), the best-supported plane under
+    the cameras within 60 degrees of it (ground: aerial footage), or auto (that plane when within 5
+    degrees of the cameras' up and clearly better supported than the cameras' own level, else cameras)"""
+    labels: Literal["heuristic", "none"] = "heuristic"
+    """face labels of the mesh: the heuristic labeller, or none (255 = unknown)"""
+    export_undistorted: bool = True
+    """write sfm/undistorted (images + sparse model) for external densification"""
+
+
+@dataclass
+class BuildSummary:
+    city: City
+    lines: list[str]
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _stage_done(manifest: Path, key: str) -> bool:
+    if not manifest.exists():
+        return False
+    try:
+        return read_json(manifest, "stage manifest").get("key") == key
+    except FarsightError:
+        return False
+
+
+def build_city(
+    out_dir: Path,
+    seeds_path: Path,
+    video: Path | None = None,
+    images: Path | None = None,
+    mesh: Path | None = None,
+    gps_csv: Path | None = None,
+    config: BuildCityConfig = BuildCityConfig(),
+    overwrite: bool = False,
+) -> BuildSummary:
+    out_dir = Path(out_dir)
+    if sum(x is not None for x in (video, images)) > 1:
+        raise FarsightError("give one of --video and --images")
+    if video is None and images is None and mesh is None:
+        raise FarsightError("give --video, --images or --mesh")
+    seeds = load_seeds(seeds_path)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FarsightError(f"output {out_dir} exists and is not a directory")
+    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "build.json").exists():
+        raise FarsightError(
+            f"output {out_dir} exists and is not a city build (no build.json); choose another"
+        )
+    if overwrite and out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out_dir / "build.json", {"seeds": str(Path(seeds_path).resolve()), "complete": False})
+    (out_dir / "city.json").unlink(missing_ok=True)  # rebuilt last: never a stale "finished" city
+    lines: list[str] = []
+    inputs = {"seeds": sha256_file(seeds_path)}
+
+    views = rec = frame_set = sfm_report = None
+    if video is not None or images is not None:
+        frames_dir = out_dir / "frames"
+        if video is not None:
+            key = _digest(
+                {
+                    "video": sha256_file(video) if Path(video).is_file() else str(video),
+                    "gps": sha256_file(gps_csv) if gps_csv else None,
+                    "config": to_dict(config.frames),
+                }
+            )
+            inputs["video"] = key
+            if not _stage_done(frames_dir / "stage.json", key):
+                frame_set = extract_video_frames(video, frames_dir, config.frames, gps_csv)
+                write_json_atomic(frames_dir / "stage.json", {"key": key})
+            else:
+                frame_set = _reload_frames(frames_dir)
+                lines.append("frames: unchanged, reused")
+        else:
+            frame_set = list_image_folder(images, frames_dir)
+        lines.append(
+            f"frames: {len(frame_set.frames)} ({frame_set.source}, {frame_set.size[0]}x{frame_set.size[1]})"
+        )
+        names = set(frame_set.names)
+        for s in seeds.seeds.values():
+            needed = [s.frame] if s.frame else [p.frame for p in s.pixels] if s.pixels else []
+            missing = [f for f in needed if f not in names]
+            if missing:
+                raise FarsightError(
+                    f"{seeds.path}: seed '{s.name}' names frame(s) {', '.join(missing)} that "
+                    f"the {frame_set.source} does not have (frames: {frame_set.names[0]} ...)"
+                )
+        sfm_dir = out_dir / "sfm"
+        key = _digest(
+            {
+                "frames": [(f.file, f.time_s) for f in frame_set.frames],
+                "dir": str(frame_set.image_dir),
+                "sizes": sha256_file(frames_dir / "frames.csv"),
+                "config": to_dict(config.sfm),
+            }
+        )
+        if _stage_done(sfm_dir / "stage.json", key):
+            lines.append("sfm: unchanged, reused")
+        else:
+            result = run_sfm(
+                frame_set.image_dir, frame_set.names, sfm_dir, frame_set.source, config.sfm, frame_set.size
+            )
+            write_json_atomic(sfm_dir / "stage.json", {"key": key})
+            lines.append(
+                f"sfm: {result.registered}/{result.total} frames registered, {result.points} points, "
+                f"reprojection error {result.mean_reprojection_error_px:.2f} px "
+                f"({', '.join(f'{k} {v:.1f} s' for k, v in result.seconds.items())})"
+            )
+        sfm_report = read_json(sfm_dir / "manifest.json", "sfm manifest")
+        views, rec = load_views(sfm_dir / "sparse")
+        if config.export_undistorted and not (sfm_dir / "undistorted").exists():
+            _export_undistorted(sfm_dir, frame_set.image_dir)
+
+    from .mesh import face_labels, labelled_scene, load_mesh_file, sparse_poisson_mesh
+
+    imported = load_mesh_file(mesh) if mesh is not None else None
+    similarity, report, up = _align(seeds, views, rec, frame_set, config, imported)
+    lines.append(
+        f"align: {report.method}; scale {report.scale_m_per_unit:.6g} m/unit, "
+        f"residual RMS {report.residual_rms_m:.3f} m over {report.n_points} points"
+    )
+    lines += [f"  warning: {w}" for w in report.warnings]
+
+    if imported is not None:
+        model_mesh = imported
+        inputs["mesh"] = sha256_file(mesh)
+        mesh_source = f"imported {Path(mesh).name}"
+    elif rec is not None:
+        model_mesh = sparse_poisson_mesh(rec, out_dir / "mesh_work")
+        mesh_source = "Poisson of the sparse points (CPU; limited quality)"
+    else:
+        raise FarsightError("no mesh: give --mesh, or --video/--images to reconstruct one")
+    world_mesh = model_mesh.copy()
+    world_mesh.apply_transform(similarity.matrix)
+    labels = face_labels(world_mesh, config.labels)
+    scene, classes = labelled_scene(model_mesh, labels)
+    mesh_path = out_dir / "mesh.glb"
+    tmp_mesh = out_dir / ".mesh.glb.tmp"
+    scene.export(tmp_mesh, file_type="glb")
+    tmp_mesh.replace(mesh_path)
+    lines.append(
+        f"mesh: {mesh_source}, {len(model_mesh.faces)} triangles, classes "
+        + ", ".join(f"{k} {int((labels == v).sum())}" for k, v in classes.items())
+    )
+
+    origin = seeds.origin
+    ground_plane = None
+    if rec is not None:
+        pts = similarity.apply(np.array([p.xyz for p in rec.points3D.values()]))
+        cams = similarity.apply(np.array([v.centre for v in views.values()]))
+        ground_plane = fit_ground_plane(pts, cams, seed=config.sfm.seed)
+        if ground_plane is not None:
+            a, b, c = ground_plane
+            lines.append(
+                f"ground plane: z = {a:.4f} x + {b:.4f} y + {c:.2f} (used where the mesh has no ground)"
+            )
+        else:
+            # no road in the sparse points: assume the footage was filmed at eye height over level ground
+            ground_plane = (0.0, 0.0, float(np.median(cams[:, 2]) - ASSUMED_CAMERA_HEIGHT_M))
+            lines.append(
+                f"  warning: no ground plane in the sparse points; assuming level ground "
+                f"{ASSUMED_CAMERA_HEIGHT_M} m below the median camera (z = {ground_plane[2]:.2f})"
+            )
+    city_seeds = _city_seeds(seeds, similarity, views, world_mesh, origin)
+    city = City(
+        directory=out_dir,
+        name=seeds.city,
+        mesh_path=mesh_path,
+        model_to_world=similarity.matrix,
+        scale_m_per_unit=similarity.scale,
+        geo_origin=None if origin is None else {"lat": origin.lat, "lon": origin.lon, "alt": origin.alt},
+        seeds=city_seeds,
+        trajectories=seeds.trajectories,
+        alignment=report.to_json() | {"up_model": up.tolist()},
+        reconstruction=None
+        if sfm_report is None
+        else {k: sfm_report[k] for k in ("registered", "total", "points", "mean_reprojection_error_px")},
+        semantics={"source": "geometry-names", "method": config.labels, "geometry_classes": classes},
+        ground_plane=ground_plane,
+        provenance={
+            "generator": "farsight build-city",
+            "inputs": inputs,
+            "config": to_dict(config),
+            "seeds_file": str(Path(seeds_path).resolve()),
+            "versions": package_versions(),
+        },
+    )
+    write_city(city)
+    write_json_atomic(out_dir / "build.json", {"seeds": str(Path(seeds_path).resolve()), "complete": True})
+    return BuildSummary(city, lines)
+
+
+def _reload_frames(frames_dir: Path):
+    import csv
+
+    from PIL import Image
+
+    from .frames import Frame, FrameSet
+
+    frames = []
+    with open(frames_dir / "frames.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            gps = (float(row["lat"]), float(row["lon"]), float(row["alt"])) if row.get("lat") else None
+            frames.append(Frame(int(row["index"]), float(row["time_s"]), row["file"], gps))
+    with Image.open(frames_dir / frames[0].file) as im:
+        size = im.size
+    return FrameSet(frames_dir, tuple(frames), "video", size)
+
+
+def _export_undistorted(sfm_dir: Path, image_dir: Path) -> None:
+    import pycolmap
+
+    tmp = sfm_dir / ".undistorted.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    pycolmap.undistort_images(tmp, sfm_dir / "sparse", image_dir)
+    tmp.rename(sfm_dir / "undistorted")
+
+
+def _up(rec, views, mode: str) -> np.ndarray:
+    """The reconstruction's up: cameras' mean down vector, refined by the ground plane under them."""
+    cams = up_from_cameras(np.array([v.world_to_cam[:, :3] for v in views.values()]))
+    if mode == "cameras":
+        return cams
+    points = np.array([p.xyz for p in rec.points3D.values()])
+    centres = np.array([v.centre for v in views.values()])
+    extent = float(np.linalg.norm(centres.max(0) - centres.min(0))) or float(np.ptp(points, axis=0).max())
+    tol, radius = 0.002 * extent, 0.3 * extent
+    # auto: street footage is held within a few degrees of level, so the road may correct the cameras
+    # by at most 5 degrees (a narrow strip of road along a straight path cannot fix the roll better
+    # than that); --up ground allows 60 degrees, for aerial footage pitched towards the ground
+    max_angle = 60.0 if mode == "ground" else 5.0
+    found = find_ground(points, centres, cams, tol=tol, radius=radius, max_angle_deg=max_angle)
+    if found is not None and found[2] > 1.5 * plane_support(points, centres, cams, tol, radius):
+        return found[0]
+    if mode == "ground":
+        raise FarsightError("--up ground: no ground plane found under the cameras; use --up cameras")
+    return cams
+
+
+def _mesh_up(mesh) -> np.ndarray:
+    """Up of a mesh without cameras: the normal of its dominant plane (the ground), turned so that
+    most of the mesh lies above it (buildings rise from the ground)."""
+    rng = np.random.default_rng(0)
+    pts = mesh.sample(20000, seed=0) if len(mesh.faces) else mesh.vertices
+    normal = up_from_ground(pts, pts.mean(0, keepdims=True), seed=int(rng.integers(1 << 30)))
+    base = np.percentile(pts @ normal, 50)
+    if np.mean(pts @ normal > base + 1e-9) < np.mean(pts @ normal < base - 1e-9):
+        normal = -normal
+    return normal
+
+
+def _align(seeds: SeedsFile, views, rec, frame_set, config: BuildCityConfig, mesh=None):
+    if views is not None:
+        up = _up(rec, views, config.up)
+    elif mesh is not None:
+        up = _mesh_up(mesh)
+    else:
+        up = np.array([0.0, 0.0, 1.0])
+    located = []
+    for s in seeds.seeds.values():
+        loc = locate_seed(s, views)
+        if loc is not None:
+            located.append((s.name, loc))
+    if len(located) >= 2:
+        names = [n for n, _ in located]
+        model = np.array([loc.model for _, loc in located])
+        world = np.array([seeds.world(n) for n in names])
+        known = np.array([seeds.has_height(n) for n in names])
+        sim, report = align(names, model, world, up, known, config.align)
+        return sim, report, up
+    if frame_set is not None and views is not None:
+        fixes = [(f.file, f.gps) for f in frame_set.frames if f.gps is not None and f.file in views]
+        if len(fixes) >= 3:
+            origin = seeds.origin or GeoPoint(*fixes[0][1])
+            geo = np.array([g for _, g in fixes])
+            world = geodetic_to_enu(geo[:, 0], geo[:, 1], geo[:, 2], origin)
+            model = np.array([views[n].centre for n, _ in fixes])
+            cfg = AlignConfig(**{**to_dict(config.align), "robust": "ransac"})
+            sim, report = align([n for n, _ in fixes], model, world, up, None, cfg, what="GPS fixes")
+            report.method = "per-frame GPS: " + report.method
+            return sim, report, up
+    raise FarsightError(
+        f"{seeds.path}: need two seeds located in the model (model, frame or pixels) or "
+        f"per-frame GPS to fix the scale; {len(located)} seed(s) could be located"
+    )
+
+
+def _city_seeds(seeds: SeedsFile, sim, views, world_mesh, origin) -> dict[str, Seed]:
+    """Every seed with model and world positions; lat/lon-only seeds are placed on the ground."""
+    out = {}
+    inv = np.linalg.inv(sim.matrix)
+    for s in seeds.seeds.values():
+        loc = locate_seed(s, views)
+        if loc is not None:
+            model = loc.model
+            world = sim.apply(model[None])[0]
+        else:
+            world = seeds.world(s.name)
+            world[2] = _ground_height(world_mesh, world[:2], s.name)
+            model = (inv @ np.append(world, 1.0))[:3]
+        lat, lon = s.lat, s.lon
+        if lat is None and origin is not None:
+            lat, lon, _ = enu_to_geodetic(world[None], origin)[0]
+        out[s.name] = Seed(
+            s.name,
+            tuple(map(float, world)),
+            tuple(map(float, model)),
+            None if lat is None else float(lat),
+            None if lon is None else float(lon),
+        )
+    return out
+
+
+def fit_ground_plane(points_world: np.ndarray, cameras_world: np.ndarray, seed: int = 0, tol_m: float = 0.3):
+    """(a, b, c) of the ground z = a x + b y + c in the world frame (see geo.align.find_ground), or None."""
+    found = find_ground(
+        points_world,
+        cameras_world,
+        np.array([0.0, 0.0, 1.0]),
+        tol_m,
+        clearance=0.5,
+        seed=seed,
+        radius=30.0,
+        max_angle_deg=5.0,
+    )
+    if found is None:
+        return None
+    n, centre, _ = found
+    a, b = -n[0] / n[2], -n[1] / n[2]
+    return (float(a), float(b), float(centre[2] - a * centre[0] - b * centre[1]))
+
+
+def _ground_height(world_mesh, xy: np.ndarray, name: str) -> float:
+    origins = np.array([[xy[0], xy[1], 1e4]])
+    locations, _, _ = world_mesh.ray.intersects_location(origins, np.array([[0.0, 0.0, -1.0]]))
+    if len(locations) == 0:
+        raise FarsightError(f"seed '{name}' is outside the mesh: no ground under it")
+    return float(locations[:, 2].min())

@@ -1,0 +1,176 @@
+"""The mesh stage: an imported mesh, or a CPU mesh from the sparse points; and face labels.
+
+CPU route (no CUDA for dense stereo): Poisson surface reconstruction (pycolmap.poisson_meshing) of
+the sparse points, with normals from a PCA of each point's neighbours oriented towards a camera that
+sees it, trimmed where point support is low. Quality is limited by the sparse density: walls and the
+ground come out as blobby surfaces. For better meshes, densify the exported undistorted images and
+sparse model with an external tool and come back with --mesh.
+
+Labels (a documented heuristic, in the world frame): faces facing up within 0.6 m of the local ground
+are ground; faces higher than 2.5 m above it, or vertical, are building unless green; green faces
+(G clearly above R and B) are vegetation; the rest are object. `labels="none"` gives 255 everywhere.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from .. import semantics as sem
+from ..errors import FarsightError
+
+log = logging.getLogger(__name__)
+
+CLASS_GEOMETRY = {
+    sem.GROUND: "ground",
+    sem.BUILDING: "building",
+    sem.VEGETATION: "vegetation",
+    sem.OBJECT: "object",
+}
+
+
+def load_mesh_file(path: Path):
+    """One trimesh.Trimesh from any file trimesh loads (scene geometries concatenated)."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise FarsightError(f"mesh {path} does not exist")
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as exc:
+        raise FarsightError(f"mesh {path} does not load: {exc}") from None
+    if isinstance(loaded, trimesh.Scene):
+        parts = loaded.dump() if hasattr(loaded, "dump") else list(loaded.geometry.values())
+        parts = [p for p in parts if isinstance(p, trimesh.Trimesh)]
+        if not parts:
+            raise FarsightError(f"mesh {path} has no triangles")
+        loaded = trimesh.util.concatenate(parts)
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise FarsightError(f"mesh {path} has no triangles")
+    return loaded
+
+
+def _normals(points: np.ndarray, toward: np.ndarray, k: int = 16) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    _, idx = tree.query(points, k=min(k, len(points)))
+    nbr = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nbr, nbr)
+    normals = np.linalg.eigh(cov)[1][:, :, 0]
+    flip = np.einsum("ij,ij->i", normals, toward - points) < 0
+    normals[flip] *= -1
+    return normals
+
+
+def _write_ply(path: Path, xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray) -> None:
+    dtype = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("nx", "<f4"),
+            ("ny", "<f4"),
+            ("nz", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+        ]
+    )
+    data = np.empty(len(xyz), dtype)
+    for i, c in enumerate("xyz"):
+        data[c] = xyz[:, i]
+        data["n" + c] = normals[:, i]
+    data["red"], data["green"], data["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(xyz)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property float nx\nproperty float ny\nproperty float nz\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    with open(path, "wb") as f:
+        f.write(header.encode())
+        f.write(data.tobytes())
+
+
+def sparse_poisson_mesh(reconstruction, work_dir: Path, depth: int = 9, trim: float = 7.0):
+    """A Poisson mesh of the sparse points (model frame), with colours; see the module docstring."""
+    import pycolmap
+    import trimesh
+
+    pts = list(reconstruction.points3D.values())
+    if len(pts) < 100:
+        raise FarsightError(f"only {len(pts)} sparse points: too few for a mesh; give --mesh")
+    xyz = np.array([p.xyz for p in pts])
+    rgb = np.array([p.color for p in pts], dtype=np.uint8)
+    centres = {i: im.projection_center() for i, im in reconstruction.images.items() if im.has_pose}
+    toward = np.array([centres[p.track.elements[0].image_id] for p in pts])
+    normals = _normals(xyz, toward)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    ply_in, ply_out = work_dir / "sparse_points.ply", work_dir / "poisson.ply"
+    _write_ply(ply_in, xyz, normals, rgb)
+    options = pycolmap.PoissonMeshingOptions()
+    options.depth = depth
+    options.trim = trim
+    pycolmap.poisson_meshing(ply_in, ply_out, options)
+    if not ply_out.exists() or ply_out.stat().st_size < 200:
+        raise FarsightError("Poisson meshing of the sparse points produced an empty mesh; give --mesh")
+    mesh = trimesh.load(ply_out, process=False)
+    if len(mesh.faces) == 0:
+        raise FarsightError("Poisson meshing of the sparse points produced an empty mesh; give --mesh")
+    log.warning(
+        "mesh from sparse points only (no CUDA for dense stereo): quality is limited; "
+        "densify sfm/undistorted with an external tool and rerun with --mesh for better depth"
+    )
+    return mesh
+
+
+def face_labels(mesh_world, method: str = "heuristic", cell_m: float = 25.0) -> np.ndarray:
+    """(F,) uint8 class per face of a mesh in world metres (z up)."""
+    n = len(mesh_world.faces)
+    if method == "none":
+        return np.full(n, sem.UNKNOWN, np.uint8)
+    centres = mesh_world.triangles_center
+    normals = mesh_world.face_normals
+    # local ground: 5th percentile of face heights per cell
+    cells = np.floor(centres[:, :2] / cell_m).astype(np.int64)
+    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+    ground = np.array([np.percentile(centres[inverse.ravel() == k, 2], 5) for k in range(len(keys))])
+    height = centres[:, 2] - ground[inverse.ravel()]
+    colours = _face_colours(mesh_world)
+    r, g, b = (colours[:, i].astype(float) for i in range(3))
+    green = (g > 1.1 * r) & (g > 1.1 * b)
+    up = np.abs(normals[:, 2]) > 0.8
+    vertical = np.abs(normals[:, 2]) < 0.3
+    labels = np.full(n, sem.OBJECT, np.uint8)
+    labels[(height > 2.5) | vertical] = sem.BUILDING
+    labels[green] = sem.VEGETATION
+    labels[up & (height < 0.6)] = sem.GROUND
+    return labels
+
+
+def _face_colours(mesh) -> np.ndarray:
+    try:
+        if mesh.visual.kind == "texture":
+            return mesh.visual.to_color().face_colors[:, :3]
+        return mesh.visual.face_colors[:, :3]
+    except Exception:  # visuals that cannot be converted: treat as grey
+        return np.full((len(mesh.faces), 3), 128, np.uint8)
+
+
+def labelled_scene(mesh_model, labels: np.ndarray):
+    """A trimesh.Scene with one geometry per class present (names from CLASS_GEOMETRY, or 'mesh')."""
+    import trimesh
+
+    scene = trimesh.Scene()
+    classes = {}
+    for c in sorted(set(labels.tolist())):
+        name = CLASS_GEOMETRY.get(c, "mesh")
+        part = mesh_model.submesh([np.flatnonzero(labels == c)], append=True)
+        scene.add_geometry(part, geom_name=name, node_name=name)
+        classes[name] = int(c)
+    return scene, classes

@@ -1,0 +1,217 @@
+"""The sfm stage: pycolmap feature extraction, matching and mapping on the CPU.
+
+Defaults measured on real footage (DESIGN.md) and here: a video -> sequential matching with linear
+overlap 10; an unordered image set -> exhaustive matching. Mapper: global (GLOMAP) first, for both:
+on the 29 Lund photographs it registered 29/29 with every seed tried, while pycolmap 4.2.1's
+incremental mapper registered 2, 3, 21, 28 or 29 depending on the seed (its initial pair search fails
+on forward walking). When the global mapper registers under 90%, the incremental mapper is tried
+with successive seeds. The largest model (most registered images; not always key 0) is kept and
+written in COLMAP binary format under sparse/.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ..errors import FarsightError
+from ..fileio import write_json_atomic
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SfmConfig:
+    matcher: Literal["auto", "sequential", "exhaustive", "spatial"] = "auto"
+    """auto: sequential for a video, exhaustive for an image folder"""
+    mapper: Literal["auto", "global", "incremental"] = "auto"
+    """auto: global (GLOMAP), then incremental attempts if under 90% of the frames register"""
+    max_image_size: int = 1024
+    """SIFT runs on images downscaled to this longest side"""
+    overlap: int = 10
+    """sequential matching: each frame is matched with this many following frames"""
+    min_registered_fraction: float = 0.5
+    """fail when fewer frames than this register"""
+    focal_px: float | None = None
+    """known focal length in pixels (a rendered or calibrated video): a pinhole camera with this focal
+    and the principal point at the image centre, kept fixed; None: estimated (SIMPLE_RADIAL)"""
+    mapper_tries: int = 3
+    """the mapper is rerun with the next seeds while fewer than 90% of the frames register"""
+    seed: int = 0
+
+
+@dataclass
+class SfmResult:
+    sparse_dir: Path
+    registered: int
+    total: int
+    points: int
+    mean_reprojection_error_px: float
+    seconds: dict[str, float]
+
+    def report(self) -> dict:
+        return {
+            "registered": self.registered,
+            "total": self.total,
+            "points": self.points,
+            "mean_reprojection_error_px": self.mean_reprojection_error_px,
+            "seconds": self.seconds,
+        }
+
+
+def run_sfm(
+    image_dir: Path,
+    image_names: list[str],
+    out_dir: Path,
+    source: str,
+    config: SfmConfig,
+    image_size: tuple[int, int] | None = None,
+) -> SfmResult:
+    """Reconstruct `image_names` in `image_dir`; writes out_dir/{database.db, sparse/, manifest.json}."""
+    import pycolmap
+
+    matcher = (
+        config.matcher if config.matcher != "auto" else ("sequential" if source == "video" else "exhaustive")
+    )
+    mappers = (
+        [config.mapper] * max(1, config.mapper_tries)
+        if config.mapper != "auto"
+        else (["global"] + ["incremental"] * max(1, config.mapper_tries))
+    )
+    mapper = "/".join(dict.fromkeys(mappers))  # for messages
+    used = mappers[0]
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    seconds: dict[str, float] = {}
+    try:
+        pycolmap.set_random_seed(config.seed)
+        db = tmp / "database.db"
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.max_image_size = config.max_image_size
+        reader = pycolmap.ImageReaderOptions()
+        if config.focal_px is not None:
+            if image_size is None:
+                raise FarsightError("a known focal length needs the image size")
+            reader.camera_model = "SIMPLE_PINHOLE"
+            reader.camera_params = f"{config.focal_px},{image_size[0] / 2},{image_size[1] / 2}"
+        t0 = time.perf_counter()
+        pycolmap.extract_features(
+            db,
+            image_dir,
+            image_names=image_names,
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
+        seconds["extract"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if matcher == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = config.overlap
+            pairing.quadratic_overlap = False
+            pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+        elif matcher == "spatial":
+            pycolmap.match_spatial(db, device=pycolmap.Device.cpu)
+        else:
+            pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+        seconds["match"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        total = len(image_names)
+        best = None
+        for attempt, mapper in enumerate(mappers):
+            # the incremental mapper's result depends on its seed; a retry is cheap next to matching
+            pycolmap.set_random_seed(config.seed + attempt)
+            models = tmp / f"models{attempt}"
+            models.mkdir()
+            recs = _map(pycolmap, mapper, db, image_dir, models, config)
+            for rec in recs.values():
+                if best is None or (rec.num_reg_images(), rec.num_points3D()) > (
+                    best.num_reg_images(),
+                    best.num_points3D(),
+                ):
+                    best, used = rec, mapper
+            if best is not None and best.num_reg_images() >= 0.9 * total:
+                break
+            log.info(
+                "mapper attempt %d registered %s of %d frames", attempt, best and best.num_reg_images(), total
+            )
+        seconds["map"] = time.perf_counter() - t0
+        if best is None:
+            raise FarsightError(
+                f"SfM registered no frames of {total} ({matcher} matching, {mapper} mapper); try "
+                "more overlap (--fps higher), --matcher exhaustive, or --mapper incremental"
+            )
+        registered = best.num_reg_images()
+        if registered < max(3, config.min_registered_fraction * total):
+            raise FarsightError(
+                f"SfM registered only {registered} of {total} frames ({matcher} matching, {mapper} mapper); "
+                "try more overlap between frames (a higher --fps), --matcher exhaustive or another --mapper"
+            )
+        sparse = tmp / "sparse"
+        sparse.mkdir()
+        best.write(sparse)
+        for models in tmp.glob("models*"):
+            shutil.rmtree(models)
+        result = SfmResult(
+            out_dir / "sparse",
+            registered,
+            total,
+            best.num_points3D(),
+            float(best.compute_mean_reprojection_error()),
+            seconds,
+        )
+        write_json_atomic(
+            tmp / "manifest.json",
+            {"matcher": matcher, "mapper": used, **result.report(), "pycolmap": pycolmap.__version__},
+        )
+        tmp.chmod(0o755)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+        return result
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _map(pycolmap, mapper: str, db: Path, image_dir: Path, models: Path, config: SfmConfig):
+    if mapper == "global":
+        options = pycolmap.GlobalPipelineOptions()
+        if config.focal_px is not None:
+            ba = options.mapper.bundle_adjustment
+            ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+        return pycolmap.global_mapping(db, image_dir, models, options)
+    options = pycolmap.IncrementalPipelineOptions()
+    if config.focal_px is not None:
+        options.ba_refine_focal_length = options.ba_refine_principal_point = (
+            options.ba_refine_extra_params
+        ) = False
+    return pycolmap.incremental_mapping(db, image_dir, models, options)
+
+
+def load_views(sparse_dir: Path):
+    """The registered images of a sparse model as {name: CameraView} (distortion ignored), plus the
+    reconstruction itself."""
+    import pycolmap
+
+    from ..geo.locate import CameraView
+
+    rec = pycolmap.Reconstruction(str(sparse_dir))
+    views = {}
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        pose = image.cam_from_world()
+        world_to_cam = np.column_stack([pose.rotation.matrix(), pose.translation])
+        K = rec.cameras[image.camera_id].calibration_matrix()
+        views[image.name] = CameraView(np.asarray(K), world_to_cam)
+    return views, rec
