@@ -125,6 +125,107 @@ def _case_depth_cost(name: str, work: Path) -> dict:
     }
 
 
+BUILD_FRAMES = 60
+
+
+def _fly_video(work: Path) -> tuple[Path, Path]:
+    """A 60-frame street-level video of the tiny city and seeds at four of its frames."""
+    import av
+    import numpy as np
+
+    from .city import load_city
+    from .geo.geodesy import GeoPoint, enu_to_geodetic
+    from .render.camera import look_pose
+    from .render.renderer import CityRenderer, RenderConfig
+
+    video, seeds = work / "fly.mp4", work / "fly_seeds.toml"
+    if video.exists() and seeds.exists():
+        return video, seeds
+    city = load_city(work / "city-tiny")
+    poses = [look_pose(np.array([x, 0.0, 1.7]), 0.45) for x in np.linspace(-100, 20, BUILD_FRAMES)]
+    with CityRenderer(city, RenderConfig()) as r, av.open(str(video), "w") as c:
+        stream = c.add_stream("libx264", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 640, 480, "yuv420p"
+        for p in poses:
+            for pkt in stream.encode(av.VideoFrame.from_ndarray(r.render(p).rgb, format="rgb24")):
+                c.mux(pkt)
+        for pkt in stream.encode():
+            c.mux(pkt)
+    origin = GeoPoint(*(city.geo_origin[k] for k in ("lat", "lon", "alt")))
+    lines = [f'city = "{city.name}"']
+    for k in (0, 20, 40, 59):
+        lat, lon, alt = enu_to_geodetic(poses[k][:3, 3][None], origin)[0]
+        lines += [
+            "[[seeds]]",
+            f'name = "f{k}"',
+            f"lat = {float(lat)!r}",
+            f"lon = {float(lon)!r}",
+            f"alt = {float(alt)!r}",
+            f'frame = "frame_{k:06d}.jpg"',
+        ]
+    seeds.write_text("\n".join(lines) + "\n")
+    return video, seeds
+
+
+def _case_build(name: str, work: Path) -> dict:
+    """build-city on the 60-frame video (frames, SfM, align, mesh, city), per stage."""
+    import shutil
+
+    from .reconstruct.build_city import BuildCityConfig, build_city
+    from .reconstruct.frames import FramesConfig
+    from .reconstruct.sfm import SfmConfig
+
+    video, seeds = _fly_video(work)
+    out = work / "built"
+    shutil.rmtree(out, ignore_errors=True)
+    config = BuildCityConfig(
+        frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), export_undistorted=False
+    )
+    t0 = time.perf_counter()
+    summary = build_city(out, seeds, video=video, config=config)
+    seconds = time.perf_counter() - t0
+    sfm = json.loads((out / "sfm" / "manifest.json").read_text())
+    return {
+        "seconds": seconds,
+        "sfm_seconds": sfm["seconds"],
+        "registered": sfm["registered"],
+        "frames": BUILD_FRAMES,
+        "lines": summary.lines,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _case_bare_sfm(name: str, work: Path) -> dict:
+    """The bare pycolmap calls on the same frames: extract, sequential match, global mapping."""
+    import shutil
+
+    import pycolmap
+
+    frames = work / "built" / "frames"
+    names = sorted(p.name for p in frames.glob("*.jpg"))
+    tmp = work / "bare_sfm"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "models").mkdir(parents=True)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model, reader.camera_params = "SIMPLE_PINHOLE", "420,320,240"
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap, pairing.quadratic_overlap = 10, False
+    t0 = time.perf_counter()
+    pycolmap.extract_features(
+        tmp / "db.db",
+        frames,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+    )
+    t1 = time.perf_counter()
+    pycolmap.match_sequential(tmp / "db.db", pairing_options=pairing)
+    t2 = time.perf_counter()
+    pycolmap.global_mapping(tmp / "db.db", frames, tmp / "models")
+    t3 = time.perf_counter()
+    return {"seconds": t3 - t0, "extract": t1 - t0, "match": t2 - t1, "map": t3 - t2}
+
+
 def _run_one(kind: str, name: str, work: Path) -> dict:
     out = subprocess.run(
         [sys.executable, "-m", "farsight_data.bench", "--one", kind, name, "--work", str(work)],
@@ -176,6 +277,26 @@ def run_all(work: Path) -> list[dict]:
             "target": "<= 1.5 (precise depth adds at most 50%)",
             "pipeline": cost,
             "bare": {"opengl": rows[0]["bare"]["opengl"]},
+        }
+    )
+    build = _run_one("build", "tiny", work)
+    bare_sfm = _run_one("bare-sfm", "tiny", work)
+    st = build["sfm_seconds"]
+    rows.append(
+        {
+            "what": f"build-city, {build['frames']}-frame rendered video ({build['registered']} registered)",
+            "figure": f"{build['seconds']:.1f} s total, {build['seconds'] / build['frames']:.2f} s/frame "
+            f"(SfM: extract "
+            f"{st['extract']:.1f} s, match {st['match']:.1f} s, map {st['map']:.1f} s; the rest: frames, "
+            f"align, Poisson mesh, labels, city)",
+            "reference": f"bare pycolmap extract {bare_sfm['extract']:.1f} s + "
+            f"match {bare_sfm['match']:.1f} s + "
+            f"map {bare_sfm['map']:.1f} s = {bare_sfm['seconds']:.1f} s",
+            "ratio": build["seconds"] / bare_sfm["seconds"],
+            "ratio_with_setup": build["seconds"] / bare_sfm["seconds"],
+            "target": "none set (overhead: time of build-city / time of the bare pycolmap calls)",
+            "pipeline": build,
+            "bare": {"opengl": rows[0]["bare"]["opengl"], **bare_sfm},
         }
     )
     return rows
@@ -232,7 +353,13 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     if args.one:
         kind, name = args.one
-        cases = {"pipeline": _case_pipeline, "bare": _case_bare, "depth-cost": _case_depth_cost}
+        cases = {
+            "pipeline": _case_pipeline,
+            "bare": _case_bare,
+            "depth-cost": _case_depth_cost,
+            "build": _case_build,
+            "bare-sfm": _case_bare_sfm,
+        }
         result = cases[kind](name, args.work)
         print(json.dumps(result))
         return

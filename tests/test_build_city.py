@@ -41,6 +41,15 @@ def _seeds_toml(
     return path
 
 
+def world_camera_centres(city, out: Path) -> tuple[list[str], np.ndarray]:
+    """Names and (N, 3) world-frame centres of the registered frames of a built city."""
+    from farsight_data.reconstruct.sfm import load_views
+
+    views, _ = load_views(out / "sfm" / "sparse")
+    names = sorted(views)
+    return names, np.array([(city.model_to_world @ np.append(views[n].centre, 1.0))[:3] for n in names])
+
+
 def encode_video(frames: list[np.ndarray], path: Path, fps: int) -> Path:
     import av
 
@@ -79,7 +88,6 @@ def fly_through(tiny_city, tmp_path_factory):
 
 @pytest.mark.slow
 def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
-    from farsight_data.reconstruct.sfm import load_views
     from farsight_data.render.renderer import CityRenderer, RenderConfig
 
     root, video, seeds, poses = fly_through
@@ -103,9 +111,7 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
     city = load_city(out)
     assert city.reconstruction["registered"] == FLY_FRAMES
     # the recovered metric frame: camera centres against the truth
-    views, _ = load_views(out / "sfm" / "sparse")
-    names = sorted(views)
-    est = np.array([(city.model_to_world @ np.append(views[n].centre, 1.0))[:3] for n in names])
+    names, est = world_camera_centres(city, out)
     truth = poses[[int(n[6:12]) for n in names], :3, 3]
     scale_ratio = np.linalg.norm(est[-1] - est[0]) / np.linalg.norm(truth[-1] - truth[0])
     assert abs(scale_ratio - 1) < 0.02, scale_ratio  # target: scale within 2%
@@ -150,7 +156,6 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
 @pytest.mark.skipif(not LUND.exists(), reason="../shared/data/lund is not beside this checkout")
 def test_real_photographs_of_lund(tmp_path):
     from farsight_data.geo.gps import read_exif_gps
-    from farsight_data.reconstruct.sfm import load_views
 
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "lund"
@@ -169,9 +174,7 @@ def test_real_photographs_of_lund(tmp_path):
     city = load_city(out)
     assert city.reconstruction["registered"] >= 27 and city.reconstruction["total"] == 29
     # the scale agrees with the whole GPS track to within 10%
-    views, _ = load_views(out / "sfm" / "sparse")
-    names = sorted(views)
-    est = np.array([(city.model_to_world @ np.append(views[n].centre, 1.0))[:3] for n in names])
+    names, est = world_camera_centres(city, out)
     origin = GeoPoint(**city.geo_origin)
     gps = np.array([[g.lat, g.lon, g.alt] for g in (read_exif_gps(LUND / n) for n in names)])
     track = geodetic_to_enu(gps[:, 0], gps[:, 1], gps[:, 2], origin)
