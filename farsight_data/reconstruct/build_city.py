@@ -161,7 +161,7 @@ def build_city(
         if config.export_undistorted and not (sfm_dir / "undistorted").exists():
             _export_undistorted(sfm_dir, frame_set.image_dir)
 
-    from .mesh import face_labels, labelled_scene, load_mesh_file, sparse_poisson_mesh
+    from .mesh import dense_mesh, face_labels, labelled_scene, load_mesh_file, sparse_poisson_mesh
 
     imported = load_mesh_file(mesh) if mesh is not None else None
     similarity, report, up = _align(seeds, views, rec, frame_set, config, imported)
@@ -175,9 +175,12 @@ def build_city(
         model_mesh = imported
         inputs["mesh"] = sha256_file(mesh)
         mesh_source = f"imported {Path(mesh).name}"
+    elif rec is not None and _has_cuda():
+        model_mesh = dense_mesh(out_dir / "sfm", frame_set.image_dir, out_dir / "mesh_work")
+        mesh_source = "pycolmap dense stereo + fusion + Poisson (CUDA)"
     elif rec is not None:
         model_mesh = sparse_poisson_mesh(rec, out_dir / "mesh_work")
-        mesh_source = "Poisson of the sparse points (CPU; limited quality)"
+        mesh_source = "Poisson of the sparse points (CPU, no CUDA for dense stereo; limited quality)"
     else:
         raise FarsightError("no mesh: give --mesh, or --video/--images to reconstruct one")
     world_mesh = model_mesh.copy()
@@ -238,6 +241,12 @@ def build_city(
     write_city(city)
     write_json_atomic(out_dir / "build.json", {"seeds": str(Path(seeds_path).resolve()), "complete": True})
     return BuildSummary(city, lines)
+
+
+def _has_cuda() -> bool:
+    import pycolmap
+
+    return bool(getattr(pycolmap, "has_cuda", False))
 
 
 def _reload_frames(frames_dir: Path):

@@ -83,6 +83,7 @@ def extract_video_frames(
 ) -> FrameSet:
     """Decode `video` at `config.fps` into out_dir/frame_<index>.jpg and out_dir/frames.csv."""
     import av
+    from tqdm import tqdm
 
     if config.fps <= 0:
         raise FarsightError(f"--fps must be positive, got {config.fps}")
@@ -107,6 +108,11 @@ def extract_video_frames(
             rate = float(stream.average_rate or stream.guessed_rate or 30)
             half = 0.5 / rate
             k = 0
+            duration = float(stream.duration * stream.time_base) if stream.duration else None
+            expected = int(duration * config.fps) + 1 if duration else None
+            if config.max_frames is not None and expected is not None:
+                expected = min(expected, config.max_frames)
+            bar = tqdm(total=expected, unit="frame", desc="frames", disable=None)
             for frame in container.decode(stream):
                 t = float(frame.time) if frame.time is not None else len(frames) / rate
                 if t + half < k / config.fps:
@@ -119,9 +125,11 @@ def extract_video_frames(
                 name = frame_name(k)
                 img.save(tmp / name, quality=config.jpeg_quality)
                 frames.append(Frame(k, k / config.fps, name))
+                bar.update(1)
                 k += 1
                 if config.max_frames is not None and len(frames) >= config.max_frames:
                     break
+            bar.close()
         if not frames:
             raise FarsightError(f"video {video} decoded to no frames")
         if track is not None:

@@ -129,6 +129,28 @@ def sparse_poisson_mesh(reconstruction, work_dir: Path, depth: int = 9, trim: fl
     return mesh
 
 
+def dense_mesh(sfm_dir: Path, image_dir: Path, work_dir: Path):
+    """CUDA only: pycolmap dense stereo (PatchMatch) + fusion + Poisson meshing of the fused points.
+
+    Not exercised on these CPU machines (pycolmap.has_cuda is False here); build-city calls it only
+    when pycolmap reports CUDA.
+    """
+    import pycolmap
+    import trimesh
+
+    dense = work_dir / "dense"
+    if not (dense / "sparse").exists():
+        pycolmap.undistort_images(dense, sfm_dir / "sparse", image_dir)
+    pycolmap.patch_match_stereo(dense)
+    fused = dense / "fused.ply"
+    pycolmap.stereo_fusion(fused, dense)
+    meshed = dense / "meshed-poisson.ply"
+    pycolmap.poisson_meshing(fused, meshed)
+    if not meshed.exists() or meshed.stat().st_size < 200:
+        raise FarsightError("dense Poisson meshing produced an empty mesh; give --mesh")
+    return trimesh.load(meshed, process=False)
+
+
 def face_labels(mesh_world, method: str = "heuristic", cell_m: float = 25.0) -> np.ndarray:
     """(F,) uint8 class per face of a mesh in world metres (z up)."""
     n = len(mesh_world.faces)
