@@ -250,6 +250,97 @@ def build_city(
     click.echo(f"city {summary.city.name} -> {out_dir}")
 
 
+@main.command("train")
+@click.option("--model", "model_name", help="Registered model (see --list).")
+@click.option(
+    "--data", "data_dirs", multiple=True, type=click.Path(path_type=Path), help="Dataset directory (repeat)."
+)
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), help="Run directory.")
+@click.option("--list", "list_models", is_flag=True, help="List the registered models and their settings.")
+@click.option(
+    "--split", default="random:0.6", show_default=True, help="random:F, city:NAME, keys:FILE or all."
+)
+@click.option("--width", default=160, show_default=True)
+@click.option("--height", default=120, show_default=True)
+@click.option("--batch-size", default=4, show_default=True)
+@click.option("--max-steps", type=int, help="Stop after this many steps (default: --epochs).")
+@click.option("--epochs", default=1, show_default=True)
+@click.option("--lr", type=float, help="Learning rate (default: the model's).")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
+@click.option("--checkpoint-every", default=100, show_default=True)
+@click.option(
+    "--set", "overrides", multiple=True, help='Model setting KEY=VALUE (JSON value), e.g. --set bins="log".'
+)
+@click.option("--no-augment", is_flag=True, help="No horizontal flips.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
+@_user_errors
+def train_cmd(
+    model_name,
+    data_dirs,
+    out_dir,
+    list_models,
+    split,
+    width,
+    height,
+    batch_size,
+    max_steps,
+    epochs,
+    lr,
+    seed,
+    device,
+    checkpoint_every,
+    overrides,
+    no_augment,
+    resume,
+) -> None:
+    """Train a registered depth model on dataset shards."""
+    import dataclasses
+    import json
+
+    from . import models
+
+    if list_models:
+        for name in models.names():
+            cfg = models.config_class(name)
+            fields = ", ".join(f"{f.name}={f.default!r}" for f in dataclasses.fields(cfg))
+            click.echo(f"{name}: {fields}")
+        return
+    if not model_name or not data_dirs or not out_dir:
+        raise FarsightError("give --model, --data and --out (or --list)")
+    model_config = {}
+    for item in overrides:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise FarsightError(f"--set {item!r}: use KEY=VALUE")
+        try:
+            model_config[key] = json.loads(value)
+        except json.JSONDecodeError:
+            model_config[key] = value
+    from .learn.train import TrainConfig, train
+
+    config = TrainConfig(
+        model=model_name,
+        model_config=model_config,
+        split=split,
+        width=width,
+        height=height,
+        batch_size=batch_size,
+        max_steps=max_steps,
+        epochs=epochs,
+        lr=lr,
+        seed=seed,
+        device=device,
+        checkpoint_every=checkpoint_every,
+        augment=not no_augment,
+    )
+    summary = train(list(data_dirs), out_dir, config, resume=resume)
+    click.echo(
+        f"trained {model_name}: step {summary['steps']} ({summary['trained_steps']} now, "
+        f"{summary['seconds']:.1f} s) on {summary['train_frames']} frames -> {out_dir}"
+    )
+
+
 @main.command("check-seeds")
 @click.argument("seeds_file", type=click.Path(path_type=Path))
 @_user_errors

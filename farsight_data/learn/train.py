@@ -1,0 +1,197 @@
+"""`farsight train`: the one training loop. Any registered model, any dataset directories, resumable.
+
+A run directory holds config.json (everything the run depends on), checkpoint.pt (model, optimiser
+and RNG state, written atomically every `checkpoint_every` steps and at the end) and log.jsonl (one
+line per step: step, epoch, each loss term, samples/s). The data order is a permutation per epoch
+drawn from (seed, epoch), so a resumed run continues exactly where the stopped one was.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ..config import to_dict
+from ..errors import FarsightError
+from ..fileio import atomic_path, package_versions, read_json, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: str
+    """registered model name (farsight train --list)"""
+    model_config: dict[str, Any] = field(default_factory=dict)
+    """the model's own config fields (unknown keys are rejected by the model's config)"""
+    split: str = "random:0.6"
+    """random:F, city:NAME, keys:FILE or all"""
+    width: int = 160
+    height: int = 120
+    batch_size: int = 4
+    max_steps: int | None = None
+    epochs: int = 1
+    lr: float | None = None
+    """None: the model's own default"""
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    checkpoint_every: int = 100
+    augment: bool = True
+    """horizontal flips"""
+
+
+def _device(name: str):
+    import torch
+
+    if name == "cuda" and not torch.cuda.is_available():
+        raise FarsightError("--device cuda: no CUDA device is available (torch is the CPU build here)")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _batches(n: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
+    order = np.random.default_rng([seed, epoch]).permutation(n)
+    return [order[i : i + batch_size] for i in range(0, n - batch_size + 1, batch_size)] or [order]
+
+
+def train(
+    data_dirs: list[Path],
+    out_dir: Path,
+    config: TrainConfig,
+    resume: bool = False,
+    progress: bool | None = None,
+) -> dict[str, Any]:
+    """Train `config.model` on the training split of `data_dirs`; returns a summary."""
+    import torch
+    from tqdm import tqdm
+
+    from .. import models
+    from .data import DepthFrames, keys_by_city, parse_split
+
+    out_dir = Path(out_dir)
+    if config.batch_size < 1 or (config.max_steps is not None and config.max_steps < 1) or config.epochs < 1:
+        raise FarsightError("batch size, steps and epochs must be >= 1")
+    models.config_class(config.model)  # unknown model: fail before anything loads
+    ckpt_path = out_dir / "checkpoint.pt"
+    if resume:
+        if not (out_dir / "config.json").exists():
+            raise FarsightError(f"--resume: {out_dir} is not a run (no config.json)")
+        previous = read_json(out_dir / "config.json", "run config")["train"]
+        if previous["model"] != config.model:
+            raise FarsightError(
+                f"--resume: {out_dir} is a run of model {previous['model']!r}, not {config.model!r}"
+            )
+        # how long to train may change on resume (to extend a run); nothing else may
+        extendable = {"max_steps", "epochs", "checkpoint_every"}
+        changed = sorted(k for k in previous if k not in extendable and previous[k] != to_dict(config).get(k))
+        if changed:
+            raise FarsightError(f"--resume: settings differ from the run's ({', '.join(changed)})")
+    elif out_dir.exists() and any(out_dir.iterdir()):
+        raise FarsightError(
+            f"{out_dir} exists and is not empty; use --resume to continue it, or another --out"
+        )
+    cities = keys_by_city(data_dirs)
+    split = parse_split(config.split, cities, config.seed)
+    if not split.train:
+        raise FarsightError(f"split {config.split!r} leaves no training frames")
+    device = _device(config.device)
+    torch.manual_seed(config.seed)
+    size = (config.width, config.height)
+    model = models.build(config.model, config.model_config, size, config.lr).to(device)
+    data = DepthFrames(data_dirs, split.train, size, augment=config.augment, seed=config.seed)
+    steps_per_epoch = len(_batches(len(data), config.batch_size, config.seed, 0))
+    total = config.max_steps if config.max_steps is not None else config.epochs * steps_per_epoch
+    step = 0
+    if resume and ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        model.load_optimizer_state(ckpt["optimizers"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        step = int(ckpt["step"])
+        _truncate_log(out_dir / "log.jsonl", step)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(
+        out_dir / "config.json",
+        {
+            "train": to_dict(config),
+            "data": [str(Path(d).resolve()) for d in data_dirs],
+            "split": {"train": len(split.train), "test": len(split.test)},
+            "size": list(size),
+            "model_config": to_dict(models.config_class(config.model)(**config.model_config)),
+            "versions": package_versions(),
+            "device": str(device),
+        },
+    )
+    (out_dir / "split.json").write_text(
+        json.dumps({"train": list(split.train), "test": list(split.test)}) + "\n"
+    )
+
+    def save() -> None:
+        with atomic_path(ckpt_path) as tmp:
+            torch.save(
+                {
+                    "step": step,
+                    "model": model.state_dict(),
+                    "optimizers": model.optimizer_state(),
+                    "torch_rng": torch.get_rng_state(),
+                    "model_name": config.model,
+                    "size": list(size),
+                },
+                tmp,
+            )
+
+    bar = tqdm(
+        total=total,
+        initial=step,
+        unit="step",
+        desc=f"train {config.model}",
+        disable=progress is False or None,
+    )
+    t0 = time.perf_counter()
+    start = step
+    with open(out_dir / "log.jsonl", "a") as logf:
+        while step < total:
+            epoch, pos = divmod(step, steps_per_epoch)
+            data.epoch = epoch
+            idx = _batches(len(data), config.batch_size, config.seed, epoch)[pos]
+            items = [data[int(i)] for i in idx]
+            batch = {k: torch.stack([it[k] for it in items]).to(device) for k in ("rgb", "depth", "valid")}
+            t_step = time.perf_counter()
+            terms = model.train_step(batch)
+            step += 1
+            rate = len(idx) / max(time.perf_counter() - t_step, 1e-9)
+            logf.write(json.dumps({"step": step, "epoch": epoch, **terms, "samples_per_s": rate}) + "\n")
+            logf.flush()
+            bar.update(1)
+            bar.set_postfix(loss=f"{terms['loss']:.4f}")
+            if step % config.checkpoint_every == 0 or step == total:
+                save()
+    bar.close()
+    seconds = time.perf_counter() - t0
+    return {
+        "steps": step,
+        "trained_steps": step - start,
+        "seconds": seconds,
+        "train_frames": len(split.train),
+        "test_frames": len(split.test),
+        "out": str(out_dir),
+    }
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Keep the log lines of the steps the checkpoint contains (a stop may have logged a few more)."""
+    if not path.exists():
+        return
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    path.write_text("".join(ln + "\n" for ln in lines))
+
+
+def read_log(run_dir: Path) -> list[dict[str, Any]]:
+    return [json.loads(ln) for ln in (Path(run_dir) / "log.jsonl").read_text().splitlines() if ln.strip()]

@@ -1,0 +1,48 @@
+"""The interface every registered model implements; the training loop knows nothing else."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..errors import FarsightError
+
+
+class DepthModel(nn.Module):
+    """A model that owns its optimisers and its update rule.
+
+    size: (width, height) of the input images it is built for.
+    """
+
+    registry_name = "?"
+    min_size = 32
+
+    def __init__(self, config: Any, size: tuple[int, int], lr: float | None) -> None:
+        super().__init__()
+        self.config, self.size = config, size
+        w, h = size
+        if w < self.min_size or h < self.min_size:
+            raise FarsightError(
+                f"model {self.registry_name} needs images of at least {self.min_size} px a side, got {w}x{h}"
+            )
+        self.lr = lr
+
+    def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One update on a batch; returns the loss terms (floats) for the log."""
+        raise NotImplementedError
+
+    def predict_depth(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, 1, H, W) depth in metres."""
+        raise NotImplementedError
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        raise NotImplementedError
+
+    def optimizer_state(self) -> dict[str, Any]:
+        return {name: opt.state_dict() for name, opt in self.optimizers().items()}
+
+    def load_optimizer_state(self, state: dict[str, Any]) -> None:
+        for name, opt in self.optimizers().items():
+            opt.load_state_dict(state[name])

@@ -1,0 +1,107 @@
+"""The binned multi-scale CNN (FarSight's first baseline, after Eigen et al.'s coarse/fine design).
+
+A coarse branch sees the whole image (five stride-2 convolutions, then a fully connected layer on the
+globally pooled features, broadcast back), a fine branch keeps local detail at 1/4 resolution; the
+head predicts logits over depth bins at 1/4 resolution, upsampled to the input. Depth is the
+probability-weighted sum of the bin centres, trained with the scale-invariant log loss on valid
+pixels. Bins: the paper's 250 uniform 4 m bins (centres 2 ... 998 m), or log-spaced over 1-1000 m,
+which spend resolution where relative error is hardest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from . import register
+from .base import DepthModel
+from .losses import expected_depth, scale_invariant_log_loss
+
+
+@dataclass(frozen=True)
+class CnnConfig:
+    bins: Literal["uniform", "log"] = "uniform"
+    """uniform: the paper's 4 m bins; log: log-spaced centres between min_depth_m and max_depth_m"""
+    n_bins: int = 250
+    max_depth_m: float = 1000.0
+    min_depth_m: float = 1.0
+    """smallest bin centre of log bins"""
+    lam: float = 0.5
+    """scale-invariant loss weight (0: plain log L2; 1: fully scale invariant)"""
+    width: int = 32
+    """channels of the first layer (doubles with depth)"""
+    optimizer: Literal["adam", "sgd"] = "adam"
+    lr: float = 1e-3
+    momentum: float = 0.99
+    """SGD momentum (the paper: 0.99 with lr 1e-4)"""
+
+
+def bin_centres(config: CnnConfig) -> torch.Tensor:
+    if config.bins == "uniform":
+        step = config.max_depth_m / config.n_bins
+        return torch.tensor((np.arange(config.n_bins) + 0.5) * step, dtype=torch.float32)
+    return torch.tensor(
+        np.geomspace(config.min_depth_m, config.max_depth_m, config.n_bins), dtype=torch.float32
+    )
+
+
+def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+@register("cnn", CnnConfig)
+class BinnedMultiScaleCNN(DepthModel):
+    def __init__(self, config: CnnConfig, size: tuple[int, int], lr: float | None = None) -> None:
+        super().__init__(config, size, lr)
+        c = config.width
+        self.coarse = nn.Sequential(
+            _block(3, c, 2),
+            _block(c, 2 * c, 2),
+            _block(2 * c, 4 * c, 2),
+            _block(4 * c, 8 * c, 2),
+            _block(8 * c, 8 * c, 2),
+        )
+        self.global_fc = nn.Sequential(nn.Linear(8 * c, 8 * c), nn.ReLU(inplace=True))
+        self.fine = nn.Sequential(_block(3, c, 2), _block(c, 2 * c, 2), _block(2 * c, 2 * c, 1))
+        self.head = nn.Sequential(
+            _block(2 * c + 8 * c, 4 * c, 1), _block(4 * c, 4 * c, 1), nn.Conv2d(4 * c, config.n_bins, 1)
+        )
+        self.register_buffer("centres", bin_centres(config))
+        params = self.parameters()
+        rate = lr if lr is not None else config.lr
+        if config.optimizer == "sgd":
+            self._opt = torch.optim.SGD(params, lr=rate, momentum=config.momentum)
+        else:
+            self._opt = torch.optim.Adam(params, lr=rate)
+
+    def logits(self, rgb: torch.Tensor) -> torch.Tensor:
+        x = rgb - 0.5
+        coarse = self.coarse(x)
+        g = self.global_fc(coarse.mean(dim=(2, 3)))[:, :, None, None]
+        fine = self.fine(x)
+        coarse_up = F.interpolate(coarse + g, size=fine.shape[-2:], mode="bilinear", align_corners=False)
+        out = self.head(torch.cat([fine, coarse_up], dim=1))
+        return F.interpolate(out, size=rgb.shape[-2:], mode="bilinear", align_corners=False)
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        return expected_depth(self.logits(rgb), self.centres)
+
+    def predict_depth(self, rgb: torch.Tensor) -> torch.Tensor:
+        return self(rgb)
+
+    def optimizers(self):
+        return {"main": self._opt}
+
+    def train_step(self, batch):
+        self.train()
+        pred = self(batch["rgb"])
+        loss = scale_invariant_log_loss(pred, batch["depth"], batch["valid"], self.config.lam)
+        self._opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self._opt.step()
+        return {"loss": float(loss.detach()), "si_log": float(loss.detach())}

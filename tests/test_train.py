@@ -1,0 +1,169 @@
+"""farsight train: every registered model trains, learns, resumes exactly; losses; bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from farsight_data import models
+from farsight_data.cli import main
+from farsight_data.errors import FarsightError
+from farsight_data.learn.train import TrainConfig, read_log, train
+from farsight_data.models.losses import expected_depth, scale_invariant_log_loss
+
+SMALL = dict(width=64, height=48)
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, tiny_dataset, tmp_path):
+    config = TrainConfig(
+        model=name, split="random:0.5", batch_size=2, max_steps=2, checkpoint_every=1, **SMALL
+    )
+    summary = train([tiny_dataset], tmp_path / "run", config, progress=False)
+    assert summary["steps"] == 2 and summary["train_frames"] == 12 and summary["test_frames"] == 12
+    logs = read_log(tmp_path / "run")
+    assert [r["step"] for r in logs] == [1, 2] and all(
+        np.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in logs
+    )
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    fresh = models.build(name, {}, (64, 48))
+    fresh.load_state_dict(ckpt["model"])
+    fresh.load_optimizer_state(ckpt["optimizers"])
+    depth = fresh.predict_depth(torch.rand(1, 3, 48, 64))
+    assert depth.shape == (1, 1, 48, 64) and torch.all(depth > 0)
+    run = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert run["train"]["model"] == name and run["split"] == {"train": 12, "test": 12}
+
+
+# loss falls by at least this factor when overfitting 4 frames (CPU budget: ~10 s per model)
+OVERFIT = {"cnn": ("si_log", 60, 0.3), "cgan": ("g_l1", 60, 0.3)}
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_each_model_overfits_four_frames(name, tiny_dataset, tmp_path):
+    from farsight_data.dataset.shards import DatasetReader
+
+    term, steps, factor = OVERFIT[name]
+    keys = tmp_path / "four.txt"
+    keys.write_text("\n".join(sorted(DatasetReader(tiny_dataset).keys())[:4]) + "\n")
+    config = TrainConfig(
+        model=name,
+        split=f"keys:{keys}",
+        batch_size=4,
+        max_steps=steps,
+        augment=False,
+        checkpoint_every=steps,
+        **SMALL,
+    )
+    train([tiny_dataset], tmp_path / "run", config, progress=False)
+    curve = [r[term] for r in read_log(tmp_path / "run")]
+    first, last = np.mean(curve[:3]), np.mean(curve[-3:])
+    assert last < factor * first, (name, first, last)
+
+
+def test_resume_after_a_stop_equals_an_uninterrupted_run(tiny_dataset, tmp_path, monkeypatch):
+    from farsight_data.models.cnn import BinnedMultiScaleCNN
+
+    config = TrainConfig(
+        model="cnn", split="all", batch_size=4, max_steps=8, checkpoint_every=3, seed=3, **SMALL
+    )
+    train([tiny_dataset], tmp_path / "whole", config, progress=False)
+    real, calls = BinnedMultiScaleCNN.train_step, []
+
+    def stop_at_five(self, batch):
+        calls.append(1)
+        if len(calls) == 5:
+            raise KeyboardInterrupt  # the stop: step 4 logged, checkpoint at step 3
+        return real(self, batch)
+
+    monkeypatch.setattr(BinnedMultiScaleCNN, "train_step", stop_at_five)
+    with pytest.raises(KeyboardInterrupt):
+        train([tiny_dataset], tmp_path / "stopped", config, progress=False)
+    monkeypatch.setattr(BinnedMultiScaleCNN, "train_step", real)
+    assert len(read_log(tmp_path / "stopped")) == 4
+    train([tiny_dataset], tmp_path / "stopped", config, resume=True, progress=False)
+    a, b = read_log(tmp_path / "whole"), read_log(tmp_path / "stopped")
+    assert [r["step"] for r in b] == list(range(1, 9))
+    assert np.allclose([r["loss"] for r in a], [r["loss"] for r in b], rtol=1e-5)
+    wa = torch.load(tmp_path / "whole" / "checkpoint.pt", weights_only=False)["model"]
+    wb = torch.load(tmp_path / "stopped" / "checkpoint.pt", weights_only=False)["model"]
+    assert all(torch.allclose(wa[k].float(), wb[k].float(), rtol=1e-4, atol=1e-6) for k in wa)
+
+
+def test_same_seed_same_loss_curve_other_seed_other_curve(tiny_dataset, tmp_path):
+    runs = {}
+    for name, seed in (("a", 1), ("b", 1), ("c", 2)):
+        config = TrainConfig(model="cgan", split="all", batch_size=2, max_steps=4, seed=seed, **SMALL)
+        train([tiny_dataset], tmp_path / name, config, progress=False)
+        runs[name] = [r["loss"] for r in read_log(tmp_path / name)]
+    assert runs["a"] == runs["b"] and runs["a"] != runs["c"]
+
+
+def test_scale_invariant_loss_by_hand():
+    pred = torch.tensor([[[[2.0, 4.0], [1.0, 8.0]]]])
+    target = torch.tensor([[[[1.0, 2.0], [1.0, 0.0]]]])
+    valid = target > 0
+    d = np.log([2.0, 2.0, 1.0])  # log pred - log target on the 3 valid pixels
+    for lam in (0.0, 0.5, 1.0):
+        want = np.mean(d**2) - lam * np.sum(d) ** 2 / 9
+        assert np.isclose(float(scale_invariant_log_loss(pred, target, valid, lam)), want, rtol=1e-6)
+    # fully scale invariant: a global factor costs nothing
+    assert float(scale_invariant_log_loss(3 * target + (~valid), target, valid, 1.0)) < 1e-10
+
+
+def test_expected_depth_from_bins_by_hand():
+    from farsight_data.models.cnn import CnnConfig, bin_centres
+
+    centres = bin_centres(CnnConfig())
+    assert (
+        len(centres) == 250 and np.isclose(float(centres[0]), 2.0) and np.isclose(float(centres[-1]), 998.0)
+    )
+    logits = torch.full((1, 250, 1, 1), -1e9)
+    logits[0, 10], logits[0, 20] = 0.0, np.log(3.0)  # p = 1/4 at 42 m, 3/4 at 82 m
+    assert np.isclose(float(expected_depth(logits, centres)), 0.25 * 42 + 0.75 * 82)
+    log_centres = bin_centres(CnnConfig(bins="log"))
+    assert np.isclose(float(log_centres[0]), 1.0) and np.isclose(float(log_centres[-1]), 1000.0, rtol=1e-6)
+
+
+def _cli(args):
+    result = CliRunner().invoke(main, args, catch_exceptions=False)
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    return result.exit_code, lines
+
+
+def test_bad_training_input(tiny_dataset, tmp_path):
+    base = ["train", "--data", str(tiny_dataset), "--width", "64", "--height", "48", "--max-steps", "1"]
+    code, lines = _cli(["train", "--model", "cnn", "--data", str(tmp_path), "--out", str(tmp_path / "r0")])
+    assert code == 2 and "dataset.json is missing" in lines[-1]
+    code, lines = _cli(base + ["--model", "nope", "--out", str(tmp_path / "r1")])
+    assert code == 2 and "unknown model 'nope'" in lines[-1] and "cnn" in lines[-1]
+    code, lines = _cli(base + ["--model", "cnn", "--split", "city:highrise", "--out", str(tmp_path / "r2")])
+    assert code == 2 and "no training frames" in lines[-1]
+    code, lines = _cli(
+        [
+            "train",
+            "--data",
+            str(tiny_dataset),
+            "--model",
+            "cnn",
+            "--width",
+            "16",
+            "--height",
+            "16",
+            "--out",
+            str(tmp_path / "r3"),
+        ]
+    )
+    assert code == 2 and "at least 32 px" in lines[-1]
+    code, _ = _cli(base + ["--model", "cnn", "--out", str(tmp_path / "r4")])
+    assert code == 0
+    code, lines = _cli(base + ["--model", "cgan", "--out", str(tmp_path / "r4"), "--resume"])
+    assert code == 2 and "is a run of model 'cnn'" in lines[-1]
+    for r in ("r1", "r2", "r3"):
+        assert not (tmp_path / r / "checkpoint.pt").exists()
+    with pytest.raises(FarsightError, match="random:FRACTION"):
+        train([tiny_dataset], tmp_path / "r5", TrainConfig(model="cnn", split="random:x", **SMALL))
