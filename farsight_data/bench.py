@@ -226,6 +226,41 @@ def _case_bare_sfm(name: str, work: Path) -> dict:
     return {"seconds": t3 - t0, "extract": t1 - t0, "match": t2 - t1, "map": t3 - t2}
 
 
+def _case_train(name: str, work: Path) -> dict:
+    """Training samples/s of one model at two resolutions, and the data path alone."""
+    import shutil
+
+    import numpy as np
+    import torch
+
+    from .learn.data import DepthFrames
+    from .learn.train import TrainConfig, read_log, train
+
+    data = work / "ds-tiny"
+    out = {}
+    for w, h in ((64, 48), (160, 120)):
+        run = work / f"train-{name}-{w}"
+        shutil.rmtree(run, ignore_errors=True)
+        cfg = TrainConfig(
+            model=name, split="all", width=w, height=h, batch_size=4, max_steps=12, checkpoint_every=12
+        )
+        train([data], run, cfg, progress=False)
+        rates = [r["samples_per_s"] for r in read_log(run)][2:]  # the first steps warm up
+        out[f"{w}x{h}"] = float(np.median(rates))
+    t0 = time.perf_counter()
+    frames = DepthFrames([data], None, (160, 120), augment=True)
+    decode = len(frames) / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    n = 0
+    for _ in range(20):
+        for i in range(0, len(frames) - 3, 4):
+            torch.stack([frames[j]["rgb"] for j in range(i, i + 4)])
+            n += 4
+    out["loader_samples_per_s"] = n / (time.perf_counter() - t0)
+    out["decode_frames_per_s"] = decode
+    return out
+
+
 def _run_one(kind: str, name: str, work: Path) -> dict:
     out = subprocess.run(
         [sys.executable, "-m", "farsight_data.bench", "--one", kind, name, "--work", str(work)],
@@ -279,6 +314,24 @@ def run_all(work: Path) -> list[dict]:
             "bare": {"opengl": rows[0]["bare"]["opengl"]},
         }
     )
+    from . import models
+
+    for model in models.names():
+        t = _run_one("train", model, work)
+        rows.append(
+            {
+                "what": f"train {model} on CPU, batch 4 (samples/s at 64x48 and 160x120)",
+                "figure": f"{t['64x48']:.1f} / {t['160x120']:.1f} samples/s",
+                "reference": f"data path alone: {t['loader_samples_per_s']:.0f} samples/s batching "
+                "from memory "
+                f"(decode + resize once: {t['decode_frames_per_s']:.0f} frames/s)",
+                "ratio": t["160x120"] / t["loader_samples_per_s"],
+                "ratio_with_setup": t["160x120"] / t["loader_samples_per_s"],
+                "target": "well under 1: the loader does not limit training",
+                "pipeline": t,
+                "bare": {"opengl": rows[0]["bare"]["opengl"]},
+            }
+        )
     build = _run_one("build", "tiny", work)
     bare_sfm = _run_one("bare-sfm", "tiny", work)
     st = build["sfm_seconds"]
@@ -359,6 +412,7 @@ def main(argv: list[str] | None = None) -> None:
             "depth-cost": _case_depth_cost,
             "build": _case_build,
             "bare-sfm": _case_bare_sfm,
+            "train": _case_train,
         }
         result = cases[kind](name, args.work)
         print(json.dumps(result))
