@@ -341,6 +341,55 @@ def train_cmd(
     )
 
 
+@main.command("eval")
+@click.option("--run", "run_dir", type=click.Path(path_type=Path), help="A training run to score.")
+@click.option(
+    "--predictions",
+    type=click.Path(path_type=Path),
+    help="A folder of <key>.depth.exr predictions (channel Z, metres) to score.",
+)
+@click.option(
+    "--data", "data_dirs", multiple=True, type=click.Path(path_type=Path), help="Dataset directory (repeat)."
+)
+@click.option("--split", help="Test split (default: the run's own; random:0.6 for --predictions).")
+@click.option(
+    "--baselines",
+    default=",".join(("median", "pixel-median", "ground-plane")),
+    show_default=True,
+    help="Comma-separated baselines to score alongside ('' for none).",
+)
+@click.option(
+    "--compare",
+    "compare_reports",
+    multiple=True,
+    type=click.Path(path_type=Path),
+    help="Reports to put on one figure and table (repeat), instead of scoring.",
+)
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Report directory.")
+@click.option("--seed", default=0, show_default=True, help="Seed of a random split.")
+@_user_errors
+def eval_cmd(run_dir, predictions, data_dirs, split, baselines, compare_reports, out_dir, seed) -> None:
+    """Score depth against the ground truth out to 1000 m; write metrics.json, plots and report.md."""
+    from .learn.evaluate import compare, evaluate
+
+    if compare_reports:
+        compare(list(compare_reports), out_dir)
+        click.echo(f"comparison of {len(compare_reports)} reports -> {out_dir / 'report.md'}")
+        return
+    if not data_dirs:
+        raise FarsightError("give --data")
+    names = tuple(b for b in baselines.split(",") if b)
+    metrics = evaluate(list(data_dirs), out_dir, run_dir, predictions, split, names, seed=seed)
+    for name, r in metrics["methods"].items():
+        m = r.get("images", {})
+        if m:
+            click.echo(
+                f"{name:32s} abs_rel {m['abs_rel']:.4f}  rmse {m['rmse']:8.2f} m  "
+                f"si_log_rmse {m['si_log_rmse']:.4f}  delta1 {m['delta1']:.3f}"
+            )
+    click.echo(f"report: {out_dir / 'report.md'}")
+
+
 @main.command("check-seeds")
 @click.argument("seeds_file", type=click.Path(path_type=Path))
 @_user_errors

@@ -104,6 +104,9 @@ class DepthFrames(torch.utils.data.Dataset):
             depth = F.interpolate(depth, size=(h, w), mode="nearest")
             sem = F.interpolate(sem, size=(h, w), mode="nearest")
         depth = depth[0]
+        K = torch.tensor(s.meta["K"], dtype=torch.float64)
+        K[0] *= w / s.rgb.shape[1]  # continuous pixel coordinates scale with the image:
+        K[1] *= h / s.rgb.shape[0]  # K becomes diag(sx, sy, 1) K
         return {
             "key": s.key,
             "city": s.meta.get("city", ""),
@@ -111,6 +114,8 @@ class DepthFrames(torch.utils.data.Dataset):
             "depth": depth,
             "valid": depth > 0,
             "semantics": sem[0, 0].long(),
+            "K": K,
+            "cam_to_world": torch.tensor(s.meta["cam_to_world"], dtype=torch.float64),
         }
 
     def __len__(self) -> int:
@@ -119,7 +124,14 @@ class DepthFrames(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         item = self.items[i]
         if self.augment and _flip_draw(self.seed, self.epoch, item["key"]):
-            item = {k: (v.flip(-1) if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
+            item = {
+                k: (
+                    v.flip(-1)
+                    if isinstance(v, torch.Tensor) and v.ndim >= 2 and k not in ("K", "cam_to_world")
+                    else v
+                )
+                for k, v in item.items()
+            }
         return item
 
 

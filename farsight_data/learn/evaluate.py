@@ -1,0 +1,320 @@
+"""`farsight eval`: score a trained run, or any model's predictions, against a dataset, next to
+baselines that need no training; metrics.json, plots and report.md.
+
+Resolution: a run is scored at the resolution it was trained at (ground truth resized with
+nearest-neighbour sampling); predictions given as files are scored at the dataset's resolution.
+Baselines are scored at the same resolution as the method next to them.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FarsightError
+from ..fileio import atomic_path, package_versions, read_json, write_json_atomic
+from .metrics import NAMES, RANGES_M, DepthAccumulator
+
+BASELINES = ("median", "pixel-median", "ground-plane")
+DEPTH_BIN_EDGES_M = np.geomspace(1.0, 1000.0, 16)
+
+
+def _run_predictor(run_dir: Path):
+    import torch
+
+    from .. import models
+
+    cfg = read_json(run_dir / "config.json", "run config")
+    ckpt_path = run_dir / "checkpoint.pt"
+    if not ckpt_path.exists():
+        raise FarsightError(f"{run_dir} has no checkpoint.pt (the run never saved)")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    train = cfg["train"]
+    size = tuple(cfg["size"])
+    model = models.build(train["model"], train["model_config"], size)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+
+    def predict(item) -> np.ndarray:
+        with torch.no_grad():
+            return model.predict_depth(item["rgb"][None])[0, 0].numpy()
+
+    return train["model"], predict, size, cfg
+
+
+def _file_predictor(pred_dir: Path, keys: list[str]):
+    from ..dataset.exr import read_depth_exr
+
+    missing = [k for k in keys if not (pred_dir / f"{k}.depth.exr").exists()]
+    if missing:
+        shown = ", ".join(missing[:10]) + (f" ... ({len(missing)} in all)" if len(missing) > 10 else "")
+        raise FarsightError(
+            f"{pred_dir}: no prediction for {len(missing)} of {len(keys)} test frames "
+            f"(expected <key>.depth.exr, channel Z): {shown}"
+        )
+
+    def predict(item) -> np.ndarray:
+        return read_depth_exr(pred_dir / f"{item['key']}.depth.exr")
+
+    return predict
+
+
+def _baselines(train_frames, names) -> dict[str, Callable]:
+    depths = np.stack([it["depth"][0].numpy() for it in train_frames.items])
+    valid = depths > 0
+    if not valid.any():
+        raise FarsightError("the training frames have no valid depth for the baselines")
+    median = float(np.median(depths[valid]))
+    stack = np.where(valid, depths, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # pixels that are sky in every frame: all NaN
+        per_pixel = np.nanmedian(stack, axis=0)
+    per_pixel = np.where(np.isfinite(per_pixel), per_pixel, median)
+    out = {}
+    if "median" in names:
+        out["median"] = lambda item: np.full(item["depth"].shape[1:], median, np.float32)
+    if "pixel-median" in names:
+        out["pixel-median"] = lambda item: per_pixel.astype(np.float32)
+    if "ground-plane" in names:
+
+        def ground(item) -> np.ndarray:
+            # the ground z = 0 world plane seen from the camera's pose: z-depth h / (-dir_z) below the horizon
+            K, pose = item["K"].numpy(), item["cam_to_world"].numpy()
+            h, w = item["depth"].shape[1:]
+            u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+            rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+            dz = (pose[:3, :3] @ rays)[2]
+            height = pose[2, 3]
+            with np.errstate(divide="ignore"):
+                depth = np.where(dz < -1e-6, height / -dz, median)
+            return np.clip(depth, 0.1, 1000.0).reshape(h, w).astype(np.float32)
+
+        out["ground-plane"] = ground
+    return out
+
+
+def evaluate(
+    data_dirs: list[Path],
+    out_dir: Path,
+    run: Path | None = None,
+    predictions: Path | None = None,
+    split: str | None = None,
+    baselines: tuple[str, ...] = BASELINES,
+    n_examples: int = 4,
+    seed: int = 0,
+) -> dict:
+    from .data import DepthFrames, keys_by_city, parse_split
+
+    if (run is None) == (predictions is None):
+        raise FarsightError("give one of --run and --predictions")
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise FarsightError(f"unknown baseline(s) {', '.join(unknown)}; choose from {', '.join(BASELINES)}")
+    out_dir = Path(out_dir)
+    methods: dict[str, Callable] = {}
+    described = {}
+    if run is not None:
+        name, predict, size, cfg = _run_predictor(Path(run))
+        if split is None:
+            saved = json.loads((Path(run) / "split.json").read_text())
+            train_keys, test_keys = tuple(saved["train"]), tuple(saved["test"])
+            described = {"split": cfg["train"]["split"], "from": "the run's split.json"}
+        else:
+            sp = parse_split(split, keys_by_city(data_dirs), seed)
+            train_keys, test_keys = sp.train, sp.test
+            described = {"split": split}
+        methods[f"{name} ({Path(run).name})"] = predict
+    else:
+        sp = parse_split(split or "random:0.6", keys_by_city(data_dirs), seed)
+        train_keys, test_keys = sp.train, sp.test
+        described = {"split": split or "random:0.6"}
+        if split == "all":  # score every frame; baselines then see the same frames they are scored on
+            test_keys = train_keys
+            described["note"] = "all frames scored; baselines fitted on the same frames"
+        size = None
+    if not test_keys:
+        raise FarsightError("the split leaves no test frames (a run trained with split 'all': give --split)")
+    if size is None:
+        from ..dataset.shards import DatasetReader
+
+        first = next(iter(DatasetReader(data_dirs[0])))
+        size = (first.rgb.shape[1], first.rgb.shape[0])
+    test = DepthFrames(data_dirs, test_keys, size)
+    if predictions is not None:
+        methods[f"predictions ({Path(predictions).name})"] = _file_predictor(
+            Path(predictions), [it["key"] for it in test.items]
+        )
+    if baselines and train_keys:
+        methods.update(_baselines(DepthFrames(data_dirs, train_keys, size), baselines))
+    results, binned, examples = {}, {}, {}
+    for name, predict in methods.items():
+        acc = DepthAccumulator()
+        for i, item in enumerate(test.items):
+            pred = predict(item)
+            if pred.shape != tuple(item["depth"].shape[1:]):
+                raise FarsightError(
+                    f"{name}: prediction for {item['key']} is {pred.shape[1]}x{pred.shape[0]}, "
+                    f"the truth {size[0]}x{size[1]}"
+                )
+            acc.add(pred, item["depth"][0].numpy())
+            if i < n_examples:
+                examples.setdefault(name, []).append(pred)
+        results[name] = acc.result()
+        binned[name] = acc.binned(DEPTH_BIN_EDGES_M) if acc.pred else None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    command = " ".join(shlex.quote(a) for a in sys.argv) if sys.argv else ""
+    metrics = {
+        "methods": results,
+        "by_depth": binned,
+        "data": [str(Path(d).resolve()) for d in data_dirs],
+        "split": {**described, "train": len(train_keys), "test": len(test_keys)},
+        "resolution": list(size),
+        "command": command,
+        "versions": package_versions(),
+    }
+    write_json_atomic(out_dir / "metrics.json", metrics)
+    plot_rmse_vs_depth({n: b for n, b in binned.items() if b}, out_dir / "rmse_vs_depth.png")
+    first = next(iter(methods))
+    plot_examples(test.items[:n_examples], examples[first], first, out_dir / "examples.png")
+    write_report(metrics, out_dir / "report.md")
+    return metrics
+
+
+def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), layout="constrained")
+    for name, b in curves.items():
+        e = np.asarray(b["edges_m"])
+        centres = np.sqrt(e[:-1] * e[1:])
+        axes[0].plot(centres, b["rmse"], marker="o", label=name)
+        axes[1].plot(centres, b["abs_rel"], marker="o", label=name)
+        axes[2].bar(centres, b["n_pixels"], width=np.diff(e) * 0.8, alpha=0.4, label=name)
+    for ax, title in zip(axes, ("RMSE (m)", "absolute relative error", "pixels per bin"), strict=True):
+        ax.set_xscale("log")
+        ax.set_xlabel("true depth (m)")
+        ax.set_title(title)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_yscale("log")
+    axes[2].set_yscale("log")
+    axes[0].legend(fontsize=8)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
+    plt.close(fig)
+
+
+def plot_examples(items, preds, name: str, out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    n = len(items)
+    fig, axes = plt.subplots(n, 4, figsize=(14, 2.8 * n + 0.5), squeeze=False, layout="constrained")
+    cmap = matplotlib.colormaps["turbo"].with_extremes(bad="black")
+    for row, item, pred in zip(axes, items, preds, strict=True):
+        truth = item["depth"][0].numpy()
+        row[0].imshow(item["rgb"].permute(1, 2, 0).numpy())
+        row[0].set_title(item["key"], fontsize=8)
+        row[1].imshow(np.ma.masked_equal(truth, 0), cmap=cmap, norm=LogNorm(1, 1000))
+        row[1].set_title("truth (m, log)", fontsize=8)
+        row[2].imshow(np.ma.masked_less_equal(pred, 0), cmap=cmap, norm=LogNorm(1, 1000))
+        row[2].set_title(f"{name}", fontsize=8)
+        err = np.where(truth > 0, np.abs(pred - truth) / np.maximum(truth, 1e-6), np.nan)
+        im = row[3].imshow(np.ma.masked_invalid(err), cmap="magma", vmin=0, vmax=1)
+        row[3].set_title("abs rel error (black: no truth)", fontsize=8)
+        for ax in row:
+            ax.set_axis_off()
+    fig.colorbar(im, ax=axes[:, 3].tolist(), fraction=0.05)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, format="png", dpi=70)
+    plt.close(fig)
+
+
+def _table(results: dict[str, dict], key: str) -> list[str]:
+    lines = ["| method | " + " | ".join(NAMES) + " | pixels |", "|---" * (len(NAMES) + 2) + "|"]
+    for name, r in results.items():
+        m = r.get(key, {})
+        lines.append(
+            f"| {name} | "
+            + " | ".join(f"{m[k]:.4g}" if k in m else "-" for k in NAMES)
+            + f" | {r.get('n_pixels', 0)} |"
+        )
+    return lines
+
+
+def write_report(metrics: dict, out_md: Path) -> None:
+    res = metrics["methods"]
+    lines = [
+        "# Depth evaluation",
+        "",
+        f"Data: {', '.join(metrics['data'])}; split {metrics['split']}; "
+        f"resolution {metrics['resolution'][0]}x{metrics['resolution'][1]}.",
+        "",
+        "## Averaged over images (as in the papers)",
+        "",
+        *_table(res, "images"),
+        "",
+        "## Pooled over pixels",
+        "",
+        *_table(res, "pixels"),
+        "",
+        "## RMSE (m) by true depth",
+        "",
+        "| method | " + " | ".join(f"{lo:g}-{hi:g} m" for lo, hi in RANGES_M) + " |",
+        "|---" * (len(RANGES_M) + 1) + "|",
+    ]
+    for name, r in res.items():
+        cells = []
+        for lo, hi in RANGES_M:
+            b = r.get("ranges", {}).get(f"{lo:g}-{hi:g}", {})
+            cells.append(f"{b['rmse']:.3g} ({b['n_pixels']} px)" if "rmse" in b else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Sky and holes (depth 0) never enter a metric; predictions <= 0 are excluded and counted "
+        "(`n_excluded_pred_le_0` in metrics.json).",
+        "",
+        "![RMSE and relative error against true depth](rmse_vs_depth.png)",
+        "",
+    ]
+    if (out_md.parent / "examples.png").exists():
+        lines += ["![examples](examples.png)", ""]
+    lines += ["Command:", "", "```", metrics.get("command", ""), "```", ""]
+    out_md.write_text("\n".join(lines))
+
+
+def compare(reports: list[Path], out_dir: Path) -> dict:
+    """Several reports on one figure and one table."""
+    curves, results = {}, {}
+    for rep in reports:
+        m = read_json(Path(rep) / "metrics.json", "report")
+        for name, b in m["by_depth"].items():
+            label = f"{Path(rep).name}: {name}"
+            if b:
+                curves[label] = b
+            results[label] = m["methods"][name]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plot_rmse_vs_depth(curves, out_dir / "rmse_vs_depth.png")
+    metrics = {
+        "methods": results,
+        "by_depth": curves,
+        "data": [str(r) for r in reports],
+        "split": "per report",
+        "resolution": ["-", "-"],
+        "command": " ".join(shlex.quote(a) for a in sys.argv),
+    }
+    write_json_atomic(out_dir / "metrics.json", metrics)
+    write_report(metrics, out_dir / "report.md")
+    return metrics

@@ -1,0 +1,147 @@
+"""farsight eval: metrics by hand, masking, range bins, reports for runs and for prediction files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from farsight_data.cli import main
+from farsight_data.learn.metrics import DepthAccumulator, semantic_metrics
+
+
+def test_metrics_by_hand():
+    g = np.array([[1.0, 2.0], [4.0, 0.0]])
+    p = np.array([[2.0, 2.0], [2.0, 5.0]])
+    acc = DepthAccumulator()
+    acc.add(p, g)
+    r = acc.result()["pixels"]
+    assert np.isclose(r["abs_rel"], (1.0 + 0.0 + 0.5) / 3)
+    assert np.isclose(r["rmse"], np.sqrt((1 + 0 + 4) / 3))
+    d = np.log([2.0, 1.0, 0.5])
+    assert np.isclose(r["si_mse"], np.mean((d - d.mean()) ** 2)) and np.isclose(r["si_log_rmse"], np.std(d))
+    assert (
+        np.isclose(r["delta1"], 1 / 3) and np.isclose(r["delta2"], 1 / 3) and np.isclose(r["delta3"], 1 / 3)
+    )
+
+
+def test_ten_percent_too_far():
+    rng = np.random.default_rng(0)
+    acc = DepthAccumulator()
+    for _ in range(3):
+        g = rng.uniform(0.5, 999.0, (20, 30))
+        g[:5] = 0.0  # sky
+        acc.add(1.1 * g, g)
+    out = acc.result()
+    for avg in ("images", "pixels"):
+        m = out[avg]
+        assert np.isclose(m["abs_rel"], 0.1) and m["delta1"] == 1.0
+        assert m["si_mse"] < 1e-12 and m["si_log_rmse"] < 1e-6  # a global scale costs nothing (float32)
+    assert out["n_pixels"] == 3 * 15 * 30  # 5 of 20 rows are sky
+
+
+def test_sky_never_counts_and_non_positive_predictions_are_excluded_and_counted():
+    g = np.array([[0.0, 10.0, 10.0, 10.0]])
+    p = np.array([[123.0, 10.0, 0.0, -5.0]])
+    acc = DepthAccumulator()
+    acc.add(p, g)
+    out = acc.result()
+    assert out["n_pixels"] == 1 and out["n_excluded_pred_le_0"] == 2
+    assert out["pixels"]["abs_rel"] == 0.0
+
+
+def test_depth_range_bins_on_a_constructed_example():
+    g = np.array([5.0, 50.0, 150.0, 300.0, 700.0, 1000.0])
+    p = g + np.array([1.0, 2.0, 3.0, 4.0, 5.0, 7.0])
+    acc = DepthAccumulator()
+    acc.add(p[None], g[None])
+    ranges = acc.result()["ranges"]
+    assert [ranges[k]["n_pixels"] for k in ("0-10", "10-100", "100-250", "250-500", "500-1000")] == [
+        1,
+        1,
+        1,
+        1,
+        2,
+    ]
+    assert np.isclose(ranges["250-500"]["rmse"], 4.0)
+    assert np.isclose(ranges["500-1000"]["rmse"], np.sqrt((25 + 49) / 2))
+    b = acc.binned(np.array([1.0, 100.0, 1000.0]))
+    assert b["n_pixels"] == [2, 3] and np.isclose(b["rmse"][0], np.sqrt(2.5))
+
+
+def test_semantic_metrics_by_hand():
+    t = np.array([[1, 1, 2, 2, 255]])
+    p = np.array([[1, 2, 2, 2, 0]])
+    m = semantic_metrics(p, t)
+    assert np.isclose(m["pixel_accuracy"], 3 / 4)
+    assert np.isclose(m["classes"]["1"]["iou"], 1 / 2) and np.isclose(m["classes"]["2"]["iou"], 2 / 3)
+    assert np.isclose(m["miou"], (1 / 2 + 2 / 3) / 2)
+
+
+@pytest.fixture(scope="module")
+def short_run(tiny_dataset, tmp_path_factory):
+    from farsight_data.learn.train import TrainConfig, train
+
+    out = tmp_path_factory.mktemp("run") / "cnn"
+    train(
+        [tiny_dataset],
+        out,
+        TrainConfig(model="cnn", split="random:0.5", width=64, height=48, batch_size=4, max_steps=3),
+        progress=False,
+    )
+    return out
+
+
+def test_eval_of_a_run_writes_the_report(short_run, tiny_dataset, tmp_path):
+    out = tmp_path / "report"
+    result = CliRunner().invoke(
+        main, ["eval", "--run", str(short_run), "--data", str(tiny_dataset), "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["methods"]) == {"cnn (cnn)", "median", "pixel-median", "ground-plane"}
+    assert metrics["split"]["test"] == 12 and metrics["resolution"] == [64, 48]
+    for r in metrics["methods"].values():
+        assert set(r["images"]) >= {"abs_rel", "rmse", "si_mse", "si_log_rmse", "delta1", "delta2", "delta3"}
+        assert set(r["ranges"]) == {"0-10", "10-100", "100-250", "250-500", "500-1000"}
+    report = (out / "report.md").read_text()
+    assert "| median |" in report and "Command:" in report and "rmse_vs_depth.png" in report
+    assert (out / "rmse_vs_depth.png").stat().st_size > 10_000 and (out / "examples.png").exists()
+    both = tmp_path / "both"
+    result = CliRunner().invoke(
+        main, ["eval", "--compare", str(out), "--compare", str(out), "--out", str(both)]
+    )
+    assert result.exit_code == 0 and (both / "rmse_vs_depth.png").exists()
+
+
+def test_eval_of_prediction_files(tiny_dataset, tmp_path):
+    from farsight_data.dataset.exr import write_depth_exr
+    from farsight_data.dataset.shards import DatasetReader
+
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    samples = list(DatasetReader(tiny_dataset))
+    for s in samples[:-1]:
+        write_depth_exr(preds / f"{s.key}.depth.exr", s.depth_m * 1.1)
+    args = [
+        "eval",
+        "--predictions",
+        str(preds),
+        "--data",
+        str(tiny_dataset),
+        "--split",
+        "all",
+        "--baselines",
+        "",
+        "--out",
+        str(tmp_path / "rep"),
+    ]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2 and samples[-1].key in result.output and "1 of 24" in result.output
+    write_depth_exr(preds / f"{samples[-1].key}.depth.exr", samples[-1].depth_m * 1.1)
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    m = json.loads((tmp_path / "rep" / "metrics.json").read_text())["methods"]["predictions (preds)"]
+    assert np.isclose(m["pixels"]["abs_rel"], 0.1, atol=1e-6) and m["pixels"]["delta1"] == 1.0
