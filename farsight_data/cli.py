@@ -382,6 +382,11 @@ def eval_cmd(run_dir, predictions, data_dirs, split, baselines, compare_reports,
     metrics = evaluate(list(data_dirs), out_dir, run_dir, predictions, split, names, seed=seed)
     for name, r in metrics["methods"].items():
         m = r.get("images", {})
+        if "semantics" in r:
+            click.echo(
+                f"{name:32s} pixel accuracy {r['semantics']['pixel_accuracy']:.3f}  "
+                f"mIoU {r['semantics']['miou']:.3f}"
+            )
         if m:
             click.echo(
                 f"{name:32s} abs_rel {m['abs_rel']:.4f}  rmse {m['rmse']:8.2f} m  "

@@ -33,14 +33,20 @@ def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, 
     fresh = models.build(name, {}, (64, 48))
     fresh.load_state_dict(ckpt["model"])
     fresh.load_optimizer_state(ckpt["optimizers"])
-    depth = fresh.predict_depth(torch.rand(1, 3, 48, 64))
-    assert depth.shape == (1, 1, 48, 64) and torch.all(depth > 0)
+    rgb = torch.rand(1, 3, 48, 64)
+    assert fresh.predicts
+    if "depth" in fresh.predicts:
+        depth = fresh.predict_depth(rgb)
+        assert depth.shape == (1, 1, 48, 64) and torch.all(depth > 0)
+    if "semantics" in fresh.predicts:
+        labels = fresh.predict_semantics(rgb)
+        assert labels.shape == (1, 48, 64) and labels.min() >= 0 and labels.max() <= 4
     run = json.loads((tmp_path / "run" / "config.json").read_text())
     assert run["train"]["model"] == name and run["split"] == {"train": 12, "test": 12}
 
 
 # loss falls by at least this factor when overfitting 4 frames (CPU budget: ~10 s per model)
-OVERFIT = {"cnn": ("si_log", 60, 0.3), "cgan": ("g_l1", 60, 0.3)}
+OVERFIT = {"cnn": ("si_log", 60, 0.3), "cgan": ("g_l1", 60, 0.3), "seg": ("ce", 60, 0.3)}
 
 
 @pytest.mark.parametrize("name", models.names())

@@ -19,13 +19,14 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import atomic_path, package_versions, read_json, write_json_atomic
-from .metrics import NAMES, RANGES_M, DepthAccumulator
+from .metrics import NAMES, RANGES_M, DepthAccumulator, semantic_metrics
 
 BASELINES = ("median", "pixel-median", "ground-plane")
 DEPTH_BIN_EDGES_M = np.geomspace(1.0, 1000.0, 16)
 
 
-def _run_predictor(run_dir: Path):
+def load_run_model(run_dir: Path):
+    """The trained model of a run directory, in eval mode."""
     import torch
 
     from .. import models
@@ -36,16 +37,29 @@ def _run_predictor(run_dir: Path):
         raise FarsightError(f"{run_dir} has no checkpoint.pt (the run never saved)")
     ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     train = cfg["train"]
-    size = tuple(cfg["size"])
-    model = models.build(train["model"], train["model_config"], size)
+    model = models.build(train["model"], train["model_config"], tuple(cfg["size"]))
     model.load_state_dict(ckpt["model"])
     model.eval()
+    return model
 
-    def predict(item) -> np.ndarray:
+
+def _run_predictor(run_dir: Path):
+    import torch
+
+    cfg = read_json(run_dir / "config.json", "run config")
+    model = load_run_model(run_dir)
+    size = tuple(cfg["size"])
+
+    def predict(item) -> dict[str, np.ndarray]:
+        out = {}
         with torch.no_grad():
-            return model.predict_depth(item["rgb"][None])[0, 0].numpy()
+            if "depth" in model.predicts:
+                out["depth"] = model.predict_depth(item["rgb"][None])[0, 0].numpy()
+            if "semantics" in model.predicts:
+                out["semantics"] = model.predict_semantics(item["rgb"][None])[0].numpy()
+        return out
 
-    return train["model"], predict, size, cfg
+    return cfg["train"]["model"], predict, size, cfg
 
 
 def _file_predictor(pred_dir: Path, keys: list[str]):
@@ -59,8 +73,8 @@ def _file_predictor(pred_dir: Path, keys: list[str]):
             f"(expected <key>.depth.exr, channel Z): {shown}"
         )
 
-    def predict(item) -> np.ndarray:
-        return read_depth_exr(pred_dir / f"{item['key']}.depth.exr")
+    def predict(item) -> dict[str, np.ndarray]:
+        return {"depth": read_depth_exr(pred_dir / f"{item['key']}.depth.exr")}
 
     return predict
 
@@ -78,9 +92,9 @@ def _baselines(train_frames, names) -> dict[str, Callable]:
     per_pixel = np.where(np.isfinite(per_pixel), per_pixel, median)
     out = {}
     if "median" in names:
-        out["median"] = lambda item: np.full(item["depth"].shape[1:], median, np.float32)
+        out["median"] = lambda item: {"depth": np.full(item["depth"].shape[1:], median, np.float32)}
     if "pixel-median" in names:
-        out["pixel-median"] = lambda item: per_pixel.astype(np.float32)
+        out["pixel-median"] = lambda item: {"depth": per_pixel.astype(np.float32)}
     if "ground-plane" in names:
 
         def ground(item) -> np.ndarray:
@@ -93,7 +107,7 @@ def _baselines(train_frames, names) -> dict[str, Callable]:
             height = pose[2, 3]
             with np.errstate(divide="ignore"):
                 depth = np.where(dz < -1e-6, height / -dz, median)
-            return np.clip(depth, 0.1, 1000.0).reshape(h, w).astype(np.float32)
+            return {"depth": np.clip(depth, 0.1, 1000.0).reshape(h, w).astype(np.float32)}
 
         out["ground-plane"] = ground
     return out
@@ -155,8 +169,15 @@ def evaluate(
     results, binned, examples = {}, {}, {}
     for name, predict in methods.items():
         acc = DepthAccumulator()
+        sem_pred, sem_true = [], []
         for i, item in enumerate(test.items):
-            pred = predict(item)
+            out = predict(item)
+            if "semantics" in out:
+                sem_pred.append(out["semantics"].ravel())
+                sem_true.append(item["semantics"].numpy().ravel())
+            if "depth" not in out:
+                continue
+            pred = out["depth"]
             if pred.shape != tuple(item["depth"].shape[1:]):
                 raise FarsightError(
                     f"{name}: prediction for {item['key']} is {pred.shape[1]}x{pred.shape[0]}, "
@@ -166,6 +187,8 @@ def evaluate(
             if i < n_examples:
                 examples.setdefault(name, []).append(pred)
         results[name] = acc.result()
+        if sem_pred:
+            results[name]["semantics"] = semantic_metrics(np.concatenate(sem_pred), np.concatenate(sem_true))
         binned[name] = acc.binned(DEPTH_BIN_EDGES_M) if acc.pred else None
     out_dir.mkdir(parents=True, exist_ok=True)
     command = " ".join(shlex.quote(a) for a in sys.argv) if sys.argv else ""
@@ -179,9 +202,12 @@ def evaluate(
         "versions": package_versions(),
     }
     write_json_atomic(out_dir / "metrics.json", metrics)
-    plot_rmse_vs_depth({n: b for n, b in binned.items() if b}, out_dir / "rmse_vs_depth.png")
-    first = next(iter(methods))
-    plot_examples(test.items[:n_examples], examples[first], first, out_dir / "examples.png")
+    curves = {n: b for n, b in binned.items() if b}
+    if curves:
+        plot_rmse_vs_depth(curves, out_dir / "rmse_vs_depth.png")
+    first = next((n for n in methods if n in examples), None)
+    if first is not None:
+        plot_examples(test.items[:n_examples], examples[first], first, out_dir / "examples.png")
     write_report(metrics, out_dir / "report.md")
     return metrics
 
@@ -280,14 +306,27 @@ def write_report(metrics: dict, out_md: Path) -> None:
             b = r.get("ranges", {}).get(f"{lo:g}-{hi:g}", {})
             cells.append(f"{b['rmse']:.3g} ({b['n_pixels']} px)" if "rmse" in b else "-")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    sem = {n: r["semantics"] for n, r in res.items() if "semantics" in r}
+    if sem:
+        names = ["sky", "ground", "building", "vegetation", "object"]
+        lines += [
+            "",
+            "## Semantics",
+            "",
+            "| method | pixel acc | mIoU | " + " | ".join(f"IoU {c}" for c in names) + " |",
+            "|---" * (len(names) + 3) + "|",
+        ]
+        for n, m in sem.items():
+            ious = [f"{m['classes'][str(c)]['iou']:.3f}" if str(c) in m["classes"] else "-" for c in range(5)]
+            lines.append(f"| {n} | {m['pixel_accuracy']:.3f} | {m['miou']:.3f} | " + " | ".join(ious) + " |")
     lines += [
         "",
         "Sky and holes (depth 0) never enter a metric; predictions <= 0 are excluded and counted "
         "(`n_excluded_pred_le_0` in metrics.json).",
         "",
-        "![RMSE and relative error against true depth](rmse_vs_depth.png)",
-        "",
     ]
+    if (out_md.parent / "rmse_vs_depth.png").exists():
+        lines += ["![RMSE and relative error against true depth](rmse_vs_depth.png)", ""]
     if (out_md.parent / "examples.png").exists():
         lines += ["![examples](examples.png)", ""]
     lines += ["Command:", "", "```", metrics.get("command", ""), "```", ""]

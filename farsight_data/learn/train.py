@@ -162,7 +162,10 @@ def train(
             data.epoch = epoch
             idx = _batches(len(data), config.batch_size, config.seed, epoch)[pos]
             items = [data[int(i)] for i in idx]
-            batch = {k: torch.stack([it[k] for it in items]).to(device) for k in ("rgb", "depth", "valid")}
+            batch = {
+                k: torch.stack([it[k] for it in items]).to(device)
+                for k in ("rgb", "depth", "valid", "semantics")
+            }
             t_step = time.perf_counter()
             terms = model.train_step(batch)
             step += 1

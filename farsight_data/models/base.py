@@ -18,6 +18,8 @@ class DepthModel(nn.Module):
 
     registry_name = "?"
     min_size = 32
+    predicts: tuple[str, ...] = ("depth",)
+    """what predict_<x> methods the model offers: depth (predict_depth), semantics (predict_semantics)"""
 
     def __init__(self, config: Any, size: tuple[int, int], lr: float | None) -> None:
         super().__init__()

@@ -1,0 +1,76 @@
+"""Geometry-guided segmentation: the consistency losses by hand, and the model against a depth run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+from click.testing import CliRunner
+
+from farsight_data.cli import main
+from farsight_data.learn.train import TrainConfig, train
+from farsight_data.models.seg import consistency_loss
+
+
+def _one_hot(labels: np.ndarray, c: int = 2) -> torch.Tensor:
+    return torch.nn.functional.one_hot(torch.tensor(labels), c).permute(2, 0, 1)[None].float()
+
+
+def test_holistic_and_per_class_losses_by_hand():
+    probs = _one_hot(np.array([[0, 0, 1], [0, 0, 1]]))  # one semantic edge between columns 1 and 2
+    flat = torch.zeros(1, 1, 2, 3)  # log depth without an edge
+    # x: max_c |dS_c/dx| = [0, 1] per row, weight exp(0) = 1 -> mean 0.5; y: rows equal -> 0
+    assert np.isclose(float(consistency_loss(probs, flat, "holistic")), 0.5)
+    # per class: each class changes by 1 at the edge -> 0.5 each, mean over classes 0.5
+    assert np.isclose(float(consistency_loss(probs, flat, "per-class")), 0.5)
+    soft = torch.tensor([[[[0.9, 0.6]], [[0.1, 0.4]]]])  # two classes, one row, two columns
+    d = torch.tensor([[[[0.0, 1.0]]]])
+    w = np.exp(-1.0)
+    # the y terms of a one-row image are empty: compare the x term alone through a padded copy
+    soft2, d2 = soft.repeat(1, 1, 2, 1), d.repeat(1, 1, 2, 1)
+    assert np.isclose(float(consistency_loss(soft2, d2, "holistic")), 0.3 * w)
+    assert np.isclose(float(consistency_loss(soft2, d2, "per-class")), 0.3 * w)
+
+
+def test_holistic_loss_vanishes_where_depth_edges_meet_semantic_edges():
+    labels = np.zeros((6, 6), int)
+    labels[:, 3:] = 1
+    probs = _one_hot(labels)
+    depth_with_edge = torch.zeros(1, 1, 6, 6)
+    depth_with_edge[..., 3:] = 30.0  # a depth edge (in log metres) exactly at the semantic edge
+    depth_without = torch.zeros(1, 1, 6, 6)
+    with_edge = float(consistency_loss(probs, depth_with_edge))
+    without = float(consistency_loss(probs, depth_without))
+    assert with_edge < 1e-12 and without > 0.1
+    # a depth edge elsewhere does not excuse the semantic edge
+    depth_elsewhere = torch.zeros(1, 1, 6, 6)
+    depth_elsewhere[..., 1:] = 30.0
+    assert float(consistency_loss(probs, depth_elsewhere)) > 0.1
+
+
+def test_seg_with_a_frozen_depth_run_and_its_evaluation(tiny_dataset, tmp_path):
+    small = dict(width=64, height=48, batch_size=4, max_steps=3, split="random:0.5")
+    train([tiny_dataset], tmp_path / "depth", TrainConfig(model="cnn", **small), progress=False)
+    cfg = TrainConfig(
+        model="seg", model_config={"depth_source": "run", "depth_run": str(tmp_path / "depth")}, **small
+    )
+    train([tiny_dataset], tmp_path / "seg", cfg, progress=False)
+    out = tmp_path / "report"
+    result = CliRunner().invoke(
+        main,
+        [
+            "eval",
+            "--run",
+            str(tmp_path / "seg"),
+            "--data",
+            str(tiny_dataset),
+            "--baselines",
+            "",
+            "--out",
+            str(out),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    m = json.loads((out / "metrics.json").read_text())["methods"]["seg (seg)"]["semantics"]
+    assert 0 <= m["pixel_accuracy"] <= 1 and "miou" in m and "## Semantics" in (out / "report.md").read_text()
