@@ -367,8 +367,15 @@ def train_cmd(
 )
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Report directory.")
 @click.option("--seed", default=0, show_default=True, help="Seed of a random split.")
+@click.option(
+    "--inputs",
+    help="mae-* runs: inputs given at test time: rgb, rgb,sem, rgb,sparse-depth or "
+    "rgb,sem,sparse-depth (sparse depth: ground truth at Shi-Tomasi corners).",
+)
 @_user_errors
-def eval_cmd(run_dir, predictions, data_dirs, split, baselines, compare_reports, out_dir, seed) -> None:
+def eval_cmd(
+    run_dir, predictions, data_dirs, split, baselines, compare_reports, out_dir, seed, inputs
+) -> None:
     """Score depth against the ground truth out to 1000 m; write metrics.json, plots and report.md."""
     from .learn.evaluate import compare, evaluate
 
@@ -379,7 +386,7 @@ def eval_cmd(run_dir, predictions, data_dirs, split, baselines, compare_reports,
     if not data_dirs:
         raise FarsightError("give --data")
     names = tuple(b for b in baselines.split(",") if b)
-    metrics = evaluate(list(data_dirs), out_dir, run_dir, predictions, split, names, seed=seed)
+    metrics = evaluate(list(data_dirs), out_dir, run_dir, predictions, split, names, seed=seed, inputs=inputs)
     for name, r in metrics["methods"].items():
         m = r.get("images", {})
         if "semantics" in r:

@@ -16,12 +16,22 @@ from farsight_data.learn.train import TrainConfig, read_log, train
 from farsight_data.models.losses import expected_depth, scale_invariant_log_loss
 
 SMALL = dict(width=64, height=48)
+# fully connected auto-encoders take the paper's 60x18 (and a smaller hidden layer keeps the CPU tests quick)
+MAE = ("mae-flat", "mae-full", "rgb2sd", "rgb2d")
+
+
+def _size(name: str) -> dict:
+    return dict(width=60, height=18) if name in MAE else SMALL
+
+
+def _quick(name: str) -> dict:
+    return {"hidden": 256, "semantic_code": 64} if name in MAE else {}
 
 
 @pytest.mark.parametrize("name", models.names())
 def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, tiny_dataset, tmp_path):
     config = TrainConfig(
-        model=name, split="random:0.5", batch_size=2, max_steps=2, checkpoint_every=1, **SMALL
+        model=name, split="random:0.5", batch_size=2, max_steps=2, checkpoint_every=1, **_size(name)
     )
     summary = train([tiny_dataset], tmp_path / "run", config, progress=False)
     assert summary["steps"] == 2 and summary["train_frames"] == 12 and summary["test_frames"] == 12
@@ -30,23 +40,32 @@ def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, 
         np.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in logs
     )
     ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    fresh = models.build(name, {}, (64, 48))
+    w, h = _size(name)["width"], _size(name)["height"]
+    fresh = models.build(name, {}, (w, h))
     fresh.load_state_dict(ckpt["model"])
     fresh.load_optimizer_state(ckpt["optimizers"])
-    rgb = torch.rand(1, 3, 48, 64)
+    rgb = torch.rand(1, 3, h, w)
     assert fresh.predicts
     if "depth" in fresh.predicts:
         depth = fresh.predict_depth(rgb)
-        assert depth.shape == (1, 1, 48, 64) and torch.all(depth > 0)
+        assert depth.shape == (1, 1, h, w) and torch.all(depth > 0)
     if "semantics" in fresh.predicts:
         labels = fresh.predict_semantics(rgb)
-        assert labels.shape == (1, 48, 64) and labels.min() >= 0 and labels.max() <= 4
+        assert labels.shape == (1, h, w) and labels.min() >= 0 and labels.max() <= 4
     run = json.loads((tmp_path / "run" / "config.json").read_text())
     assert run["train"]["model"] == name and run["split"] == {"train": 12, "test": 12}
 
 
 # loss falls by at least this factor when overfitting 4 frames (CPU budget: ~10 s per model)
-OVERFIT = {"cnn": ("si_log", 60, 0.3), "cgan": ("g_l1", 60, 0.3), "seg": ("ce", 60, 0.3)}
+OVERFIT = {
+    "cnn": ("si_log", 60, 0.3),
+    "cgan": ("g_l1", 60, 0.3),
+    "seg": ("ce", 60, 0.3),
+    "mae-flat": ("depth", 60, 0.3),
+    "mae-full": ("depth", 60, 0.3),
+    "rgb2sd": ("depth", 60, 0.3),
+    "rgb2d": ("depth", 60, 0.3),
+}
 
 
 @pytest.mark.parametrize("name", models.names())
@@ -58,12 +77,13 @@ def test_each_model_overfits_four_frames(name, tiny_dataset, tmp_path):
     keys.write_text("\n".join(sorted(DatasetReader(tiny_dataset).keys())[:4]) + "\n")
     config = TrainConfig(
         model=name,
+        model_config=_quick(name),
         split=f"keys:{keys}",
         batch_size=4,
         max_steps=steps,
         augment=False,
         checkpoint_every=steps,
-        **SMALL,
+        **_size(name),
     )
     train([tiny_dataset], tmp_path / "run", config, progress=False)
     curve = [r[term] for r in read_log(tmp_path / "run")]

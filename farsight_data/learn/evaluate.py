@@ -43,16 +43,42 @@ def load_run_model(run_dir: Path):
     return model
 
 
-def _run_predictor(run_dir: Path):
+INPUT_SETS = {
+    "rgb": ("rgb",),
+    "rgb,sem": ("rgb", "sem"),
+    "rgb,sparse-depth": ("rgb", "sparse-depth"),
+    "rgb,sem,sparse-depth": ("rgb", "sem", "sparse-depth"),
+}
+
+
+def _run_predictor(run_dir: Path, inputs: str | None = None):
     import torch
 
     cfg = read_json(run_dir / "config.json", "run config")
     model = load_run_model(run_dir)
     size = tuple(cfg["size"])
+    if inputs is not None:
+        if inputs not in INPUT_SETS:
+            raise FarsightError(f"--inputs {inputs!r}: choose one of {', '.join(INPUT_SETS)}")
+        if not hasattr(model, "predict"):
+            raise FarsightError(f"--inputs: model {cfg['train']['model']} takes RGB only (use an mae-* run)")
 
     def predict(item) -> dict[str, np.ndarray]:
         out = {}
         with torch.no_grad():
+            if inputs is not None:
+                from ..models.mae import corner_mask
+
+                batch = {k: item[k][None] for k in ("rgb", "depth", "valid", "semantics")}
+                given = INPUT_SETS[inputs]
+                if "sparse-depth" in given:
+                    mask = corner_mask(item["rgb"].numpy())
+                    batch["sparse_mask"] = torch.from_numpy(mask)[None, None].float()
+                res = model.predict(batch, given)
+                return {
+                    "depth": res["depth"][0, 0].numpy(),
+                    **({"semantics": res["semantics"][0].numpy()} if "semantics" in res else {}),
+                }
             if "depth" in model.predicts:
                 out["depth"] = model.predict_depth(item["rgb"][None])[0, 0].numpy()
             if "semantics" in model.predicts:
@@ -122,7 +148,9 @@ def evaluate(
     baselines: tuple[str, ...] = BASELINES,
     n_examples: int = 4,
     seed: int = 0,
+    inputs: str | None = None,
 ) -> dict:
+    """Score a run (`inputs`: the inputs given to an mae-* run) or prediction files; see the module doc."""
     from .data import DepthFrames, keys_by_city, parse_split
 
     if (run is None) == (predictions is None):
@@ -134,7 +162,7 @@ def evaluate(
     methods: dict[str, Callable] = {}
     described = {}
     if run is not None:
-        name, predict, size, cfg = _run_predictor(Path(run))
+        name, predict, size, cfg = _run_predictor(Path(run), inputs)
         if split is None:
             saved = json.loads((Path(run) / "split.json").read_text())
             train_keys, test_keys = tuple(saved["train"]), tuple(saved["test"])
@@ -143,7 +171,7 @@ def evaluate(
             sp = parse_split(split, keys_by_city(data_dirs), seed)
             train_keys, test_keys = sp.train, sp.test
             described = {"split": split}
-        methods[f"{name} ({Path(run).name})"] = predict
+        methods[f"{name} ({Path(run).name})" + (f" inputs {inputs}" if inputs else "")] = predict
     else:
         sp = parse_split(split or "random:0.6", keys_by_city(data_dirs), seed)
         train_keys, test_keys = sp.train, sp.test

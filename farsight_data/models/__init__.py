@@ -18,7 +18,7 @@ from ..config import from_mapping
 from ..errors import FarsightError
 
 _REGISTRY: dict[str, tuple[type, type]] = {}
-_MODULES = ("cnn", "cgan", "seg")
+_MODULES = ("cnn", "cgan", "seg", "mae")
 
 
 def register(name: str, config_cls: type) -> Callable[[type], type]:

@@ -1,0 +1,244 @@
+"""Multi-modal auto-encoders (after Cadena et al., "Multi-modal auto-encoders as joint estimators
+for robotics scene understanding"): depth and semantics estimated together from whatever inputs are
+present.
+
+Nine channels at a low resolution (60x18, 120x36, 240x72): RGB, inverse depth (1/m minus a fixed
+mean, 0 where invalid) and five binary masks (ground, object, building, vegetation, sky). Fully
+connected ReLU encoders, sigmoid decoders for RGB and semantics, a linear decoder for inverse depth
+whose loss counts valid pixels only. Training is denoising (10% of input pixels zeroed) and with
+modalities missing (RGB only in and everything out; depth missing; semantics missing).
+
+- mae-flat: all channels concatenated into one encoder;
+- mae-full: one encoder per modality, the five semantic encoders joined into a shared semantic
+  code first, then a shared layer over the RGB, depth and semantic codes;
+- rgb2sd / rgb2d: RGB in, depth and semantics (or depth only) out.
+
+Not here yet (see the issue): the paper's stage-wise pre-training of per-channel auto-encoders.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import FarsightError
+from . import register
+from .base import DepthModel
+
+# semantic mask order of the paper -> our class ids
+MASK_CLASSES = (1, 4, 2, 3, 0)  # ground, object, building, vegetation, sky
+MODES = ("all", "rgb-only", "no-depth", "no-semantics")
+
+
+@dataclass(frozen=True)
+class MaeConfig:
+    hidden: int = 1024
+    """units of each encoder and of the shared layer"""
+    semantic_code: int = 256
+    """units of each semantic mask's encoder (mae-full)"""
+    corruption: float = 0.1
+    """fraction of input pixels zeroed while training (denoising)"""
+    missing_modalities: bool = True
+    """train with modalities missing: all / RGB only / no depth / no semantics, drawn per sample"""
+    inv_depth_mean: float = 0.05
+    """subtracted from inverse depth (1/m); 0.05 = 20 m"""
+    lr: float = 1e-3
+
+
+def modalities(batch: dict[str, torch.Tensor], inv_depth_mean: float) -> dict[str, torch.Tensor]:
+    """rgb (B, 3, H, W), inv_depth (B, 1, H, W) (0 where invalid), sem (B, 5, H, W), valid (B, 1, H, W)."""
+    depth, valid = batch["depth"], batch["valid"]
+    inv = torch.where(valid, 1.0 / depth.clamp_min(1e-3) - inv_depth_mean, torch.zeros_like(depth))
+    sem = torch.stack([(batch["semantics"] == c).float() for c in MASK_CLASSES], dim=1)
+    return {"rgb": batch["rgb"], "inv_depth": inv, "sem": sem, "valid": valid.float()}
+
+
+class MultiModalAE(DepthModel):
+    predicts = ("depth", "semantics")
+    inputs: tuple[str, ...] = ("rgb", "inv_depth", "sem")
+    outputs: tuple[str, ...] = ("rgb", "inv_depth", "sem")
+    shared_per_modality = True
+    max_pixels = 240 * 72
+
+    def __init__(self, config: MaeConfig, size: tuple[int, int], lr: float | None = None) -> None:
+        self.min_size = 8
+        super().__init__(config, size, lr)
+        w, h = size
+        if w * h > self.max_pixels:
+            raise FarsightError(
+                f"model {self.registry_name} is fully connected: at most {self.max_pixels} pixels "
+                f"(240x72), got {w}x{h}"
+            )
+        n = w * h
+        self.n = n
+        chans = {"rgb": 3, "inv_depth": 1, "sem": 5}
+        hid, sc = config.hidden, config.semantic_code
+        if self.shared_per_modality:
+            enc = {}
+            for m in self.inputs:
+                if m == "sem":
+                    enc["sem_masks"] = nn.ModuleList([nn.Linear(n, sc) for _ in range(5)])
+                    enc["sem"] = nn.Linear(5 * sc, hid)
+                else:
+                    enc[m] = nn.Linear(chans[m] * n, hid)
+            self.encoders = nn.ModuleDict(enc)
+            self.shared = nn.Linear(hid * len(self.inputs), hid)
+        else:
+            self.encoders = nn.ModuleDict({"all": nn.Linear(sum(chans[m] for m in self.inputs) * n, hid)})
+            self.shared = nn.Linear(hid, hid)
+        self.decoders = nn.ModuleDict({m: nn.Linear(hid, chans[m] * n) for m in self.outputs})
+        self._opt = torch.optim.Adam(self.parameters(), lr=lr if lr is not None else config.lr)
+
+    def encode(self, x: dict[str, torch.Tensor]) -> torch.Tensor:
+        b = next(iter(x.values())).shape[0]
+        if not self.shared_per_modality:
+            flat = torch.cat([x[m].reshape(b, -1) for m in self.inputs], dim=1)
+            return F.relu(self.shared(F.relu(self.encoders["all"](flat))))
+        codes = []
+        for m in self.inputs:
+            if m == "sem":
+                masks = [
+                    F.relu(lin(x["sem"][:, i].reshape(b, -1)))
+                    for i, lin in enumerate(self.encoders["sem_masks"])
+                ]
+                codes.append(F.relu(self.encoders["sem"](torch.cat(masks, dim=1))))
+            else:
+                codes.append(F.relu(self.encoders[m](x[m].reshape(b, -1))))
+        return F.relu(self.shared(torch.cat(codes, dim=1)))
+
+    def forward(self, x: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        b = next(iter(x.values())).shape[0]
+        h, w = self.size[1], self.size[0]
+        code = self.encode(x)
+        out = {}
+        for m, dec in self.decoders.items():
+            y = dec(code).reshape(b, -1, h, w)
+            out[m] = y if m == "inv_depth" else torch.sigmoid(y)  # linear decoder for depth
+        return out
+
+    def _inputs(self, mods, mode: str, corrupt: bool, gen: torch.Generator | None = None):
+        x = {m: mods[m].clone() for m in self.inputs}
+        if mode in ("rgb-only", "no-depth") and "inv_depth" in x:
+            x["inv_depth"].zero_()
+        if mode in ("rgb-only", "no-semantics") and "sem" in x:
+            x["sem"].zero_()
+        if corrupt and self.config.corruption > 0:
+            for m in x:
+                keep = torch.rand(x[m].shape[0], 1, *x[m].shape[2:], generator=gen) >= self.config.corruption
+                x[m] = x[m] * keep
+        return x
+
+    def loss(self, out, mods) -> dict[str, torch.Tensor]:
+        terms = {}
+        if "rgb" in out:
+            terms["rgb"] = F.mse_loss(out["rgb"], mods["rgb"])
+        if "inv_depth" in out:
+            v = mods["valid"]
+            terms["depth"] = ((out["inv_depth"] - mods["inv_depth"]) ** 2 * v).sum() / v.sum().clamp_min(1)
+        if "sem" in out:
+            terms["sem"] = F.binary_cross_entropy(out["sem"], mods["sem"])
+        return terms
+
+    def train_step(self, batch):
+        self.train()
+        mods = modalities(batch, self.config.inv_depth_mean)
+        b = mods["rgb"].shape[0]
+        modes = [
+            MODES[int(torch.randint(len(MODES), (1,)))] if self.config.missing_modalities else "all"
+            for _ in range(b)
+        ]
+        xs = [
+            self._inputs({k: v[i : i + 1] for k, v in mods.items()}, modes[i], corrupt=True) for i in range(b)
+        ]
+        x = {m: torch.cat([xi[m] for xi in xs]) for m in self.inputs}
+        terms = self.loss(self(x), mods)
+        loss = sum(terms.values())
+        self._opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self._opt.step()
+        return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
+
+    def optimizers(self):
+        return {"main": self._opt}
+
+    # inference with any subset of inputs (the rest zero, as in training)
+    def predict(
+        self, batch: dict[str, torch.Tensor], given: tuple[str, ...] = ("rgb",)
+    ) -> dict[str, torch.Tensor]:
+        mods = modalities(batch, self.config.inv_depth_mean) if "depth" in batch else {"rgb": batch["rgb"]}
+        b, _, h, w = batch["rgb"].shape
+        x = {}
+        for m in self.inputs:
+            shape = {"rgb": (b, 3, h, w), "inv_depth": (b, 1, h, w), "sem": (b, 5, h, w)}[m]
+            x[m] = (
+                mods[m]
+                if (m in given or (m == "inv_depth" and "sparse-depth" in given)) and m in mods
+                else torch.zeros(shape)
+            )
+        if "sparse-depth" in given and "inv_depth" in x:
+            x["inv_depth"] = x["inv_depth"] * batch["sparse_mask"]
+        out = self(x)
+        res = {}
+        if "inv_depth" in out:
+            res["depth"] = (1.0 / (out["inv_depth"] + self.config.inv_depth_mean).clamp_min(1e-3)).clamp(
+                0.1, 1000.0
+            )
+        if "sem" in out:
+            res["semantics"] = torch.tensor(MASK_CLASSES)[out["sem"].argmax(1)]
+        return res
+
+    def predict_depth(self, rgb):
+        return self.predict({"rgb": rgb})["depth"]
+
+    def predict_semantics(self, rgb):
+        return self.predict({"rgb": rgb})["semantics"]
+
+
+@register("mae-flat", MaeConfig)
+class MaeFlat(MultiModalAE):
+    shared_per_modality = False
+
+
+@register("mae-full", MaeConfig)
+class MaeFull(MultiModalAE):
+    pass
+
+
+@register("rgb2sd", MaeConfig)
+class Rgb2SD(MultiModalAE):
+    inputs = ("rgb",)
+    outputs = ("rgb", "inv_depth", "sem")
+
+
+@register("rgb2d", MaeConfig)
+class Rgb2D(MultiModalAE):
+    predicts = ("depth",)
+    inputs = ("rgb",)
+    outputs = ("inv_depth",)
+
+
+def corner_mask(rgb: np.ndarray, n: int = 50, window: int = 2) -> np.ndarray:
+    """(H, W) bool: the n strongest Shi-Tomasi corners (min eigenvalue of the structure tensor, scipy)
+    of an (H, W, 3) or (3, H, W) image, one per 3x3 neighbourhood."""
+    from scipy import ndimage
+
+    img = np.asarray(rgb, np.float64)
+    if img.shape[0] == 3:
+        img = img.transpose(1, 2, 0)
+    g = img.mean(axis=2)
+    gx, gy = ndimage.sobel(g, 1), ndimage.sobel(g, 0)
+    sxx = ndimage.uniform_filter(gx * gx, 2 * window + 1)
+    syy = ndimage.uniform_filter(gy * gy, 2 * window + 1)
+    sxy = ndimage.uniform_filter(gx * gy, 2 * window + 1)
+    tr, det = sxx + syy, sxx * syy - sxy**2
+    score = tr / 2 - np.sqrt(np.maximum(tr**2 / 4 - det, 0))
+    peaks = (score == ndimage.maximum_filter(score, 3)) & (score > 0)
+    idx = np.flatnonzero(peaks.ravel())
+    best = idx[np.argsort(score.ravel()[idx])[::-1][:n]]
+    mask = np.zeros(g.size, bool)
+    mask[best] = True
+    return mask.reshape(g.shape)

@@ -1,0 +1,125 @@
+"""Multi-modal auto-encoders: inputs missing, valid-only depth loss, corruption, corner keypoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from farsight_data import models
+from farsight_data.models.mae import corner_mask, modalities
+
+
+def _batch(b=2, h=18, w=60):
+    g = torch.Generator().manual_seed(0)
+    depth = torch.rand(b, 1, h, w, generator=g) * 100 + 1
+    depth[:, :, :4] = 0.0  # sky rows
+    sem = torch.randint(0, 5, (b, h, w), generator=g)
+    return {"rgb": torch.rand(b, 3, h, w, generator=g), "depth": depth, "valid": depth > 0, "semantics": sem}
+
+
+def test_depth_missing_still_gives_a_full_depth_map():
+    for name in ("mae-flat", "mae-full", "rgb2sd", "rgb2d"):
+        model = models.build(name, {"hidden": 64, "semantic_code": 16}, (60, 18)).eval()
+        batch = _batch()
+        for given in (("rgb",), ("rgb", "sem"), ("rgb", "sem", "inv_depth")):
+            with torch.no_grad():
+                out = model.predict(batch, given)
+            assert out["depth"].shape == (2, 1, 18, 60) and torch.all(out["depth"] > 0), (name, given)
+
+
+def test_depth_loss_ignores_invalid_pixels_exactly():
+    model = models.build("mae-full", {"hidden": 64, "semantic_code": 16}, (60, 18))
+    batch = _batch()
+    mods = modalities(batch, model.config.inv_depth_mean)
+    x = {m: mods[m] for m in model.inputs}
+    out = model(x)
+    out["inv_depth"].retain_grad()
+    model.loss(out, mods)["depth"].backward()
+    grad = out["inv_depth"].grad
+    assert torch.all(grad[~batch["valid"]] == 0) and torch.any(grad[batch["valid"]] != 0)
+
+
+def test_corruption_zeroes_ten_percent_of_pixels():
+    model = models.build("mae-flat", {"hidden": 64}, (60, 18))
+    mods = {
+        "rgb": torch.ones(64, 3, 18, 60),
+        "inv_depth": torch.ones(64, 1, 18, 60),
+        "sem": torch.ones(64, 5, 18, 60),
+    }
+    x = model._inputs(mods, "all", corrupt=True, gen=torch.Generator().manual_seed(1))
+    for m, v in x.items():
+        zeroed = float((v[:, 0] == 0).float().mean())
+        assert abs(zeroed - 0.1) < 0.01, (m, zeroed)
+        assert torch.all((v == 0).all(dim=1) | (v == 1).all(dim=1))  # whole pixels, all channels together
+    rgb_only = model._inputs(mods, "rgb-only", corrupt=False)
+    assert rgb_only["inv_depth"].abs().sum() == 0 and rgb_only["sem"].abs().sum() == 0
+
+
+def test_shi_tomasi_corners_find_the_corners_of_a_square():
+    img = np.zeros((40, 40, 3))
+    img[10:30, 10:30] = 1.0
+    mask = corner_mask(img, n=4)
+    ys, xs = np.nonzero(mask)
+    corners = {(10, 10), (10, 29), (29, 10), (29, 29)}
+    assert len(ys) == 4
+    for y, x in zip(ys, xs, strict=True):
+        assert min(abs(y - cy) + abs(x - cx) for cy, cx in corners) <= 2
+
+
+def test_eval_with_subsets_of_inputs(tiny_dataset, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from farsight_data.cli import main
+    from farsight_data.learn.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        model="mae-full",
+        model_config={"hidden": 64, "semantic_code": 16},
+        split="random:0.5",
+        width=60,
+        height=18,
+        batch_size=4,
+        max_steps=3,
+    )
+    train([tiny_dataset], tmp_path / "mae", cfg, progress=False)
+    scores = {}
+    for inputs in ("rgb", "rgb,sem", "rgb,sparse-depth", "rgb,sem,sparse-depth"):
+        out = tmp_path / inputs.replace(",", "_")
+        result = CliRunner().invoke(
+            main,
+            [
+                "eval",
+                "--run",
+                str(tmp_path / "mae"),
+                "--data",
+                str(tiny_dataset),
+                "--inputs",
+                inputs,
+                "--baselines",
+                "",
+                "--out",
+                str(out),
+            ],
+        )
+        assert result.exit_code == 0, result.output
+        (m,) = json.loads((out / "metrics.json").read_text())["methods"].values()
+        assert "semantics" in m and m["n_pixels"] > 0
+        scores[inputs] = m["images"]["abs_rel"]
+    assert len(set(scores.values())) > 1  # the inputs given change the estimate
+    result = CliRunner().invoke(
+        main,
+        [
+            "eval",
+            "--run",
+            str(tmp_path / "mae"),
+            "--data",
+            str(tiny_dataset),
+            "--inputs",
+            "depth",
+            "--out",
+            str(tmp_path / "bad"),
+        ],
+    )
+    assert result.exit_code == 2 and "choose one of" in result.output
