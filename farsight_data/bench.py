@@ -238,7 +238,9 @@ def _case_train(name: str, work: Path) -> dict:
 
     data = work / "ds-tiny"
     out = {}
-    for w, h in ((64, 48), (160, 120)):
+    sizes = ((60, 18), (240, 72)) if name.startswith(("mae", "rgb2")) else ((64, 48), (160, 120))
+    out["sizes"] = [f"{w}x{h}" for w, h in sizes]
+    for w, h in sizes:
         run = work / f"train-{name}-{w}"
         shutil.rmtree(run, ignore_errors=True)
         cfg = TrainConfig(
@@ -248,7 +250,7 @@ def _case_train(name: str, work: Path) -> dict:
         rates = [r["samples_per_s"] for r in read_log(run)][2:]  # the first steps warm up
         out[f"{w}x{h}"] = float(np.median(rates))
     t0 = time.perf_counter()
-    frames = DepthFrames([data], None, (160, 120), augment=True)
+    frames = DepthFrames([data], None, sizes[-1], augment=True)
     decode = len(frames) / (time.perf_counter() - t0)
     t0 = time.perf_counter()
     n = 0
@@ -258,6 +260,28 @@ def _case_train(name: str, work: Path) -> dict:
             n += 4
     out["loader_samples_per_s"] = n / (time.perf_counter() - t0)
     out["decode_frames_per_s"] = decode
+    return out
+
+
+def _case_mae_latency(name: str, work: Path) -> dict:
+    """Batch-1 CPU inference time of mae-full (RGB in, depth and semantics out)."""
+    import numpy as np
+    import torch
+
+    from . import models
+
+    out = {}
+    for w, h in ((60, 18), (240, 72)):
+        model = models.build("mae-full", {}, (w, h)).eval()
+        rgb = torch.rand(1, 3, h, w)
+        times = []
+        with torch.no_grad():
+            for i in range(60):
+                t0 = time.perf_counter()
+                model.predict({"rgb": rgb})
+                if i >= 10:
+                    times.append(time.perf_counter() - t0)
+        out[f"{w}x{h}"] = 1000 * float(np.median(times))
     return out
 
 
@@ -320,18 +344,31 @@ def run_all(work: Path) -> list[dict]:
         t = _run_one("train", model, work)
         rows.append(
             {
-                "what": f"train {model} on CPU, batch 4 (samples/s at 64x48 and 160x120)",
-                "figure": f"{t['64x48']:.1f} / {t['160x120']:.1f} samples/s",
+                "what": f"train {model} on CPU, batch 4 (samples/s at {t['sizes'][0]} and {t['sizes'][1]})",
+                "figure": f"{t[t['sizes'][0]]:.1f} / {t[t['sizes'][1]]:.1f} samples/s",
                 "reference": f"data path alone: {t['loader_samples_per_s']:.0f} samples/s batching "
                 "from memory "
                 f"(decode + resize once: {t['decode_frames_per_s']:.0f} frames/s)",
-                "ratio": t["160x120"] / t["loader_samples_per_s"],
-                "ratio_with_setup": t["160x120"] / t["loader_samples_per_s"],
+                "ratio": t[t["sizes"][1]] / t["loader_samples_per_s"],
+                "ratio_with_setup": t[t["sizes"][1]] / t["loader_samples_per_s"],
                 "target": "well under 1: the loader does not limit training",
                 "pipeline": t,
                 "bare": {"opengl": rows[0]["bare"]["opengl"]},
             }
         )
+    lat = _run_one("mae-latency", "-", work)
+    rows.append(
+        {
+            "what": "mae-full inference, batch 1, CPU (RGB in; depth and semantics out)",
+            "figure": f"{lat['60x18']:.2f} ms at 60x18, {lat['240x72']:.2f} ms at 240x72",
+            "reference": "the target: 5 ms per frame at 60x18 (the paper: 40 ms on a GPU of its time)",
+            "ratio": lat["60x18"] / 5.0,
+            "ratio_with_setup": lat["60x18"] / 5.0,
+            "target": "<= 1 (under 5 ms at 60x18)",
+            "pipeline": lat,
+            "bare": {"opengl": rows[0]["bare"]["opengl"]},
+        }
+    )
     build = _run_one("build", "tiny", work)
     bare_sfm = _run_one("bare-sfm", "tiny", work)
     st = build["sfm_seconds"]
@@ -374,7 +411,7 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
-        ratio = f"{r['ratio']:.2f}"
+        ratio = f"{r['ratio']:.3g}"
         if "target" in r:
             ratio += f" (target {r['target']})"
         elif r["ratio_with_setup"] != r["ratio"]:
@@ -413,6 +450,7 @@ def main(argv: list[str] | None = None) -> None:
             "build": _case_build,
             "bare-sfm": _case_bare_sfm,
             "train": _case_train,
+            "mae-latency": _case_mae_latency,
         }
         result = cases[kind](name, args.work)
         print(json.dumps(result))
