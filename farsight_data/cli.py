@@ -273,6 +273,9 @@ def build_city(
     "--set", "overrides", multiple=True, help='Model setting KEY=VALUE (JSON value), e.g. --set bins="log".'
 )
 @click.option("--no-augment", is_flag=True, help="No horizontal flips.")
+@click.option(
+    "--stages", default="", help="Stage-wise models: stages in order, e.g. channels,semantic,stack,all."
+)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
 @_user_errors
 def train_cmd(
@@ -292,6 +295,7 @@ def train_cmd(
     checkpoint_every,
     overrides,
     no_augment,
+    stages,
     resume,
 ) -> None:
     """Train a registered depth model on dataset shards."""
@@ -333,6 +337,7 @@ def train_cmd(
         device=device,
         checkpoint_every=checkpoint_every,
         augment=not no_augment,
+        stages=tuple(s for s in stages.split(",") if s),
     )
     summary = train(list(data_dirs), out_dir, config, resume=resume)
     click.echo(

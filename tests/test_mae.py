@@ -123,3 +123,40 @@ def test_eval_with_subsets_of_inputs(tiny_dataset, tmp_path):
         ],
     )
     assert result.exit_code == 2 and "choose one of" in result.output
+
+
+def test_stage_wise_training_keeps_each_stage_and_freezes_what_it_should(tiny_dataset, tmp_path):
+    from farsight_data.errors import FarsightError
+    from farsight_data.learn.train import TrainConfig, read_log, train
+
+    stages = ("channels", "semantic", "stack", "all")
+    cfg = TrainConfig(
+        model="mae-full",
+        model_config={"hidden": 64, "semantic_code": 16},
+        split="all",
+        width=60,
+        height=18,
+        batch_size=4,
+        max_steps=2,
+        stages=stages,
+    )
+    train([tiny_dataset], tmp_path / "run", cfg, progress=False)
+    assert [r["stage"] for r in read_log(tmp_path / "run")] == [s for s in stages for _ in range(2)]
+    w = {s: torch.load(tmp_path / "run" / "stages" / f"{s}.pt", weights_only=False) for s in stages}
+    enc, shared = "encoders.rgb.weight", "shared.weight"
+    # channels trains the per-channel encoders; stack trains only the new layers over frozen encoders
+    assert torch.equal(w["semantic"][enc], w["channels"][enc]) and torch.equal(
+        w["stack"][enc], w["semantic"][enc]
+    )
+    assert torch.equal(w["channels"][shared], w["semantic"][shared]) and not torch.equal(
+        w["stack"][shared], w["semantic"][shared]
+    )
+    assert not torch.equal(w["semantic"]["encoders.sem.weight"], w["channels"]["encoders.sem.weight"])
+    assert not torch.equal(w["all"][enc], w["stack"][enc])
+    with __import__("pytest").raises(FarsightError, match="one stage"):
+        train(
+            [tiny_dataset],
+            tmp_path / "cnn",
+            TrainConfig(model="cnn", width=64, height=48, max_steps=1, stages=("stack",)),
+            progress=False,
+        )

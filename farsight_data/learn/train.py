@@ -44,6 +44,9 @@ class TrainConfig:
     checkpoint_every: int = 100
     augment: bool = True
     """horizontal flips"""
+    stages: tuple[str, ...] = ()
+    """models trained stage-wise (mae-full, rgb2sd): the stages in order, each for max_steps (or
+    epochs); each stage's weights are kept in stages/<stage>.pt. Empty: one stage."""
 
 
 def _device(name: str):
@@ -107,13 +110,20 @@ def train(
     model = models.build(config.model, config.model_config, size, config.lr).to(device)
     data = DepthFrames(data_dirs, split.train, size, augment=config.augment, seed=config.seed)
     steps_per_epoch = len(_batches(len(data), config.batch_size, config.seed, 0))
-    total = config.max_steps if config.max_steps is not None else config.epochs * steps_per_epoch
+    per_stage = config.max_steps if config.max_steps is not None else config.epochs * steps_per_epoch
+    stages = tuple(config.stages) or (None,)
+    for st in stages:
+        if st is not None:
+            model.set_stage(st)  # fails with the model's stages listed before any training
+    total = per_stage * len(stages)
     step = 0
     if resume and ckpt_path.exists():
         ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
         model.load_state_dict(ckpt["model"])
         model.load_optimizer_state(ckpt["optimizers"])
         torch.set_rng_state(ckpt["torch_rng"])
+        if ckpt.get("stage"):
+            model.set_stage(ckpt["stage"])
         step = int(ckpt["step"])
         _truncate_log(out_dir / "log.jsonl", step)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -158,6 +168,9 @@ def train(
     start = step
     with open(out_dir / "log.jsonl", "a") as logf:
         while step < total:
+            stage = stages[step // per_stage]
+            if stage is not None and model.stage != stage:
+                model.set_stage(stage)
             epoch, pos = divmod(step, steps_per_epoch)
             data.epoch = epoch
             idx = _batches(len(data), config.batch_size, config.seed, epoch)[pos]
@@ -170,10 +183,21 @@ def train(
             terms = model.train_step(batch)
             step += 1
             rate = len(idx) / max(time.perf_counter() - t_step, 1e-9)
-            logf.write(json.dumps({"step": step, "epoch": epoch, **terms, "samples_per_s": rate}) + "\n")
+            entry = {
+                "step": step,
+                "epoch": epoch,
+                **({"stage": stage} if stage else {}),
+                **terms,
+                "samples_per_s": rate,
+            }
+            logf.write(json.dumps(entry) + "\n")
             logf.flush()
             bar.update(1)
             bar.set_postfix(loss=f"{terms['loss']:.4f}")
+            if stage is not None and step % per_stage == 0:
+                (out_dir / "stages").mkdir(exist_ok=True)
+                with atomic_path(out_dir / "stages" / f"{stage}.pt") as tmp:
+                    torch.save(model.state_dict(), tmp)
             if step % config.checkpoint_every == 0 or step == total:
                 save()
     bar.close()

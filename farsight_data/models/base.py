@@ -20,6 +20,12 @@ class DepthModel(nn.Module):
     min_size = 32
     predicts: tuple[str, ...] = ("depth",)
     """what predict_<x> methods the model offers: depth (predict_depth), semantics (predict_semantics)"""
+    stage_names: tuple[str, ...] = ()
+    """training stages, in order, for models trained stage-wise (empty: one stage)"""
+    stage: str | None = None
+
+    def set_stage(self, stage: str) -> None:
+        raise FarsightError(f"model {self.registry_name} is trained in one stage (no stage {stage!r})")
 
     def __init__(self, config: Any, size: tuple[int, int], lr: float | None) -> None:
         super().__init__()

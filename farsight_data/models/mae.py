@@ -13,7 +13,11 @@ modalities missing (RGB only in and everything out; depth missing; semantics mis
   code first, then a shared layer over the RGB, depth and semantic codes;
 - rgb2sd / rgb2d: RGB in, depth and semantics (or depth only) out.
 
-Not here yet (see the issue): the paper's stage-wise pre-training of per-channel auto-encoders.
+Stage-wise training, as the paper builds the stacked models (per-modality models only: mae-full,
+rgb2sd): `channels` trains one denoising auto-encoder per channel (each modality's encoder, each
+semantic mask's encoder, with a temporary decoder of its own), `semantic` (mae-full) the shared
+semantic code over the frozen mask encoders, `stack` only the new parameters (shared layer and
+decoders) over the frozen pre-trained encoders, and `all` everything (the default update).
 """
 
 from __future__ import annotations
@@ -91,6 +95,14 @@ class MultiModalAE(DepthModel):
             self.encoders = nn.ModuleDict({"all": nn.Linear(sum(chans[m] for m in self.inputs) * n, hid)})
             self.shared = nn.Linear(hid, hid)
         self.decoders = nn.ModuleDict({m: nn.Linear(hid, chans[m] * n) for m in self.outputs})
+        if self.shared_per_modality:
+            # temporary decoders of the stage-wise pre-training (one per channel auto-encoder)
+            pre = {m: nn.Linear(hid, chans[m] * n) for m in self.inputs if m != "sem"}
+            if "sem" in self.inputs:
+                pre["sem_masks"] = nn.ModuleList([nn.Linear(sc, n) for _ in range(5)])
+                pre["sem"] = nn.Linear(hid, 5 * sc)
+            self.pre_decoders = nn.ModuleDict(pre)
+        self.stage = "all"
         self._opt = torch.optim.Adam(self.parameters(), lr=lr if lr is not None else config.lr)
 
     def encode(self, x: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -143,6 +155,68 @@ class MultiModalAE(DepthModel):
             terms["sem"] = F.binary_cross_entropy(out["sem"], mods["sem"])
         return terms
 
+    @property
+    def stage_names(self) -> tuple[str, ...]:
+        if not self.shared_per_modality:
+            return ()
+        return (
+            ("channels", "semantic", "stack", "all") if "sem" in self.inputs else ("channels", "stack", "all")
+        )
+
+    def set_stage(self, stage: str) -> None:
+        from ..errors import FarsightError
+
+        if stage not in self.stage_names:
+            raise FarsightError(
+                f"model {self.registry_name} has no stage {stage!r}; stages: "
+                f"{', '.join(self.stage_names) or 'none (trained in one stage)'}"
+            )
+        self.stage = stage
+        trainable = {
+            "channels": lambda n: (
+                n.startswith(("encoders.", "pre_decoders."))
+                and not n.startswith(("encoders.sem.", "pre_decoders.sem."))
+            ),
+            "semantic": lambda n: n.startswith(("encoders.sem.", "pre_decoders.sem.")),
+            "stack": lambda n: n.startswith(("shared.", "decoders.")),
+            "all": lambda n: not n.startswith("pre_decoders."),
+        }[stage]
+        for name, p in self.named_parameters():
+            p.requires_grad_(trainable(name))
+
+    def _pretrain_loss(self, x, mods) -> dict[str, torch.Tensor]:
+        """Per-channel (or semantic-code) denoising auto-encoders: reconstruct the clean channel."""
+        b = mods["rgb"].shape[0]
+        h, w = self.size[1], self.size[0]
+        terms = {}
+        if self.stage == "channels":
+            for m in self.inputs:
+                if m == "sem":
+                    loss = 0.0
+                    for i, (enc, dec) in enumerate(
+                        zip(self.encoders["sem_masks"], self.pre_decoders["sem_masks"], strict=True)
+                    ):
+                        code = F.relu(enc(x["sem"][:, i].reshape(b, -1)))
+                        loss = loss + F.binary_cross_entropy(
+                            torch.sigmoid(dec(code)), mods["sem"][:, i].reshape(b, -1)
+                        )
+                    terms["sem"] = loss / 5
+                    continue
+                y = self.pre_decoders[m](F.relu(self.encoders[m](x[m].reshape(b, -1)))).reshape(b, -1, h, w)
+                if m == "inv_depth":
+                    v = mods["valid"]
+                    terms["depth"] = ((y - mods["inv_depth"]) ** 2 * v).sum() / v.sum().clamp_min(1)
+                else:
+                    terms[m] = F.mse_loss(torch.sigmoid(y), mods[m])
+        else:  # semantic: the shared semantic code over the frozen mask encoders
+            masks = [
+                F.relu(lin(x["sem"][:, i].reshape(b, -1))) for i, lin in enumerate(self.encoders["sem_masks"])
+            ]
+            code = F.relu(self.encoders["sem"](torch.cat(masks, dim=1)))
+            rec = self.pre_decoders["sem"](code)
+            terms["sem_code"] = F.mse_loss(rec, torch.cat(masks, dim=1).detach())
+        return terms
+
     def train_step(self, batch):
         self.train()
         mods = modalities(batch, self.config.inv_depth_mean)
@@ -155,7 +229,11 @@ class MultiModalAE(DepthModel):
             self._inputs({k: v[i : i + 1] for k, v in mods.items()}, modes[i], corrupt=True) for i in range(b)
         ]
         x = {m: torch.cat([xi[m] for xi in xs]) for m in self.inputs}
-        terms = self.loss(self(x), mods)
+        terms = (
+            self._pretrain_loss(x, mods)
+            if self.stage in ("channels", "semantic")
+            else self.loss(self(x), mods)
+        )
         loss = sum(terms.values())
         self._opt.zero_grad(set_to_none=True)
         loss.backward()
