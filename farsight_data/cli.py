@@ -374,8 +374,9 @@ def train_cmd(
 @click.option("--seed", default=0, show_default=True, help="Seed of a random split.")
 @click.option(
     "--inputs",
-    help="mae-* runs: inputs given at test time: rgb, rgb,sem, rgb,sparse-depth or "
-    "rgb,sem,sparse-depth (sparse depth: ground truth at Shi-Tomasi corners).",
+    help="mae-* runs: inputs given at test time: rgb, rgb,sem, rgb,sparse-depth, rgb,sem,sparse-depth, "
+    "rgb,partial-sem (ground and object masks) or rgb,noisy-sparse-depth (5% noise); sparse depth is the "
+    "ground truth at Shi-Tomasi corners.",
 )
 @_user_errors
 def eval_cmd(

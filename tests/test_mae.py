@@ -85,7 +85,14 @@ def test_eval_with_subsets_of_inputs(tiny_dataset, tmp_path):
     )
     train([tiny_dataset], tmp_path / "mae", cfg, progress=False)
     scores = {}
-    for inputs in ("rgb", "rgb,sem", "rgb,sparse-depth", "rgb,sem,sparse-depth"):
+    for inputs in (
+        "rgb",
+        "rgb,sem",
+        "rgb,sparse-depth",
+        "rgb,sem,sparse-depth",
+        "rgb,partial-sem",
+        "rgb,noisy-sparse-depth",
+    ):
         out = tmp_path / inputs.replace(",", "_")
         result = CliRunner().invoke(
             main,
@@ -160,3 +167,18 @@ def test_stage_wise_training_keeps_each_stage_and_freezes_what_it_should(tiny_da
             TrainConfig(model="cnn", width=64, height=48, max_steps=1, stages=("stack",)),
             progress=False,
         )
+
+
+def test_sparse_depth_training_mode_and_partial_semantics():
+    model = models.build("mae-full", {"hidden": 32, "semantic_code": 8, "train_sparse_depth": True}, (60, 18))
+    batch = _batch()
+    mods = modalities(batch, model.config.inv_depth_mean)
+    x = model._inputs(mods, "sparse-depth", corrupt=False)
+    kept = (x["inv_depth"] != 0).flatten(1).sum(1)
+    assert torch.all(kept > 0) and torch.all(kept <= 50)  # depth only at (at most 50) corners
+    terms = model.train_step(batch)
+    assert np.isfinite(terms["loss"])
+    with torch.no_grad():
+        partial = model.predict(batch, ("rgb", "partial-sem"))
+        full = model.predict(batch, ("rgb", "sem"))
+    assert not torch.equal(partial["depth"], full["depth"])

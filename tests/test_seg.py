@@ -74,3 +74,46 @@ def test_seg_with_a_frozen_depth_run_and_its_evaluation(tiny_dataset, tmp_path):
     assert result.exit_code == 0, result.output
     m = json.loads((out / "metrics.json").read_text())["methods"]["seg (seg)"]["semantics"]
     assert 0 <= m["pixel_accuracy"] <= 1 and "miou" in m and "## Semantics" in (out / "report.md").read_text()
+
+
+def test_consistency_against_the_plain_baseline_in_one_report(tiny_dataset, tmp_path):
+    small = dict(width=64, height=48, batch_size=4, max_steps=3, split="random:0.5")
+    for name, lam in (("with_lh", 0.1), ("baseline", 0.0)):
+        train(
+            [tiny_dataset],
+            tmp_path / name,
+            TrainConfig(model="seg", model_config={"lam": lam}, **small),
+            progress=False,
+        )
+        result = CliRunner().invoke(
+            main,
+            [
+                "eval",
+                "--run",
+                str(tmp_path / name),
+                "--data",
+                str(tiny_dataset),
+                "--baselines",
+                "",
+                "--out",
+                str(tmp_path / f"rep_{name}"),
+            ],
+        )
+        assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(
+        main,
+        [
+            "eval",
+            "--compare",
+            str(tmp_path / "rep_with_lh"),
+            "--compare",
+            str(tmp_path / "rep_baseline"),
+            "--out",
+            str(tmp_path / "both"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    report = (tmp_path / "both" / "report.md").read_text()
+    section = report.split("## Semantics")[1]
+    assert "rep_with_lh: seg (with_lh)" in section and "rep_baseline: seg (baseline)" in section
+    assert "IoU building" in section

@@ -12,6 +12,7 @@ import json
 import shlex
 import sys
 import warnings
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -48,7 +49,10 @@ INPUT_SETS = {
     "rgb,sem": ("rgb", "sem"),
     "rgb,sparse-depth": ("rgb", "sparse-depth"),
     "rgb,sem,sparse-depth": ("rgb", "sem", "sparse-depth"),
+    "rgb,partial-sem": ("rgb", "partial-sem"),
+    "rgb,noisy-sparse-depth": ("rgb", "noisy-sparse-depth"),
 }
+SPARSE_DEPTH_NOISE = 0.05  # relative standard deviation of "noisy-sparse-depth" (visual-odometry-like)
 
 
 def _run_predictor(run_dir: Path, inputs: str | None = None):
@@ -71,9 +75,12 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
 
                 batch = {k: item[k][None] for k in ("rgb", "depth", "valid", "semantics")}
                 given = INPUT_SETS[inputs]
-                if "sparse-depth" in given:
+                if {"sparse-depth", "noisy-sparse-depth"} & set(given):
                     mask = corner_mask(item["rgb"].numpy())
                     batch["sparse_mask"] = torch.from_numpy(mask)[None, None].float()
+                    rng = np.random.default_rng(zlib.crc32(item["key"].encode()))
+                    noise = 1.0 + SPARSE_DEPTH_NOISE * rng.standard_normal(mask.shape)
+                    batch["depth_noise"] = torch.from_numpy(noise.astype(np.float32))[None, None]
                 res = model.predict(batch, given)
                 return {
                     "depth": res["depth"][0, 0].numpy(),
@@ -373,7 +380,8 @@ def compare(reports: list[Path], out_dir: Path) -> dict:
             results[label] = m["methods"][name]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    plot_rmse_vs_depth(curves, out_dir / "rmse_vs_depth.png")
+    if curves:
+        plot_rmse_vs_depth(curves, out_dir / "rmse_vs_depth.png")
     metrics = {
         "methods": results,
         "by_depth": curves,

@@ -50,6 +50,8 @@ class MaeConfig:
     """train with modalities missing: all / RGB only / no depth / no semantics, drawn per sample"""
     inv_depth_mean: float = 0.05
     """subtracted from inverse depth (1/m); 0.05 = 20 m"""
+    train_sparse_depth: bool = False
+    """also train with depth given only at Shi-Tomasi corners (a fifth missing-modality mode)"""
     lr: float = 1e-3
 
 
@@ -138,6 +140,10 @@ class MultiModalAE(DepthModel):
             x["inv_depth"].zero_()
         if mode in ("rgb-only", "no-semantics") and "sem" in x:
             x["sem"].zero_()
+        if mode == "sparse-depth" and "inv_depth" in x:
+            for i in range(x["inv_depth"].shape[0]):
+                corners = corner_mask(mods["rgb"][i].detach().cpu().numpy())
+                x["inv_depth"][i] *= torch.from_numpy(corners).to(x["inv_depth"].dtype)
         if corrupt and self.config.corruption > 0:
             for m in x:
                 keep = torch.rand(x[m].shape[0], 1, *x[m].shape[2:], generator=gen) >= self.config.corruption
@@ -221,8 +227,12 @@ class MultiModalAE(DepthModel):
         self.train()
         mods = modalities(batch, self.config.inv_depth_mean)
         b = mods["rgb"].shape[0]
+        pretraining = self.stage in ("channels", "semantic")  # denoising only: every channel present
+        choices = MODES + (("sparse-depth",) if self.config.train_sparse_depth else ())
         modes = [
-            MODES[int(torch.randint(len(MODES), (1,)))] if self.config.missing_modalities else "all"
+            choices[int(torch.randint(len(choices), (1,)))]
+            if self.config.missing_modalities and not pretraining
+            else "all"
             for _ in range(b)
         ]
         xs = [
@@ -247,18 +257,24 @@ class MultiModalAE(DepthModel):
     def predict(
         self, batch: dict[str, torch.Tensor], given: tuple[str, ...] = ("rgb",)
     ) -> dict[str, torch.Tensor]:
+        """Estimate from the inputs in `given`: rgb, sem, partial-sem (ground and object masks only),
+        sparse-depth (depth where batch["sparse_mask"] is 1), noisy-sparse-depth (the same, with depth
+        multiplied by batch["depth_noise"], as from visual odometry). Missing inputs are zero."""
+        if "noisy-sparse-depth" in given:
+            batch = {**batch, "depth": batch["depth"] * batch["depth_noise"]}
         mods = modalities(batch, self.config.inv_depth_mean) if "depth" in batch else {"rgb": batch["rgb"]}
         b, _, h, w = batch["rgb"].shape
-        x = {}
-        for m in self.inputs:
-            shape = {"rgb": (b, 3, h, w), "inv_depth": (b, 1, h, w), "sem": (b, 5, h, w)}[m]
-            x[m] = (
-                mods[m]
-                if (m in given or (m == "inv_depth" and "sparse-depth" in given)) and m in mods
-                else torch.zeros(shape)
-            )
-        if "sparse-depth" in given and "inv_depth" in x:
+        shapes = {"rgb": (b, 3, h, w), "inv_depth": (b, 1, h, w), "sem": (b, 5, h, w)}
+        wanted = {
+            "rgb": "rgb" in given,
+            "inv_depth": bool({"inv_depth", "sparse-depth", "noisy-sparse-depth"} & set(given)),
+            "sem": bool({"sem", "partial-sem"} & set(given)),
+        }
+        x = {m: mods[m].clone() if wanted[m] and m in mods else torch.zeros(shapes[m]) for m in self.inputs}
+        if "inv_depth" in x and {"sparse-depth", "noisy-sparse-depth"} & set(given):
             x["inv_depth"] = x["inv_depth"] * batch["sparse_mask"]
+        if "sem" in x and "partial-sem" in given:
+            x["sem"][:, 2:] = 0.0  # keep ground (0) and object (1) masks only
         out = self(x)
         res = {}
         if "inv_depth" in out:
