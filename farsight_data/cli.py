@@ -408,6 +408,17 @@ def eval_cmd(
     click.echo(f"report: {out_dir / 'report.md'}")
 
 
+@main.command("run")
+@click.argument("recipe", type=click.Path(path_type=Path))
+@click.option("--dry-run", is_flag=True, help="Print the plan (run / skip per step) and do nothing.")
+@_user_errors
+def run_cmd(recipe: Path, dry_run: bool) -> None:
+    """Run a pipeline recipe (pipelines/NAME.toml): cities, renders, training, evaluation; resumes."""
+    from .pipeline import run_recipe
+
+    run_recipe(recipe, dry_run=dry_run, echo=click.echo)
+
+
 @main.command("check-seeds")
 @click.argument("seeds_file", type=click.Path(path_type=Path))
 @_user_errors
