@@ -33,11 +33,10 @@ $(STAMP): pyproject.toml requirements.lock requirements-dev.lock requirements-bu
 	$(PY) -c "import farsight_data, pyrender, OpenEXR, torch, trimesh, pyproj, webdataset"
 	touch $(STAMP)
 
-demo: setup  ## build a procedural city, render its trajectories, write the dataset and a contact sheet
-	$(VENV)/bin/farsight procedural-city --out $(DEMO_DIR)/city --style highrise --seed 0
-	$(VENV)/bin/farsight render-trajectory --city $(DEMO_DIR)/city --all --steps 12 --out $(DEMO_DIR)/dataset --seed 0
-	$(VENV)/bin/farsight inspect $(DEMO_DIR)/dataset --out $(DEMO_DIR)/contact_sheet.png
-	@echo "demo: city in $(DEMO_DIR)/city, dataset in $(DEMO_DIR)/dataset, contact sheet $(DEMO_DIR)/contact_sheet.png"
+demo: setup  ## the demo recipe: four procedural cities rendered, cnn/cgan/mae-full trained on the CPU, evaluated
+	$(VENV)/bin/farsight run pipelines/demo.toml
+	$(VENV)/bin/farsight inspect $(DEMO_DIR)/datasets/highrise --out $(DEMO_DIR)/contact_sheet.png
+	@echo "demo: report $(DEMO_DIR)/reports/summary/report.md, contact sheet $(DEMO_DIR)/contact_sheet.png"
 
 test: setup  ## run the test suite (CPU only)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
