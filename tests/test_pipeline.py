@@ -60,3 +60,13 @@ def test_recipes_are_validated(tmp_path):
     bad.write_text('name = "x"\n')
     with pytest.raises(FarsightError, match=r"needs at least one \[\[cities\]\]"):
         load_recipe(bad)
+
+
+@pytest.mark.parametrize("recipe", sorted((RECIPE.parent).glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_recipe_loads_and_plans(recipe, tmp_path):
+    from farsight_data.pipeline import plan
+
+    r = load_recipe(recipe)
+    steps = plan(r, tmp_path)
+    assert [s.name for s in steps][-1] == "report summary"
+    assert len(steps) == 2 * len(r.cities) + 2 * len(r.models) + 1
