@@ -6,7 +6,6 @@ Written by the procedural generator (and later by `farsight build-city`); read b
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -173,7 +172,3 @@ def write_city(city: City) -> Path:
     path = city.directory / "city.json"
     write_json_atomic(path, city_json(city))
     return path
-
-
-def replace_fields(city: City, **changes: Any) -> City:
-    return dataclasses.replace(city, **changes)

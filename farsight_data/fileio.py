@@ -40,10 +40,6 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def sha256_bytes(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
 def package_versions() -> dict[str, str]:
     """Versions of the packages whose behaviour shapes our outputs (absent ones are left out)."""
     versions = {"python": platform.python_version()}
@@ -73,11 +69,6 @@ def atomic_path(final: Path) -> Iterator[Path]:
 def write_json_atomic(path: Path, data: Any) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
 
 
 def read_json(path: Path, what: str) -> Any:

@@ -186,8 +186,11 @@ def test_check_seeds_command(tmp_path):
     from farsight_data.cli import main
 
     ok = CliRunner().invoke(main, ["check-seeds", str(ROOT / "city_seeds" / "highrise.toml")])
-    assert ok.exit_code == 0 and "west" in ok.output and "1540.0 m geodesic" not in ok.output
-    assert "trajectory west-center: 100 steps" in ok.output
+    assert ok.exit_code == 0 and "west" in ok.output
+    line = next(ln for ln in ok.output.splitlines() if "trajectory west-center" in ln)
+    assert "100 steps at 1.7 m" in line
+    # west and center are 770 m apart on the ground (ENU); the geodesic at 150 m altitude is 2e-5 shorter
+    assert abs(float(line.split(",")[-1].split()[0]) - 770.0) < 0.1
     bad = _write(tmp_path, GOOD.replace("lat = 41.001", "lat = 95.0"))
     result = CliRunner().invoke(main, ["check-seeds", str(bad)])
     assert (

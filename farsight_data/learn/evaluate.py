@@ -129,14 +129,13 @@ def _baselines(train_frames, names) -> dict[str, Callable]:
     if "pixel-median" in names:
         out["pixel-median"] = lambda item: {"depth": per_pixel.astype(np.float32)}
     if "ground-plane" in names:
+        from ..render.camera import pixel_rays
 
         def ground(item) -> np.ndarray:
             # the ground z = 0 world plane seen from the camera's pose: z-depth h / (-dir_z) below the horizon
             K, pose = item["K"].numpy(), item["cam_to_world"].numpy()
             h, w = item["depth"].shape[1:]
-            u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-            rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-            dz = (pose[:3, :3] @ rays)[2]
+            dz = (pixel_rays(K, w, h).reshape(-1, 3) @ pose[:3, :3].T)[:, 2]
             height = pose[2, 3]
             with np.errstate(divide="ignore"):
                 depth = np.where(dz < -1e-6, height / -dz, median)

@@ -69,9 +69,9 @@ class MultiModalAE(DepthModel):
     outputs: tuple[str, ...] = ("rgb", "inv_depth", "sem")
     shared_per_modality = True
     max_pixels = 240 * 72
+    min_size = 8
 
     def __init__(self, config: MaeConfig, size: tuple[int, int], lr: float | None = None) -> None:
-        self.min_size = 8
         super().__init__(config, size, lr)
         w, h = size
         if w * h > self.max_pixels:

@@ -29,10 +29,14 @@ class Intrinsics:
 
     def pixel_rays(self) -> np.ndarray:
         """(H, W, 3) ray directions in the camera frame through pixel centres, scaled so z = 1."""
-        u = (np.arange(self.width) + 0.5 - self.cx) / self.fx
-        v = (np.arange(self.height) + 0.5 - self.cy) / self.fy
-        uu, vv = np.meshgrid(u, v)
-        return np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+        return pixel_rays(self.K, self.width, self.height)
+
+
+def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) camera-frame directions K^-1 (u + 0.5, v + 0.5, 1) of every pixel centre (z = 1)."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    uv1 = np.stack([u, v, np.ones_like(u)], axis=-1)
+    return uv1 @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
 
 
 def opencv_to_opengl(cam_to_world: np.ndarray) -> np.ndarray:

@@ -120,7 +120,7 @@ def resolve_trajectories(
 
 
 def _plan(
-    city: City, trajectories: tuple[TrajectorySpec, ...], per_shard: int
+    trajectories: tuple[TrajectorySpec, ...], per_shard: int
 ) -> list[tuple[TrajectorySpec, int, range]]:
     jobs = []
     for t in trajectories:
@@ -234,7 +234,7 @@ def render_trajectories(
     poses = {t.name: trajectory_poses(city, t, probe, config.seed, config.jitter) for t in trajectories}
     identity = _identity(city, trajectories, config)
     recorded, complete = _prepare_out_dir(out_dir, identity, overwrite)
-    jobs = _plan(city, trajectories, config.samples_per_shard)
+    jobs = _plan(trajectories, config.samples_per_shard)
     total = sum(len(r) for _, _, r in jobs)
     if complete:
         return RenderSummary(

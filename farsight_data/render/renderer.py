@@ -97,6 +97,18 @@ def load_city_meshes(city: City) -> list[LabelledMesh]:
     return meshes
 
 
+def world_mesh(city: City, meshes: list[LabelledMesh]):
+    """The meshes concatenated into one trimesh.Trimesh in world metres (None when there are none)."""
+    import trimesh
+
+    parts = []
+    for m in meshes:
+        g = trimesh.Trimesh(vertices=m.mesh.vertices, faces=m.mesh.faces, process=False)
+        g.apply_transform(np.asarray(city.model_to_world, dtype=np.float64))
+        parts.append(g)
+    return trimesh.util.concatenate(parts) if parts else None
+
+
 class CityRenderer:
     """Holds one city's scene on the GPU (or llvmpipe) and renders frames from OpenCV poses."""
 

@@ -39,19 +39,10 @@ class GroundProbe:
     """
 
     def __init__(self, city: City, meshes) -> None:
-        import trimesh
+        from .renderer import world_mesh
 
-        def world(parts):
-            out = []
-            for m in parts:
-                g = trimesh.Trimesh(vertices=m.mesh.vertices, faces=m.mesh.faces, process=False)
-                g.apply_transform(np.asarray(city.model_to_world))
-                out.append(g)
-            return trimesh.util.concatenate(out) if out else None
-
-        self.ground = world([m for m in meshes if m.class_id == GROUND])
-        self.mesh = world(meshes)
-        self.uses_labels = self.ground is not None
+        self.ground = world_mesh(city, [m for m in meshes if m.class_id == GROUND])
+        self.mesh = world_mesh(city, meshes)
         self.plane = city.ground_plane
         lo, hi = self.mesh.bounds
         margin = 25.0  # metres: a reconstructed mesh stops short of where the cameras stood

@@ -21,7 +21,8 @@ from ..city import City, load_city
 from ..dataset.shards import DatasetReader, Sample
 from ..errors import FarsightError
 from ..fileio import sha256_file
-from .renderer import load_city_meshes
+from .camera import pixel_rays
+from .renderer import load_city_meshes, world_mesh
 
 log = logging.getLogger(__name__)
 
@@ -56,15 +57,9 @@ class RayCaster:
     """Pixel-centre rays against the city mesh in world metres (Embree hits, float64 plane refinement)."""
 
     def __init__(self, city: City) -> None:
-        import trimesh
-
-        parts = []
-        for m in load_city_meshes(city):
-            g = trimesh.Trimesh(vertices=m.mesh.vertices, faces=m.mesh.faces, process=False)
-            g.apply_transform(np.asarray(city.model_to_world, dtype=np.float64))
-            parts.append(g)
-        self.geometry_of_face = np.concatenate([np.full(len(p.faces), i) for i, p in enumerate(parts)])
-        self.mesh = trimesh.util.concatenate(parts)
+        meshes = load_city_meshes(city)
+        self.geometry_of_face = np.concatenate([np.full(len(m.mesh.faces), i) for i, m in enumerate(meshes)])
+        self.mesh = world_mesh(city, meshes)
         try:
             from trimesh.ray.ray_pyembree import RayMeshIntersector
         except ImportError as exc:  # embreex is a pinned dependency
@@ -77,9 +72,8 @@ class RayCaster:
     def zdepth(self, K: np.ndarray, cam_to_world: np.ndarray, shape: tuple[int, int]):
         """(H, W) z-depth (inf = miss) and (H, W) geometry index (-1 = miss)."""
         h, w = shape
-        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        rays_cam = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-        dirs = (cam_to_world[:3, :3] @ rays_cam).T  # camera z = 1: ray parameter = z-depth
+        rays_cam = pixel_rays(K, w, h).reshape(-1, 3)
+        dirs = rays_cam @ cam_to_world[:3, :3].T  # camera z = 1: ray parameter = z-depth
         origin = cam_to_world[:3, 3]
         unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         tri = self.intersector.intersects_first(np.tile(origin, (len(unit), 1)), unit)
