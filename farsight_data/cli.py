@@ -78,11 +78,38 @@ def procedural_city(out_dir: Path, seed: int, style: str, size_m: float, steps: 
 @click.option("--height-m", type=float, help="Camera height above the ground (default: the city's, or 1.7).")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Dataset directory.")
 @click.option(
-    "--backend",
+    "--gl",
     default="auto",
     show_default=True,
     type=click.Choice(["auto", "egl", "osmesa"]),
     help="Headless OpenGL platform (auto: EGL if it works, else OSMesa).",
+)
+@click.option(
+    "--workers",
+    type=int,
+    help="Render processes (local) or actors (ray), each loading the city once "
+    "[default: all cores / all cluster CPUs]; 1 renders in this process.",
+)
+@click.option(
+    "--backend",
+    default="local",
+    show_default=True,
+    type=click.Choice(["local", "ray"]),
+    help="Where to render: processes on this machine, or actors on a Ray cluster "
+    "(pip install 'farsight-data[ray]').",
+)
+@click.option("--ray-address", help="Ray cluster to join (default: $RAY_ADDRESS, else a new local one).")
+@click.option(
+    "--shard-index",
+    default=0,
+    show_default=True,
+    help="Render only part I of --num-shards (e.g. $SLURM_ARRAY_TASK_ID).",
+)
+@click.option(
+    "--num-shards",
+    default=1,
+    show_default=True,
+    help="Split the trajectories into K parts sharing --out; the last part to finish writes dataset.json.",
 )
 @click.option("--seed", default=0, show_default=True, help="Seed of the pose jitter.")
 @click.option("--yaw-jitter-deg", default=0.0, show_default=True, help="Std. dev. of heading jitter.")
@@ -107,7 +134,12 @@ def render_trajectory(
     steps,
     height_m,
     out_dir,
+    gl,
+    workers,
     backend,
+    ray_address,
+    shard_index,
+    num_shards,
     seed,
     yaw_jitter_deg,
     pitch_jitter_deg,
@@ -119,23 +151,30 @@ def render_trajectory(
 ) -> None:
     """Render RGB, metric depth and semantics along trajectories into WebDataset shards.
 
-    Rerunning an interrupted render resumes it; the result is identical to an uninterrupted run.
+    Rerunning an interrupted render resumes it. However the work is split (--workers, --backend ray,
+    --shard-index/--num-shards), the result is byte-identical to an uninterrupted serial run.
     """
     from .city import load_city
-    from .render.render_trajectory import RenderTrajectoryConfig, render_trajectories, resolve_trajectories
+    from .render.render_trajectory import (
+        Execution,
+        RenderTrajectoryConfig,
+        render_trajectories,
+        resolve_trajectories,
+    )
     from .render.renderer import RenderConfig
     from .render.trajectory import JitterConfig
 
     city = load_city(city_dir)
     specs = resolve_trajectories(city, start, end, steps, height_m, all_)
     config = RenderTrajectoryConfig(
-        render=RenderConfig(near_m=near_m, far_m=far_m, backend=backend),
+        render=RenderConfig(near_m=near_m, far_m=far_m, gl=gl),
         jitter=JitterConfig(yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg),
         seed=seed,
         samples_per_shard=samples_per_shard,
         write_range=write_range,
     )
-    summary = render_trajectories(city_dir, out_dir, specs, config, overwrite=overwrite)
+    execution = Execution(backend, workers, ray_address, shard_index, num_shards)
+    summary = render_trajectories(city_dir, out_dir, specs, config, overwrite=overwrite, execution=execution)
     click.echo(summary.line())
 
 

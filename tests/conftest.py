@@ -96,10 +96,16 @@ def tiny_city(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tiny_city, tmp_path_factory) -> Path:
-    from farsight_data.render.render_trajectory import RenderTrajectoryConfig, render_trajectories
+    from farsight_data.render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
 
     out = tmp_path_factory.mktemp("datasets") / "tiny"
+    # rendered serially in this process: the reference that parallel and distributed runs must match
     render_trajectories(
-        tiny_city, out, None, RenderTrajectoryConfig(samples_per_shard=4, seed=1), progress=False
+        tiny_city,
+        out,
+        None,
+        RenderTrajectoryConfig(samples_per_shard=4, seed=1),
+        progress=False,
+        execution=Execution(workers=1),
     )
     return out

@@ -58,7 +58,7 @@ def test_osmesa_backend_renders_the_same_geometry(tiny_city, tmp_path):
             "center",
             "--steps",
             "1",
-            "--backend",
+            "--gl",
             backend,
             "--out",
             str(tmp_path / backend),

@@ -10,7 +10,7 @@ import pytest
 
 from farsight_data.dataset.shards import DatasetReader
 from farsight_data.render import render_trajectory as rt
-from farsight_data.render.render_trajectory import RenderTrajectoryConfig, render_trajectories
+from farsight_data.render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
 from farsight_data.semantics import BUILDING, GROUND, SKY
 
 
@@ -99,31 +99,36 @@ def test_same_seed_gives_identical_bytes(tiny_city, tiny_dataset, tmp_path):
     assert (tiny_dataset / "dataset.json").read_bytes() == (tmp_path / "again" / "dataset.json").read_bytes()
 
 
-def test_resume_after_interruption_gives_the_same_dataset(tiny_city, tiny_dataset, tmp_path, monkeypatch):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_resume_after_interruption_gives_the_same_dataset(
+    tiny_city, tiny_dataset, tmp_path, monkeypatch, workers
+):
     out = tmp_path / "ds"
     config = RenderTrajectoryConfig(samples_per_shard=4, seed=1)
-    real_write, calls = rt.write_shard, []
+    execution = Execution(workers=workers)
+    real_write, calls = rt._write_shard_file, []
 
-    def write_then_die(path, samples):
+    def write_then_die(path, data):
         calls.append(path)
         if len(calls) == 4:
-            real_write(path, samples[:1])  # half-written temporary file, then the "kill"
+            real_write(path, data[: len(data) // 2])  # half-written temporary file, then the "kill"
             raise KeyboardInterrupt
-        real_write(path, samples)
+        real_write(path, data)
 
-    monkeypatch.setattr(rt, "write_shard", write_then_die)
+    monkeypatch.setattr(rt, "_write_shard_file", write_then_die)
     with pytest.raises(KeyboardInterrupt):
-        render_trajectories(tiny_city, out, None, config, progress=False)
+        render_trajectories(tiny_city, out, None, config, progress=False, execution=execution)
     assert not (out / "dataset.json").exists()
     progress = json.loads((out / "progress.json").read_text())
     assert len(progress["shards"]) == 3
     assert not list((out / "shards").glob(".*.tmp"))  # the partial shard did not survive
     # corrupt one finished shard: resume must notice its sha256 and render it again
-    victim = out / "shards" / "highrise-center-east-00000.tar"
-    victim.write_bytes(b"garbage")
-    monkeypatch.setattr(rt, "write_shard", real_write)
-    summary = render_trajectories(tiny_city, out, None, config, progress=False)
-    assert summary.shards_reused == 2 and summary.frames_rendered == 24 - 6  # 4 + 2 samples kept
+    *kept, victim = sorted(progress["shards"].values(), key=lambda r: r["file"])
+    (out / victim["file"]).write_bytes(b"garbage")
+    monkeypatch.setattr(rt, "_write_shard_file", real_write)
+    summary = render_trajectories(tiny_city, out, None, config, progress=False, execution=execution)
+    assert summary.shards_reused == 2
+    assert summary.frames_rendered == 24 - sum(r["samples"] for r in kept)
     assert (out / "dataset.json").read_bytes() == (tiny_dataset / "dataset.json").read_bytes()
     for a in sorted((tiny_dataset / "shards").iterdir()):
         assert a.read_bytes() == (out / "shards" / a.name).read_bytes()

@@ -25,6 +25,9 @@ from .exr import decode_depth_exr, encode_depth_exr
 DATASET_FORMAT = "farsight-dataset/1"
 SHARD_MTIME = 0  # fixed tar member time: reproducible bytes
 FORBIDDEN_IN_KEYS = "./\\ "
+# zlib level 1: 4x faster than PIL's default 6 on a 640x480 frame (19 vs 79 ms), 17% larger files;
+# encoding at level 6 cost more than rendering the frame
+PNG_COMPRESS_LEVEL = 1
 
 
 def check_key_part(value: str, what: str) -> None:
@@ -46,7 +49,7 @@ def _png(array: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(array).save(buf, format="PNG", compress_level=6)
+    Image.fromarray(array).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     return buf.getvalue()
 
 
@@ -69,14 +72,15 @@ def encode_sample(
     return members
 
 
-def write_shard(path: Path, samples: list[tuple[str, dict[str, bytes]]]) -> None:
-    """Write (key, members) samples into one WebDataset tar at `path`.
+def shard_bytes(samples: list[tuple[str, dict[str, bytes]]]) -> bytes:
+    """One WebDataset tar of (key, members) samples, as bytes.
 
     Members are `<key>.<extension>` in sorted extension order, as webdataset's TarWriter writes them;
     we write with tarfile directly because importing webdataset imports torch (1.5 s, ~200 MB) in a
     stage that does not need it. Tests read these shards back with webdataset itself.
     """
-    with tarfile.open(path, "w", format=tarfile.GNU_FORMAT) as tar:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.GNU_FORMAT) as tar:
         for key, members in samples:
             for ext in sorted(members):
                 data = members[ext]
@@ -84,6 +88,12 @@ def write_shard(path: Path, samples: list[tuple[str, dict[str, bytes]]]) -> None
                 info.size, info.mtime, info.mode = len(data), SHARD_MTIME, 0o444
                 info.uname = info.gname = "farsight"
                 tar.addfile(info, io.BytesIO(data))
+    return buf.getvalue()
+
+
+def write_shard(path: Path, samples: list[tuple[str, dict[str, bytes]]]) -> None:
+    """Write (key, members) samples into one WebDataset tar at `path`."""
+    Path(path).write_bytes(shard_bytes(samples))
 
 
 @dataclass

@@ -105,6 +105,26 @@ def make_offscreen(width: int, height: int, backend: BackendName):
             super().__init__(*args, **kwargs)
             self._depth_shaders = LinearDepthShaders(shader_dir=str(SHADER_DIR))
             self._depth_pass_view = None  # (4, 4) float64 world-to-camera while the depth pass runs
+            self.skip_depth_readback = False  # set by Offscreen.render_color
+
+        def _read_main_framebuffer(self, scene, flags):
+            if not self.skip_depth_readback:
+                return super()._read_main_framebuffer(scene, flags)
+            # colour only: pyrender would also read back and linearise the 24-bit depth buffer
+            # (a few ms per pass) that the precise pass makes redundant
+            w, h = self._main_fb_dims
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
+            GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
+            fmt, channels = (GL.GL_RGBA, 4) if flags & pyrender.RenderFlags.RGBA else (GL.GL_RGB, 3)
+            data = GL.glReadPixels(0, 0, w, h, fmt, GL.GL_UNSIGNED_BYTE)
+            color = np.flip(np.frombuffer(data, dtype=np.uint8).reshape(h, w, channels), axis=0)
+            return color, None
+
+        def read_depth_buf(self):
+            # OSMesa path of OffscreenRenderer.render
+            return None if self.skip_depth_readback else super().read_depth_buf()
 
         def _get_primitive_program(self, primitive, flags, program_flags):
             if self._depth_pass_view is None:
@@ -176,6 +196,15 @@ def make_offscreen(width: int, height: int, backend: BackendName):
             super()._create()
             self._renderer = SingleSampleRenderer(self.viewport_width, self.viewport_height)
 
+        def render_color(self, scene, flags=pyrender.RenderFlags.NONE, seg_node_map=None) -> np.ndarray:
+            """`render` without reading back the 24-bit depth buffer; returns the colour image only."""
+            self._renderer.skip_depth_readback = True
+            try:
+                color, _ = self.render(scene, flags=flags, seg_node_map=seg_node_map)
+            finally:
+                self._renderer.skip_depth_readback = False
+            return color
+
         def render_eye_depth(self, scene, camera_pose_gl: np.ndarray) -> np.ndarray:
             """(H, W) float32 eye-space z-depth (metres when the scene is), 0 where nothing was drawn.
 
@@ -188,6 +217,7 @@ def make_offscreen(width: int, height: int, backend: BackendName):
             renderer._depth_pass_view = np.linalg.inv(np.asarray(camera_pose_gl, dtype=np.float64))
             flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA
             self._platform.make_current()
+            renderer.skip_depth_readback = True
             try:
                 if self._platform.supports_framebuffers():  # EGL
                     rgba, _ = renderer.render(scene, flags | pyrender.RenderFlags.OFFSCREEN)
@@ -197,6 +227,7 @@ def make_offscreen(width: int, height: int, backend: BackendName):
                     data = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
                     rgba = np.flip(np.frombuffer(data, dtype=np.uint8).reshape(h, w, 4), axis=0)
             finally:
+                renderer.skip_depth_readback = False
                 renderer._depth_pass_view = None
                 scene.bg_color = background
                 self._platform.make_uncurrent()

@@ -1,10 +1,16 @@
 """`farsight render-trajectory`: a city and its trajectories -> a dataset directory of WebDataset shards.
 
-Work is cut into shards (a trajectory's steps, `samples_per_shard` at a time). Each shard is written
-under a temporary name and renamed when complete, then recorded with its sha256 in `progress.json`.
-A rerun with the same settings keeps every recorded shard whose bytes still match and renders the
-rest; since poses and pixels depend only on the inputs and the seed, the result is byte-identical to
-an uninterrupted run. `dataset.json` is written last: a directory without it is unfinished.
+Work is cut into shards (a trajectory's steps, `samples_per_shard` at a time), rendered by an
+executor (this process, `--workers N` processes, or Ray actors: see `workers.py`). This process
+writes each shard under a temporary name, renames it when complete and records it with its sha256 in
+`progress.json`. A rerun with the same settings keeps every recorded shard whose bytes still match
+and renders the rest; since poses and pixels depend only on the inputs and the seed, the result is
+byte-identical to an uninterrupted serial run however the work was split. `dataset.json` is written
+last: a directory without it is unfinished.
+
+`--shard-index I --num-shards K` renders only every K-th trajectory (from the I-th), so that K jobs of
+any scheduler can share one output directory on a shared filesystem: each records its progress in
+`parts/`, and whichever part finishes last writes `dataset.json` (the same bytes a single run writes).
 """
 
 from __future__ import annotations
@@ -12,23 +18,13 @@ from __future__ import annotations
 import logging
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import Any, Literal
 
 from ..city import City, TrajectorySpec, load_city
 from ..config import to_dict
-from ..dataset.shards import (
-    DATASET_FORMAT,
-    check_key_part,
-    encode_sample,
-    sample_key,
-    shard_name,
-    write_shard,
-)
+from ..dataset.shards import DATASET_FORMAT, check_key_part, shard_name
 from ..errors import FarsightError
 from ..fileio import (
     atomic_path,
@@ -38,18 +34,28 @@ from ..fileio import (
     sha256_file,
     write_json_atomic,
 )
-from ..semantics import CLASS_NAMES
-from .renderer import CityRenderer, RenderConfig, load_city_meshes
+from .renderer import RenderConfig, load_city_meshes
 from .trajectory import GroundProbe, JitterConfig, trajectory_poses
+from .workers import (
+    ShardJob,
+    cores_available,
+    render_processes,
+    render_ray,
+    render_serial,
+    resolve_gl,
+)
 
 log = logging.getLogger(__name__)
 
 PROGRESS = "progress.json"
 DATASET_JSON = "dataset.json"
+PARTS = "parts"
 
 
 @dataclass(frozen=True)
 class RenderTrajectoryConfig:
+    """What the dataset's bytes depend on (besides the city)."""
+
     render: RenderConfig = field(default_factory=RenderConfig)
     jitter: JitterConfig = field(default_factory=JitterConfig)
     seed: int = 0
@@ -58,6 +64,46 @@ class RenderTrajectoryConfig:
     """samples per tar shard (a shard never spans two trajectories)"""
     write_range: bool = False
     """also write `<key>.range.exr`: distance from the camera centre along each pixel's ray"""
+
+
+@dataclass(frozen=True)
+class Execution:
+    """How the work is run; never changes the output."""
+
+    backend: Literal["local", "ray"] = "local"
+    workers: int | None = None
+    """local: processes (None: all cores; 1: this process); ray: actors (None: one per cluster CPU)"""
+    ray_address: str | None = None
+    """Ray cluster to connect to (None: $RAY_ADDRESS, else a new local cluster)"""
+    shard_index: int = 0
+    num_shards: int = 1
+    """render only trajectories i with i % num_shards == shard_index"""
+
+    def validate(self) -> None:
+        if self.backend not in ("local", "ray"):
+            raise FarsightError(f"unknown execution backend {self.backend!r}; use local or ray")
+        if self.workers is not None and self.workers < 1:
+            raise FarsightError(f"--workers must be >= 1, got {self.workers}")
+        if self.num_shards < 1:
+            raise FarsightError(f"--num-shards must be >= 1, got {self.num_shards}")
+        if not 0 <= self.shard_index < self.num_shards:
+            raise FarsightError(
+                f"--shard-index must be in 0..{self.num_shards - 1} for --num-shards {self.num_shards}, "
+                f"got {self.shard_index}"
+            )
+
+    @property
+    def partitioned(self) -> bool:
+        return self.num_shards > 1
+
+    @property
+    def part_name(self) -> str:
+        return f"part-{self.shard_index:05d}-of-{self.num_shards:05d}"
+
+
+def partition(trajectories: tuple[TrajectorySpec, ...], shard_index: int, num_shards: int):
+    """The trajectories part `shard_index` of `num_shards` renders: every num_shards-th, from shard_index."""
+    return tuple(t for i, t in enumerate(trajectories) if i % num_shards == shard_index)
 
 
 @dataclass
@@ -69,6 +115,10 @@ class RenderSummary:
     shards_reused: int
     seconds: float
     already_complete: bool = False
+    part: str | None = None
+    """the part rendered (`part-I-of-K`) when the work was split with --num-shards"""
+    parts_waiting: int = 0
+    """parts not finished yet (dataset.json is written by the last one)"""
 
     def line(self) -> str:
         if self.already_complete:
@@ -76,12 +126,20 @@ class RenderSummary:
                 f"{self.out_dir}: already complete ({self.frames_total} frames in {self.shards_total} shards)"
             )
         fps = self.frames_rendered / self.seconds if self.seconds > 0 else float("nan")
-        return (
-            f"{self.out_dir}: {self.frames_total} frames in {self.shards_total} shards "
+        text = (
+            f"{self.out_dir}{' ' + self.part if self.part else ''}: "
+            f"{self.frames_total} frames in {self.shards_total} shards "
             f"({self.frames_rendered} rendered, {self.shards_reused} shards resumed) "
             f"in {self.seconds:.1f} s, "
             f"{fps:.2f} frames/s"
         )
+        if self.part:
+            text += (
+                f"; waiting for {self.parts_waiting} other part(s) to finish"
+                if self.parts_waiting
+                else "; all parts done, dataset.json written"
+            )
+        return text
 
 
 def resolve_trajectories(
@@ -142,20 +200,55 @@ def _identity(city: City, trajectories, config: RenderTrajectoryConfig) -> dict[
     }
 
 
-def _prepare_out_dir(out_dir: Path, identity: dict[str, Any], overwrite: bool) -> tuple[dict[str, Any], bool]:
+def _progress_path(out_dir: Path, execution: Execution) -> Path:
+    if execution.partitioned:
+        return out_dir / PARTS / f"{execution.part_name}.progress.json"
+    return out_dir / PROGRESS
+
+
+def _done_part_path(out_dir: Path, part_name: str) -> Path:
+    return out_dir / PARTS / f"{part_name}.done.json"
+
+
+def _recorded_shards(out_dir: Path, identity: dict[str, Any]) -> dict[str, Any]:
+    """Shard records of every unfinished run in `out_dir` (progress.json and every part's records)."""
+    records: dict[str, Any] = {}
+    parts = sorted((out_dir / PARTS).glob("*.json")) if (out_dir / PARTS).is_dir() else []
+    for path in [out_dir / PROGRESS, *parts]:
+        if not path.exists():
+            continue
+        data = read_json(path, "dataset progress")
+        if data.get("identity") != identity:
+            raise FarsightError(
+                f"{out_dir} holds an unfinished dataset made with other settings ({path.name}); "
+                "use --overwrite to restart"
+            )
+        records.update(data.get("shards", {}))
+    return records
+
+
+def _prepare_out_dir(
+    out_dir: Path, identity: dict[str, Any], overwrite: bool, execution: Execution
+) -> tuple[dict[str, Any], bool]:
     """Check the output directory; returns (recorded finished shards, already complete)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise FarsightError(f"output {out_dir} exists and is not a directory")
-    done_path, progress_path = out_dir / DATASET_JSON, out_dir / PROGRESS
+    done_path = out_dir / DATASET_JSON
     if out_dir.exists() and any(out_dir.iterdir()):
-        is_dataset = done_path.exists() or progress_path.exists()
+        is_dataset = done_path.exists() or (out_dir / PROGRESS).exists() or (out_dir / PARTS).is_dir()
         if not is_dataset:
             raise FarsightError(
                 f"output {out_dir} exists and is not a dataset (no dataset.json or progress.json)"
             )
         if overwrite:
-            for p in (done_path, progress_path):
-                p.unlink(missing_ok=True)
+            if execution.partitioned:
+                raise FarsightError(
+                    "--overwrite with --num-shards would delete the other parts' work; "
+                    f"empty {out_dir} once, before starting the parts"
+                )
+            done_path.unlink(missing_ok=True)
+            (out_dir / PROGRESS).unlink(missing_ok=True)
+            shutil.rmtree(out_dir / PARTS, ignore_errors=True)
             shutil.rmtree(out_dir / "shards", ignore_errors=True)
         elif done_path.exists():
             done = read_json(done_path, "dataset")
@@ -165,45 +258,21 @@ def _prepare_out_dir(out_dir: Path, identity: dict[str, Any], overwrite: bool) -
                 f"{out_dir} holds a finished dataset made with other settings; use --overwrite"
             )
         else:
-            progress = read_json(progress_path, "dataset progress")
-            if progress.get("identity") != identity:
-                raise FarsightError(
-                    f"{out_dir} holds an unfinished dataset made with other settings; "
-                    "use --overwrite to restart"
-                )
-            return progress.get("shards", {}), False
+            records = _recorded_shards(out_dir, identity)
+            if not _progress_path(out_dir, execution).exists():
+                write_json_atomic(_progress_path(out_dir, execution), {"identity": identity, "shards": {}})
+            return records, False
     check_writable_dir(out_dir, "output")
     (out_dir / "shards").mkdir(exist_ok=True)
+    if execution.partitioned:
+        (out_dir / PARTS).mkdir(exist_ok=True)
     # mark the directory as ours (an unfinished dataset) before any shard exists
-    write_json_atomic(out_dir / PROGRESS, {"identity": identity, "shards": {}})
+    write_json_atomic(_progress_path(out_dir, execution), {"identity": identity, "shards": {}})
     return {}, False
 
 
-def sample_meta(
-    city: City, spec: TrajectorySpec, step: int, pose: np.ndarray, rc: RenderConfig
-) -> dict[str, Any]:
-    return {
-        "K": rc.intrinsics.K.tolist(),
-        "cam_to_world": np.asarray(pose).tolist(),
-        "width": rc.width,
-        "height": rc.height,
-        "near": rc.near_m,
-        "far": rc.far_m,
-        "city": city.name,
-        "trajectory": spec.name,
-        "step": step,
-        "depth_type": "z",
-        "depth_units": "m",
-        "camera_convention": "opencv",
-        "semantics_classes": {str(k): v for k, v in CLASS_NAMES.items()},
-        "scale_m_per_unit": city.scale_m_per_unit,
-        "alignment_residual_m": city.alignment_residual_m,
-    }
-
-
-def range_from_depth(depth_m: np.ndarray, rays: np.ndarray) -> np.ndarray:
-    """(H, W) distance from the camera centre along each pixel's ray; rays are (H, W, 3) with z = 1."""
-    return (depth_m * np.linalg.norm(rays, axis=-1)).astype(np.float32)
+def _write_shard_file(path: Path, data: bytes) -> None:
+    path.write_bytes(data)
 
 
 def render_trajectories(
@@ -213,6 +282,7 @@ def render_trajectories(
     config: RenderTrajectoryConfig = RenderTrajectoryConfig(),
     overwrite: bool = False,
     progress: bool | None = None,
+    execution: Execution = Execution(),
 ) -> RenderSummary:
     """Render `trajectories` (default: all of the city's) of the city at `city_dir` into `out_dir`."""
     from tqdm import tqdm
@@ -224,25 +294,31 @@ def render_trajectories(
     if config.samples_per_shard < 1:
         raise FarsightError(f"samples per shard must be >= 1, got {config.samples_per_shard}")
     config.render.validate()
+    execution.validate()
     check_key_part(city.name, "city name")
     for t in trajectories:
         check_key_part(t.start, "seed name")
         check_key_part(t.end, "seed name")
+    mine = partition(trajectories, execution.shard_index, execution.num_shards)
     # everything that can fail on bad input happens before the output directory is touched
     meshes = load_city_meshes(city)
     probe = GroundProbe(city, meshes)
-    poses = {t.name: trajectory_poses(city, t, probe, config.seed, config.jitter) for t in trajectories}
+    poses = {t.name: trajectory_poses(city, t, probe, config.seed, config.jitter) for t in mine}
+    del probe
     identity = _identity(city, trajectories, config)
-    recorded, complete = _prepare_out_dir(out_dir, identity, overwrite)
-    jobs = _plan(trajectories, config.samples_per_shard)
+    recorded, complete = _prepare_out_dir(out_dir, identity, overwrite, execution)
+    all_jobs = _plan(trajectories, config.samples_per_shard)
+    jobs = _plan(mine, config.samples_per_shard)
     total = sum(len(r) for _, _, r in jobs)
+    part = execution.part_name if execution.partitioned else None
     if complete:
+        n = sum(len(r) for _, _, r in all_jobs)
         return RenderSummary(
-            out_dir, 0, total, len(jobs), len(jobs), time.perf_counter() - t0, already_complete=True
+            out_dir, 0, n, len(all_jobs), len(all_jobs), time.perf_counter() - t0, already_complete=True
         )
 
     finished: dict[str, dict[str, Any]] = {}
-    todo = []
+    todo: list[ShardJob] = []
     for spec, index, steps in jobs:
         name = shard_name(city.name, spec.name, index)
         rec = recorded.get(name)
@@ -250,57 +326,72 @@ def render_trajectories(
         if rec and path.exists() and rec["samples"] == len(steps) and sha256_file(path) == rec["sha256"]:
             finished[name] = rec
         else:
-            todo.append((spec, index, steps, name))
+            todo.append(ShardJob(name, spec.name, tuple(steps), tuple(poses[spec.name][s] for s in steps)))
     reused = len(finished)
     rendered = 0
+    progress_path = _progress_path(out_dir, execution)
     if todo:
-        renderer = CityRenderer(city, config.render, meshes)
-        rays = config.render.intrinsics.pixel_rays() if config.write_range else None
         bar = tqdm(
             total=total,
-            initial=total - sum(len(s) for _, _, s, _ in todo),
+            initial=total - sum(len(j.steps) for j in todo),
             unit="frame",
-            desc=f"render {city.name}",
+            desc=f"render {city.name}" + (f" {part}" if part else ""),
             disable=progress is False if progress is not None else None,
         )
-        # PNG/EXR encoding runs on a worker thread while the next frame renders
-        with renderer, ThreadPoolExecutor(max_workers=1) as encoder:
-            for spec, _index, steps, name in todo:
-                futures = []
-                for step in steps:
-                    pose = poses[spec.name][step]
-                    frame = renderer.render(pose)
-                    meta = sample_meta(city, spec, step, pose, config.render)
-                    rng_m = range_from_depth(frame.depth_m, rays) if rays is not None else None
-                    futures.append(
-                        (
-                            sample_key(city.name, spec.name, step),
-                            encoder.submit(
-                                encode_sample, frame.rgb, frame.depth_m, frame.semantics, meta, rng_m
-                            ),
-                        )
-                    )
-                    rendered += 1
-                    bar.update(1)
-                samples = [(key, f.result()) for key, f in futures]
-                final = out_dir / "shards" / name
-                with atomic_path(final) as tmp:
-                    write_shard(tmp, samples)
-                finished[name] = {
-                    "file": f"shards/{name}",
-                    "trajectory": spec.name,
-                    "samples": len(samples),
-                    "sha256": sha256_file(final),
-                    "opengl": renderer.gl_info,
-                }
-                write_json_atomic(out_dir / PROGRESS, {"identity": identity, "shards": finished})
+        results, per_frame = _executor(city, Path(city_dir), meshes, config, execution, todo, bar)
+        del meshes  # worker processes load their own copy
+        spec_of = {j.name: j.trajectory for j in todo}
+        for result in results:
+            final = out_dir / "shards" / result.name
+            with atomic_path(final) as tmp:
+                _write_shard_file(tmp, result.data)
+            finished[result.name] = {
+                "file": f"shards/{result.name}",
+                "trajectory": spec_of[result.name],
+                "samples": result.samples,
+                "sha256": sha256_file(final),
+                "opengl": result.gl_info,
+            }
+            rendered += result.samples
+            if not per_frame:
+                bar.update(result.samples)
+            write_json_atomic(progress_path, {"identity": identity, "shards": finished})
         bar.close()
 
-    shards = [finished[shard_name(city.name, spec.name, index)] for spec, index, _ in jobs]
+    if execution.partitioned:
+        write_json_atomic(
+            _done_part_path(out_dir, part), {"identity": identity, "part": part, "shards": finished}
+        )
+        progress_path.unlink(missing_ok=True)
+        waiting = [
+            k
+            for k in range(execution.num_shards)
+            if not _done_part_path(
+                out_dir, Execution(shard_index=k, num_shards=execution.num_shards).part_name
+            ).exists()
+        ]
+        if waiting:
+            return RenderSummary(
+                out_dir,
+                rendered,
+                total,
+                len(jobs),
+                reused,
+                time.perf_counter() - t0,
+                part=part,
+                parts_waiting=len(waiting),
+            )
+        finished = _recorded_shards(out_dir, identity)
+    missing = [n for n in (shard_name(city.name, s.name, i) for s, i, _ in all_jobs) if n not in finished]
+    if missing:
+        raise FarsightError(
+            f"{out_dir}: no record of shards {', '.join(missing[:3])}...; rerun to finish them"
+        )
+    shards = [finished[shard_name(city.name, spec.name, index)] for spec, index, _ in all_jobs]
     dataset = {
         "format": DATASET_FORMAT,
         "city": city.name,
-        "n_samples": total,
+        "n_samples": sum(len(r) for _, _, r in all_jobs),
         "shards": shards,
         "trajectories": [t.to_json() for t in trajectories],
         "identity": identity,
@@ -313,4 +404,21 @@ def render_trajectories(
     }
     write_json_atomic(out_dir / DATASET_JSON, dataset)
     (out_dir / PROGRESS).unlink(missing_ok=True)
-    return RenderSummary(out_dir, rendered, total, len(jobs), reused, time.perf_counter() - t0)
+    shutil.rmtree(out_dir / PARTS, ignore_errors=True)
+    return RenderSummary(out_dir, rendered, total, len(jobs), reused, time.perf_counter() - t0, part=part)
+
+
+def _executor(city: City, city_dir: Path, meshes, config, execution: Execution, todo, bar):
+    """(shard results in the order they finish, whether the bar advances per frame) from the
+    executor `execution` asks for."""
+    if execution.backend == "ray":
+        results = render_ray(
+            city_dir, config.render, config.write_range, todo, execution.workers, execution.ray_address
+        )
+        return results, False
+    workers = execution.workers if execution.workers is not None else cores_available()
+    workers = min(workers, len(todo))
+    if workers <= 1:
+        on_frame = lambda: bar.update(1)  # noqa: E731
+        return render_serial(city, meshes, config.render, config.write_range, todo, on_frame), True
+    return render_processes(city_dir, resolve_gl(config.render), config.write_range, todo, workers), False

@@ -39,7 +39,7 @@ class RenderConfig:
     """near clipping plane, metres"""
     far_m: float = 1000.0
     """far clipping plane, metres; nothing beyond it has depth"""
-    backend: BackendName = "auto"
+    gl: BackendName = "auto"
     """headless OpenGL platform: egl (Mesa or NVIDIA), osmesa, or auto (EGL if it works, else OSMesa)"""
     depth: Literal["precise", "zbuffer"] = "precise"
     """precise: float32 eye-space z from a dedicated pass (relative error ~1e-7 to 1000 m);
@@ -115,7 +115,7 @@ class CityRenderer:
     def __init__(self, city: City, config: RenderConfig, meshes: list[LabelledMesh] | None = None) -> None:
         config.validate()
         self.city, self.config = city, config
-        self._offscreen, self.platform = make_offscreen(config.width, config.height, config.backend)
+        self._offscreen, self.platform = make_offscreen(config.width, config.height, config.gl)
         import pyrender
 
         meshes = meshes if meshes is not None else load_city_meshes(city)
@@ -165,10 +165,12 @@ class CityRenderer:
         flags = self._pyrender.RenderFlags
         pose_gl = opencv_to_opengl(cam_to_world)
         self.scene.set_pose(self._camera_node, pose_gl)
-        rgb, depth = self._offscreen.render(self.scene, flags=flags.NONE)
-        seg, _ = self._offscreen.render(self.scene, flags=flags.SEG, seg_node_map=self.seg_node_map)
         if self.config.depth == "precise":
+            rgb = self._offscreen.render_color(self.scene, flags=flags.NONE)
             depth = self._offscreen.render_eye_depth(self.scene, pose_gl)
+        else:
+            rgb, depth = self._offscreen.render(self.scene, flags=flags.NONE)
+        seg = self._offscreen.render_color(self.scene, flags=flags.SEG, seg_node_map=self.seg_node_map)
         depth = np.ascontiguousarray(depth, dtype=np.float32)
         # 0 = no surface in [near, far]: the cut is made on the depth we report
         depth[(depth < self.config.near_m) | (depth > self.config.far_m)] = 0.0

@@ -1,0 +1,138 @@
+"""Rendering split over processes, Ray actors and scheduler array jobs gives the serial run's bytes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from farsight_data.city import TrajectorySpec, load_city
+from farsight_data.errors import FarsightError
+from farsight_data.render.render_trajectory import (
+    Execution,
+    RenderTrajectoryConfig,
+    partition,
+    render_trajectories,
+)
+
+CONFIG = RenderTrajectoryConfig(samples_per_shard=4, seed=1)  # as the tiny_dataset fixture
+
+
+def assert_same_dataset(a, b):
+    assert (a / "dataset.json").read_bytes() == (b / "dataset.json").read_bytes()
+    names = sorted(p.name for p in (a / "shards").iterdir())
+    assert names == sorted(p.name for p in (b / "shards").iterdir())
+    for name in names:
+        assert (a / "shards" / name).read_bytes() == (b / "shards" / name).read_bytes(), name
+    assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
+
+
+def test_worker_processes_match_the_serial_run(tiny_city, tiny_dataset, tmp_path):
+    summary = render_trajectories(
+        tiny_city, tmp_path / "par", None, CONFIG, progress=False, execution=Execution(workers=2)
+    )
+    assert summary.frames_rendered == 24
+    assert_same_dataset(tiny_dataset, tmp_path / "par")
+
+
+@given(n=st.integers(0, 12), k=st.integers(1, 6))
+def test_partitions_cover_every_trajectory_once(n, k):
+    trajectories = tuple(TrajectorySpec(f"s{i}", f"e{i}") for i in range(n))
+    parts = [partition(trajectories, i, k) for i in range(k)]
+    flat = [t for part in parts for t in part]
+    assert sorted(flat, key=lambda t: t.name) == sorted(trajectories, key=lambda t: t.name)
+    assert len(flat) == len(set(flat))
+
+
+def test_array_job_parts_share_one_output_and_the_last_writes_dataset_json(tiny_city, tiny_dataset, tmp_path):
+    out = tmp_path / "parts"
+    n_traj = len(load_city(tiny_city).trajectories)
+    k = 3
+    assert n_traj > k  # some part renders more than one trajectory
+    frames = 0
+    for i in (2, 0, 1):  # any order, as a scheduler runs them
+        done_before = (out / "dataset.json").exists()
+        assert not done_before
+        s = render_trajectories(
+            tiny_city,
+            out,
+            None,
+            CONFIG,
+            progress=False,
+            execution=Execution(workers=1, shard_index=i, num_shards=k),
+        )
+        frames += s.frames_rendered
+        assert s.part == f"part-{i:05d}-of-{k:05d}"
+    assert frames == 24 and s.parts_waiting == 0
+    assert_same_dataset(tiny_dataset, out)
+
+
+def test_an_unfinished_part_resumes_in_a_whole_run(tiny_city, tiny_dataset, tmp_path):
+    out = tmp_path / "mixed"
+    s = render_trajectories(
+        tiny_city,
+        out,
+        None,
+        CONFIG,
+        progress=False,
+        execution=Execution(workers=1, shard_index=1, num_shards=2),
+    )
+    assert s.parts_waiting == 1 and not (out / "dataset.json").exists()
+    whole = render_trajectories(tiny_city, out, None, CONFIG, progress=False, execution=Execution(workers=1))
+    assert whole.shards_reused == s.shards_total and whole.frames_rendered == 24 - s.frames_rendered
+    assert_same_dataset(tiny_dataset, out)
+
+
+def test_ray_local_cluster_matches_the_serial_run(tiny_city, tiny_dataset, tmp_path):
+    import ray  # in requirements-dev.lock: make setup installs it
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        summary = render_trajectories(
+            tiny_city, tmp_path / "ray", None, CONFIG, progress=False, execution=Execution(backend="ray")
+        )
+    finally:
+        ray.shutdown()
+    assert summary.frames_rendered == 24
+    assert_same_dataset(tiny_dataset, tmp_path / "ray")
+
+
+@pytest.mark.parametrize(
+    "execution, message",
+    [
+        (Execution(workers=0), "--workers must be >= 1"),
+        (Execution(shard_index=3, num_shards=3), "--shard-index must be in 0..2"),
+        (Execution(num_shards=0), "--num-shards must be >= 1"),
+        (Execution(backend="spark"), "unknown execution backend"),
+    ],
+)
+def test_bad_execution_settings_are_refused_before_any_output(tiny_city, tmp_path, execution, message):
+    with pytest.raises(FarsightError, match=message):
+        render_trajectories(tiny_city, tmp_path / "x", None, CONFIG, progress=False, execution=execution)
+    assert not (tmp_path / "x").exists()
+
+
+def test_overwrite_is_refused_for_one_part(tiny_city, tiny_dataset, tmp_path):
+    out = tmp_path / "p"
+    render_trajectories(
+        tiny_city,
+        out,
+        None,
+        CONFIG,
+        progress=False,
+        execution=Execution(workers=1, shard_index=0, num_shards=2),
+    )
+    before = json.loads(next((out / "parts").glob("*.json")).read_text())
+    with pytest.raises(FarsightError, match="delete the other parts' work"):
+        render_trajectories(
+            tiny_city,
+            out,
+            None,
+            CONFIG,
+            overwrite=True,
+            progress=False,
+            execution=Execution(workers=1, shard_index=1, num_shards=2),
+        )
+    assert json.loads(next((out / "parts").glob("*.json")).read_text()) == before
