@@ -289,6 +289,19 @@ def build_city(
     click.echo(f"city {summary.city.name} -> {out_dir}")
 
 
+def _without_option(argv: list[str], name: str) -> list[str]:
+    """argv without `name VALUE` / `name=VALUE`."""
+    out, skip = [], False
+    for i, arg in enumerate(argv):
+        if skip:
+            skip = False
+        elif arg == name:
+            skip = i + 1 < len(argv)
+        elif not arg.startswith(name + "="):
+            out.append(arg)
+    return out
+
+
 @main.command("train")
 @click.option("--model", "model_name", help="Registered model (see --list).")
 @click.option(
@@ -316,6 +329,13 @@ def build_city(
     "--stages", default="", help="Stage-wise models: stages in order, e.g. channels,semantic,stack,all."
 )
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
+@click.option(
+    "--nproc",
+    default=1,
+    show_default=True,
+    help="Data-parallel processes on this machine (runs torchrun; --batch-size is the global batch). "
+    "For several machines run torchrun yourself: torchrun ... -m farsight_data.cli train ...",
+)
 @_user_errors
 def train_cmd(
     model_name,
@@ -336,10 +356,13 @@ def train_cmd(
     no_augment,
     stages,
     resume,
+    nproc,
 ) -> None:
     """Train a registered depth model on dataset shards."""
     import dataclasses
     import json
+    import os
+    import subprocess
 
     from . import models
 
@@ -360,6 +383,15 @@ def train_cmd(
             model_config[key] = json.loads(value)
         except json.JSONDecodeError:
             model_config[key] = value
+    if nproc < 1:
+        raise FarsightError(f"--nproc must be >= 1, got {nproc}")
+    if nproc > 1 and int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        from .learn.distributed import torchrun_command
+
+        if batch_size % nproc:
+            raise FarsightError(f"--batch-size {batch_size} does not split evenly over --nproc {nproc}")
+        args = _without_option(sys.argv[1:], "--nproc")
+        sys.exit(subprocess.call(torchrun_command(nproc, args)))
     from .learn.train import TrainConfig, train
 
     config = TrainConfig(
@@ -379,6 +411,8 @@ def train_cmd(
         stages=tuple(s for s in stages.split(",") if s),
     )
     summary = train(list(data_dirs), out_dir, config, resume=resume)
+    if summary["rank"] != 0:
+        return
     click.echo(
         f"trained {model_name}: step {summary['steps']} ({summary['trained_steps']} now, "
         f"{summary['seconds']:.1f} s) on {summary['train_frames']} frames -> {out_dir}"

@@ -4,6 +4,9 @@ A run directory holds config.json (everything the run depends on), checkpoint.pt
 and RNG state, written atomically every `checkpoint_every` steps and at the end) and log.jsonl (one
 line per step: step, epoch, each loss term, samples/s). The data order is a permutation per epoch
 drawn from (seed, epoch), so a resumed run continues exactly where the stopped one was.
+
+Under torchrun (or `farsight train --nproc K`) the same loop runs data-parallel (see distributed.py):
+every process draws the same global batch and takes its share; process 0 writes the run directory.
 """
 
 from __future__ import annotations
@@ -73,9 +76,9 @@ def train(
 ) -> dict[str, Any]:
     """Train `config.model` on the training split of `data_dirs`; returns a summary."""
     import torch
-    from tqdm import tqdm
 
     from .. import models
+    from . import distributed
     from .data import DepthFrames, keys_by_city, parse_split
 
     out_dir = Path(out_dir)
@@ -105,9 +108,16 @@ def train(
     if not split.train:
         raise FarsightError(f"split {config.split!r} leaves no training frames")
     device = _device(config.device)
+    ctx = distributed.from_environment(device.type == "cuda")
+    distributed.check_batch(config.batch_size, ctx)
+    if ctx.enabled and device.type == "cuda":
+        device = torch.device("cuda", ctx.local_rank)
     torch.manual_seed(config.seed)
     size = (config.width, config.height)
-    model = models.build(config.model, config.model_config, size, config.lr).to(device)
+    model = models.build(config.model, config.model_config, size, config.lr)
+    if ctx.enabled and device.type == "cuda":
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    model = model.to(device)
     data = DepthFrames(data_dirs, split.train, size, augment=config.augment, seed=config.seed)
     steps_per_epoch = len(_batches(len(data), config.batch_size, config.seed, 0))
     per_stage = config.max_steps if config.max_steps is not None else config.epochs * steps_per_epoch
@@ -125,7 +135,30 @@ def train(
         if ckpt.get("stage"):
             model.set_stage(ckpt["stage"])
         step = int(ckpt["step"])
-        _truncate_log(out_dir / "log.jsonl", step)
+        if ctx.is_main:
+            _truncate_log(out_dir / "log.jsonl", step)
+    if ctx.enabled:
+        distributed.broadcast_state(model)
+        model.gradient_sync = lambda params: distributed.average_gradients(params, ctx.world_size)
+    if ctx.is_main:
+        _write_run_files(out_dir, config, data_dirs, split, size, device, ctx)
+    summary = _loop(
+        model, data, config, stages, per_stage, total, step, steps_per_epoch, out_dir, device, ctx, progress
+    )
+    distributed.barrier_and_leave(ctx)
+    return {
+        **summary,
+        "train_frames": len(split.train),
+        "test_frames": len(split.test),
+        "processes": ctx.world_size,
+        "rank": ctx.rank,
+        "out": str(out_dir),
+    }
+
+
+def _write_run_files(out_dir, config, data_dirs, split, size, device, ctx) -> None:
+    from .. import models
+
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(
         out_dir / "config.json",
@@ -137,11 +170,26 @@ def train(
             "model_config": to_dict(models.config_class(config.model)(**config.model_config)),
             "versions": package_versions(),
             "device": str(device),
+            "processes": ctx.world_size,
         },
     )
     (out_dir / "split.json").write_text(
         json.dumps({"train": list(split.train), "test": list(split.test)}) + "\n"
     )
+
+
+def _loop(
+    model, data, config, stages, per_stage, total, step, steps_per_epoch, out_dir, device, ctx, progress
+):
+    """Train from `step` to `total`; only process 0 writes (log, stage weights, checkpoints)."""
+    import contextlib
+
+    import torch
+    from tqdm import tqdm
+
+    from . import distributed
+
+    ckpt_path = out_dir / "checkpoint.pt"
 
     def save() -> None:
         with atomic_path(ckpt_path) as tmp:
@@ -152,7 +200,7 @@ def train(
                     "optimizers": model.optimizer_state(),
                     "torch_rng": torch.get_rng_state(),
                     "model_name": config.model,
-                    "size": list(size),
+                    "size": [config.width, config.height],
                 },
                 tmp,
             )
@@ -162,11 +210,12 @@ def train(
         initial=step,
         unit="step",
         desc=f"train {config.model}",
-        disable=progress is False or None,
+        disable=progress is False or not ctx.is_main or None,
     )
     t0 = time.perf_counter()
     start = step
-    with open(out_dir / "log.jsonl", "a") as logf:
+    logging_here = open(out_dir / "log.jsonl", "a") if ctx.is_main else contextlib.nullcontext()
+    with logging_here as logf:
         while step < total:
             stage = stages[step // per_stage]
             if stage is not None and model.stage != stage:
@@ -174,13 +223,15 @@ def train(
             epoch, pos = divmod(step, steps_per_epoch)
             data.epoch = epoch
             idx = _batches(len(data), config.batch_size, config.seed, epoch)[pos]
-            items = [data[int(i)] for i in idx]
+            items = [data[int(i)] for i in idx[ctx.rank :: ctx.world_size]]
             batch = {
                 k: torch.stack([it[k] for it in items]).to(device)
                 for k in ("rgb", "depth", "valid", "semantics")
             }
             t_step = time.perf_counter()
             terms = model.train_step(batch)
+            if ctx.enabled:
+                terms = distributed.average_terms(terms, ctx.world_size)
             step += 1
             rate = len(idx) / max(time.perf_counter() - t_step, 1e-9)
             entry = {
@@ -190,10 +241,12 @@ def train(
                 **terms,
                 "samples_per_s": rate,
             }
-            logf.write(json.dumps(entry) + "\n")
-            logf.flush()
             bar.update(1)
             bar.set_postfix(loss=f"{terms['loss']:.4f}")
+            if not ctx.is_main:
+                continue
+            logf.write(json.dumps(entry) + "\n")
+            logf.flush()
             if stage is not None and step % per_stage == 0:
                 (out_dir / "stages").mkdir(exist_ok=True)
                 with atomic_path(out_dir / "stages" / f"{stage}.pt") as tmp:
@@ -201,15 +254,7 @@ def train(
             if step % config.checkpoint_every == 0 or step == total:
                 save()
     bar.close()
-    seconds = time.perf_counter() - t0
-    return {
-        "steps": step,
-        "trained_steps": step - start,
-        "seconds": seconds,
-        "train_frames": len(split.train),
-        "test_frames": len(split.test),
-        "out": str(out_dir),
-    }
+    return {"steps": step, "trained_steps": step - start, "seconds": time.perf_counter() - t0}
 
 
 def _truncate_log(path: Path, step: int) -> None:

@@ -36,6 +36,16 @@ class DepthModel(nn.Module):
                 f"model {self.registry_name} needs images of at least {self.min_size} px a side, got {w}x{h}"
             )
         self.lr = lr
+        self.gradient_sync = None
+        """set by the training loop when it runs on several processes: averages gradients in place"""
+
+    def optimize(self, optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+        """Backpropagate `loss` and step `optimizer` (its gradients averaged over the processes
+        first when training is distributed). Every model's update goes through here."""
+        loss.backward()
+        if self.gradient_sync is not None:
+            self.gradient_sync([p for group in optimizer.param_groups for p in group["params"]])
+        optimizer.step()
 
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """One update on a batch; returns the loss terms (floats) for the log."""

@@ -156,16 +156,14 @@ class DepthPix2Pix(DepthModel):
             + F.binary_cross_entropy_with_logits(d_fake, torch.zeros_like(d_fake))
         )
         self._d.zero_grad(set_to_none=True)
-        loss_d.backward()
-        self._d.step()
+        self.optimize(self._d, loss_d)
         # generator: fool the discriminator and stay close to the truth where it exists
         d_fake = self.discriminator(rgb, fake)
         loss_gan = F.binary_cross_entropy_with_logits(d_fake, torch.ones_like(d_fake))
         loss_l1 = masked_l1(fake, real, valid)
         loss_g = loss_gan + self.config.l1_weight * loss_l1
         self._g.zero_grad(set_to_none=True)
-        loss_g.backward()
-        self._g.step()
+        self.optimize(self._g, loss_g)
         return {
             "loss": float(loss_g.detach()),
             "g_gan": float(loss_gan.detach()),

@@ -102,6 +102,5 @@ class BinnedMultiScaleCNN(DepthModel):
         pred = self(batch["rgb"])
         loss = scale_invariant_log_loss(pred, batch["depth"], batch["valid"], self.config.lam)
         self._opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self._opt.step()
+        self.optimize(self._opt, loss)
         return {"loss": float(loss.detach()), "si_log": float(loss.detach())}

@@ -23,5 +23,24 @@ def expected_depth(logits: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     return (p * centres.view(1, -1, 1, 1)).sum(1, keepdim=True)
 
 
+def masked_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean of `values` over the valid pixels of the batch.
+
+    In data-parallel training the pixel count is the mean count over the processes, so that the
+    processes' averaged gradient is exactly the gradient of the mean over the whole global batch
+    (each process's own count would weight its pixels differently)."""
+    return (values * valid).sum() / _count_over_processes(valid.sum()).clamp_min(1)
+
+
+def _count_over_processes(count: torch.Tensor) -> torch.Tensor:
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return count
+    total = count.detach().to(torch.float64).clone()
+    dist.all_reduce(total)
+    return (total / dist.get_world_size()).to(count.dtype if count.is_floating_point() else torch.float32)
+
+
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    return (torch.abs(pred - target) * valid).sum() / valid.sum().clamp_min(1)
+    return masked_mean(torch.abs(pred - target), valid)

@@ -32,6 +32,7 @@ from torch import nn
 from ..errors import FarsightError
 from . import register
 from .base import DepthModel
+from .losses import masked_mean
 
 # semantic mask order of the paper -> our class ids
 MASK_CLASSES = (1, 4, 2, 3, 0)  # ground, object, building, vegetation, sky
@@ -156,7 +157,7 @@ class MultiModalAE(DepthModel):
             terms["rgb"] = F.mse_loss(out["rgb"], mods["rgb"])
         if "inv_depth" in out:
             v = mods["valid"]
-            terms["depth"] = ((out["inv_depth"] - mods["inv_depth"]) ** 2 * v).sum() / v.sum().clamp_min(1)
+            terms["depth"] = masked_mean((out["inv_depth"] - mods["inv_depth"]) ** 2, v)
         if "sem" in out:
             terms["sem"] = F.binary_cross_entropy(out["sem"], mods["sem"])
         return terms
@@ -211,7 +212,7 @@ class MultiModalAE(DepthModel):
                 y = self.pre_decoders[m](F.relu(self.encoders[m](x[m].reshape(b, -1)))).reshape(b, -1, h, w)
                 if m == "inv_depth":
                     v = mods["valid"]
-                    terms["depth"] = ((y - mods["inv_depth"]) ** 2 * v).sum() / v.sum().clamp_min(1)
+                    terms["depth"] = masked_mean((y - mods["inv_depth"]) ** 2, v)
                 else:
                     terms[m] = F.mse_loss(torch.sigmoid(y), mods[m])
         else:  # semantic: the shared semantic code over the frozen mask encoders
@@ -246,8 +247,7 @@ class MultiModalAE(DepthModel):
         )
         loss = sum(terms.values())
         self._opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self._opt.step()
+        self.optimize(self._opt, loss)
         return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
 
     def optimizers(self):

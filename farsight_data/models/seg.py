@@ -113,8 +113,7 @@ class ConsistentSegmentation(DepthModel):
         cons = consistency_loss(torch.softmax(logits, 1), log_depth(depth), self.config.consistency)
         loss = ce + self.config.lam * cons
         self._opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self._opt.step()
+        self.optimize(self._opt, loss)
         return {"loss": float(loss.detach()), "ce": float(ce.detach()), "consistency": float(cons.detach())}
 
 
