@@ -24,31 +24,122 @@ CASES = {
     # name: (style, size_m, steps per trajectory)
     "tiny": ("highrise", 300.0, 10),
     "full": ("highrise", 2400.0, 10),
+    # the scaling curve: the full city's mesh, 4 trajectories x 30 frames (worker start-up amortised)
+    "scale": ("highrise", 2400.0, 30),
 }
+RENDER_CASES = ("tiny", "full")
 
 
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _case_pipeline(name: str, work: Path) -> dict:
-    """render-trajectory end to end (load, upload, ground probe, render, encode, write, hash)."""
+def _city(name: str, work: Path) -> Path:
     from .render.procedural import ProceduralCityConfig, generate_city
-    from .render.render_trajectory import RenderTrajectoryConfig, render_trajectories
 
     style, size, steps = CASES[name]
     city_dir = work / f"city-{name}"
     if not (city_dir / "city.json").exists():
         generate_city(ProceduralCityConfig(style=style, size_m=size, seed=0, steps=steps), city_dir)
+    return city_dir
+
+
+def _case_pipeline(name: str, work: Path) -> dict:
+    """render-trajectory end to end (load, upload, ground probe, render, encode, write, hash).
+    name: CASE or CASE:WORKERS (default 1: this process)."""
+    from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
+
+    case, _, workers = name.partition(":")
+    city_dir = _city(case, work)
     t0 = time.perf_counter()
     summary = render_trajectories(
-        city_dir, work / f"ds-{name}", None, RenderTrajectoryConfig(), overwrite=True, progress=False
+        city_dir,
+        work / f"ds-{case}",
+        None,
+        RenderTrajectoryConfig(),
+        overwrite=True,
+        progress=False,
+        execution=Execution(workers=int(workers or 1)),
     )
     seconds = time.perf_counter() - t0
     return {
         "frames": summary.frames_rendered,
         "seconds": seconds,
         "fps": summary.frames_rendered / seconds,
+        "workers": int(workers or 1),
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _case_bare_renderer(name: str, work: Path) -> dict:
+    """The bare render loop: our renderer's three passes (RGB, labels, precise depth) over the same
+    poses, nothing else (no encoding, no files). Setup (mesh load and upload) is timed apart."""
+    from .city import load_city
+    from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
+    from .render.trajectory import GroundProbe, trajectory_poses
+
+    city = load_city(_city(name, work))
+    t0 = time.perf_counter()
+    meshes = load_city_meshes(city)
+    renderer = CityRenderer(city, RenderConfig(), meshes)
+    setup = time.perf_counter() - t0
+    probe = GroundProbe(city, meshes)
+    poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
+    t0 = time.perf_counter()
+    for pose in poses:
+        renderer.render(pose)
+    seconds = time.perf_counter() - t0
+    return {
+        "frames": len(poses),
+        "fps": len(poses) / seconds,
+        "setup_seconds": setup,
+        "fps_with_setup": len(poses) / (seconds + setup),
+        "triangles": renderer.triangles,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+TILE_POSES = 4
+
+
+def _case_tiling(name: str, work: Path) -> dict:
+    """Frame time and memory of a huge mesh: the full city with every triangle subdivided K times
+    (x4 triangles each), rendered with or without tiles. name: K:TILE_M."""
+    from .city import load_city
+    from .render.renderer import CityRenderer, LabelledMesh, RenderConfig, load_city_meshes
+    from .render.trajectory import GroundProbe, trajectory_poses
+
+    k, _, tile = name.partition(":")
+    city = load_city(_city("full", work))
+    meshes = load_city_meshes(city)
+    probe = GroundProbe(city, meshes)
+    trajectories = city.trajectories
+    poses = [trajectory_poses(city, t, probe, 0)[5] for t in trajectories][:TILE_POSES]
+    del probe
+    t0 = time.perf_counter()
+    for _ in range(int(k)):
+        meshes = [LabelledMesh(m.name, m.mesh.subdivide(), m.class_id) for m in meshes]
+    subdivide = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    renderer = CityRenderer(city, RenderConfig(tile_m=float(tile)), meshes)
+    setup = time.perf_counter() - t0
+    triangles = renderer.triangles
+    del meshes
+    renderer.render(poses[0])  # warm-up (shader compilation, first upload)
+    renderer.tiles_drawn.clear()
+    t0 = time.perf_counter()
+    for pose in poses:
+        renderer.render(pose)
+    seconds = time.perf_counter() - t0
+    tiles = len(renderer._tile_meshes)
+    return {
+        "triangles": triangles,
+        "tile_m": float(tile),
+        "tiles": tiles,
+        "tiles_drawn_mean": float(sum(renderer.tiles_drawn) / len(poses)) if tiles else None,
+        "frame_ms": 1000 * seconds / len(poses),
+        "subdivide_seconds": subdivide,
+        "setup_seconds": setup,
         "peak_rss_mb": _peak_rss_mb(),
     }
 
@@ -285,9 +376,10 @@ def _case_mae_latency(name: str, work: Path) -> dict:
     return out
 
 
-def _run_one(kind: str, name: str, work: Path) -> dict:
+def _run_one(kind: str, name: str, work: Path, cores: int | None = None) -> dict:
+    pin = ["--cores", str(cores)] if cores else []
     out = subprocess.run(
-        [sys.executable, "-m", "farsight_data.bench", "--one", kind, name, "--work", str(work)],
+        [sys.executable, "-m", "farsight_data.bench", "--one", kind, name, "--work", str(work), *pin],
         capture_output=True,
         text=True,
         check=False,
@@ -302,27 +394,101 @@ def machine() -> str:
     return f"{platform.node()} ({cores} cores, {arch}, Python {py})"
 
 
-def run_all(work: Path) -> list[dict]:
+GROUPS = ("render", "tiling", "other")
+
+
+def run_all(work: Path, only: str | None = None) -> list[dict]:
+    """Every benchmark (or one group of them), each row stamped with its group, machine and date."""
     rows = []
-    for name in CASES:
-        # pipeline first also builds the city; bare then pipeline again, so both run warm
-        _run_one("pipeline", name, work)
-        bare = _run_one("bare", name, work)
-        pipe = _run_one("pipeline", name, work)
+    render = _render_rows(work) if only in (None, "render", "other") else []
+    if only in (None, "render"):
+        rows += [{**r, "group": "render"} for r in render]
+    if only in (None, "tiling"):
+        rows += [{**r, "group": "tiling"} for r in _tiling_rows(work)]
+    if only in (None, "other"):
+        rows += [{**r, "group": "other"} for r in _other_rows(work, render)]
+    stamp = {"machine": machine(), "date": dt.date.today().isoformat()}
+    return [{**r, **stamp} for r in rows]
+
+
+def _render_rows(work: Path) -> list[dict]:
+    rows = []
+    for name in RENDER_CASES:
+        # on one core (pinned, llvmpipe on one thread): the pipeline against the bare render loop;
+        # pipeline first also builds the city; bare loops then pipeline again, so all run warm
+        _run_one("pipeline", name, work, cores=1)
+        loop = _run_one("bare-renderer", name, work, cores=1)
+        bare = _run_one("bare", name, work, cores=1)
+        pipe = _run_one("pipeline", name, work, cores=1)
         rows.append(
             {
-                "what": f"render-trajectory, {name} city "
-                f"({bare['triangles']} triangles, {bare['frames']} frames)",
+                "what": f"render-trajectory on one core, {name} city "
+                f"({bare['triangles']} triangles, {bare['frames']} frames, --workers 1)",
                 "figure": f"{pipe['fps']:.2f} frames/s, peak RSS {pipe['peak_rss_mb']:.0f} MB",
-                "reference": f"bare pyrender loop {bare['fps']:.2f} frames/s "
-                f"({bare['fps_with_setup']:.2f} with {bare['setup_seconds']:.1f} s mesh load+upload), "
-                f"peak RSS {bare['peak_rss_mb']:.0f} MB",
-                "ratio": pipe["fps"] / bare["fps"],
-                "ratio_with_setup": pipe["fps"] / bare["fps_with_setup"],
+                "reference": f"bare render loop (the same three passes, no encoding or files) "
+                f"{loop['fps']:.2f} frames/s "
+                f"({loop['fps_with_setup']:.2f} with {loop['setup_seconds']:.1f} s mesh load+upload); "
+                f"pyrender's two plain passes {bare['fps']:.2f} frames/s "
+                f"(pipeline / that = {pipe['fps'] / bare['fps']:.2f})",
+                "ratio": pipe["fps"] / loop["fps"],
+                "ratio_with_setup": pipe["fps"] / loop["fps_with_setup"],
+                "target": ">= 0.8",
                 "pipeline": pipe,
-                "bare": bare,
+                "bare": {**bare, "renderer_loop": loop},
             }
         )
+    cores = len(os.sched_getaffinity(0))
+    _run_one("pipeline", "scale:1", work, cores=1)  # builds the city
+    # N workers on N cores (pinned; each worker's llvmpipe on one thread)
+    curve = {n: _run_one("pipeline", f"scale:{n}", work, cores=n) for n in range(1, cores + 1)}
+    one = curve[1]["fps"]
+    frames = curve[1]["frames"]
+    rows.append(
+        {
+            "what": f"render-trajectory --workers N on N cores, full city mesh, {frames} frames "
+            "(scaling curve, process start-up included)",
+            "figure": ", ".join(f"N={n}: {r['fps']:.2f} frames/s" for n, r in curve.items()),
+            "reference": f"N=1 {one:.2f} frames/s; ideal N x that",
+            "ratio": curve[cores]["fps"] / one,
+            "ratio_with_setup": curve[cores]["fps"] / one,
+            "target": f"close to {cores} (the speed-up at N={cores})",
+            "pipeline": {str(n): r for n, r in curve.items()},
+            "bare": {"opengl": rows[0]["bare"]["opengl"]},
+        }
+    )
+    return rows
+
+
+TILING_SUBDIVISIONS = (1, 2, 3)  # 4x triangles each: ~1.3M, 5.1M, 20.5M from the 320k-triangle city
+
+
+def _tiling_rows(work: Path) -> list[dict]:
+    rows = []
+    for k in TILING_SUBDIVISIONS:
+        plain = _run_one("tiling", f"{k}:0", work)
+        tiled = _run_one("tiling", f"{k}:500", work)
+        rows.append(
+            {
+                "what": f"huge mesh, {plain['triangles'] / 1e6:.1f}M triangles (full city subdivided {k}x), "
+                f"500 m tiles, {TILE_POSES} street-level frames",
+                "figure": f"{tiled['frame_ms']:.0f} ms/frame, {tiled['tiles_drawn_mean']:.0f} of "
+                f"{tiled['tiles']} tiles drawn, peak RSS {tiled['peak_rss_mb']:.0f} MB, "
+                f"upload {tiled['setup_seconds']:.1f} s",
+                "reference": f"untiled {plain['frame_ms']:.0f} ms/frame, "
+                f"peak RSS {plain['peak_rss_mb']:.0f} MB, "
+                f"upload {plain['setup_seconds']:.1f} s",
+                "ratio": plain["frame_ms"] / tiled["frame_ms"],
+                "ratio_with_setup": plain["frame_ms"] / tiled["frame_ms"],
+                "target": "> 1 (speed-up from tiling)",
+                "pipeline": tiled,
+                "bare": plain,
+            }
+        )
+    return rows
+
+
+def _other_rows(work: Path, rows: list[dict]) -> list[dict]:
+    rows, start = list(rows), len(rows)
     cost = _run_one("depth-cost", "full", work)
     rows.append(
         {
@@ -389,13 +555,22 @@ def run_all(work: Path) -> list[dict]:
             "bare": {"opengl": rows[0]["bare"]["opengl"], **bare_sfm},
         }
     )
-    return rows
+    return rows[start:]
+
+
+def merge_rows(new: list[dict], out_json: Path) -> list[dict]:
+    """The new rows, with the rows of other groups kept from an earlier bench.json (--only)."""
+    groups = {r["group"] for r in new}
+    old = json.loads(out_json.read_text())["results"] if out_json.exists() else []
+    kept = [r for r in old if r.get("group") not in groups and "machine" in r]
+    merged = kept + new
+    return sorted(merged, key=lambda r: GROUPS.index(r["group"]) if r.get("group") in GROUPS else 99)
 
 
 def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
     date = dt.date.today().isoformat()
     who = machine()
-    gl = rows[0]["bare"]["opengl"] if rows else {}
+    gl = next((r["bare"]["opengl"] for r in rows if "opengl" in r.get("bare", {})), {})
     data = {"date": date, "machine": who, "opengl": gl, "results": rows}
     out_json.write_text(json.dumps(data, indent=2) + "\n")
     lines = [
@@ -416,17 +591,27 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
             ratio += f" (target {r['target']})"
         elif r["ratio_with_setup"] != r["ratio"]:
             ratio += f" ({r['ratio_with_setup']:.2f} vs. loop + setup)"
-        lines.append(f"| {r['what']} | {who} | {date} | {r['figure']} | {r['reference']} | {ratio} |")
+        lines.append(
+            f"| {r['what']} | {r['machine']} | {r['date']} | {r['figure']} | {r['reference']} | {ratio} |"
+        )
     lines += [
         "",
-        "- *figure*: `render_trajectories` end to end: city load, scene upload, ground ray casts, both",
-        "  render passes, PNG/EXR encoding (on a worker thread), tar writing, sha256, progress records.",
-        "- *reference*: pyrender's colour+depth pass and label pass over the same scene and poses,",
-        "  nothing else.",
-        "- *ratio* = pipeline frames/s / reference frames/s (1.0 = no overhead); for the precise depth row,",
-        "  (RGB pass + precise depth pass) time / plain RGB+depth pass time, measured interleaved per frame.",
-        "- The pipeline renders three passes per frame (RGB, labels, precise depth); the bare loop renders",
-        "  pyrender's RGB+depth pass and the label pass, so the precise depth pass is part of the overhead.",
+        "- *render-trajectory on one core*: the process pinned to one core (sched_setaffinity) and",
+        "  llvmpipe to one raster thread (LP_NUM_THREADS=1). Figure: `render_trajectories` end to end",
+        "  (city load, scene upload, ground ray casts, three render passes, PNG/EXR encoding on a worker",
+        "  thread, tar writing, sha256, progress records). Reference: the bare render loop, our",
+        "  renderer's three passes (RGB, labels, precise depth) over the same poses and nothing else;",
+        "  ratio = pipeline frames/s / loop frames/s (1.0 = no overhead). pyrender's two plain passes",
+        "  (RGB+24-bit depth, labels) are shown too: against them the precise depth pass is overhead.",
+        "- *scaling curve*: `--workers N` processes, unpinned, on the full city; ratio = speed-up at the",
+        "  machine's core count.",
+        "- *precise depth*: (RGB pass + precise depth pass) time / plain RGB+depth pass time, interleaved",
+        "  per frame.",
+        "- *huge mesh*: the full city with every triangle subdivided (textures kept), rendered from",
+        "  street-level poses; ratio = untiled ms/frame / tiled ms/frame. Peak RSS includes the",
+        "  subdivision itself.",
+        "- `python -m farsight_data.bench --only render|tiling|other` reruns one group and keeps the",
+        "  other rows (with their own machine and date).",
         "",
     ]
     out_md.parent.mkdir(parents=True, exist_ok=True)
@@ -439,12 +624,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--work", type=Path, default=Path(".bench"))
     parser.add_argument("--out-md", type=Path, default=Path("docs/benchmarks.md"))
     parser.add_argument("--out-json", type=Path, default=Path("bench.json"))
+    parser.add_argument("--only", choices=GROUPS, help="Run one group; keep the other rows of bench.json.")
+    parser.add_argument("--cores", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    if args.cores:
+        # before OpenGL is loaded: llvmpipe sizes its thread pool when it starts
+        os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[: args.cores]))
+        os.environ["LP_NUM_THREADS"] = str(args.cores)
     if args.one:
         kind, name = args.one
         cases = {
             "pipeline": _case_pipeline,
+            "bare-renderer": _case_bare_renderer,
+            "tiling": _case_tiling,
             "bare": _case_bare,
             "depth-cost": _case_depth_cost,
             "build": _case_build,
@@ -457,7 +650,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     args.work.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=args.work):
-        rows = run_all(args.work)
+        rows = merge_rows(run_all(args.work, args.only), args.out_json)
     write_reports(rows, args.out_md, args.out_json)
     for r in rows:
         print(f"{r['what']}: {r['figure']}; {r['reference']}; ratio {r['ratio']:.2f}")

@@ -118,6 +118,12 @@ def procedural_city(out_dir: Path, seed: int, style: str, size_m: float, steps: 
 @click.option("--far-m", default=1000.0, show_default=True)
 @click.option("--samples-per-shard", default=100, show_default=True)
 @click.option(
+    "--tile-m",
+    type=float,
+    help="Cut the mesh into square tiles of this side and draw only those a frame can see "
+    "(0: never) [default: 500 m tiles for meshes of more than 2M triangles].",
+)
+@click.option(
     "--range/--no-range",
     "write_range",
     default=False,
@@ -146,6 +152,7 @@ def render_trajectory(
     near_m,
     far_m,
     samples_per_shard,
+    tile_m,
     write_range,
     overwrite,
 ) -> None:
@@ -167,7 +174,7 @@ def render_trajectory(
     city = load_city(city_dir)
     specs = resolve_trajectories(city, start, end, steps, height_m, all_)
     config = RenderTrajectoryConfig(
-        render=RenderConfig(near_m=near_m, far_m=far_m, gl=gl),
+        render=RenderConfig(near_m=near_m, far_m=far_m, gl=gl, tile_m=tile_m),
         jitter=JitterConfig(yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg),
         seed=seed,
         samples_per_shard=samples_per_shard,

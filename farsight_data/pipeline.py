@@ -25,10 +25,27 @@ from .fileio import read_json, write_json_atomic
 
 @dataclass(frozen=True)
 class CityStep:
+    """A city: procedural (style, size_m, seed), an existing city directory (dir), or build-city
+    inputs (video or images, with seeds). Paths are relative to the directory `farsight run` runs in."""
+
     name: str
     style: str = "highrise"
     size_m: float = 300.0
     seed: int = 0
+    frames: int | None = None
+    """frames rendered in this city, spread evenly over its trajectories (default: render.steps each)"""
+    dir: str | None = None
+    """an existing city directory (e.g. made by farsight build-city)"""
+    video: str | None = None
+    images: str | None = None
+    seeds: str | None = None
+    """city_seeds/<city>.toml for build-city (with video or images)"""
+
+    @property
+    def source(self) -> str:
+        if self.dir is not None:
+            return "dir"
+        return "build" if (self.video or self.images) else "procedural"
 
 
 @dataclass(frozen=True)
@@ -43,13 +60,27 @@ class RenderStep:
 class ModelStep:
     name: str
     """registered model"""
+    run: str | None = None
+    """name of the run (runs/<run>, reports/<run>); default: the model's name. Two runs of one model
+    (say seg with and without the consistency loss) need two names."""
     width: int = 64
     height: int = 48
     batch_size: int = 4
-    max_steps: int = 10
+    max_steps: int | None = None
+    """None: train for `epochs`"""
+    epochs: int = 1
     lr: float | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     """the model's own config"""
+    stages: tuple[str, ...] = ()
+    """stage-wise models (mae-full, rgb2sd): the stages in order, each for max_steps (or epochs)"""
+    eval_inputs: tuple[str, ...] = ()
+    """mae-* runs: input sets to evaluate with (rgb, rgb,sem, rgb,sparse-depth, ...), one report each;
+    empty: one evaluation with the model's default inputs"""
+
+    @property
+    def run_name(self) -> str:
+        return self.run or self.name
 
 
 @dataclass(frozen=True)
@@ -86,7 +117,38 @@ def load_recipe(path: Path) -> Recipe:
     names = [c.name for c in recipe.cities]
     if len(set(names)) != len(names):
         raise FarsightError(f"{path}: city names must be unique")
+    runs = [m.run_name for m in recipe.models]
+    if len(set(runs)) != len(runs):
+        raise FarsightError(f"{path}: run names must be unique (give two runs of one model a run = name)")
+    for c in recipe.cities:
+        where = f"{path}: city {c.name}"
+        if c.dir is not None and (c.video or c.images or c.seeds):
+            raise FarsightError(f"{where}: give dir, or build-city inputs (video/images and seeds), not both")
+        if c.video and c.images:
+            raise FarsightError(f"{where}: give one of video and images")
+        if bool(c.video or c.images) != bool(c.seeds):
+            raise FarsightError(f"{where}: build-city needs seeds and one of video or images")
+        if c.frames is not None and c.frames < 1:
+            raise FarsightError(f"{where}: frames must be >= 1")
+    for m in recipe.models:
+        if m.max_steps is not None and m.max_steps < 1 or m.epochs < 1:
+            raise FarsightError(f"{path}: model {m.run_name}: max_steps and epochs must be >= 1")
     return recipe
+
+
+def spread_frames(frames: int, n: int) -> list[int]:
+    """`frames` over `n` trajectories, as evenly as whole frames allow (the first ones get the rest)."""
+    return [frames // n + (1 if i < frames % n else 0) for i in range(n)]
+
+
+def _file_key(path: Path, what: str) -> str:
+    from .fileio import sha256_file
+
+    if not path.exists():
+        raise FarsightError(f"{what} {path} does not exist")
+    if path.is_dir():
+        return _key(sorted((p.name, sha256_file(p)) for p in path.iterdir() if p.is_file()))
+    return sha256_file(path)
 
 
 def _key(*parts: Any) -> str:
@@ -112,37 +174,41 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
     datasets, data_keys = [], []
     for c in recipe.cities:
         city_dir, ds_dir = workdir / "cities" / c.name, workdir / "datasets" / c.name
-        ck = _key("city", to_dict(c))
-        cfg = ProceduralCityConfig(
-            style=c.style, size_m=c.size_m, seed=c.seed, steps=recipe.render.steps, name=c.name
-        )
-        steps.append(
-            Step(
-                f"city {c.name}",
-                ck,
-                city_dir / "city.json",
-                lambda cfg=cfg, d=city_dir: generate_city(cfg, d, overwrite=True),
+        if c.source == "dir":
+            city_dir = Path(c.dir)
+            ck = _key("city-dir", _file_key(city_dir / "city.json", f"city {c.name}: dir"))
+        elif c.source == "build":
+            ck = _key("build", _build_inputs_key(c))
+            steps.append(Step(f"build {c.name}", ck, city_dir / "city.json", _builder(c, city_dir)))
+        else:
+            ck = _key("city", to_dict(c))
+            cfg = ProceduralCityConfig(
+                style=c.style, size_m=c.size_m, seed=c.seed, steps=recipe.render.steps, name=c.name
             )
-        )
-        rk = _key("render", ck, to_dict(recipe.render))
+            steps.append(
+                Step(
+                    f"city {c.name}",
+                    ck,
+                    city_dir / "city.json",
+                    lambda cfg=cfg, d=city_dir: generate_city(cfg, d, overwrite=True),
+                )
+            )
+        rk = _key("render", ck, to_dict(recipe.render), c.frames)
         rcfg = RenderTrajectoryConfig(
             seed=recipe.render.seed, samples_per_shard=recipe.render.samples_per_shard
         )
-        steps.append(
-            Step(
-                f"render {c.name}",
-                rk,
-                ds_dir / "dataset.json",
-                lambda d=city_dir, o=ds_dir, r=rcfg: render_trajectories(
-                    d, o, None, r, overwrite=True, progress=False
-                ),
+
+        def do_render(d=city_dir, o=ds_dir, r=rcfg, frames=c.frames):
+            return render_trajectories(
+                d, o, _trajectories(d, recipe.render.steps, frames), r, overwrite=True, progress=False
             )
-        )
+
+        steps.append(Step(f"render {c.name}", rk, ds_dir / "dataset.json", do_render))
         datasets.append(ds_dir)
         data_keys.append(rk)
     eval_keys = []
     for m in recipe.models:
-        run_dir, rep_dir = workdir / "runs" / m.name, workdir / "reports" / m.name
+        run_dir = workdir / "runs" / m.run_name
         tk = _key("train", data_keys, recipe.split, recipe.seed, to_dict(m))
         tcfg = TrainConfig(
             model=m.name,
@@ -152,29 +218,37 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
             height=m.height,
             batch_size=m.batch_size,
             max_steps=m.max_steps,
+            epochs=m.epochs,
+            stages=tuple(m.stages),
             lr=m.lr,
             seed=recipe.seed,
-            checkpoint_every=m.max_steps,
+            checkpoint_every=m.max_steps or 1000,
         )
 
         def do_train(r=run_dir, t=tcfg):
             shutil.rmtree(r, ignore_errors=True)
             return train(datasets, r, t, progress=False)
 
-        steps.append(Step(f"train {m.name}", tk, run_dir / "checkpoint.pt", do_train))
-        ek = _key("eval", tk, to_dict(recipe.eval))
-        steps.append(
-            Step(
-                f"eval {m.name}",
-                ek,
-                rep_dir / "metrics.json",
-                lambda r=run_dir, o=rep_dir: evaluate(datasets, o, run=r, baselines=recipe.eval.baselines),
+        steps.append(Step(f"train {m.run_name}", tk, run_dir / "checkpoint.pt", do_train))
+        for inputs in m.eval_inputs or (None,):
+            report = _report_name(m, inputs)
+            ek = _key("eval", tk, to_dict(recipe.eval), inputs)
+            steps.append(
+                Step(
+                    f"eval {report}",
+                    ek,
+                    workdir / "reports" / report / "metrics.json",
+                    lambda r=run_dir, o=workdir / "reports" / report, i=inputs: evaluate(
+                        datasets, o, run=r, baselines=recipe.eval.baselines, inputs=i
+                    ),
+                )
             )
-        )
-        eval_keys.append(ek)
+            eval_keys.append(ek)
     from .learn.evaluate import compare
 
-    reports = [workdir / "reports" / m.name for m in recipe.models]
+    reports = [
+        workdir / "reports" / _report_name(m, i) for m in recipe.models for i in m.eval_inputs or (None,)
+    ]
     summary = workdir / "reports" / "summary"
     steps.append(
         Step(
@@ -185,6 +259,46 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
         )
     )
     return steps
+
+
+def _report_name(m: ModelStep, inputs: str | None) -> str:
+    return m.run_name if inputs is None else f"{m.run_name}@{inputs.replace(',', '+')}"
+
+
+def _trajectories(city_dir: Path, steps: int, frames: int | None):
+    """The city's trajectories with `steps` frames each, or `frames` in all spread over them."""
+    from .city import TrajectorySpec, load_city
+
+    city = load_city(city_dir)
+    if not city.trajectories:
+        raise FarsightError(f"city {city_dir} lists no trajectories to render")
+    counts = spread_frames(frames, len(city.trajectories)) if frames else [steps] * len(city.trajectories)
+    return tuple(
+        TrajectorySpec(t.start, t.end, n, t.height_m) for t, n in zip(city.trajectories, counts, strict=True)
+    )
+
+
+def _build_inputs_key(c: CityStep) -> list[str]:
+    source = Path(c.video or c.images)
+    return [
+        _file_key(source, f"city {c.name}: video/images"),
+        _file_key(Path(c.seeds), f"city {c.name}: seeds"),
+    ]
+
+
+def _builder(c: CityStep, city_dir: Path):
+    def build():
+        from .reconstruct.build_city import build_city
+
+        return build_city(
+            city_dir,
+            Path(c.seeds),
+            video=Path(c.video) if c.video else None,
+            images=Path(c.images) if c.images else None,
+            overwrite=True,
+        )
+
+    return build
 
 
 def run_recipe(path: Path, dry_run: bool = False, echo=print) -> dict[str, int]:

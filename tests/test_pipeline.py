@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -32,21 +33,27 @@ def test_ci_tiny_runs_then_resumes_then_reruns_only_what_changed(tmp_path):
     recipe = _copy(tmp_path)
     code, lines = _run(["run", str(recipe)])
     assert code == 0, lines
-    assert lines[-1].startswith("ci_tiny: 9 steps run, 0 unchanged")
-    for model in ("cnn", "cgan", "mae-full"):
-        assert (tmp_path / "w" / "reports" / model / "report.md").exists()
+    assert lines[-1].startswith("ci_tiny: 20 steps run, 0 unchanged")
+    reports = tmp_path / "w" / "reports"
+    for run in ("cnn", "cgan", "seg-ce", "seg-lh", "mae-flat", "mae-full@rgb", "mae-full@rgb+sem", "rgb2sd"):
+        assert (reports / run / "report.md").exists(), run
+    assert (tmp_path / "w" / "runs" / "mae-full" / "stages" / "all.pt").exists()
+    seg = [json.loads((reports / r / "metrics.json").read_text()) for r in ("seg-ce", "seg-lh")]
+    assert seg[0] != seg[1]  # two runs of one model, each with its own report
     code, lines = _run(["run", str(recipe)])
     assert code == 0 and lines[-1].startswith(
-        "ci_tiny: 0 steps run, 9 unchanged"
+        "ci_tiny: 0 steps run, 20 unchanged"
     )  # nothing to do, and it says so
     changed = _copy(
         tmp_path, RECIPE.read_text().replace('name = "cgan"\nmax_steps = 3', 'name = "cgan"\nmax_steps = 4')
     )
     code, lines = _run(["run", str(changed), "--dry-run"])
-    assert [ln.split()[0] for ln in lines] == ["skip"] * 4 + ["run"] * 2 + ["skip"] * 2 + ["run"]
+    planned = [ln.split(None, 1) for ln in lines]
+    assert len(planned) == 20
+    assert [name for verb, name in planned if verb == "run"] == ["train cgan", "eval cgan", "report summary"]
     code, lines = _run(["run", str(changed)])
     assert code == 0 and "run   train cgan" in lines and "run   eval cgan" in lines
-    assert lines[-1].startswith("ci_tiny: 3 steps run, 6 unchanged")  # cgan's train and eval, the summary
+    assert lines[-1].startswith("ci_tiny: 3 steps run, 17 unchanged")  # cgan's train and eval, the summary
     assert (tmp_path / "w" / "reports" / "summary" / "report.md").exists()
 
 
@@ -69,4 +76,57 @@ def test_every_shipped_recipe_loads_and_plans(recipe, tmp_path):
     r = load_recipe(recipe)
     steps = plan(r, tmp_path)
     assert [s.name for s in steps][-1] == "report summary"
-    assert len(steps) == 2 * len(r.cities) + 2 * len(r.models) + 1
+    made = sum(c.source != "dir" for c in r.cities)  # procedural or built cities have a step of their own
+    evals = sum(max(1, len(m.eval_inputs)) for m in r.models)
+    assert len(steps) == made + len(r.cities) + len(r.models) + evals + 1
+
+
+def test_a_city_directory_with_frames_spread_over_its_trajectories(tiny_city, tmp_path):
+    from farsight_data.dataset.shards import DatasetReader
+    from farsight_data.pipeline import spread_frames
+
+    assert spread_frames(250, 4) == [63, 63, 62, 62] and sum(spread_frames(7, 3)) == 7
+    recipe = tmp_path / "dir.toml"
+    recipe.write_text(
+        f'''name = "dir"
+workdir = "{tmp_path / "w"}"
+split = "random:0.5"
+[[cities]]
+name = "mine"
+dir = "{tiny_city}"
+frames = 7
+[[models]]
+name = "cnn"
+max_steps = 1
+[eval]
+baselines = ["median"]
+'''
+    )
+    code, lines = _run(["run", str(recipe)])
+    assert code == 0, lines
+    assert not any(ln.startswith("run   city") for ln in lines)  # the directory is used as it is
+    data = DatasetReader(tmp_path / "w" / "datasets" / "mine")
+    assert len(data) == 7 and [t["steps"] for t in data.info["trajectories"]] == [2, 2, 2, 1]
+
+
+@pytest.mark.parametrize(
+    "city, message",
+    [
+        ('dir = "x"\nvideo = "v.mp4"\nseeds = "s.toml"', "not both"),
+        ('video = "v.mp4"', "needs seeds and one of video or images"),
+        ('video = "v.mp4"\nimages = "i"\nseeds = "s.toml"', "one of video and images"),
+        ("frames = 0", "frames must be >= 1"),
+    ],
+)
+def test_bad_city_sources_are_refused(tmp_path, city, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f'name = "b"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nname = "cnn"\n')
+    with pytest.raises(FarsightError, match=message):
+        load_recipe(bad)
+
+
+def test_two_runs_of_one_model_need_two_names(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "b"\n[[cities]]\nname = "c"\n[[models]]\nname = "seg"\n[[models]]\nname = "seg"\n')
+    with pytest.raises(FarsightError, match="run names must be unique"):
+        load_recipe(bad)

@@ -25,6 +25,8 @@ SKY_RGB = (0.62, 0.76, 0.92)
 # quantises to 1.0 (= the cleared value) with far = 1000, so the raster far plane sits 10% further
 # out and the [near, far] cut is made on the exact depth instead.
 RASTER_FAR_MARGIN = 1.1
+TILE_AUTO_TRIANGLES = 2_000_000
+TILE_AUTO_M = 500.0
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,10 @@ class RenderConfig:
     depth: Literal["precise", "zbuffer"] = "precise"
     """precise: float32 eye-space z from a dedicated pass (relative error ~1e-7 to 1000 m);
     zbuffer: pyrender's 24-bit depth buffer (relative error ~ z / near * 2^-24; loses z >= 999.5 m)"""
+    tile_m: float | None = None
+    """split the mesh into square tiles of this side (world metres) and draw only the tiles a frame's
+    frustum reaches within the far plane; 0: never; None: 500 m tiles for meshes of more than
+    TILE_AUTO_TRIANGLES triangles"""
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -54,6 +60,14 @@ class RenderConfig:
             raise FarsightError(f"image size must be positive, got {self.width}x{self.height}")
         if not 0 < self.near_m < self.far_m:
             raise FarsightError(f"need 0 < near < far, got near={self.near_m} far={self.far_m}")
+        if self.tile_m is not None and self.tile_m < 0:
+            raise FarsightError(f"tile size must be >= 0 metres (0: no tiling), got {self.tile_m}")
+
+    def tile_size(self, triangles: int) -> float:
+        """The tile side in metres this config asks for with a mesh of `triangles` (0: no tiling)."""
+        if self.tile_m is None:
+            return TILE_AUTO_M if triangles > TILE_AUTO_TRIANGLES else 0.0
+        return self.tile_m
 
 
 @dataclass
@@ -97,6 +111,79 @@ def load_city_meshes(city: City) -> list[LabelledMesh]:
     return meshes
 
 
+def split_into_tiles(
+    meshes: list[LabelledMesh], model_to_world: np.ndarray, tile_m: float
+) -> list[LabelledMesh]:
+    """Each mesh cut into square world-frame tiles of side `tile_m` (a triangle goes to the tile of its
+    centroid; triangles are never cut, so every pixel sees the same triangle as untiled)."""
+    m2w = np.asarray(model_to_world, dtype=np.float64)
+    tiles = []
+    for m in meshes:
+        centres = m.mesh.triangles_center @ m2w[:3, :3].T + m2w[:3, 3]
+        cells = np.floor(centres[:, :2] / tile_m).astype(np.int64)
+        keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+        order = np.argsort(inverse.ravel(), kind="stable")
+        bounds = np.searchsorted(inverse.ravel()[order], np.arange(len(keys) + 1))
+        normals = m.mesh.vertex_normals if _has_texture(m.mesh) else None
+        for k, (ix, iy) in enumerate(keys):
+            faces = order[bounds[k] : bounds[k + 1]]
+            sub = _face_subset(m.mesh, faces, normals)
+            tiles.append(LabelledMesh(f"{m.name}@{ix:+05d}{iy:+05d}", sub, m.class_id))
+    return tiles
+
+
+def _face_subset(mesh, faces: np.ndarray, vertex_normals: np.ndarray | None):
+    """The triangles `faces` of `mesh` as a mesh of their own. A texture's material (and image) is
+    shared, not copied (trimesh's submesh copies it per piece: 1420 tiles of the full city took
+    3.4 GB); vertex normals come from the whole mesh, so shading at tile borders is unchanged."""
+    import trimesh
+
+    used, inverse = np.unique(mesh.faces[faces], return_inverse=True)
+    vis = mesh.visual
+    kind = getattr(vis, "kind", None)
+    if kind == "texture":
+        visual = trimesh.visual.TextureVisuals(uv=vis.uv[used], material=vis.material)
+    elif kind == "vertex":
+        visual = trimesh.visual.ColorVisuals(vertex_colors=vis.vertex_colors[used])
+    elif kind == "face":
+        visual = trimesh.visual.ColorVisuals(face_colors=vis.face_colors[faces])
+    else:
+        visual = None
+    sub = trimesh.Trimesh(
+        vertices=mesh.vertices[used], faces=inverse.reshape(-1, 3), visual=visual, process=False
+    )
+    if vertex_normals is not None:
+        sub.vertex_normals = vertex_normals[used]
+    return sub
+
+
+class TileCuller:
+    """Which tiles a camera can see: a tile is drawn unless its world box lies wholly outside one side
+    of the view frustum or wholly beyond the raster far plane (conservative: never drops a visible one)."""
+
+    def __init__(self, boxes: np.ndarray, intrinsics: Intrinsics, far_m: float) -> None:
+        self.boxes = boxes  # (T, 2, 3) world min/max corners
+        ix = np.array(
+            [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]]
+        )
+        self.corners = np.stack([boxes[:, ix[:, j], j] for j in range(3)], axis=-1)  # (T, 8, 3)
+        self.far_m = far_m
+        K_inv = np.linalg.inv(intrinsics.K)
+        w, h = intrinsics.width, intrinsics.height
+        rays = [K_inv @ np.array([u, v, 1.0]) for u, v in ((0, 0), (w, 0), (w, h), (0, h))]
+        # inward normals of the four side planes through the camera centre (camera frame)
+        self.side_normals = np.stack([np.cross(rays[i], rays[(i + 1) % 4]) for i in range(4)])
+
+    def visible(self, cam_to_world: np.ndarray) -> np.ndarray:
+        R, c = cam_to_world[:3, :3], cam_to_world[:3, 3]
+        local = (self.corners - c) @ R  # (T, 8, 3) in the camera frame (OpenCV: z forward)
+        outside_side = (local @ self.side_normals.T < 0).all(axis=1).any(axis=1)
+        behind = (local[..., 2] <= 0).all(axis=1)
+        nearest = np.clip(c, self.boxes[:, 0], self.boxes[:, 1])
+        too_far = np.linalg.norm(nearest - c, axis=1) > self.far_m
+        return ~(outside_side | behind | too_far)
+
+
 def world_mesh(city: City, meshes: list[LabelledMesh]):
     """The meshes concatenated into one trimesh.Trimesh in world metres (None when there are none)."""
     import trimesh
@@ -120,15 +207,25 @@ class CityRenderer:
 
         meshes = meshes if meshes is not None else load_city_meshes(city)
         self.triangles = sum(len(m.mesh.faces) for m in meshes)
+        m2w = np.asarray(city.model_to_world, dtype=np.float64)
+        self.tile_m = config.tile_size(self.triangles)
+        if self.tile_m > 0:
+            meshes = split_into_tiles(meshes, m2w, self.tile_m)
         self.scene = pyrender.Scene(bg_color=[*SKY_RGB, 1.0], ambient_light=[0.45, 0.45, 0.48])
         self.seg_node_map = {}
-        m2w = np.asarray(city.model_to_world, dtype=np.float64)
+        boxes = []
+        self._tile_meshes = []
+        materials: dict[int, object] = {}  # one pyrender material (and texture upload) per trimesh one
         for i, m in enumerate(meshes):
-            pm = pyrender.Mesh.from_trimesh(m.mesh, smooth=_has_texture(m.mesh))
+            pm = _pyrender_mesh(pyrender, m.mesh, materials)
             # unique, ordered names: the backend draws nodes sorted by name (deterministic ties)
             node = self.scene.add(pm, name=f"{i:06d}-{m.name}", pose=m2w)
             class_id = m.class_id if m.class_id is not None else UNKNOWN
             self.seg_node_map[node] = [class_id] * 3
+            if self.tile_m > 0:
+                v = m.mesh.vertices @ m2w[:3, :3].T + m2w[:3, 3]
+                boxes.append((v.min(axis=0), v.max(axis=0)))
+                self._tile_meshes.append(pm)
         # daylight: a warm sun from the south-east, a cool fill from the opposite side
         sun = pyrender.DirectionalLight(color=[1.0, 0.97, 0.9], intensity=3.2)
         fill = pyrender.DirectionalLight(color=[0.8, 0.85, 1.0], intensity=1.0)
@@ -138,6 +235,9 @@ class CityRenderer:
         zfar = c.far_m * RASTER_FAR_MARGIN if c.depth == "precise" else c.far_m
         camera = pyrender.IntrinsicsCamera(c.fx, c.fy, c.cx, c.cy, znear=c.near_m, zfar=zfar)
         self._camera_node = self.scene.add(camera, pose=np.eye(4))
+        self._culler = TileCuller(np.array(boxes), c.intrinsics, zfar) if boxes else None
+        self.tiles_drawn: list[int] = []
+        """tiles drawn per rendered frame (tiled meshes only)"""
         self._pyrender = pyrender
         self.gl_info = self._query_gl()
 
@@ -165,6 +265,11 @@ class CityRenderer:
         flags = self._pyrender.RenderFlags
         pose_gl = opencv_to_opengl(cam_to_world)
         self.scene.set_pose(self._camera_node, pose_gl)
+        if self._culler is not None:
+            visible = self._culler.visible(np.asarray(cam_to_world, dtype=np.float64))
+            for pm, shown in zip(self._tile_meshes, visible, strict=True):
+                pm.is_visible = bool(shown)
+            self.tiles_drawn.append(int(visible.sum()))
         if self.config.depth == "precise":
             rgb = self._offscreen.render_color(self.scene, flags=flags.NONE)
             depth = self._offscreen.render_eye_depth(self.scene, pose_gl)
@@ -188,6 +293,23 @@ class CityRenderer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _pyrender_mesh(pyrender, mesh, materials: dict[int, object]):
+    """pyrender.Mesh of a trimesh; textured meshes that share a trimesh material (the tiles of one
+    mesh) share one pyrender material, so its texture is uploaded once."""
+    if not _has_texture(mesh):
+        return pyrender.Mesh.from_trimesh(mesh, smooth=False)
+    key = id(mesh.visual.material)
+    if key not in materials:
+        pm = pyrender.Mesh.from_trimesh(mesh, smooth=True)
+        materials[key] = pm.primitives[0].material
+        return pm
+    # from_trimesh deep-copies a material it is given: hand it a bare one, then put the shared one in
+    pm = pyrender.Mesh.from_trimesh(mesh, material=pyrender.MetallicRoughnessMaterial(), smooth=True)
+    for primitive in pm.primitives:
+        primitive.material = materials[key]
+    return pm
 
 
 def _has_texture(mesh) -> bool:
