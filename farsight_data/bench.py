@@ -441,6 +441,7 @@ def _render_rows(work: Path) -> list[dict]:
     _run_one("pipeline", "scale:1", work, cores=1)  # builds the city
     # N workers on N cores (pinned; each worker's llvmpipe on one thread)
     curve = {n: _run_one("pipeline", f"scale:{n}", work, cores=n) for n in range(1, cores + 1)}
+    loop = _run_one("bare-renderer", "scale", work, cores=1)
     one = curve[1]["fps"]
     frames = curve[1]["frames"]
     rows.append(
@@ -448,12 +449,14 @@ def _render_rows(work: Path) -> list[dict]:
             "what": f"render-trajectory --workers N on N cores, full city mesh, {frames} frames "
             "(scaling curve, process start-up included)",
             "figure": ", ".join(f"N={n}: {r['fps']:.2f} frames/s" for n, r in curve.items()),
-            "reference": f"N=1 {one:.2f} frames/s; ideal N x that",
+            "reference": f"N=1 {one:.2f} frames/s; ideal N x that. On one core N=1 is "
+            f"{one / loop['fps']:.2f} x the bare render loop's {loop['fps']:.2f} frames/s "
+            f"({one / loop['fps_with_setup']:.2f} x with its setup)",
             "ratio": curve[cores]["fps"] / one,
             "ratio_with_setup": curve[cores]["fps"] / one,
             "target": f"close to {cores} (the speed-up at N={cores})",
             "pipeline": {str(n): r for n, r in curve.items()},
-            "bare": {"opengl": rows[0]["bare"]["opengl"]},
+            "bare": {"opengl": rows[0]["bare"]["opengl"], "renderer_loop": loop},
         }
     )
     return rows

@@ -130,3 +130,26 @@ def test_two_runs_of_one_model_need_two_names(tmp_path):
     bad.write_text('name = "b"\n[[cities]]\nname = "c"\n[[models]]\nname = "seg"\n[[models]]\nname = "seg"\n')
     with pytest.raises(FarsightError, match="run names must be unique"):
         load_recipe(bad)
+
+
+def test_build_city_inputs_plan_a_build_step_keyed_by_their_bytes(tmp_path):
+    from farsight_data.pipeline import plan
+
+    video, seeds = tmp_path / "fly.mp4", tmp_path / "seeds.toml"
+    video.write_bytes(b"not really a video")
+    seeds.write_text('city = "c"\n')
+    recipe = tmp_path / "build.toml"
+    recipe.write_text(
+        f'name = "b"\n[[cities]]\nname = "c"\nvideo = "{video}"\nseeds = "{seeds}"\n'
+        '[[models]]\nname = "cnn"\nmax_steps = 1\n'
+    )
+    first = plan(load_recipe(recipe), tmp_path / "w")
+    assert [s.name for s in first][:2] == ["build c", "render c"]
+    assert first[0].output == tmp_path / "w" / "cities" / "c" / "city.json"
+    seeds.write_text('city = "c"\n# edited\n')
+    second = plan(load_recipe(recipe), tmp_path / "w")
+    assert second[0].key != first[0].key and second[1].key != first[1].key  # the render depends on it
+    assert second[2].key != first[2].key
+    video.unlink()
+    with pytest.raises(FarsightError, match="video/images .* does not exist"):
+        plan(load_recipe(recipe), tmp_path / "w")
