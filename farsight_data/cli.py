@@ -398,6 +398,8 @@ def train_cmd(
         if batch_size % nproc:
             raise FarsightError(f"--batch-size {batch_size} does not split evenly over --nproc {nproc}")
         args = _without_option(sys.argv[1:], "--nproc")
+        if "train" not in args:  # called from Python (click's test runner), not from a command line
+            raise FarsightError("--nproc re-runs the farsight command line; call torchrun yourself here")
         sys.exit(subprocess.call(torchrun_command(nproc, args)))
     from .learn.train import TrainConfig, train
 

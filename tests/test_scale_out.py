@@ -136,3 +136,16 @@ def test_overwrite_is_refused_for_one_part(tiny_city, tiny_dataset, tmp_path):
             execution=Execution(workers=1, shard_index=1, num_shards=2),
         )
     assert json.loads(next((out / "parts").glob("*.json")).read_text()) == before
+
+
+def test_render_trajectory_cli_rejects_a_part_out_of_range(tiny_city, tmp_path):
+    from click.testing import CliRunner
+
+    from farsight_data.cli import main
+
+    args = ["render-trajectory", "--city", str(tiny_city), "--all", "--out", str(tmp_path / "o")]
+    result = CliRunner().invoke(main, [*args, "--shard-index", "2", "--num-shards", "2"])
+    assert result.exit_code == 2 and "--shard-index must be in 0..1" in result.output
+    result = CliRunner().invoke(main, [*args, "--backend", "spark"])
+    assert result.exit_code == 2 and "spark" in result.output
+    assert not (tmp_path / "o").exists()
