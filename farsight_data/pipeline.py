@@ -133,7 +133,21 @@ def load_recipe(path: Path) -> Recipe:
     for m in recipe.models:
         if m.max_steps is not None and m.max_steps < 1 or m.epochs < 1:
             raise FarsightError(f"{path}: model {m.run_name}: max_steps and epochs must be >= 1")
+        if m.stages:
+            _check_stages(m, path)
     return recipe
+
+
+def _check_stages(m: ModelStep, path: Path) -> None:
+    """A stage the model does not have fails here, not after the cities are rendered."""
+    from . import models
+
+    try:
+        model = models.build(m.name, dict(m.settings), (m.width, m.height), m.lr)
+        for stage in m.stages:
+            model.set_stage(stage)
+    except FarsightError as exc:
+        raise FarsightError(f"{path}: model {m.run_name}: {exc}") from None
 
 
 def spread_frames(frames: int, n: int) -> list[int]:

@@ -153,3 +153,13 @@ def test_build_city_inputs_plan_a_build_step_keyed_by_their_bytes(tmp_path):
     video.unlink()
     with pytest.raises(FarsightError, match="video/images .* does not exist"):
         plan(load_recipe(recipe), tmp_path / "w")
+
+
+def test_a_stage_the_model_lacks_is_refused_when_the_recipe_loads(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        'name = "b"\n[[cities]]\nname = "c"\n[[models]]\nname = "rgb2sd"\nwidth = 60\nheight = 18\n'
+        'stages = ["channels", "semantic"]\nsettings = { hidden = 32, semantic_code = 8 }\n'
+    )
+    with pytest.raises(FarsightError, match="model rgb2sd: .*no stage 'semantic'"):
+        load_recipe(bad)

@@ -164,7 +164,8 @@ def build_city(
     from .mesh import dense_mesh, face_labels, labelled_scene, load_mesh_file, sparse_poisson_mesh
 
     imported = load_mesh_file(mesh) if mesh is not None else None
-    similarity, report, up = _align(seeds, views, rec, frame_set, config, imported)
+    located = locate_seeds(seeds, views)
+    similarity, report, up = _align(seeds, located, views, rec, frame_set, config, imported)
     lines.append(
         f"align: {report.method}; scale {report.scale_m_per_unit:.6g} m/unit, "
         f"residual RMS {report.residual_rms_m:.3f} m over {report.n_points} points"
@@ -214,7 +215,7 @@ def build_city(
                 f"  warning: no ground plane in the sparse points; assuming level ground "
                 f"{ASSUMED_CAMERA_HEIGHT_M} m below the median camera (z = {ground_plane[2]:.2f})"
             )
-    city_seeds = _city_seeds(seeds, similarity, views, world_mesh, origin)
+    city_seeds = _city_seeds(seeds, located, similarity, world_mesh, origin)
     city = City(
         directory=out_dir,
         name=seeds.city,
@@ -308,18 +309,24 @@ def _mesh_up(mesh) -> np.ndarray:
     return normal
 
 
-def _align(seeds: SeedsFile, views, rec, frame_set, config: BuildCityConfig, mesh=None):
+def locate_seeds(seeds: SeedsFile, views) -> dict[str, object]:
+    """Model positions of the seeds that can be placed in the reconstruction (by name, file order)."""
+    located = {}
+    for s in seeds.seeds.values():
+        loc = locate_seed(s, views)
+        if loc is not None:
+            located[s.name] = loc
+    return located
+
+
+def _align(seeds: SeedsFile, located_seeds, views, rec, frame_set, config: BuildCityConfig, mesh=None):
     if views is not None:
         up = _up(rec, views, config.up)
     elif mesh is not None:
         up = _mesh_up(mesh)
     else:
         up = np.array([0.0, 0.0, 1.0])
-    located = []
-    for s in seeds.seeds.values():
-        loc = locate_seed(s, views)
-        if loc is not None:
-            located.append((s.name, loc))
+    located = list(located_seeds.items())
     if len(located) >= 2:
         names = [n for n, _ in located]
         model = np.array([loc.model for _, loc in located])
@@ -344,12 +351,12 @@ def _align(seeds: SeedsFile, views, rec, frame_set, config: BuildCityConfig, mes
     )
 
 
-def _city_seeds(seeds: SeedsFile, sim, views, world_mesh, origin) -> dict[str, Seed]:
+def _city_seeds(seeds: SeedsFile, located, sim, world_mesh, origin) -> dict[str, Seed]:
     """Every seed with model and world positions; lat/lon-only seeds are placed on the ground."""
     out = {}
     inv = np.linalg.inv(sim.matrix)
     for s in seeds.seeds.values():
-        loc = locate_seed(s, views)
+        loc = located.get(s.name)
         if loc is not None:
             model = loc.model
             world = sim.apply(model[None])[0]
