@@ -252,12 +252,15 @@ def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), layout="constrained")
-    for name, b in curves.items():
+    rows = (len(curves) + 1) // 2  # legend rows below the plots, two columns
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2 + 0.2 * rows), layout="constrained")
+    # more curves than the default cycle's 10 colours: 20 distinct ones
+    colours = plt.cm.tab20(np.arange(len(curves)) % 20) if len(curves) > 10 else [None] * len(curves)
+    for (name, b), colour in zip(curves.items(), colours, strict=True):
         e = np.asarray(b["edges_m"])
         centres = np.sqrt(e[:-1] * e[1:])
-        axes[0].plot(centres, b["rmse"], marker="o", label=name)
-        axes[1].plot(centres, b["abs_rel"], marker="o", label=name)
+        axes[0].plot(centres, b["rmse"], marker="o", label=name, color=colour)
+        axes[1].plot(centres, b["abs_rel"], marker="o", label=name, color=colour)
         axes[2].bar(centres, b["n_pixels"], width=np.diff(e) * 0.8, alpha=0.4, label=name)
     for ax, title in zip(axes, ("RMSE (m)", "absolute relative error", "pixels per bin"), strict=True):
         ax.set_xscale("log")
@@ -266,7 +269,8 @@ def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_yscale("log")
     axes[2].set_yscale("log")
-    axes[0].legend(fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=2, fontsize=8)
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp, format="png", dpi=80)
     plt.close(fig)
@@ -369,10 +373,15 @@ def write_report(metrics: dict, out_md: Path) -> None:
 
 def compare(reports: list[Path], out_dir: Path) -> dict:
     """Several reports on one figure and one table."""
-    curves, results = {}, {}
+    curves, results, seen = {}, {}, {}
     for rep in reports:
         m = read_json(Path(rep) / "metrics.json", "report")
         for name, b in m["by_depth"].items():
+            # a baseline scored on the same test set by several reports appears once
+            fingerprint = json.dumps(m["methods"][name], sort_keys=True)
+            if seen.get(name) == fingerprint:
+                continue
+            seen.setdefault(name, fingerprint)
             label = f"{Path(rep).name}: {name}"
             if b:
                 curves[label] = b
