@@ -16,7 +16,7 @@ import shutil
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from .config import from_mapping, to_dict
 from .errors import FarsightError
@@ -54,6 +54,14 @@ class RenderStep:
     """frames per trajectory"""
     samples_per_shard: int = 100
     seed: int = 0
+    backend: Literal["local", "ray"] = "local"
+    """where to render: local processes or a Ray cluster (how, not what: not part of the step's key)"""
+    workers: int | None = None
+    """render processes or Ray actors (default: all cores / all cluster CPUs; not part of the key)"""
+
+    def key_settings(self) -> dict[str, Any]:
+        """The settings the rendered bytes depend on."""
+        return {k: v for k, v in to_dict(self).items() if k not in ("backend", "workers")}
 
 
 @dataclass(frozen=True)
@@ -182,7 +190,7 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
     from .learn.evaluate import evaluate
     from .learn.train import TrainConfig, train
     from .render.procedural import ProceduralCityConfig, generate_city
-    from .render.render_trajectory import RenderTrajectoryConfig, render_trajectories
+    from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
 
     steps: list[Step] = []
     datasets, data_keys = [], []
@@ -207,15 +215,16 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
                     lambda cfg=cfg, d=city_dir: generate_city(cfg, d, overwrite=True),
                 )
             )
-        rk = _key("render", ck, to_dict(recipe.render), c.frames)
+        rk = _key("render", ck, recipe.render.key_settings(), c.frames)
         rcfg = RenderTrajectoryConfig(
             seed=recipe.render.seed, samples_per_shard=recipe.render.samples_per_shard
         )
 
-        def do_render(d=city_dir, o=ds_dir, r=rcfg, frames=c.frames):
-            return render_trajectories(
-                d, o, _trajectories(d, recipe.render.steps, frames), r, overwrite=True, progress=False
-            )
+        execution = Execution(backend=recipe.render.backend, workers=recipe.render.workers)
+
+        def do_render(d=city_dir, o=ds_dir, r=rcfg, frames=c.frames, x=execution):
+            specs = _trajectories(d, recipe.render.steps, frames)
+            return render_trajectories(d, o, specs, r, overwrite=True, progress=False, execution=x)
 
         steps.append(Step(f"render {c.name}", rk, ds_dir / "dataset.json", do_render))
         datasets.append(ds_dir)

@@ -163,3 +163,19 @@ def test_a_stage_the_model_lacks_is_refused_when_the_recipe_loads(tmp_path):
     )
     with pytest.raises(FarsightError, match="model rgb2sd: .*no stage 'semantic'"):
         load_recipe(bad)
+
+
+def test_how_a_render_runs_is_not_part_of_its_key(tmp_path):
+    from farsight_data.pipeline import plan
+
+    keys = []
+    for extra in ("", "workers = 1\n", 'backend = "ray"\nworkers = 8\n'):
+        path = tmp_path / "r.toml"
+        path.write_text(
+            RECIPE.read_text().replace("samples_per_shard = 8\n", "samples_per_shard = 8\n" + extra)
+        )
+        steps = plan(load_recipe(path), tmp_path / "w")
+        keys.append(next(s.key for s in steps if s.name == "render tiny"))
+    assert keys[0] == keys[1] == keys[2]
+    path.write_text(RECIPE.read_text().replace("samples_per_shard = 8", "samples_per_shard = 4"))
+    assert next(s.key for s in plan(load_recipe(path), tmp_path / "w") if s.name == "render tiny") != keys[0]
