@@ -131,7 +131,7 @@ def _case_tiling(name: str, work: Path) -> dict:
     for pose in poses:
         renderer.render(pose)
     seconds = time.perf_counter() - t0
-    tiles = len(renderer._tile_meshes)
+    tiles = renderer.tiles
     return {
         "triangles": triangles,
         "tile_m": float(tile),
@@ -400,13 +400,12 @@ GROUPS = ("render", "tiling", "other")
 def run_all(work: Path, only: str | None = None) -> list[dict]:
     """Every benchmark (or one group of them), each row stamped with its group, machine and date."""
     rows = []
-    render = _render_rows(work) if only in (None, "render", "other") else []
     if only in (None, "render"):
-        rows += [{**r, "group": "render"} for r in render]
+        rows += [{**r, "group": "render"} for r in _render_rows(work)]
     if only in (None, "tiling"):
         rows += [{**r, "group": "tiling"} for r in _tiling_rows(work)]
     if only in (None, "other"):
-        rows += [{**r, "group": "other"} for r in _other_rows(work, render)]
+        rows += [{**r, "group": "other"} for r in _other_rows(work)]
     stamp = {"machine": machine(), "date": dt.date.today().isoformat()}
     return [{**r, **stamp} for r in rows]
 
@@ -453,7 +452,6 @@ def _render_rows(work: Path) -> list[dict]:
             f"{one / loop['fps']:.2f} x the bare render loop's {loop['fps']:.2f} frames/s "
             f"({one / loop['fps_with_setup']:.2f} x with its setup)",
             "ratio": curve[cores]["fps"] / one,
-            "ratio_with_setup": curve[cores]["fps"] / one,
             "target": f"close to {cores} (the speed-up at N={cores})",
             "pipeline": {str(n): r for n, r in curve.items()},
             "bare": {"opengl": rows[0]["bare"]["opengl"], "renderer_loop": loop},
@@ -481,7 +479,6 @@ def _tiling_rows(work: Path) -> list[dict]:
                 f"peak RSS {plain['peak_rss_mb']:.0f} MB, "
                 f"upload {plain['setup_seconds']:.1f} s",
                 "ratio": plain["frame_ms"] / tiled["frame_ms"],
-                "ratio_with_setup": plain["frame_ms"] / tiled["frame_ms"],
                 "target": "> 1 (speed-up from tiling)",
                 "pipeline": tiled,
                 "bare": plain,
@@ -490,8 +487,8 @@ def _tiling_rows(work: Path) -> list[dict]:
     return rows
 
 
-def _other_rows(work: Path, rows: list[dict]) -> list[dict]:
-    rows, start = list(rows), len(rows)
+def _other_rows(work: Path) -> list[dict]:
+    rows = []
     cost = _run_one("depth-cost", "full", work)
     rows.append(
         {
@@ -501,10 +498,9 @@ def _other_rows(work: Path, rows: list[dict]) -> list[dict]:
             f"(depth pass {cost['depth_pass_ms']:.1f} ms)",
             "reference": f"plain pyrender RGB+depth pass {cost['plain_ms']:.1f} ms/frame",
             "ratio": 1.0 + cost["added"],
-            "ratio_with_setup": 1.0 + cost["added"],
             "target": "<= 1.5 (precise depth adds at most 50%)",
             "pipeline": cost,
-            "bare": {"opengl": rows[0]["bare"]["opengl"]},
+            "bare": {},
         }
     )
     from . import models
@@ -519,10 +515,9 @@ def _other_rows(work: Path, rows: list[dict]) -> list[dict]:
                 "from memory "
                 f"(decode + resize once: {t['decode_frames_per_s']:.0f} frames/s)",
                 "ratio": t[t["sizes"][1]] / t["loader_samples_per_s"],
-                "ratio_with_setup": t[t["sizes"][1]] / t["loader_samples_per_s"],
                 "target": "well under 1: the loader does not limit training",
                 "pipeline": t,
-                "bare": {"opengl": rows[0]["bare"]["opengl"]},
+                "bare": {},
             }
         )
     lat = _run_one("mae-latency", "-", work)
@@ -532,10 +527,9 @@ def _other_rows(work: Path, rows: list[dict]) -> list[dict]:
             "figure": f"{lat['60x18']:.2f} ms at 60x18, {lat['240x72']:.2f} ms at 240x72",
             "reference": "the target: 5 ms per frame at 60x18 (the paper: 40 ms on a GPU of its time)",
             "ratio": lat["60x18"] / 5.0,
-            "ratio_with_setup": lat["60x18"] / 5.0,
             "target": "<= 1 (under 5 ms at 60x18)",
             "pipeline": lat,
-            "bare": {"opengl": rows[0]["bare"]["opengl"]},
+            "bare": {},
         }
     )
     build = _run_one("build", "tiny", work)
@@ -552,13 +546,12 @@ def _other_rows(work: Path, rows: list[dict]) -> list[dict]:
             f"match {bare_sfm['match']:.1f} s + "
             f"map {bare_sfm['map']:.1f} s = {bare_sfm['seconds']:.1f} s",
             "ratio": build["seconds"] / bare_sfm["seconds"],
-            "ratio_with_setup": build["seconds"] / bare_sfm["seconds"],
             "target": "none set (overhead: time of build-city / time of the bare pycolmap calls)",
             "pipeline": build,
-            "bare": {"opengl": rows[0]["bare"]["opengl"], **bare_sfm},
+            "bare": bare_sfm,
         }
     )
-    return rows[start:]
+    return rows
 
 
 def merge_rows(new: list[dict], out_json: Path) -> list[dict]:
@@ -592,7 +585,7 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         ratio = f"{r['ratio']:.3g}"
         if "target" in r:
             ratio += f" (target {r['target']})"
-        elif r["ratio_with_setup"] != r["ratio"]:
+        elif "ratio_with_setup" in r:
             ratio += f" ({r['ratio_with_setup']:.2f} vs. loop + setup)"
         lines.append(
             f"| {r['what']} | {r['machine']} | {r['date']} | {r['figure']} | {r['reference']} | {ratio} |"

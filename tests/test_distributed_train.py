@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -48,6 +49,7 @@ def test_two_gloo_processes_match_one_process(tiny_dataset, tmp_path):
     done = _nproc_cli(tiny_dataset, tmp_path / "two")
     assert done.returncode == 0, done.stderr[-3000:]
     assert "trained rgb2d: step 6" in done.stdout
+    assert json.loads((tmp_path / "two" / "config.json").read_text())["processes"] == 2
     one, two = read_log(tmp_path / "one"), read_log(tmp_path / "two")
     assert [r["step"] for r in two] == list(range(1, STEPS + 1))  # one log, written by process 0
     np.testing.assert_allclose([r["loss"] for r in two], [r["loss"] for r in one], rtol=1e-5)

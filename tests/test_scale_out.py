@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 from hypothesis import given
@@ -34,6 +35,7 @@ def test_worker_processes_match_the_serial_run(tiny_city, tiny_dataset, tmp_path
         tiny_city, tmp_path / "par", None, CONFIG, progress=False, execution=Execution(workers=2)
     )
     assert summary.frames_rendered == 24
+    assert summary.render_pids and os.getpid() not in summary.render_pids  # rendered in worker processes
     assert_same_dataset(tiny_dataset, tmp_path / "par")
 
 
@@ -96,6 +98,7 @@ def test_ray_local_cluster_matches_the_serial_run(tiny_city, tiny_dataset, tmp_p
     finally:
         ray.shutdown()
     assert summary.frames_rendered == 24
+    assert summary.render_pids and os.getpid() not in summary.render_pids  # rendered by Ray actors
     assert_same_dataset(tiny_dataset, tmp_path / "ray")
 
 

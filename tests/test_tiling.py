@@ -29,9 +29,9 @@ def test_tiled_rendering_gives_the_untiled_depth_and_labels(tiny_city):
         reference = [plain.render(p) for p in poses]
     with CityRenderer(city, RenderConfig(tile_m=40.0), meshes) as tiled:
         frames = [tiled.render(p) for p in poses]
-        assert tiled.tile_m == 40.0 and len(tiled._tile_meshes) > 4 * len(meshes)
+        assert tiled.tile_m == 40.0 and tiled.tiles > 4 * len(meshes)
         drawn = np.array(tiled.tiles_drawn)
-    assert (drawn < len(tiled._tile_meshes)).all()  # the frustum cull leaves tiles out of every frame
+    assert (drawn < tiled.tiles).all()  # the frustum cull leaves tiles out of every frame
     for ref, got in zip(reference, frames, strict=True):
         np.testing.assert_array_equal(got.depth_m, ref.depth_m)
         np.testing.assert_array_equal(got.semantics, ref.semantics)

@@ -15,6 +15,7 @@ any scheduler can share one output directory on a shared filesystem: each record
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import shutil
 import time
@@ -98,7 +99,11 @@ class Execution:
 
     @property
     def part_name(self) -> str:
-        return f"part-{self.shard_index:05d}-of-{self.num_shards:05d}"
+        return part_name(self.shard_index, self.num_shards)
+
+
+def part_name(index: int, count: int) -> str:
+    return f"part-{index:05d}-of-{count:05d}"
 
 
 def partition(trajectories: tuple[TrajectorySpec, ...], shard_index: int, num_shards: int):
@@ -119,6 +124,8 @@ class RenderSummary:
     """the part rendered (`part-I-of-K`) when the work was split with --num-shards"""
     parts_waiting: int = 0
     """parts not finished yet (dataset.json is written by the last one)"""
+    render_pids: tuple[int, ...] = ()
+    """the processes that rendered this run's shards"""
 
     def line(self) -> str:
         if self.already_complete:
@@ -133,6 +140,8 @@ class RenderSummary:
             f"in {self.seconds:.1f} s, "
             f"{fps:.2f} frames/s"
         )
+        if len(self.render_pids) > 1:
+            text += f" in {len(self.render_pids)} processes"
         if self.part:
             text += (
                 f"; waiting for {self.parts_waiting} other part(s) to finish"
@@ -300,22 +309,30 @@ def render_trajectories(
         check_key_part(t.start, "seed name")
         check_key_part(t.end, "seed name")
     mine = partition(trajectories, execution.shard_index, execution.num_shards)
+    identity = _identity(city, trajectories, config)
+    all_jobs = _plan(trajectories, config.samples_per_shard)
+    jobs = _plan(mine, config.samples_per_shard)
+    total = sum(len(r) for _, _, r in jobs)
+    part = execution.part_name if execution.partitioned else None
+
+    def already_complete() -> RenderSummary:
+        n = sum(len(r) for _, _, r in all_jobs)
+        return RenderSummary(
+            out_dir, 0, n, len(all_jobs), len(all_jobs), time.perf_counter() - t0, already_complete=True
+        )
+
+    done_path = out_dir / DATASET_JSON
+    if not overwrite and done_path.exists() and read_json(done_path, "dataset").get("identity") == identity:
+        return already_complete()  # before loading the mesh and casting rays for poses
+
     # everything that can fail on bad input happens before the output directory is touched
     meshes = load_city_meshes(city)
     probe = GroundProbe(city, meshes)
     poses = {t.name: trajectory_poses(city, t, probe, config.seed, config.jitter) for t in mine}
     del probe
-    identity = _identity(city, trajectories, config)
     recorded, complete = _prepare_out_dir(out_dir, identity, overwrite, execution)
-    all_jobs = _plan(trajectories, config.samples_per_shard)
-    jobs = _plan(mine, config.samples_per_shard)
-    total = sum(len(r) for _, _, r in jobs)
-    part = execution.part_name if execution.partitioned else None
     if complete:
-        n = sum(len(r) for _, _, r in all_jobs)
-        return RenderSummary(
-            out_dir, 0, n, len(all_jobs), len(all_jobs), time.perf_counter() - t0, already_complete=True
-        )
+        return already_complete()
 
     finished: dict[str, dict[str, Any]] = {}
     todo: list[ShardJob] = []
@@ -329,6 +346,7 @@ def render_trajectories(
             todo.append(ShardJob(name, spec.name, tuple(steps), tuple(poses[spec.name][s] for s in steps)))
     reused = len(finished)
     rendered = 0
+    pids: set[int] = set()
     progress_path = _progress_path(out_dir, execution)
     if todo:
         bar = tqdm(
@@ -349,10 +367,11 @@ def render_trajectories(
                 "file": f"shards/{result.name}",
                 "trajectory": spec_of[result.name],
                 "samples": result.samples,
-                "sha256": sha256_file(final),
+                "sha256": hashlib.sha256(result.data).hexdigest(),
                 "opengl": result.gl_info,
             }
             rendered += result.samples
+            pids.add(result.pid)
             if not per_frame:
                 bar.update(result.samples)
             write_json_atomic(progress_path, {"identity": identity, "shards": finished})
@@ -363,13 +382,8 @@ def render_trajectories(
             _done_part_path(out_dir, part), {"identity": identity, "part": part, "shards": finished}
         )
         progress_path.unlink(missing_ok=True)
-        waiting = [
-            k
-            for k in range(execution.num_shards)
-            if not _done_part_path(
-                out_dir, Execution(shard_index=k, num_shards=execution.num_shards).part_name
-            ).exists()
-        ]
+        count = execution.num_shards
+        waiting = [k for k in range(count) if not _done_part_path(out_dir, part_name(k, count)).exists()]
         if waiting:
             return RenderSummary(
                 out_dir,
@@ -380,6 +394,7 @@ def render_trajectories(
                 time.perf_counter() - t0,
                 part=part,
                 parts_waiting=len(waiting),
+                render_pids=tuple(sorted(pids)),
             )
         finished = _recorded_shards(out_dir, identity)
     missing = [n for n in (shard_name(city.name, s.name, i) for s, i, _ in all_jobs) if n not in finished]
@@ -405,7 +420,16 @@ def render_trajectories(
     write_json_atomic(out_dir / DATASET_JSON, dataset)
     (out_dir / PROGRESS).unlink(missing_ok=True)
     shutil.rmtree(out_dir / PARTS, ignore_errors=True)
-    return RenderSummary(out_dir, rendered, total, len(jobs), reused, time.perf_counter() - t0, part=part)
+    return RenderSummary(
+        out_dir,
+        rendered,
+        total,
+        len(jobs),
+        reused,
+        time.perf_counter() - t0,
+        part=part,
+        render_pids=tuple(sorted(pids)),
+    )
 
 
 def _executor(city: City, city_dir: Path, meshes, config, execution: Execution, todo, bar):

@@ -238,6 +238,8 @@ class CityRenderer:
         self._culler = TileCuller(np.array(boxes), c.intrinsics, zfar) if boxes else None
         self.tiles_drawn: list[int] = []
         """tiles drawn per rendered frame (tiled meshes only)"""
+        self.tiles = len(self._tile_meshes)
+        """tiles the mesh was cut into (0: not tiled)"""
         self._pyrender = pyrender
         self.gl_info = self._query_gl()
 

@@ -44,6 +44,8 @@ class ShardResult:
     """the finished tar"""
     samples: int
     gl_info: dict[str, str]
+    pid: int
+    """the process that rendered it"""
 
 
 def sample_meta(city: City, trajectory: str, step: int, pose: np.ndarray, rc: RenderConfig) -> dict[str, Any]:
@@ -97,7 +99,7 @@ class ShardRenderer:
             if on_frame is not None:
                 on_frame()
         samples = [(key, f.result()) for key, f in futures]
-        return ShardResult(job.name, shard_bytes(samples), len(samples), self.renderer.gl_info)
+        return ShardResult(job.name, shard_bytes(samples), len(samples), self.renderer.gl_info, os.getpid())
 
     def close(self) -> None:
         self._encoder.shutdown()
