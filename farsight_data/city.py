@@ -17,6 +17,7 @@ from .fileio import read_json, write_json_atomic
 from .semantics import UNKNOWN
 
 CITY_FORMAT = "farsight-city/1"
+SHADINGS = ("lit", "unlit")
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,10 @@ class City:
     ground_plane: tuple[float, float, float] | None = None
     """(a, b, c) of z = a x + b y + c in the world frame: the ground where the mesh has none
     (reconstructed cities); None for complete meshes"""
+    shading: str = "lit"
+    """how the RGB pass colours the mesh: lit (sun and fill lights on the materials: procedural and
+    imported meshes) or unlit (the texture as it is: textures taken from footage already hold its
+    light)"""
 
     @property
     def alignment_residual_m(self) -> float | None:
@@ -137,7 +142,14 @@ def load_city(directory: Path) -> City:
         ground_plane=None
         if data.get("ground_plane") is None
         else tuple(float(v) for v in data["ground_plane"]),
+        shading=_shading(data.get("shading", "lit"), where),
     )
+
+
+def _shading(value: Any, where: str) -> str:
+    if value not in SHADINGS:
+        raise FarsightError(f"{where}: field 'shading' must be one of {', '.join(SHADINGS)}, got {value!r}")
+    return value
 
 
 def city_json(city: City) -> dict[str, Any]:
@@ -163,6 +175,7 @@ def city_json(city: City) -> dict[str, Any]:
         "reconstruction": city.reconstruction,
         "semantics": city.semantics,
         "ground_plane": None if city.ground_plane is None else list(city.ground_plane),
+        "shading": city.shading,
         "provenance": city.provenance,
     }
 

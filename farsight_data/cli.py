@@ -248,6 +248,32 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     type=click.Choice(["heuristic", "none"]),
     help="Semantic labels of the mesh faces.",
 )
+@click.option(
+    "--dense",
+    "dense_method",
+    default="auto",
+    show_default=True,
+    type=click.Choice(["auto", "sgbm", "patchmatch", "sparse"]),
+    help="Mesh from dense stereo (auto: PatchMatch with CUDA, else SGBM on the CPU) or from the "
+    "sparse points only.",
+)
+@click.option(
+    "--texture",
+    "texture_method",
+    default="atlas",
+    show_default=True,
+    type=click.Choice(["atlas", "vertex"]),
+    help="Dense meshes: texture atlas from the frames, or the fused points' colours.",
+)
+@click.option("--workers", type=int, help="Processes for per-view depth maps (default: all cores).")
+@click.option(
+    "--backend",
+    default="local",
+    show_default=True,
+    type=click.Choice(["local", "ray"]),
+    help="Run per-view depth maps here or as Ray tasks (the city folder on a shared path).",
+)
+@click.option("--ray-address", help="Ray cluster for --backend ray (default: $RAY_ADDRESS or local).")
 @click.option("--seed", default=0, show_default=True, help="Seed of pycolmap and RANSAC.")
 @click.option(
     "--resume/--overwrite",
@@ -271,15 +297,25 @@ def build_city(
     focal_px,
     up,
     labels,
+    dense_method,
+    texture_method,
+    workers,
+    backend,
+    ray_address,
     seed,
     resume,
 ) -> None:
     """Reconstruct a metric city directory from a video, an image folder or a mesh, and seeds."""
     from .geo.align import AlignConfig
-    from .reconstruct.build_city import BuildCityConfig
+    from .reconstruct.build_city import BuildCityConfig, BuildExecution
     from .reconstruct.build_city import build_city as run
+    from .reconstruct.dense import DenseConfig
     from .reconstruct.frames import FramesConfig
     from .reconstruct.sfm import SfmConfig
+    from .reconstruct.texture import TextureConfig
+
+    if workers is not None and workers < 1:
+        raise FarsightError(f"--workers must be >= 1, got {workers}")
 
     config = BuildCityConfig(
         frames=FramesConfig(fps=fps, max_frames=max_frames),
@@ -289,8 +325,13 @@ def build_city(
         align=AlignConfig(seed=seed),
         up=up,
         labels=labels,
+        dense=DenseConfig(method=dense_method),
+        texture=TextureConfig(method=texture_method),
     )
-    summary = run(out_dir, seeds_path, video, images, mesh, gps_csv, config, overwrite=not resume)
+    execution = BuildExecution(backend=backend, workers=workers, ray_address=ray_address)
+    summary = run(
+        out_dir, seeds_path, video, images, mesh, gps_csv, config, overwrite=not resume, execution=execution
+    )
     for line in summary.lines:
         click.echo(line)
     click.echo(f"city {summary.city.name} -> {out_dir}")

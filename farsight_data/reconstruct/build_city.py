@@ -7,7 +7,10 @@ and settings are unchanged (`resume`), `overwrite` starts again:
 2. sfm/      pycolmap (database.db, sparse/ in COLMAP format, undistorted/ for external densifiers)
 3. align     seeds located in the model (model, frame centre, triangulated pixels) -> similarity to ENU;
              per-frame GPS when fewer than two seeds can be placed
-4. mesh      --mesh (in the reconstruction's frame), else Poisson of the sparse points (CPU)
+4. mesh      --mesh (in the reconstruction's frame); else dense: per-view depth maps in
+             sfm/undistorted/stereo (SGBM on the CPU, PatchMatch with CUDA), fused, Poisson-meshed
+             and cleaned (dense.py), textured from the frames (texture.py); frames too few or too
+             close for stereo: Poisson of the sparse points (coarse), with a warning
 5. city      mesh.glb (one geometry per semantic class) + city.json, written last
 """
 
@@ -31,8 +34,10 @@ from ..geo.align import AlignConfig, align, find_ground, plane_support, up_from_
 from ..geo.geodesy import GeoPoint, enu_to_geodetic, geodetic_to_enu
 from ..geo.locate import locate_seed
 from ..geo.seeds import SeedsFile, load_seeds
+from .dense import DenseConfig
 from .frames import FramesConfig, extract_video_frames, list_image_folder
 from .sfm import SfmConfig, load_views, run_sfm
+from .texture import TextureConfig
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +56,21 @@ class BuildCityConfig:
     labels: Literal["heuristic", "none"] = "heuristic"
     """face labels of the mesh: the heuristic labeller, or none (255 = unknown)"""
     export_undistorted: bool = True
-    """write sfm/undistorted (images + sparse model) for external densification"""
+    """write sfm/undistorted (images + sparse model) for external densification (always written
+    when dense reconstruction runs)"""
+    dense: DenseConfig = field(default_factory=DenseConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
+
+
+@dataclass(frozen=True)
+class BuildExecution:
+    """How build-city's independent work (per-view depth maps) runs; never changes the output."""
+
+    backend: Literal["local", "ray"] = "local"
+    workers: int | None = None
+    """local: processes (None: all cores; 1: this process); ray: one task per view"""
+    ray_address: str | None = None
+    progress: bool | None = None
 
 
 @dataclass
@@ -82,6 +101,7 @@ def build_city(
     gps_csv: Path | None = None,
     config: BuildCityConfig = BuildCityConfig(),
     overwrite: bool = False,
+    execution: BuildExecution = BuildExecution(),
 ) -> BuildSummary:
     out_dir = Path(out_dir)
     if sum(x is not None for x in (video, images)) > 1:
@@ -157,11 +177,13 @@ def build_city(
                 f"({', '.join(f'{k} {v:.1f} s' for k, v in result.seconds.items())})"
             )
         sfm_report = read_json(sfm_dir / "manifest.json", "sfm manifest")
+        sfm_key = key
         views, rec = load_views(sfm_dir / "sparse")
-        if config.export_undistorted and not (sfm_dir / "undistorted").exists():
+        wants_dense = mesh is None and config.dense.method != "sparse"
+        if (config.export_undistorted or wants_dense) and not (sfm_dir / "undistorted").exists():
             _export_undistorted(sfm_dir, frame_set.image_dir)
 
-    from .mesh import dense_mesh, face_labels, labelled_scene, load_mesh_file, sparse_poisson_mesh
+    from .mesh import face_labels, labelled_scene, load_mesh_file
 
     imported = load_mesh_file(mesh) if mesh is not None else None
     located = locate_seeds(seeds, views)
@@ -172,16 +194,15 @@ def build_city(
     )
     lines += [f"  warning: {w}" for w in report.warnings]
 
+    shading = "lit"
     if imported is not None:
         model_mesh = imported
         inputs["mesh"] = sha256_file(mesh)
         mesh_source = f"imported {Path(mesh).name}"
-    elif rec is not None and _has_cuda():
-        model_mesh = dense_mesh(out_dir / "sfm", frame_set.image_dir, out_dir / "mesh_work")
-        mesh_source = "pycolmap dense stereo + fusion + Poisson (CUDA)"
     elif rec is not None:
-        model_mesh = sparse_poisson_mesh(rec, out_dir / "mesh_work")
-        mesh_source = "Poisson of the sparse points (CPU, no CUDA for dense stereo; limited quality)"
+        model_mesh, mesh_source, shading = _reconstructed_mesh(
+            out_dir, frame_set.image_dir, rec, sfm_key, config, execution, lines
+        )
     else:
         raise FarsightError("no mesh: give --mesh, or --video/--images to reconstruct one")
     world_mesh = model_mesh.copy()
@@ -208,6 +229,8 @@ def build_city(
             lines.append(
                 f"ground plane: z = {a:.4f} x + {b:.4f} y + {c:.2f} (used where the mesh has no ground)"
             )
+        elif shading == "unlit":
+            lines.append("ground plane: none in the sparse points (the dense mesh carries the ground)")
         else:
             # no road in the sparse points: assume the footage was filmed at eye height over level ground
             ground_plane = (0.0, 0.0, float(np.median(cams[:, 2]) - ASSUMED_CAMERA_HEIGHT_M))
@@ -231,6 +254,7 @@ def build_city(
         else {k: sfm_report[k] for k in ("registered", "total", "points", "mean_reprojection_error_px")},
         semantics={"source": "geometry-names", "method": config.labels, "geometry_classes": classes},
         ground_plane=ground_plane,
+        shading=shading,
         provenance={
             "generator": "farsight build-city",
             "inputs": inputs,
@@ -242,6 +266,85 @@ def build_city(
     write_city(city)
     write_json_atomic(out_dir / "build.json", {"seeds": str(Path(seeds_path).resolve()), "complete": True})
     return BuildSummary(city, lines)
+
+
+def _reconstructed_mesh(out_dir, image_dir, rec, sfm_key, config, execution, lines):
+    """(mesh in the model frame, description, shading) from the reconstruction: dense and textured
+    when the frames allow stereo, else the sparse Poisson mesh. Reused when its key is unchanged."""
+    import trimesh
+
+    from .dense import TooLittleStereo, dense_mesh_cpu
+    from .mesh import dense_mesh, sparse_poisson_mesh
+    from .texture import texture_mesh
+
+    work = out_dir / "mesh_work"
+    workspace = out_dir / "sfm" / "undistorted"
+    method = config.dense.method
+    if method == "auto":
+        method = "patchmatch" if _has_cuda() else "sgbm"
+    key = _digest(
+        {"sfm": sfm_key, "dense": to_dict(config.dense), "texture": to_dict(config.texture), "method": method}
+    )
+    cached = work / "reconstructed.glb"
+    if _stage_done(work / "stage.json", key) and cached.exists():
+        meta = read_json(work / "stage.json", "mesh stage")
+        lines.append("mesh: unchanged, reused")
+        loaded = trimesh.load(cached, force="mesh", process=False)
+        return loaded, meta["source"], meta["shading"]
+    (work / "stage.json").unlink(missing_ok=True)
+    dense_model = None
+    if method == "sgbm":
+        try:
+            dense_model, report = dense_mesh_cpu(
+                workspace,
+                work,
+                config.dense,
+                execution.backend,
+                execution.workers,
+                execution.ray_address,
+                execution.progress,
+            )
+            s = report.seconds
+            lines.append(
+                f"dense: {report.with_partner}/{report.views} views with depth maps "
+                f"({report.computed} computed, {report.reused} reused), {report.fused_points} fused points, "
+                f"{report.faces} faces (depth {s['depth']:.1f} s, fusion {s['fusion']:.1f} s, "
+                f"mesh {s['mesh']:.1f} s)"
+            )
+            source = "dense: SGBM depth maps (CPU) + COLMAP fusion + Poisson, cleaned"
+        except TooLittleStereo as exc:
+            lines.append(f"  warning: no dense reconstruction ({exc}); using the sparse route")
+            log.warning("no dense reconstruction: %s", exc)
+    elif method == "patchmatch":
+        dense_model = dense_mesh(workspace, work)
+        source = "dense: pycolmap PatchMatch stereo + fusion + Poisson (CUDA)"
+    if dense_model is None:
+        model_mesh = sparse_poisson_mesh(rec, work)
+        source = "Poisson of the sparse points (coarse; vertex colours)"
+        shading = "lit"
+    else:
+        views = _workspace_views(workspace)
+        depth_dir = workspace / "stereo" / "depth_maps"
+        model_mesh, info = texture_mesh(dense_model, views, workspace / "images", config.texture, depth_dir)
+        lines.append(
+            f"texture: {info['faces_seen']}/{info['faces']} faces from {info['views']} frames, "
+            f"{info['atlas_px'][0]}x{info['atlas_px'][1]} atlas"
+        )
+        source += ", textured from the frames"
+        shading = "unlit"
+    scene = trimesh.Scene()
+    scene.add_geometry(model_mesh, geom_name="mesh", node_name="mesh")
+    tmp = work / ".reconstructed.glb.tmp"
+    scene.export(tmp, file_type="glb")
+    tmp.replace(cached)
+    write_json_atomic(work / "stage.json", {"key": key, "source": source, "shading": shading})
+    return model_mesh, source, shading
+
+
+def _workspace_views(workspace: Path):
+    from .dense import load_workspace
+
+    return load_workspace(workspace)[0]
 
 
 def _has_cuda() -> bool:

@@ -1,10 +1,10 @@
-"""The mesh stage: an imported mesh, or a CPU mesh from the sparse points; and face labels.
+"""The mesh stage's fallbacks and labels: an imported mesh, the CUDA PatchMatch route, or a mesh of
+the sparse points; and face labels. The dense CPU route is dense.py.
 
-CPU route (no CUDA for dense stereo): Poisson surface reconstruction (pycolmap.poisson_meshing) of
-the sparse points, with normals from a PCA of each point's neighbours oriented towards a camera that
-sees it, trimmed where point support is low. Quality is limited by the sparse density: walls and the
-ground come out as blobby surfaces. For better meshes, densify the exported undistorted images and
-sparse model with an external tool and come back with --mesh.
+Sparse route (frames too few or too close for stereo): Poisson surface reconstruction
+(pycolmap.poisson_meshing) of the sparse points, with normals from a PCA of each point's neighbours
+oriented towards a camera that sees it, trimmed where point support is low. Quality is limited by
+the sparse density: walls and the ground come out as blobby surfaces.
 
 Labels (a documented heuristic, in the world frame): faces facing up within 0.6 m of the local ground
 are ground; faces higher than 2.5 m above it, or vertical, are building unless green; green faces
@@ -123,28 +123,26 @@ def sparse_poisson_mesh(reconstruction, work_dir: Path, depth: int = 9, trim: fl
     if len(mesh.faces) == 0:
         raise FarsightError("Poisson meshing of the sparse points produced an empty mesh; give --mesh")
     log.warning(
-        "mesh from sparse points only (no CUDA for dense stereo): quality is limited; "
-        "densify sfm/undistorted with an external tool and rerun with --mesh for better depth"
+        "mesh from sparse points only: quality is limited; densify sfm/undistorted with an "
+        "external tool and rerun with --mesh for better depth"
     )
     return mesh
 
 
-def dense_mesh(sfm_dir: Path, image_dir: Path, work_dir: Path):
-    """CUDA only: pycolmap dense stereo (PatchMatch) + fusion + Poisson meshing of the fused points.
+def dense_mesh(workspace: Path, work_dir: Path):
+    """CUDA only: pycolmap dense stereo (PatchMatch) in the undistorted workspace, fusion, Poisson.
 
     Not exercised on these CPU machines (pycolmap.has_cuda is False here); build-city calls it only
-    when pycolmap reports CUDA.
+    when pycolmap reports CUDA. Its maps land in workspace/stereo like the CPU route's.
     """
     import pycolmap
     import trimesh
 
-    dense = work_dir / "dense"
-    if not (dense / "sparse").exists():
-        pycolmap.undistort_images(dense, sfm_dir / "sparse", image_dir)
-    pycolmap.patch_match_stereo(dense)
-    fused = dense / "fused.ply"
-    pycolmap.stereo_fusion(fused, dense)
-    meshed = dense / "meshed-poisson.ply"
+    pycolmap.patch_match_stereo(workspace)
+    fused = Path(workspace) / "stereo" / "fused.ply"
+    pycolmap.stereo_fusion(fused, workspace, output_type="ply")
+    work_dir.mkdir(parents=True, exist_ok=True)
+    meshed = work_dir / "meshed-poisson.ply"
     pycolmap.poisson_meshing(fused, meshed)
     if not meshed.exists() or meshed.stat().st_size < 200:
         raise FarsightError("dense Poisson meshing produced an empty mesh; give --mesh")

@@ -272,11 +272,12 @@ class CityRenderer:
             for pm, shown in zip(self._tile_meshes, visible, strict=True):
                 pm.is_visible = bool(shown)
             self.tiles_drawn.append(int(visible.sum()))
+        colour_flags = flags.FLAT if self.city.shading == "unlit" else flags.NONE
         if self.config.depth == "precise":
-            rgb = self._offscreen.render_color(self.scene, flags=flags.NONE)
+            rgb = self._offscreen.render_color(self.scene, flags=colour_flags)
             depth = self._offscreen.render_eye_depth(self.scene, pose_gl)
         else:
-            rgb, depth = self._offscreen.render(self.scene, flags=flags.NONE)
+            rgb, depth = self._offscreen.render(self.scene, flags=colour_flags)
         seg = self._offscreen.render_color(self.scene, flags=flags.SEG, seg_node_map=self.seg_node_map)
         depth = np.ascontiguousarray(depth, dtype=np.float32)
         # 0 = no surface in [near, far]: the cut is made on the depth we report

@@ -1,0 +1,58 @@
+"""COLMAP's dense-workspace files: depth and normal maps (mvs/mat.cc) and the fusion image list.
+
+A map file is the ASCII header "W&H&C&" followed by little-endian float32 values laid out as a
+numpy (C, H, W) array. Depth <= 0 marks an invalid pixel; normals are unit vectors in the camera
+frame (OpenCV axes) facing the camera. COLMAP back-projects the integer pixel (col, row) with the
+camera's K, i.e. its principal point is 0.5 px less than ours (pixel centres at +0.5): a depth map
+indexed [row, col] is the same array in both conventions.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FarsightError
+from ..fileio import atomic_path
+
+DEPTH_DIR = "stereo/depth_maps"
+NORMAL_DIR = "stereo/normal_maps"
+FUSION_CFG = "stereo/fusion.cfg"
+
+
+def map_name(image_name: str, kind: str = "geometric") -> str:
+    return f"{image_name}.{kind}.bin"
+
+
+def write_map(path: Path, array: np.ndarray) -> None:
+    """(H, W) or (H, W, C) float32 -> COLMAP map file, written atomically."""
+    a = np.asarray(array, dtype="<f4")
+    if a.ndim == 2:
+        a = a[:, :, None]
+    h, w, c = a.shape
+    with atomic_path(Path(path)) as tmp, open(tmp, "wb") as f:
+        f.write(f"{w}&{h}&{c}&".encode())
+        f.write(np.ascontiguousarray(a.transpose(2, 0, 1)).tobytes())
+
+
+def read_map(path: Path) -> np.ndarray:
+    """COLMAP map file -> (H, W) float32 (one channel) or (H, W, C)."""
+    data = Path(path).read_bytes()
+    parts = data.split(b"&", 3)
+    try:
+        w, h, c = (int(p) for p in parts[:3])
+    except ValueError:
+        raise FarsightError(f"{path}: not a COLMAP map file (no W&H&C& header)") from None
+    body = parts[3]
+    if len(body) != 4 * w * h * c:
+        raise FarsightError(f"{path}: {len(body)} bytes of data for a {w}x{h}x{c} map")
+    a = np.frombuffer(body, dtype="<f4").reshape(c, h, w).transpose(1, 2, 0)
+    return np.ascontiguousarray(a[:, :, 0] if c == 1 else a)
+
+
+def write_fusion_cfg(workspace: Path, image_names: list[str]) -> None:
+    path = Path(workspace) / FUSION_CFG
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        tmp.write_text("".join(f"{n}\n" for n in image_names))

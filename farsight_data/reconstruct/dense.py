@@ -1,0 +1,370 @@
+"""The dense stage on the CPU: per-view depth maps -> fused points -> a mesh cleaned of floaters.
+
+Works in COLMAP's dense workspace `sfm/undistorted` (images/, sparse/ with a PINHOLE camera), so
+every intermediate is readable by COLMAP and pycolmap:
+
+1. per-view depth (`stereo.py`: SGBM on pose-rectified pairs with two neighbours, kept where they
+   agree), with normals from the depth, written as `stereo/depth_maps/<image>.geometric.bin` and
+   `stereo/normal_maps/<image>.geometric.bin`. Views are independent jobs run by `executors.map_jobs`
+   (this process, `workers` processes or Ray tasks); a rerun recomputes no finished view
+   (`stereo/dense.json` keeps each view's key: its neighbours and the stereo settings).
+2. fusion: pycolmap's `stereo_fusion` on those maps (a point needs `fusion_min_pixels` views that
+   agree on it: the cross-view consistency filter), `stereo/fused.ply` with normals and colours.
+3. meshing: pycolmap's Poisson reconstruction (an adaptive octree: fine where points are dense
+   near the cameras, coarse far out, which is how the mesh spans 1000 m), then cleaning: faces far
+   from every fused point (relative to the local point spacing) and small components removed.
+
+On CUDA builds of pycolmap, `method="auto"` uses COLMAP's PatchMatch stereo for step 1 instead.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ..config import to_dict
+from ..errors import FarsightError
+from ..fileio import read_json, write_json_atomic
+from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
+from .stereo import StereoConfig, ViewGeometry, choose_neighbours, depth_normals, view_depth
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "stereo/dense.json"
+FUSED = "stereo/fused.ply"
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    method: Literal["auto", "sgbm", "patchmatch", "sparse"] = "auto"
+    """auto: PatchMatch where pycolmap has CUDA, else SGBM; sparse: skip dense (Poisson of the SfM
+    points, coarse)"""
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    min_stereo_views: float = 0.5
+    """fraction of the views that must have a usable stereo partner, else the sparse route"""
+    fusion_max_depth_error: float = 0.02
+    """relative depth difference under which fusion merges pixels of different views"""
+    fusion_min_pixels: int = 3
+    """a fused point needs this many agreeing pixels (from different views)"""
+    poisson_depth: int = 11
+    """Poisson octree depth (its finest cells: the scene's extent / 2^depth)"""
+    poisson_trim: float = 7.0
+    """Poisson density trim (COLMAP's): higher cuts more of the weakly supported surface"""
+    clean_spacing: float = 4.0
+    """faces farther than this many local point spacings from every fused point are removed"""
+    min_component_faces: int = 200
+    """connected pieces with fewer faces are removed (floaters)"""
+    carve_tol: float = 0.03
+    """free-space carving: a face counts as seen through when a view's depth there is farther by
+    more than this fraction"""
+    carve_votes: int = 2
+    """faces seen through by this many views are removed"""
+
+
+@dataclass
+class DenseReport:
+    views: int
+    computed: int
+    reused: int
+    with_partner: int
+    fused_points: int
+    faces: int
+    seconds: dict[str, float]
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+class TooLittleStereo(FarsightError):
+    """The frames are too few or too close together for stereo."""
+
+
+@dataclass(frozen=True)
+class ViewJob:
+    workspace: str
+    view: ViewGeometry
+    neighbours: tuple[ViewGeometry, ...]
+    depth_range: tuple[float, float]
+    config: StereoConfig
+    key: str
+
+
+def load_workspace(workspace: Path):
+    """(views by name, (P, 3) sparse points, name -> indices of the points it sees) of a COLMAP
+    dense workspace (undistorted PINHOLE model in workspace/sparse)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(Path(workspace) / "sparse"))
+    ids = {pid: i for i, pid in enumerate(rec.points3D)}
+    points = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+    views, visible = {}, {}
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        cam = rec.cameras[image.camera_id]
+        K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
+        pose = image.cam_from_world()
+        views[image.name] = ViewGeometry(
+            image.name,
+            K,
+            np.asarray(pose.rotation.matrix()),
+            np.asarray(image.projection_center()),
+            int(cam.width),
+            int(cam.height),
+        )
+        seen = [ids[p.point3D_id] for p in image.points2D if p.has_point3D()]
+        visible[image.name] = np.array(sorted(set(seen)), dtype=np.int64)
+    return views, points, visible
+
+
+def _depth_range(view: ViewGeometry, points: np.ndarray, seen: np.ndarray) -> tuple[float, float]:
+    z = (points[seen] - view.centre) @ view.axis
+    z = z[z > 0]
+    return float(np.percentile(z, 1)) * 0.5, float(np.percentile(z, 99)) * 2.0
+
+
+def plan_views(workspace: Path, config: DenseConfig) -> tuple[list[ViewJob], int]:
+    """The per-view jobs (views with a usable partner) and the number of views in the workspace."""
+    views, points, visible = load_workspace(workspace)
+    partners = choose_neighbours(views, points, visible, config.stereo)
+    jobs = []
+    for name in sorted(views):
+        nbrs = partners.get(name, [])
+        if not nbrs:
+            continue
+        view = views[name]
+        key = hashlib.sha256(
+            json.dumps(
+                {"stereo": to_dict(config.stereo), "view": name, "neighbours": nbrs}, sort_keys=True
+            ).encode()
+        ).hexdigest()
+        jobs.append(
+            ViewJob(
+                str(workspace),
+                view,
+                tuple(views[n] for n in nbrs),
+                _depth_range(view, points, visible[name]),
+                config.stereo,
+                key,
+            )
+        )
+    return jobs, len(views)
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def compute_view(job: ViewJob) -> tuple[str, np.ndarray, np.ndarray]:
+    """(name, depth (H, W), normals (H, W, 3)) of one view; runs in any executor."""
+    images = Path(job.workspace) / "images"
+    ref_image = _read_rgb(images / job.view.name)
+    neighbours = [(v, _read_rgb(images / v.name)) for v in job.neighbours]
+    depth = view_depth(job.view, ref_image, neighbours, job.depth_range, job.config)
+    return job.view.name, depth, depth_normals(depth, job.view.K)
+
+
+def depth_maps(
+    workspace: Path,
+    config: DenseConfig,
+    backend: str = "local",
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool | None = None,
+) -> tuple[list[str], int, int, int]:
+    """Write every view's depth and normal map; returns (views with maps, total views, computed,
+    reused). Raises TooLittleStereo when too few views have a stereo partner."""
+    from tqdm import tqdm
+
+    from ..executors import map_jobs
+
+    workspace = Path(workspace)
+    jobs, total = plan_views(workspace, config)
+    if len(jobs) < max(2, config.min_stereo_views * total):
+        raise TooLittleStereo(
+            f"only {len(jobs)} of {total} views have a partner for stereo (baseline between "
+            f"{config.stereo.min_baseline_ratio:g} and {config.stereo.max_baseline_ratio:g} of the scene "
+            f"depth, at least {config.stereo.min_side_angle_deg:g} degrees off the view direction): "
+            "the frames are too few or too close together"
+        )
+    manifest_path = workspace / MANIFEST
+    done: dict[str, str] = {}
+    if manifest_path.exists():
+        try:
+            done = read_json(manifest_path, "dense manifest").get("views", {})
+        except FarsightError:
+            done = {}
+
+    def finished(job: ViewJob) -> bool:
+        return (
+            done.get(job.view.name) == job.key
+            and (workspace / DEPTH_DIR / map_name(job.view.name)).exists()
+            and (workspace / NORMAL_DIR / map_name(job.view.name)).exists()
+        )
+
+    todo = [j for j in jobs if not finished(j)]
+    kept = {j.view.name: j.key for j in jobs if finished(j)}
+    bar = tqdm(
+        total=len(jobs),
+        initial=len(jobs) - len(todo),
+        unit="view",
+        desc="dense depth",
+        disable=progress is False if progress is not None else None,
+    )
+    keys = {j.view.name: j.key for j in todo}
+    for name, depth, normals in map_jobs(compute_view, todo, backend, workers, ray_address, "dense depth"):
+        write_map(workspace / DEPTH_DIR / map_name(name), depth)
+        write_map(workspace / NORMAL_DIR / map_name(name), normals)
+        kept[name] = keys[name]
+        write_json_atomic(manifest_path, {"views": dict(sorted(kept.items()))})
+        bar.update(1)
+    bar.close()
+    names = sorted(kept)
+    write_fusion_cfg(workspace, names)
+    return names, total, len(todo), len(jobs) - len(todo)
+
+
+def fuse(workspace: Path, config: DenseConfig) -> Path:
+    """pycolmap stereo fusion of the workspace's geometric maps -> stereo/fused.ply."""
+    import pycolmap
+
+    out = Path(workspace) / FUSED
+    tmp = out.with_name(".fused.ply.tmp")
+    options = pycolmap.StereoFusionOptions()
+    options.max_depth_error = config.fusion_max_depth_error
+    options.max_normal_error = 180.0  # normals from depth differences are too noisy to gate on
+    options.min_num_pixels = config.fusion_min_pixels
+    # output_type "ply" writes one file (the default "bin" wants a directory and fails after fusing)
+    pycolmap.stereo_fusion(
+        tmp, workspace, workspace_format="COLMAP", input_type="geometric", options=options, output_type="ply"
+    )
+    if not tmp.exists():
+        raise FarsightError("stereo fusion wrote no points")
+    tmp.replace(out)
+    return out
+
+
+def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz, normals, rgb uint8) of a point-cloud PLY (fused.ply)."""
+    import trimesh
+
+    cloud = trimesh.load(path, process=False)
+    xyz = np.asarray(cloud.vertices, dtype=np.float64)
+    attrs = cloud.metadata.get("_ply_raw", {}).get("vertex", {}).get("data", None)
+    if attrs is not None and "nx" in attrs.dtype.names:
+        normals = np.column_stack([attrs["nx"], attrs["ny"], attrs["nz"]]).astype(np.float64)
+    else:
+        normals = np.zeros_like(xyz)
+    colours = getattr(cloud, "colors", None)
+    rgb = np.asarray(colours)[:, :3].astype(np.uint8) if colours is not None and len(colours) else None
+    if rgb is None:
+        rgb = np.full((len(xyz), 3), 128, np.uint8)
+    return xyz, normals, rgb
+
+
+def poisson_mesh(points_ply: Path, out_ply: Path, depth: int, trim: float):
+    """pycolmap Poisson meshing of an oriented point cloud -> trimesh.Trimesh."""
+    import pycolmap
+    import trimesh
+
+    options = pycolmap.PoissonMeshingOptions()
+    options.depth = depth
+    options.trim = trim
+    tmp = out_ply.with_name(f".{out_ply.name}.tmp.ply")
+    pycolmap.poisson_meshing(points_ply, tmp, options)
+    if not tmp.exists() or tmp.stat().st_size < 200:
+        tmp.unlink(missing_ok=True)
+        raise FarsightError(f"Poisson meshing of {points_ply.name} produced an empty mesh")
+    tmp.replace(out_ply)
+    mesh = trimesh.load(out_ply, process=False)
+    if len(mesh.faces) == 0:
+        raise FarsightError(f"Poisson meshing of {points_ply.name} produced an empty mesh")
+    return mesh
+
+
+def carve_free_space(mesh, workspace: Path, names: list[str], tol: float, min_votes: int):
+    """Remove faces that lie in space the views saw through: a face whose centre projects onto a
+    pixel of `min_votes` or more depth maps whose surface is farther by more than `tol` (relative)
+    stands in front of what those views observed (Poisson's dilation at silhouettes)."""
+    from .colmap_io import read_map
+
+    views, _, _ = load_workspace(workspace)
+    centres = mesh.triangles_center
+    votes = np.zeros(len(centres), np.int32)
+    for name in names:
+        v = views[name]
+        depth = read_map(Path(workspace) / DEPTH_DIR / map_name(name))
+        p = (centres - v.centre) @ v.R.T
+        z = p[:, 2]
+        front = z > 0
+        uv = p[front] @ v.K.T
+        col = np.floor(uv[:, 0] / uv[:, 2]).astype(np.int64)
+        row = np.floor(uv[:, 1] / uv[:, 2]).astype(np.int64)
+        inside = (col >= 0) & (col < depth.shape[1]) & (row >= 0) & (row < depth.shape[0])
+        idx = np.flatnonzero(front)[inside]
+        d = depth[row[inside], col[inside]]
+        votes[idx[(d > 0) & (z[idx] < d * (1 - tol))]] += 1
+    keep = votes < min_votes
+    return mesh.submesh([np.flatnonzero(keep)], append=True, repair=False)
+
+
+def clean_mesh(mesh, points: np.ndarray, spacing_factor: float, min_component_faces: int):
+    """Remove faces farther than `spacing_factor` local point spacings from every point (the
+    surfaces Poisson invents into the sky and across holes), then pieces of few faces."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    # local spacing: distance from each point to its 8th neighbour
+    spacing = tree.query(points, k=min(9, len(points)))[0][:, -1]
+    dist, nearest = tree.query(mesh.triangles_center, k=1)
+    keep = dist <= spacing_factor * np.maximum(spacing[nearest], 1e-9)
+    mesh = mesh.submesh([np.flatnonzero(keep)], append=True, repair=False)
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    counts = np.bincount(labels)
+    big = counts[labels] >= min_component_faces
+    mesh = mesh.submesh([np.flatnonzero(big)], append=True, repair=False)
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def dense_mesh_cpu(
+    workspace: Path,
+    work_dir: Path,
+    config: DenseConfig,
+    backend: str = "local",
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool | None = None,
+):
+    """Steps 1-3 of the module docstring -> (trimesh.Trimesh in the model frame, DenseReport)."""
+    seconds = {}
+    t0 = time.perf_counter()
+    names, total, computed, reused = depth_maps(workspace, config, backend, workers, ray_address, progress)
+    seconds["depth"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fused = fuse(workspace, config)
+    xyz, _, _ = read_ply_points(fused)
+    seconds["fusion"] = time.perf_counter() - t0
+    if len(xyz) < 100:
+        raise TooLittleStereo(f"stereo fusion kept only {len(xyz)} points")
+    t0 = time.perf_counter()
+    work_dir.mkdir(parents=True, exist_ok=True)
+    mesh = poisson_mesh(fused, work_dir / "dense_poisson.ply", config.poisson_depth, config.poisson_trim)
+    mesh = carve_free_space(mesh, workspace, names, config.carve_tol, config.carve_votes)
+    mesh = clean_mesh(mesh, xyz, config.clean_spacing, config.min_component_faces)
+    seconds["mesh"] = time.perf_counter() - t0
+    if len(mesh.faces) == 0:
+        raise TooLittleStereo("the dense mesh is empty after removing floaters")
+    report = DenseReport(total, computed, reused, len(names), len(xyz), len(mesh.faces), seconds)
+    return mesh, report
