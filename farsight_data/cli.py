@@ -130,6 +130,18 @@ def procedural_city(out_dir: Path, seed: int, style: str, size_m: float, steps: 
     show_default=True,
     help="Also write range.exr (distance along the ray).",
 )
+@click.option(
+    "--source-frames",
+    is_flag=True,
+    help="Render at every registered camera of a reconstructed city: the RGB is the real undistorted "
+    "frame, depth and labels come from the mesh (instead of trajectories).",
+)
+@click.option(
+    "--poses",
+    "poses_file",
+    type=click.Path(path_type=Path),
+    help="Render at the cameras of a poses JSON file (cam_to_world, optional K) instead of trajectories.",
+)
 @click.option("--overwrite", is_flag=True, help="Discard an existing dataset at --out.")
 @_user_errors
 def render_trajectory(
@@ -154,6 +166,8 @@ def render_trajectory(
     samples_per_shard,
     tile_m,
     write_range,
+    source_frames,
+    poses_file,
     overwrite,
 ) -> None:
     """Render RGB, metric depth and semantics along trajectories into WebDataset shards.
@@ -164,6 +178,7 @@ def render_trajectory(
     from .city import load_city
     from .render.render_trajectory import (
         Execution,
+        PoseSource,
         RenderTrajectoryConfig,
         render_trajectories,
         resolve_trajectories,
@@ -172,7 +187,13 @@ def render_trajectory(
     from .render.trajectory import JitterConfig
 
     city = load_city(city_dir)
-    specs = resolve_trajectories(city, start, end, steps, height_m, all_)
+    source = None
+    if source_frames or poses_file is not None:
+        if all_ or start or end or steps is not None or height_m is not None:
+            raise FarsightError("--source-frames and --poses take no --all/--from/--to/--steps/--height-m")
+        source, specs = PoseSource(source_frames, poses_file), ()
+    else:
+        specs = resolve_trajectories(city, start, end, steps, height_m, all_)
     config = RenderTrajectoryConfig(
         render=RenderConfig(near_m=near_m, far_m=far_m, gl=gl, tile_m=tile_m),
         jitter=JitterConfig(yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg),
@@ -181,7 +202,9 @@ def render_trajectory(
         write_range=write_range,
     )
     execution = Execution(backend, workers, ray_address, shard_index, num_shards)
-    summary = render_trajectories(city_dir, out_dir, specs, config, overwrite=overwrite, execution=execution)
+    summary = render_trajectories(
+        city_dir, out_dir, specs, config, overwrite=overwrite, execution=execution, source=source
+    )
     click.echo(summary.line())
 
 

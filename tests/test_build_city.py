@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import encode_video
 
 from farsight_data.city import load_city
 from farsight_data.cli import main
@@ -48,21 +49,6 @@ def world_camera_centres(city, out: Path) -> tuple[list[str], np.ndarray]:
     views, _ = load_views(out / "sfm" / "sparse")
     names = sorted(views)
     return names, np.array([(city.model_to_world @ np.append(views[n].centre, 1.0))[:3] for n in names])
-
-
-def encode_video(frames: list[np.ndarray], path: Path, fps: int) -> Path:
-    import av
-
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=fps)
-        stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
-        stream.options = {"crf": "18"}
-        for rgb in frames:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    return path
 
 
 @pytest.fixture(scope="module")

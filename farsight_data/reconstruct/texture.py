@@ -20,6 +20,7 @@ was chosen.
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -161,13 +162,10 @@ def choose_views(best_view, best_score, best_colour, consistency: float) -> np.n
     """(F,) the view that textures each face (-1: none sees it)."""
     valid = best_view >= 0
     masked = np.where(valid[..., None], best_colour, np.nan)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            median = np.nanmedian(masked, axis=1, keepdims=True)
-    deviation = np.nanmax(np.abs(masked - median), axis=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # faces no view sees: all-NaN rows
+        median = np.nanmedian(masked, axis=1, keepdims=True)
+        deviation = np.nanmax(np.abs(masked - median), axis=2)
     consistent = valid & (deviation <= consistency)
     # faces whose views all disagree (e.g. seen twice, once with a car on it): keep the best anyway
     none = ~consistent.any(axis=1) & valid.any(axis=1)

@@ -35,7 +35,8 @@ from ..fileio import (
     sha256_file,
     write_json_atomic,
 )
-from .renderer import RenderConfig, load_city_meshes
+from .pose_sources import trajectory_set
+from .renderer import RenderConfig, load_city_meshes, world_mesh
 from .trajectory import GroundProbe, JitterConfig, trajectory_poses
 from .workers import (
     ShardJob,
@@ -106,8 +107,9 @@ def part_name(index: int, count: int) -> str:
     return f"part-{index:05d}-of-{count:05d}"
 
 
-def partition(trajectories: tuple[TrajectorySpec, ...], shard_index: int, num_shards: int):
-    """The trajectories part `shard_index` of `num_shards` renders: every num_shards-th, from shard_index."""
+def partition(trajectories: tuple, shard_index: int, num_shards: int):
+    """The trajectories (or pose sets) part `shard_index` of `num_shards` renders: every
+    num_shards-th, from shard_index."""
     return tuple(t for i, t in enumerate(trajectories) if i % num_shards == shard_index)
 
 
@@ -186,19 +188,25 @@ def resolve_trajectories(
     return tuple(out)
 
 
-def _plan(
-    trajectories: tuple[TrajectorySpec, ...], per_shard: int
-) -> list[tuple[TrajectorySpec, int, range]]:
+@dataclass(frozen=True)
+class _Unit:
+    """A run of samples planned into shards: a trajectory, or a pose source's set."""
+
+    name: str
+    count: int
+
+
+def _plan(units, per_shard: int) -> list[tuple[_Unit, int, range]]:
     jobs = []
-    for t in trajectories:
-        for i, first in enumerate(range(0, t.steps, per_shard)):
-            jobs.append((t, i, range(first, min(first + per_shard, t.steps))))
+    for t in units:
+        for i, first in enumerate(range(0, t.count, per_shard)):
+            jobs.append((t, i, range(first, min(first + per_shard, t.count))))
     return jobs
 
 
-def _identity(city: City, trajectories, config: RenderTrajectoryConfig) -> dict[str, Any]:
+def _identity(city: City, trajectories, config: RenderTrajectoryConfig, source=None) -> dict[str, Any]:
     """What the dataset's bytes depend on; a rerun may resume only when this is unchanged."""
-    return {
+    identity = {
         "city": {
             "name": city.name,
             "city_json_sha256": sha256_file(city.directory / "city.json"),
@@ -207,6 +215,9 @@ def _identity(city: City, trajectories, config: RenderTrajectoryConfig) -> dict[
         "trajectories": [t.to_json() for t in trajectories],
         "config": to_dict(config),
     }
+    if source is not None:
+        identity["poses"] = source.identity
+    return identity
 
 
 def _progress_path(out_dir: Path, execution: Execution) -> Path:
@@ -284,6 +295,15 @@ def _write_shard_file(path: Path, data: bytes) -> None:
     path.write_bytes(data)
 
 
+@dataclass(frozen=True)
+class PoseSource:
+    """Cameras other than the city's trajectories: the reconstruction's registered frames, or a
+    poses file (see pose_sources.py)."""
+
+    source_frames: bool = False
+    poses_file: Path | None = None
+
+
 def render_trajectories(
     city_dir: Path,
     out_dir: Path,
@@ -292,25 +312,45 @@ def render_trajectories(
     overwrite: bool = False,
     progress: bool | None = None,
     execution: Execution = Execution(),
+    source: PoseSource | None = None,
 ) -> RenderSummary:
-    """Render `trajectories` (default: all of the city's) of the city at `city_dir` into `out_dir`."""
+    """Render `trajectories` (default: all of the city's), or the cameras of `source`, of the city at
+    `city_dir` into `out_dir`."""
     from tqdm import tqdm
+
+    from .pose_sources import poses_file_set, source_frame_set
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     city = load_city(city_dir)
-    trajectories = trajectories if trajectories is not None else city.trajectories
     if config.samples_per_shard < 1:
         raise FarsightError(f"samples per shard must be >= 1, got {config.samples_per_shard}")
     config.render.validate()
     execution.validate()
     check_key_part(city.name, "city name")
+    pose_set = None
+    if source is not None and (source.source_frames or source.poses_file is not None):
+        if source.source_frames and source.poses_file is not None:
+            raise FarsightError("give one of --source-frames and --poses")
+        if trajectories:
+            raise FarsightError("--source-frames and --poses render their own cameras, not trajectories")
+        trajectories = ()
+        if source.source_frames:
+            pose_set = source_frame_set(city)
+        else:
+            pose_set = poses_file_set(source.poses_file, config.render.intrinsics, None)
+    trajectories = trajectories if trajectories is not None else city.trajectories
     for t in trajectories:
         check_key_part(t.start, "seed name")
         check_key_part(t.end, "seed name")
-    mine = partition(trajectories, execution.shard_index, execution.num_shards)
-    identity = _identity(city, trajectories, config)
-    all_jobs = _plan(trajectories, config.samples_per_shard)
+    units = (
+        [_Unit(t.name, t.steps) for t in trajectories]
+        if pose_set is None
+        else [_Unit(pose_set.name, len(pose_set))]
+    )
+    mine = partition(tuple(units), execution.shard_index, execution.num_shards)
+    identity = _identity(city, trajectories, config, pose_set)
+    all_jobs = _plan(units, config.samples_per_shard)
     jobs = _plan(mine, config.samples_per_shard)
     total = sum(len(r) for _, _, r in jobs)
     part = execution.part_name if execution.partitioned else None
@@ -327,9 +367,23 @@ def render_trajectories(
 
     # everything that can fail on bad input happens before the output directory is touched
     meshes = load_city_meshes(city)
-    probe = GroundProbe(city, meshes)
-    poses = {t.name: trajectory_poses(city, t, probe, config.seed, config.jitter) for t in mine}
-    del probe
+    if pose_set is None:
+        probe = GroundProbe(city, meshes)
+        specs = {t.name: t for t in trajectories}
+        sets = {
+            u.name: trajectory_set(
+                u.name, trajectory_poses(city, specs[u.name], probe, config.seed, config.jitter), {}
+            )
+            for u in mine
+        }
+        del probe
+    else:
+        if source.poses_file is not None:
+            bounds = world_mesh(city, meshes).bounds
+            pose_set = poses_file_set(
+                source.poses_file, config.render.intrinsics, (bounds[0][:2], bounds[1][:2])
+            )
+        sets = {pose_set.name: pose_set}
     recorded, complete = _prepare_out_dir(out_dir, identity, overwrite, execution)
     if complete:
         return already_complete()
@@ -343,7 +397,18 @@ def render_trajectories(
         if rec and path.exists() and rec["samples"] == len(steps) and sha256_file(path) == rec["sha256"]:
             finished[name] = rec
         else:
-            todo.append(ShardJob(name, spec.name, tuple(steps), tuple(poses[spec.name][s] for s in steps)))
+            ps = sets[spec.name]
+            todo.append(
+                ShardJob(
+                    name,
+                    spec.name,
+                    tuple(steps),
+                    tuple(ps.poses[s] for s in steps),
+                    tuple(ps.labels[s] for s in steps),
+                    tuple(ps.cameras[s] for s in steps),
+                    tuple(ps.photos[s] for s in steps),
+                )
+            )
     reused = len(finished)
     rendered = 0
     pids: set[int] = set()
@@ -409,6 +474,7 @@ def render_trajectories(
         "n_samples": sum(len(r) for _, _, r in all_jobs),
         "shards": shards,
         "trajectories": [t.to_json() for t in trajectories],
+        "poses": None if pose_set is None else pose_set.identity,
         "identity": identity,
         "provenance": {
             "city_dir": str(Path(city_dir).resolve()),

@@ -19,22 +19,40 @@ from typing import Any
 import numpy as np
 
 from ..city import City, load_city
-from ..dataset.shards import encode_sample, sample_key, shard_bytes
+from ..dataset.shards import encode_sample, shard_bytes
 from ..errors import FarsightError
-from ..semantics import CLASS_NAMES
+from ..executors import cores_available, import_ray, map_processes
+from ..semantics import CLASS_NAMES, UNKNOWN
+from .camera import Intrinsics
+from .pose_sources import camera_config
 from .renderer import CityRenderer, LabelledMesh, RenderConfig, load_city_meshes
+
+PHOTO_MISMATCH = 40.0
+"""source frames: a pixel whose rendered (unlit texture) colour and photo colour, each averaged over
+PHOTO_WINDOW x PHOTO_WINDOW pixels, differ by more than this (grey levels, mean over R, G, B) gets
+depth 0 and label 255: the mesh does not show what the photo shows there (a moving car, a person,
+a reconstruction error)"""
+PHOTO_WINDOW = 7
 
 
 @dataclass(frozen=True)
 class ShardJob:
-    """One shard's worth of frames: a run of consecutive steps of one trajectory."""
+    """One shard's worth of frames: a run of consecutive samples of one pose set (a trajectory,
+    the source frames, a poses file)."""
 
     name: str
-    """shard file name (`<city>-<trajectory>-<index>.tar`)"""
+    """shard file name (`<city>-<set>-<index>.tar`)"""
     trajectory: str
+    """the pose set's name (the sample keys' middle part)"""
     steps: tuple[int, ...]
     poses: tuple[np.ndarray, ...]
     """OpenCV cam_to_world (4, 4) in world metres, one per step"""
+    labels: tuple[str, ...] = ()
+    """each sample key's last part (default: the step, 5 digits)"""
+    cameras: tuple[Intrinsics | None, ...] = ()
+    """per sample: its own intrinsics (None or empty: the render config's)"""
+    photos: tuple[str | None, ...] = ()
+    """per sample: the image whose pixels become the RGB (source frames); None: the render"""
 
 
 @dataclass(frozen=True)
@@ -83,34 +101,84 @@ class ShardRenderer:
         write_range: bool,
         meshes: list[LabelledMesh] | None = None,
     ) -> None:
-        self.city, self.render_config = city, render
-        self.renderer = CityRenderer(city, render, meshes if meshes is not None else load_city_meshes(city))
-        self.rays = render.intrinsics.pixel_rays() if write_range else None
+        self.city, self.render_config, self.write_range = city, render, write_range
+        self._meshes = meshes if meshes is not None else load_city_meshes(city)
+        self._renderers: dict[Intrinsics, CityRenderer] = {}
         self._encoder = ThreadPoolExecutor(max_workers=1)
+
+    def _renderer(self, camera: Intrinsics | None) -> tuple[CityRenderer, RenderConfig]:
+        """The renderer of one camera (one scene upload per distinct camera)."""
+        rc = camera_config(self.render_config, camera)
+        key = rc.intrinsics
+        if key not in self._renderers:
+            self._renderers[key] = CityRenderer(self.city, rc, self._meshes)
+        return self._renderers[key], rc
 
     def render(self, job: ShardJob, on_frame=None) -> ShardResult:
         futures = []
-        for step, pose in zip(job.steps, job.poses, strict=True):
-            frame = self.renderer.render(pose)
-            meta = sample_meta(self.city, job.trajectory, step, pose, self.render_config)
-            rng = range_from_depth(frame.depth_m, self.rays) if self.rays is not None else None
-            future = self._encoder.submit(encode_sample, frame.rgb, frame.depth_m, frame.semantics, meta, rng)
-            futures.append((sample_key(self.city.name, job.trajectory, step), future))
+        n = len(job.steps)
+        labels = job.labels or tuple(f"{s:05d}" for s in job.steps)
+        cameras = job.cameras or (None,) * n
+        photos = job.photos or (None,) * n
+        gl_info: dict[str, str] = {}
+        for step, pose, label, camera, photo in zip(
+            job.steps, job.poses, labels, cameras, photos, strict=True
+        ):
+            renderer, rc = self._renderer(camera)
+            gl_info = renderer.gl_info
+            frame = renderer.render(pose)
+            meta = sample_meta(self.city, job.trajectory, step, pose, rc)
+            rgb, depth, sem = frame.rgb, frame.depth_m, frame.semantics
+            if photo is None:
+                meta["rgb_source"] = "render"
+            else:
+                rgb = _read_photo(photo, rc)
+                mismatch = photo_mismatch(frame.rgb, rgb) & (depth > 0)
+                depth = np.where(mismatch, np.float32(0), depth)
+                sem = np.where(mismatch, np.uint8(UNKNOWN), sem)
+                meta |= {
+                    "rgb_source": "frame",
+                    "frame": Path(photo).name,
+                    "photometric_masked_px": int(mismatch.sum()),
+                    "photometric_threshold": PHOTO_MISMATCH,
+                    "no_surface_px": int((frame.depth_m == 0).sum()),
+                }
+            rays = rc.intrinsics.pixel_rays() if self.write_range else None
+            rng = range_from_depth(depth, rays) if rays is not None else None
+            future = self._encoder.submit(encode_sample, rgb, depth, sem, meta, rng)
+            futures.append((f"{self.city.name}-{job.trajectory}-{label}", future))
             if on_frame is not None:
                 on_frame()
         samples = [(key, f.result()) for key, f in futures]
-        return ShardResult(job.name, shard_bytes(samples), len(samples), self.renderer.gl_info, os.getpid())
+        return ShardResult(job.name, shard_bytes(samples), len(samples), gl_info, os.getpid())
 
     def close(self) -> None:
         self._encoder.shutdown()
-        self.renderer.close()
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
 
 
-def cores_available() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+def _read_photo(path: str, rc: RenderConfig) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        rgb = np.asarray(im.convert("RGB"))
+    if rgb.shape[:2] != (rc.height, rc.width):
+        raise FarsightError(
+            f"{path}: frame is {rgb.shape[1]}x{rgb.shape[0]}, its camera {rc.width}x{rc.height}"
+        )
+    return rgb
+
+
+def photo_mismatch(rendered: np.ndarray, photo: np.ndarray) -> np.ndarray:
+    """(H, W) bool: where the rendered colour and the photo disagree (see PHOTO_MISMATCH)."""
+    from scipy import ndimage
+
+    diff = rendered.astype(np.float32) - photo.astype(np.float32)
+    size = (PHOTO_WINDOW, PHOTO_WINDOW, 1)
+    local = np.abs(ndimage.uniform_filter(diff, size=size, mode="nearest")).mean(axis=2)
+    return local > PHOTO_MISMATCH
 
 
 def render_serial(
@@ -146,31 +214,17 @@ def _render_in_worker(job: ShardJob) -> ShardResult:
 def render_processes(
     city_dir: Path, render: RenderConfig, write_range: bool, jobs: Sequence[ShardJob], workers: int
 ) -> Iterator[ShardResult]:
-    """In `workers` fresh processes (spawned: a forked OpenGL context is not safe), each loading the
-    city once; results come back as shards finish, in any order."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
+    """In `workers` fresh processes, each loading the city once; results come back as shards
+    finish, in any order."""
     lp_threads = max(1, cores_available() // workers)
-    pool = ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=multiprocessing.get_context("spawn"),
+    return map_processes(
+        _render_in_worker,
+        jobs,
+        workers,
         initializer=_init_worker,
         initargs=(str(city_dir), render, write_range, lp_threads),
+        what="render worker",
     )
-    try:
-        futures = [pool.submit(_render_in_worker, job) for job in jobs]
-        for future in as_completed(futures):
-            try:
-                yield future.result()
-            except BrokenProcessPool:
-                raise FarsightError(
-                    "a render worker process died (out of memory, or no OpenGL context in a fresh "
-                    "process); rerun with --workers 1 to see its error"
-                ) from None
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
 
 
 # --- Ray --------------------------------------------------------------------------------------------
@@ -199,13 +253,9 @@ def render_ray(
     each keeping the city's mesh loaded. Uses the Ray session this process already has, else
     connects to `address` (or $RAY_ADDRESS), else starts a local one. The city directory must be
     readable at the same path on every node; shards come back through Ray's object store."""
-    try:
-        import ray
-        from ray.util import ActorPool
-    except ImportError:
-        raise FarsightError(
-            "--backend ray needs Ray: pip install 'farsight-data[ray]' (or pip install ray)"
-        ) from None
+    ray = import_ray()
+    from ray.util import ActorPool
+
     started_here = not ray.is_initialized()
     if started_here:
         ray.init(address=address, include_dashboard=False, log_to_driver=False)

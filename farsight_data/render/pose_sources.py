@@ -1,0 +1,192 @@
+"""Where render-trajectory's cameras come from: trajectories between seeds, the registered cameras of
+a reconstructed city (source frames), or a poses file made elsewhere. Each gives a `PoseSet`: the
+cameras of one run of sample keys `<city>-<set name>-<label>`, rendered by the one render stage.
+
+Poses file (JSON): {"poses": [{"name": "p000", "cam_to_world": 4x4 (OpenCV, world ENU metres),
+"K": 3x3 (optional), "width": W, "height": H (optional)}, ...]}; a name becomes its sample key's last
+part (default: the pose's index, 5 digits).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..city import City
+from ..dataset.shards import check_key_part
+from ..errors import FarsightError
+from ..fileio import sha256_file
+from .camera import Intrinsics
+
+SOURCE_FRAMES = "frames"
+POSES = "poses"
+OUTSIDE_MARGIN_M = 100.0  # a pose may stand this far beyond the mesh's footprint (x, y)
+
+
+@dataclass(frozen=True)
+class PoseSet:
+    name: str
+    """the sample keys' middle part and the shards' name (a trajectory `<from>-<to>`, `frames`, `poses`)"""
+    poses: tuple[np.ndarray, ...]
+    """OpenCV cam_to_world (4, 4) in world metres"""
+    labels: tuple[str, ...]
+    """each sample key's last part"""
+    cameras: tuple[Intrinsics | None, ...]
+    """per sample: its own intrinsics, or None for the render config's"""
+    photos: tuple[str | None, ...]
+    """per sample: the image whose pixels are the sample's RGB (source frames), or None (render)"""
+    identity: dict[str, Any]
+    """what these poses depend on (for the dataset's identity)"""
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def trajectory_set(name: str, poses: np.ndarray, identity: dict[str, Any]) -> PoseSet:
+    n = len(poses)
+    return PoseSet(
+        name, tuple(poses), tuple(f"{i:05d}" for i in range(n)), (None,) * n, (None,) * n, identity
+    )
+
+
+def intrinsics_from_K(K: np.ndarray, width: int, height: int) -> Intrinsics:
+    return Intrinsics(int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+
+
+def source_frame_set(city: City) -> PoseSet:
+    """Every registered camera of the city's undistorted reconstruction (sfm/undistorted), in world
+    metres, with its own K; RGB from the undistorted frame."""
+    import pycolmap
+
+    workspace = city.directory / "sfm" / "undistorted"
+    if not (workspace / "sparse").is_dir():
+        raise FarsightError(
+            f"city {city.directory} has no reconstruction (no sfm/undistorted): --source-frames needs a "
+            "city built from a video or images"
+        )
+    rec = pycolmap.Reconstruction(str(workspace / "sparse"))
+    m2w = np.asarray(city.model_to_world, dtype=np.float64)
+    scale = float(np.cbrt(np.linalg.det(m2w[:3, :3])))
+    rotation = m2w[:3, :3] / scale
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    if not images:
+        raise FarsightError(f"city {city.directory}: the reconstruction has no registered frames")
+    poses, cameras, photos = [], [], []
+    for image in images:
+        cam = rec.cameras[image.camera_id]
+        pose = image.cam_from_world()
+        R = np.asarray(pose.rotation.matrix())
+        centre = np.asarray(image.projection_center())
+        c2w = np.eye(4)
+        c2w[:3, :3] = rotation @ R.T
+        c2w[:3, 3] = m2w[:3, :3] @ centre + m2w[:3, 3]
+        poses.append(c2w)
+        # COLMAP's camera model puts pixel centres at +0.5, as we do
+        cameras.append(intrinsics_from_K(np.asarray(cam.calibration_matrix()), cam.width, cam.height))
+        photo = workspace / "images" / image.name
+        if not photo.exists():
+            raise FarsightError(f"{photo}: undistorted frame missing from the city's reconstruction")
+        photos.append(str(photo))
+    files = sorted((workspace / "sparse").iterdir())
+    identity = {
+        "source": "frames",
+        "sparse": {p.name: sha256_file(p) for p in files if p.is_file()},
+        "frames": [Path(p).name for p in photos],
+    }
+    labels = tuple(f"{i:05d}" for i in range(len(images)))
+    return PoseSet(SOURCE_FRAMES, tuple(poses), labels, tuple(cameras), tuple(photos), identity)
+
+
+def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FarsightError(f"{where} must be a {shape[0]}x{shape[1]} matrix of numbers") from None
+    if a.shape != shape or not np.isfinite(a).all():
+        raise FarsightError(f"{where} must be a {shape[0]}x{shape[1]} matrix of finite numbers")
+    return a
+
+
+def poses_file_set(
+    path: Path, default: Intrinsics, bounds_xy: tuple[np.ndarray, np.ndarray] | None
+) -> PoseSet:
+    """A validated poses file (module docstring). bounds_xy: the mesh's world (min, max) x, y; a
+    camera farther than OUTSIDE_MARGIN_M beyond them is an error (None: not checked)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FarsightError(f"poses file {path} does not exist") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FarsightError(f"poses file {path} is not JSON: {exc}") from None
+    entries = data.get("poses") if isinstance(data, dict) else None
+    if not isinstance(entries, list) or not entries:
+        raise FarsightError(f"{path}: needs a non-empty list 'poses'")
+    poses, labels, cameras = [], [], []
+    for i, e in enumerate(entries):
+        where = f"{path}: pose {i}"
+        if not isinstance(e, dict) or "cam_to_world" not in e:
+            raise FarsightError(f"{where} needs 'cam_to_world'")
+        name = str(e.get("name", f"{i:05d}"))
+        check_key_part(name, f"{where} name")
+        where = f"{path}: pose {name!r}"
+        c2w = _matrix(e["cam_to_world"], (4, 4), f"{where} cam_to_world")
+        R = c2w[:3, :3]
+        if not np.allclose(c2w[3], [0, 0, 0, 1]) or not np.allclose(R.T @ R, np.eye(3), atol=1e-5):
+            raise FarsightError(
+                f"{where}: cam_to_world is not rigid (rotation not orthonormal, or last row not 0 0 0 1)"
+            )
+        if np.linalg.det(R) < 0:
+            raise FarsightError(f"{where}: cam_to_world has a reflection (determinant -1)")
+        if (
+            bounds_xy is not None
+            and not (
+                (c2w[:2, 3] >= bounds_xy[0] - OUTSIDE_MARGIN_M)
+                & (c2w[:2, 3] <= bounds_xy[1] + OUTSIDE_MARGIN_M)
+            ).all()
+        ):
+            raise FarsightError(
+                f"{where}: camera at ({c2w[0, 3]:.1f}, {c2w[1, 3]:.1f}) is outside the city (its mesh "
+                f"spans x {bounds_xy[0][0]:.0f}..{bounds_xy[1][0]:.0f}, "
+                f"y {bounds_xy[0][1]:.0f}..{bounds_xy[1][1]:.0f} m)"
+            )
+        camera = None
+        if "K" in e or "width" in e or "height" in e:
+            K = _matrix(e["K"], (3, 3), f"{where} K") if "K" in e else default.K
+            if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[0, 1] != 0:
+                raise FarsightError(
+                    f"{where}: K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"
+                )
+            w, h = e.get("width", default.width), e.get("height", default.height)
+            if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
+                raise FarsightError(f"{where}: width and height must be positive integers")
+            camera = intrinsics_from_K(K, w, h)
+            if camera == default:
+                camera = None
+        poses.append(c2w)
+        labels.append(name)
+        cameras.append(camera)
+    if len(set(labels)) != len(labels):
+        raise FarsightError(f"{path}: pose names must be unique")
+    identity = {"source": "poses", "file": path.name, "sha256": sha256_file(path)}
+    n = len(poses)
+    return PoseSet(POSES, tuple(poses), tuple(labels), tuple(cameras), (None,) * n, identity)
+
+
+def camera_config(render, camera: Intrinsics | None):
+    """The render config for one sample's camera."""
+    if camera is None:
+        return render
+    return replace(
+        render,
+        width=camera.width,
+        height=camera.height,
+        fx=camera.fx,
+        fy=camera.fy,
+        cx=camera.cx,
+        cy=camera.cy,
+    )

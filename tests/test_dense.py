@@ -1,0 +1,311 @@
+"""Dense build-city on aerial footage the test films itself; source-frame and poses-file datasets.
+
+The scene: a procedural garden city (800 m, buildings 10-40 m, some towers), filmed like a Google
+Earth tour: an orbit 220 m from the centre at 130 m, sideways baseline, looking at the centre,
+encoded as H.264. One frame gets a "moving object" pasted in (a magenta block that no other frame
+sees). Thresholds are a little looser than make bench's targets; measured values in the comments.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import encode_video
+
+from farsight_data.city import load_city
+from farsight_data.cli import main
+from farsight_data.geo.geodesy import GeoPoint, enu_to_geodetic
+
+ORIGIN = GeoPoint(47.6, -122.3, 50.0)
+N_FRAMES, FPS = 20, 10
+MOVING = 9  # the frame with the pasted object
+BLOCK = (slice(300, 340), slice(200, 260))  # rows, cols of the pasted object
+
+
+def _run(args):
+    result = CliRunner().invoke(main, args, catch_exceptions=False)
+    return result.exit_code, [line for line in result.output.splitlines() if line.strip()]
+
+
+def orbit_poses(n: int, radius_m: float = 220.0, height_m: float = 130.0, arc_deg: float = 100.0):
+    from farsight_data.render.camera import look_pose
+
+    poses = []
+    for a in np.radians(np.linspace(-arc_deg / 2, arc_deg / 2, n)):
+        c = np.array([radius_m * np.cos(a), radius_m * np.sin(a), height_m])
+        d = np.array([-c[0], -c[1], 10.0 - height_m])  # towards a point 10 m above the centre
+        poses.append(look_pose(c, np.arctan2(d[1], d[0]), np.arctan2(d[2], np.linalg.norm(d[:2]))))
+    return np.array(poses)
+
+
+def seeds_file(path: Path, poses: np.ndarray, picks, trajectory, height_m: float) -> Path:
+    lines = [
+        'city = "aerial"',
+        "[origin]",
+        f"lat = {ORIGIN.lat}",
+        f"lon = {ORIGIN.lon}",
+        f"alt = {ORIGIN.alt}",
+    ]
+    for k in picks:
+        lat, lon, alt = (float(v) for v in enu_to_geodetic(poses[k, :3, 3][None], ORIGIN)[0])
+        lines += ["[[seeds]]", f'name = "f{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
+        lines.append(f'frame = "frame_{k:06d}.jpg"')
+    lines += ["[[trajectories]]", f'from = "{trajectory[0]}"', f'to = "{trajectory[1]}"', "steps = 4"]
+    lines.append(f"height_m = {height_m}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def aerial(tmp_path_factory):
+    """(root, true city, poses, true depth per frame, built city) of the filmed orbit."""
+    from farsight_data.render.procedural import ProceduralCityConfig, generate_city
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    root = tmp_path_factory.mktemp("aerial")
+    truth = root / "truth"
+    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, steps=4), truth)
+    poses = orbit_poses(N_FRAMES)
+    with CityRenderer(load_city(truth), RenderConfig()) as r:
+        frames = [r.render(p) for p in poses]
+    rgb = [f.rgb.copy() for f in frames]
+    rgb[MOVING][BLOCK] = (230, 20, 200)
+    video = encode_video(rgb, root / "orbit.mp4", FPS)
+    seeds = seeds_file(root / "seeds.toml", poses, (0, 6, 13, 19), ("f6", "f13"), 110.0)
+    out = root / "city"
+    args = ["build-city", "--video", str(video), "--fps", str(FPS), "--focal-px", "420"]
+    args += ["--up", "cameras", "--seeds", str(seeds), "--out", str(out), "--workers", "2"]
+    code, lines = _run(args)
+    assert code == 0, lines
+    return root, truth, poses, [f.depth_m for f in frames], out, lines
+
+
+def _depth_agreement(true_depths, built_depths):
+    coverage, rel = [], []
+    for t, d in zip(true_depths, built_depths, strict=True):
+        both = (t > 0) & (d > 0)
+        coverage.append(both.sum() / max(1, (t > 0).sum()))
+        rel.append(np.abs(d[both] - t[both]) / t[both])
+    rel = np.concatenate(rel)
+    return np.array(coverage), float(np.median(rel)), float(np.mean(rel < 0.05))
+
+
+@pytest.mark.slow
+def test_dense_aerial_city_matches_the_truth_at_the_source_cameras(aerial):
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    root, truth, poses, true_depths, out, lines = aerial
+    assert any(line.startswith("dense: 20/20 views") for line in lines), lines
+    city = load_city(out)
+    assert city.shading == "unlit" and city.reconstruction["registered"] == N_FRAMES
+    # COLMAP's dense layout, readable by other tools
+    stereo = out / "sfm" / "undistorted" / "stereo"
+    assert len(list((stereo / "depth_maps").glob("*.geometric.bin"))) == N_FRAMES
+    assert len(list((stereo / "normal_maps").glob("*.geometric.bin"))) == N_FRAMES
+    assert len((stereo / "fusion.cfg").read_text().split()) == N_FRAMES
+    keys = [k for k in range(N_FRAMES) if k != MOVING]
+    with CityRenderer(city, RenderConfig()) as r:
+        built = {k: r.render(poses[k]) for k in keys}
+    coverage, median, within5 = _depth_agreement(
+        [true_depths[k] for k in keys], [built[k].depth_m for k in keys]
+    )
+    print(
+        f"coverage mean {coverage.mean():.3f} min {coverage.min():.3f}, "
+        f"median {median:.4f}, within5 {within5:.3f}"
+    )
+    assert coverage.mean() >= 0.88  # bench target 0.90
+    assert median <= 0.02
+    assert within5 >= 0.85  # bench target 0.90
+    # the texture: rendered unlit at a source camera it looks like that frame
+    from PIL import Image
+
+    psnr = []
+    for k in keys:
+        with Image.open(out / "sfm" / "undistorted" / "images" / f"frame_{k:06d}.jpg") as im:
+            real = np.asarray(im.convert("RGB")).astype(np.float64)
+        covered = built[k].depth_m > 0
+        mse = ((built[k].rgb.astype(np.float64) - real)[covered] ** 2).mean()
+        psnr.append(10 * np.log10(255**2 / mse))
+    print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
+    assert np.mean(psnr) >= 21.0  # bench target 24
+
+
+@pytest.mark.slow
+def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
+    from farsight_data.reconstruct.colmap_io import DEPTH_DIR, map_name
+    from farsight_data.reconstruct.dense import DenseConfig, depth_maps
+
+    root, truth, poses, true_depths, out, lines = aerial
+    workspace = out / "sfm" / "undistorted"
+    name = "frame_000004.jpg"
+    target = workspace / DEPTH_DIR / map_name(name)
+    by_two = {p.name: p.read_bytes() for p in (workspace / DEPTH_DIR).glob("*.bin")}
+    target.unlink()
+    names, total, computed, reused = depth_maps(workspace, DenseConfig(), workers=1, progress=False)
+    assert (computed, reused) == (1, N_FRAMES - 1)  # a rerun recomputes only the missing view
+    # one process gives the bytes that two worker processes gave
+    assert target.read_bytes() == by_two[target.name]
+    # build-city rerun: every stage reused
+    seeds = root / "seeds.toml"
+    code, again = _run(
+        ["build-city", "--video", str(root / "orbit.mp4"), "--fps", str(FPS), "--focal-px", "420"]
+        + ["--up", "cameras", "--seeds", str(seeds), "--out", str(out)]
+    )
+    assert code == 0, again
+    assert "mesh: unchanged, reused" in again and "sfm: unchanged, reused" in again
+
+
+@pytest.mark.slow
+def test_source_frames_dataset_is_the_real_frames_with_metric_depth(aerial, tmp_path):
+    from PIL import Image
+
+    from farsight_data.dataset.shards import DatasetReader
+
+    root, truth, poses, true_depths, out, lines = aerial
+    ds = tmp_path / "frames"
+    code, lines = _run(["render-trajectory", "--city", str(out), "--source-frames", "--out", str(ds)])
+    assert code == 0, lines
+    samples = {s.meta["frame"]: s for s in DatasetReader(ds)}
+    assert len(samples) == N_FRAMES  # one sample per registered frame
+    for name, s in samples.items():
+        with Image.open(out / "sfm" / "undistorted" / "images" / name) as im:
+            assert np.array_equal(s.rgb, np.asarray(im.convert("RGB")))  # the frame itself
+        assert s.meta["rgb_source"] == "frame"
+        assert np.allclose(s.meta["K"], [[420.0, 0, 320.0], [0, 420.0, 240.0], [0, 0, 1]])
+    moving = samples[f"frame_{MOVING:06d}.jpg"]
+    masked = moving.depth_m[BLOCK] == 0
+    print(
+        f"pasted object: {masked.mean():.3f} of its pixels masked; "
+        f"{moving.meta['photometric_masked_px']} px masked in the frame"
+    )
+    assert masked.mean() >= 0.9
+    assert (moving.semantics[BLOCK] == 255).mean() >= 0.9
+    # elsewhere the photo and the textured mesh agree: little is masked
+    others = [s for n, s in samples.items() if n != f"frame_{MOVING:06d}.jpg"]
+    fractions = [s.meta["photometric_masked_px"] / s.depth_m.size for s in others]
+    assert max(fractions) < 0.05, fractions
+
+
+def test_poses_file_renders_the_bytes_of_the_same_trajectory(tiny_city, tiny_dataset, tmp_path):
+    from farsight_data.dataset.shards import DatasetReader
+
+    reference = sorted(DatasetReader(tiny_dataset), key=lambda s: s.key)[:6]
+    poses = {
+        "poses": [
+            {"name": f"p{i:03d}", "cam_to_world": s.meta["cam_to_world"]} for i, s in enumerate(reference)
+        ]
+    }
+    path = tmp_path / "poses.json"
+    path.write_text(json.dumps(poses))
+    ds = tmp_path / "ds"
+    code, lines = _run(
+        ["render-trajectory", "--city", str(tiny_city), "--poses", str(path), "--out", str(ds)]
+    )
+    assert code == 0, lines
+    got = {s.key: s for s in DatasetReader(ds)}
+    assert sorted(got) == [f"{load_city(tiny_city).name}-poses-p{i:03d}" for i in range(6)]
+    for i, ref in enumerate(reference):
+        s = got[f"{load_city(tiny_city).name}-poses-p{i:03d}"]
+        assert np.array_equal(s.rgb, ref.rgb)
+        assert np.array_equal(s.depth_m, ref.depth_m)
+        assert np.array_equal(s.semantics, ref.semantics)
+        assert s.meta["rgb_source"] == "render"
+
+
+def test_poses_file_with_its_own_camera(tiny_city, tmp_path):
+    from farsight_data.dataset.shards import DatasetReader
+    from farsight_data.render.camera import look_pose
+
+    K = [[200.0, 0, 160.0], [0, 200.0, 120.0], [0, 0, 1]]
+    pose = look_pose(np.array([0.0, 0.0, 1.7]), 0.3).tolist()
+    path = tmp_path / "poses.json"
+    path.write_text(
+        json.dumps({"poses": [{"name": "small", "cam_to_world": pose, "K": K, "width": 320, "height": 240}]})
+    )
+    code, lines = _run(
+        ["render-trajectory", "--city", str(tiny_city), "--poses", str(path), "--out", str(tmp_path / "ds")]
+    )
+    assert code == 0, lines
+    (s,) = list(DatasetReader(tmp_path / "ds"))
+    assert s.rgb.shape == (240, 320, 3) and s.depth_m.shape == (240, 320)
+    assert s.meta["K"] == K and (s.depth_m > 0).mean() > 0.3
+
+
+@pytest.mark.parametrize(
+    "content, needle",
+    [
+        ("{not json", "is not JSON"),
+        (json.dumps({"poses": [{"cam_to_world": (2 * np.eye(4)).tolist()}]}), "not rigid"),
+        (
+            json.dumps(
+                {"poses": [{"cam_to_world": [[1, 0, 0, 5000.0], [0, 1, 0, 0], [0, 0, 1, 2], [0, 0, 0, 1]]}]}
+            ),
+            "outside the city",
+        ),
+        (json.dumps({"frames": []}), "non-empty list 'poses'"),
+    ],
+)
+def test_bad_poses_files(tiny_city, tmp_path, content, needle):
+    path = tmp_path / "poses.json"
+    path.write_text(content)
+    out = tmp_path / "ds"
+    result = CliRunner().invoke(
+        main, ["render-trajectory", "--city", str(tiny_city), "--poses", str(path), "--out", str(out)]
+    )
+    assert result.exit_code == 2
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and needle in errors[0], result.output
+    assert not out.exists()  # nothing written
+
+
+def test_source_frames_on_a_mesh_only_city(tiny_city, tmp_path):
+    out = tmp_path / "ds"
+    result = CliRunner().invoke(
+        main, ["render-trajectory", "--city", str(tiny_city), "--source-frames", "--out", str(out)]
+    )
+    assert result.exit_code == 2
+    assert "has no reconstruction" in result.output and not out.exists()
+
+
+def test_frames_too_close_for_stereo_have_no_partner():
+    from farsight_data.reconstruct.stereo import StereoConfig, ViewGeometry, choose_neighbours
+
+    rng = np.random.default_rng(0)
+    points = np.column_stack(
+        [rng.uniform(-50, 50, 400), rng.uniform(-30, 30, 400), rng.uniform(150, 250, 400)]
+    )
+    K = np.array([[420.0, 0, 320], [0, 420.0, 240], [0, 0, 1]])
+
+    def views(step_m):
+        return {
+            f"v{i}": ViewGeometry(f"v{i}", K, np.eye(3), np.array([i * step_m, 0.0, 0.0]), 640, 480)
+            for i in range(4)
+        }
+
+    visible = {f"v{i}": np.arange(400) for i in range(4)}
+    config = StereoConfig()
+    # 0.3 m steps at ~200 m depth: baselines of at most 0.9 m, under the documented minimum 0.005 x depth
+    assert all(not p for p in choose_neighbours(views(0.3), points, visible, config).values())
+    # 5 m steps: a partner on each side where there is one, preferring baselines of >= 3% of the depth
+    partners = choose_neighbours(views(5.0), points, visible, config)
+    assert partners["v1"] == ["v3", "v0"]
+    assert partners["v0"] == ["v2", "v3"]
+
+
+def test_colmap_map_layout(tmp_path):
+    from farsight_data.reconstruct.colmap_io import read_map, write_map
+
+    depth = np.arange(12, dtype=np.float32).reshape(3, 4)
+    write_map(tmp_path / "d.bin", depth)
+    raw = (tmp_path / "d.bin").read_bytes()
+    assert raw.startswith(b"4&3&1&")
+    assert np.array_equal(np.frombuffer(raw[6:], "<f4"), depth.ravel())  # (C, H, W) order
+    normals = np.stack([depth, -depth, 2 * depth], -1)
+    write_map(tmp_path / "n.bin", normals)
+    raw = (tmp_path / "n.bin").read_bytes()
+    assert np.array_equal(np.frombuffer(raw[6:], "<f4")[:12], depth.ravel())  # first channel first
+    assert np.array_equal(read_map(tmp_path / "n.bin"), normals)
