@@ -317,6 +317,142 @@ def _case_bare_sfm(name: str, work: Path) -> dict:
     return {"seconds": t3 - t0, "extract": t1 - t0, "match": t2 - t1, "map": t3 - t2}
 
 
+DENSE_FRAMES = 60
+
+
+def _case_dense(name: str, work: Path) -> dict:
+    """build-city, dense route, on a filmed aerial orbit (the scene of tests/test_dense.py with 60
+    frames): stage times, peak memory, and the built city's depth and colour against the truth."""
+    import shutil
+
+    import numpy as np
+    from PIL import Image
+
+    from .city import load_city
+    from .reconstruct.build_city import BuildCityConfig, BuildExecution, build_city
+    from .reconstruct.frames import FramesConfig
+    from .reconstruct.sfm import SfmConfig
+    from .render.procedural import ProceduralCityConfig, generate_city
+    from .render.renderer import CityRenderer, RenderConfig
+    from .render.trajectory import orbit_poses
+
+    root = work / "dense"
+    shutil.rmtree(root, ignore_errors=True)
+    root.mkdir(parents=True)
+    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, steps=4), root / "truth")
+    truth = load_city(root / "truth")
+    poses = orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0)
+    with CityRenderer(truth, RenderConfig()) as r:
+        frames = [r.render(p) for p in poses]
+    video = _encode(root / "orbit.mp4", [f.rgb for f in frames], 10)
+    seeds = _orbit_seeds(root / "seeds.toml", poses, (0, 20, 40, 59))
+    config = BuildCityConfig(frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), up="cameras")
+    t0 = time.perf_counter()
+    summary = build_city(
+        root / "city", seeds, video=video, config=config, execution=BuildExecution(workers=1)
+    )
+    seconds = time.perf_counter() - t0
+    city = load_city(root / "city")
+    coverage, rel, psnr = [], [], []
+    with CityRenderer(city, RenderConfig()) as r:
+        for k in range(0, DENSE_FRAMES, 3):
+            built = r.render(poses[k])
+            t, d = frames[k].depth_m, built.depth_m
+            both = (t > 0) & (d > 0)
+            coverage.append(both.sum() / (t > 0).sum())
+            rel.append(np.abs(d[both] - t[both]) / t[both])
+            with Image.open(root / "city" / "frames" / f"frame_{k:06d}.jpg") as im:
+                real = np.asarray(im.convert("RGB")).astype(np.float64)
+            covered = d > 0
+            mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
+            psnr.append(10 * np.log10(255**2 / mse))
+    rel = np.concatenate(rel)
+    dense_line = next((line for line in summary.lines if line.startswith("dense:")), "")
+    return {
+        "seconds": seconds,
+        "frames": DENSE_FRAMES,
+        "lines": summary.lines,
+        "dense": dense_line,
+        "coverage": float(np.mean(coverage)),
+        "coverage_min": float(np.min(coverage)),
+        "median_rel": float(np.median(rel)),
+        "within5": float(np.mean(rel < 0.05)),
+        "psnr_db": float(np.mean(psnr)),
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _case_bare_sgbm(name: str, work: Path) -> dict:
+    """The floor of the dense step: OpenCV SGBM alone on two 640x480 pairs per view (the dense
+    stage's settings and disparity count), no warps, no I/O."""
+    import cv2
+    import numpy as np
+    from PIL import Image
+
+    frames = sorted((work / "dense" / "city" / "frames").glob("*.jpg"))[:12]
+    grey = [np.asarray(Image.open(p).convert("L")) for p in frames]
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=128,
+        blockSize=5,
+        P1=200,
+        P2=800,
+        disp12MaxDiff=1,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=2,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
+    t0 = time.perf_counter()
+    for a, b in zip(grey[:-1], grey[1:], strict=True):
+        pad = np.pad(a, ((0, 0), (128, 0))), np.pad(b, ((0, 0), (128, 0)))
+        sgbm.compute(*pad)
+        sgbm.compute(*pad)
+    per_view = (time.perf_counter() - t0) / (len(grey) - 1)
+    return {"seconds_per_view": per_view}
+
+
+def _encode(path: Path, frames, fps: int) -> Path:
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        stream.options = {"crf": "18"}
+        for rgb in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+def _orbit_seeds(path: Path, poses, picks) -> Path:
+    from .geo.geodesy import GeoPoint, enu_to_geodetic
+
+    origin = GeoPoint(47.6, -122.3, 50.0)
+    lines = [
+        'city = "aerial"',
+        "[origin]",
+        f"lat = {origin.lat}",
+        f"lon = {origin.lon}",
+        f"alt = {origin.alt}",
+    ]
+    for k in picks:
+        lat, lon, alt = (float(v) for v in enu_to_geodetic(poses[k, :3, 3][None], origin)[0])
+        lines += ["[[seeds]]", f'name = "f{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
+        lines.append(f'frame = "frame_{k:06d}.jpg"')
+    lines += [
+        "[[trajectories]]",
+        f'from = "f{picks[1]}"',
+        f'to = "f{picks[2]}"',
+        "steps = 4",
+        "height_m = 110.0",
+    ]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def _case_train(name: str, work: Path) -> dict:
     """Training samples/s of one model at two resolutions, and the data path alone."""
     import shutil
@@ -394,7 +530,7 @@ def machine() -> str:
     return f"{platform.node()} ({cores} cores, {arch}, Python {py})"
 
 
-GROUPS = ("render", "tiling", "other")
+GROUPS = ("render", "tiling", "other", "dense")
 
 
 def run_all(work: Path, only: str | None = None) -> list[dict]:
@@ -406,6 +542,8 @@ def run_all(work: Path, only: str | None = None) -> list[dict]:
         rows += [{**r, "group": "tiling"} for r in _tiling_rows(work)]
     if only in (None, "other"):
         rows += [{**r, "group": "other"} for r in _other_rows(work)]
+    if only in (None, "dense"):
+        rows += [{**r, "group": "dense"} for r in _dense_rows(work)]
     stamp = {"machine": machine(), "date": dt.date.today().isoformat()}
     return [{**r, **stamp} for r in rows]
 
@@ -554,6 +692,45 @@ def _other_rows(work: Path) -> list[dict]:
     return rows
 
 
+def _dense_rows(work: Path) -> list[dict]:
+    d = _run_one("dense", "aerial", work)
+    bare = _run_one("bare-sgbm", "aerial", work)
+    per_view = (
+        float(d["dense"].split("(depth ")[1].split(" s")[0]) / d["frames"] if "(depth " in d["dense"] else 0.0
+    )
+    return [
+        {
+            "what": f"build-city dense, {d['frames']}-frame aerial orbit (garden city, 130 m up, H.264): "
+            "depth maps per view",
+            "figure": f"{per_view:.2f} s/view ({d['dense']})",
+            "reference": f"bare OpenCV SGBM, 2 pairs per view: {bare['seconds_per_view']:.2f} s/view",
+            "ratio": per_view / bare["seconds_per_view"],
+            "target": "<= 3 s per 640x480 view",
+            "pipeline": d,
+            "bare": bare,
+        },
+        {
+            "what": f"build-city dense, {d['frames']} frames end to end (frames, SfM, dense, texture, city)",
+            "figure": f"{d['seconds']:.0f} s, peak RSS {d['peak_rss_mb']:.0f} MB",
+            "reference": "the target: 600 s for 60 frames",
+            "ratio": d["seconds"] / 600.0,
+            "target": "<= 1 (under 10 minutes); peak memory <= 4 GB for 100 views",
+            "pipeline": d,
+            "bare": {},
+        },
+        {
+            "what": "built city at the source cameras vs the true city (every 3rd frame)",
+            "figure": f"coverage {d['coverage']:.3f} (min {d['coverage_min']:.3f}), median rel. error "
+            f"{d['median_rel'] * 100:.2f}%, within 5% {d['within5']:.3f}, texture PSNR {d['psnr_db']:.1f} dB",
+            "reference": "targets: coverage 0.90, median 2%, within 5% 0.90, PSNR 24 dB",
+            "ratio": d["coverage"] / 0.90,
+            "target": ">= 1 (coverage); see the figure for the others",
+            "pipeline": d,
+            "bare": {},
+        },
+    ]
+
+
 def merge_rows(new: list[dict], out_json: Path) -> list[dict]:
     """The new rows, with the rows of other groups kept from an earlier bench.json (--only)."""
     groups = {r["group"] for r in new}
@@ -606,7 +783,7 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "- *huge mesh*: the full city with every triangle subdivided (textures kept), rendered from",
         "  street-level poses; ratio = untiled ms/frame / tiled ms/frame. Peak RSS includes the",
         "  subdivision itself.",
-        "- `python -m farsight_data.bench --only render|tiling|other` reruns one group and keeps the",
+        "- `python -m farsight_data.bench --only render|tiling|other|dense` reruns one group and keeps the",
         "  other rows (with their own machine and date).",
         "",
     ]
@@ -638,6 +815,8 @@ def main(argv: list[str] | None = None) -> None:
             "depth-cost": _case_depth_cost,
             "build": _case_build,
             "bare-sfm": _case_bare_sfm,
+            "dense": _case_dense,
+            "bare-sgbm": _case_bare_sgbm,
             "train": _case_train,
             "mae-latency": _case_mae_latency,
         }

@@ -268,8 +268,8 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "--labels",
     default="heuristic",
     show_default=True,
-    type=click.Choice(["heuristic", "none"]),
-    help="Semantic labels of the mesh faces.",
+    help="Semantic labels of the mesh faces: heuristic (one class per surface), none, or a FILE of "
+    "your own for --mesh: class ids per face (.npy or text) or {part name: class id} (.json).",
 )
 @click.option(
     "--dense",
@@ -339,6 +339,9 @@ def build_city(
 
     if workers is not None and workers < 1:
         raise FarsightError(f"--workers must be >= 1, got {workers}")
+    labels_file = None
+    if labels not in ("heuristic", "none"):
+        labels_file, labels = Path(labels), "file"
 
     config = BuildCityConfig(
         frames=FramesConfig(fps=fps, max_frames=max_frames),
@@ -348,6 +351,7 @@ def build_city(
         align=AlignConfig(seed=seed),
         up=up,
         labels=labels,
+        labels_file=labels_file,
         dense=DenseConfig(method=dense_method),
         texture=TextureConfig(method=texture_method),
     )

@@ -19,6 +19,7 @@ from conftest import encode_video
 from farsight_data.city import load_city
 from farsight_data.cli import main
 from farsight_data.geo.geodesy import GeoPoint, enu_to_geodetic
+from farsight_data.render.trajectory import orbit_poses
 
 ORIGIN = GeoPoint(47.6, -122.3, 50.0)
 N_FRAMES, FPS = 20, 10
@@ -29,17 +30,6 @@ BLOCK = (slice(300, 340), slice(200, 260))  # rows, cols of the pasted object
 def _run(args):
     result = CliRunner().invoke(main, args, catch_exceptions=False)
     return result.exit_code, [line for line in result.output.splitlines() if line.strip()]
-
-
-def orbit_poses(n: int, radius_m: float = 220.0, height_m: float = 130.0, arc_deg: float = 100.0):
-    from farsight_data.render.camera import look_pose
-
-    poses = []
-    for a in np.radians(np.linspace(-arc_deg / 2, arc_deg / 2, n)):
-        c = np.array([radius_m * np.cos(a), radius_m * np.sin(a), height_m])
-        d = np.array([-c[0], -c[1], 10.0 - height_m])  # towards a point 10 m above the centre
-        poses.append(look_pose(c, np.arctan2(d[1], d[0]), np.arctan2(d[2], np.linalg.norm(d[:2]))))
-    return np.array(poses)
 
 
 def seeds_file(path: Path, poses: np.ndarray, picks, trajectory, height_m: float) -> Path:
@@ -69,7 +59,7 @@ def aerial(tmp_path_factory):
     root = tmp_path_factory.mktemp("aerial")
     truth = root / "truth"
     generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, steps=4), truth)
-    poses = orbit_poses(N_FRAMES)
+    poses = orbit_poses(N_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=100.0)
     with CityRenderer(load_city(truth), RenderConfig()) as r:
         frames = [r.render(p) for p in poses]
     rgb = [f.rgb.copy() for f in frames]
@@ -223,16 +213,25 @@ def test_poses_file_with_its_own_camera(tiny_city, tmp_path):
     K = [[200.0, 0, 160.0], [0, 200.0, 120.0], [0, 0, 1]]
     pose = look_pose(np.array([0.0, 0.0, 1.7]), 0.3).tolist()
     path = tmp_path / "poses.json"
-    path.write_text(
-        json.dumps({"poses": [{"name": "small", "cam_to_world": pose, "K": K, "width": 320, "height": 240}]})
-    )
+    entries = [
+        {"name": "small", "cam_to_world": pose, "K": K, "width": 320, "height": 240},
+        {"name": "default", "cam_to_world": pose},  # the render config's camera: a second renderer
+    ]
+    path.write_text(json.dumps({"poses": entries}))
     code, lines = _run(
         ["render-trajectory", "--city", str(tiny_city), "--poses", str(path), "--out", str(tmp_path / "ds")]
     )
     assert code == 0, lines
-    (s,) = list(DatasetReader(tmp_path / "ds"))
-    assert s.rgb.shape == (240, 320, 3) and s.depth_m.shape == (240, 320)
-    assert s.meta["K"] == K and (s.depth_m > 0).mean() > 0.3
+    samples = {s.key.rsplit("-", 1)[1]: s for s in DatasetReader(tmp_path / "ds")}
+    small, default = samples["small"], samples["default"]
+    assert small.rgb.shape == (240, 320, 3) and small.depth_m.shape == (240, 320)
+    assert small.meta["K"] == K and (small.depth_m > 0).mean() > 0.3
+    assert default.rgb.shape == (480, 640, 3)
+    # the same pose: the small camera (half the focal, half the size) sees what the default sees
+    assert (
+        abs(np.median(small.depth_m[small.depth_m > 0]) / np.median(default.depth_m[default.depth_m > 0]) - 1)
+        < 0.05
+    )
 
 
 @pytest.mark.parametrize(
@@ -309,3 +308,73 @@ def test_colmap_map_layout(tmp_path):
     raw = (tmp_path / "n.bin").read_bytes()
     assert np.array_equal(np.frombuffer(raw[6:], "<f4")[:12], depth.ravel())  # first channel first
     assert np.array_equal(read_map(tmp_path / "n.bin"), normals)
+
+
+def test_surface_labels_of_a_reconstructed_scene():
+    """Flat ground, a box building, a rough steep hill and a green tree: one class per surface."""
+    import trimesh
+    from conftest import grid_quad
+
+    from farsight_data import semantics as sem
+    from farsight_data.reconstruct.labels import heuristic_labels
+
+    rng = np.random.default_rng(0)
+    ground = grid_quad([-150, -150, 0], [300, 0, 0], [0, 150, 0], max_edge_m=5.0)
+    building = trimesh.creation.box((20, 20, 30))
+    building.apply_translation([60, 0, 15])
+    building = building.subdivide().subdivide()
+    # a steep hill (slopes to 55 degrees) with a rough surface: a height field, as terrain reconstructs
+    hill = grid_quad([-100, 0, 0], [80, 0, 0], [0, 80, 0], max_edge_m=2.0)
+    r2 = ((hill.vertices[:, :2] - [-60, 40]) ** 2).sum(1)
+    hill.vertices[:, 2] = 35 * np.exp(-r2 / 500.0) + rng.normal(0, 0.4, len(hill.vertices))
+    tree = trimesh.creation.icosphere(subdivisions=2, radius=4.0)
+    tree.apply_translation([0, -60, 8])
+    parts = [ground, building, hill, tree]
+    colours = [(120, 120, 120), (180, 160, 140), (150, 130, 100), (40, 140, 40)]
+    mesh = trimesh.util.concatenate(parts)
+    face_colours = np.concatenate(
+        [np.tile(c, (len(p.faces), 1)) for p, c in zip(parts, colours, strict=True)]
+    )
+    labels = heuristic_labels(mesh, face_colours)
+    bounds = np.cumsum([0] + [len(p.faces) for p in parts])
+    part = {
+        name: labels[bounds[i] : bounds[i + 1]]
+        for i, name in enumerate(["ground", "building", "hill", "tree"])
+    }
+    assert (part["ground"] == sem.GROUND).all()
+    outside = building.face_normals[:, 2] > -0.5  # not the box's bottom (reconstructions have none)
+    assert (part["building"][outside] == sem.BUILDING).all()  # walls and roof alike
+    slope = np.abs(hill.face_normals[:, 2]) < 0.85  # steeper than 32 degrees
+    share = (part["hill"][slope] == sem.GROUND).mean()
+    print(f"hill: {share:.3f} of its slopes ground, {(part['hill'] == sem.GROUND).mean():.3f} of it all")
+    assert share > 0.85  # steep rough terrain is ground (measured 0.879; its up-facing top is not: a roof)
+    assert (part["tree"] == sem.VEGETATION).all()
+
+
+def test_user_labels_per_face_and_per_part(tmp_path):
+    import trimesh
+
+    from farsight_data import semantics as sem
+    from farsight_data.errors import FarsightError
+    from farsight_data.reconstruct.labels import user_labels
+    from farsight_data.reconstruct.mesh import face_labels, load_mesh_file
+
+    scene = trimesh.Scene()
+    scene.add_geometry(trimesh.creation.box((10, 10, 10)), geom_name="tower", node_name="tower")
+    scene.add_geometry(trimesh.creation.box((100, 100, 1)), geom_name="plaza", node_name="plaza")
+    scene.export(tmp_path / "mine.glb", file_type="glb")
+    mesh = load_mesh_file(tmp_path / "mine.glb")
+    parts = dict(mesh.metadata["parts"])
+    assert mesh.metadata["parts"] == [("plaza", 12), ("tower", 12)]  # by node name
+    (tmp_path / "parts.json").write_text(json.dumps({"tower": sem.BUILDING, "plaza": sem.GROUND}))
+    by_part = face_labels(mesh, user=user_labels(tmp_path / "parts.json", parts))
+    assert (by_part[:12] == sem.GROUND).all() and (by_part[12:] == sem.BUILDING).all()
+    ids = np.array([sem.OBJECT] * 12 + [sem.VEGETATION] * 12)
+    np.save(tmp_path / "faces.npy", ids)
+    assert np.array_equal(face_labels(mesh, user=user_labels(tmp_path / "faces.npy", parts)), ids)
+    np.save(tmp_path / "short.npy", ids[:5])
+    with pytest.raises(FarsightError, match="5 labels for a mesh of 24 faces"):
+        user_labels(tmp_path / "short.npy", parts)
+    (tmp_path / "bad.json").write_text(json.dumps({"roof": 2}))
+    with pytest.raises(FarsightError, match="no part"):
+        user_labels(tmp_path / "bad.json", parts)

@@ -53,8 +53,11 @@ class BuildCityConfig:
     """the reconstruction's up: the cameras' mean down vector (cameras), the best-supported plane under
     the cameras within 60 degrees of it (ground: aerial footage), or auto (that plane when within 5
     degrees of the cameras' up and clearly better supported than the cameras' own level, else cameras)"""
-    labels: Literal["heuristic", "none"] = "heuristic"
-    """face labels of the mesh: the heuristic labeller, or none (255 = unknown)"""
+    labels: Literal["heuristic", "none", "file"] = "heuristic"
+    """face labels of the mesh: the per-surface heuristic (labels.py), none (255 = unknown), or the
+    user's own from labels_file"""
+    labels_file: Path | None = None
+    """with labels "file" and --mesh: class ids per face (.npy / text) or per mesh part (JSON)"""
     export_undistorted: bool = True
     """write sfm/undistorted (images + sparse model) for external densification (always written
     when dense reconstruction runs)"""
@@ -186,6 +189,14 @@ def build_city(
     from .mesh import face_labels, labelled_scene, load_mesh_file
 
     imported = load_mesh_file(mesh) if mesh is not None else None
+    user_labels = None
+    if config.labels == "file":
+        from .labels import user_labels as read_user_labels
+
+        if imported is None or config.labels_file is None:
+            raise FarsightError("--labels FILE labels the faces of your own mesh: give it with --mesh")
+        user_labels = read_user_labels(config.labels_file, dict(imported.metadata["parts"]))
+        inputs["labels"] = sha256_file(config.labels_file)
     located = locate_seeds(seeds, views)
     similarity, report, up = _align(seeds, located, views, rec, frame_set, config, imported)
     lines.append(
@@ -207,7 +218,7 @@ def build_city(
         raise FarsightError("no mesh: give --mesh, or --video/--images to reconstruct one")
     world_mesh = model_mesh.copy()
     world_mesh.apply_transform(similarity.matrix)
-    labels = face_labels(world_mesh, config.labels)
+    labels = face_labels(world_mesh, config.labels, user_labels)
     scene, classes = labelled_scene(model_mesh, labels)
     mesh_path = out_dir / "mesh.glb"
     tmp_mesh = out_dir / ".mesh.glb.tmp"

@@ -6,9 +6,8 @@ Sparse route (frames too few or too close for stereo): Poisson surface reconstru
 oriented towards a camera that sees it, trimmed where point support is low. Quality is limited by
 the sparse density: walls and the ground come out as blobby surfaces.
 
-Labels (a documented heuristic, in the world frame): faces facing up within 0.6 m of the local ground
-are ground; faces higher than 2.5 m above it, or vertical, are building unless green; green faces
-(G clearly above R and B) are vegetation; the rest are object. `labels="none"` gives 255 everywhere.
+Labels: the per-surface heuristic of labels.py, the user's own (labels.user_labels), or
+`labels="none"` (255 everywhere).
 """
 
 from __future__ import annotations
@@ -32,7 +31,8 @@ CLASS_GEOMETRY = {
 
 
 def load_mesh_file(path: Path):
-    """One trimesh.Trimesh from any file trimesh loads (scene geometries concatenated)."""
+    """One trimesh.Trimesh from any file trimesh loads (scene geometries concatenated, in order of
+    their node names); `metadata["parts"]` lists (node name, face count) in that order."""
     import trimesh
 
     path = Path(path)
@@ -42,14 +42,24 @@ def load_mesh_file(path: Path):
         loaded = trimesh.load(path, process=False)
     except Exception as exc:
         raise FarsightError(f"mesh {path} does not load: {exc}") from None
+    parts_info = None
     if isinstance(loaded, trimesh.Scene):
-        parts = loaded.dump() if hasattr(loaded, "dump") else list(loaded.geometry.values())
-        parts = [p for p in parts if isinstance(p, trimesh.Trimesh)]
+        parts, parts_info = [], []
+        for node in sorted(loaded.graph.nodes_geometry):
+            transform, geom_name = loaded.graph[node]
+            geom = loaded.geometry[geom_name]
+            if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+                continue
+            geom = geom.copy()
+            geom.apply_transform(transform)
+            parts.append(geom)
+            parts_info.append((str(node), len(geom.faces)))
         if not parts:
             raise FarsightError(f"mesh {path} has no triangles")
         loaded = trimesh.util.concatenate(parts)
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise FarsightError(f"mesh {path} has no triangles")
+    loaded.metadata["parts"] = parts_info or [(path.stem, len(loaded.faces))]
     return loaded
 
 
@@ -149,28 +159,25 @@ def dense_mesh(workspace: Path, work_dir: Path):
     return trimesh.load(meshed, process=False)
 
 
-def face_labels(mesh_world, method: str = "heuristic", cell_m: float = 25.0) -> np.ndarray:
-    """(F,) uint8 class per face of a mesh in world metres (z up)."""
+def face_labels(mesh_world, method: str = "heuristic", user=None) -> np.ndarray:
+    """(F,) uint8 class per face of a mesh in world metres (z up): the per-surface heuristic of
+    labels.py, none (255), or the user's labels (per face, or per mesh part: labels.user_labels)."""
+    from .labels import heuristic_labels
+
     n = len(mesh_world.faces)
+    if user is not None:
+        if isinstance(user, dict):
+            out = np.full(n, sem.UNKNOWN, np.uint8)
+            start = 0
+            for name, count in mesh_world.metadata.get("parts", []):
+                if name in user:
+                    out[start : start + count] = user[name]
+                start += count
+            return out
+        return np.asarray(user, np.uint8)
     if method == "none":
         return np.full(n, sem.UNKNOWN, np.uint8)
-    centres = mesh_world.triangles_center
-    normals = mesh_world.face_normals
-    # local ground: 5th percentile of face heights per cell
-    cells = np.floor(centres[:, :2] / cell_m).astype(np.int64)
-    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
-    ground = np.array([np.percentile(centres[inverse.ravel() == k, 2], 5) for k in range(len(keys))])
-    height = centres[:, 2] - ground[inverse.ravel()]
-    colours = _face_colours(mesh_world)
-    r, g, b = (colours[:, i].astype(float) for i in range(3))
-    green = (g > 1.1 * r) & (g > 1.1 * b)
-    up = np.abs(normals[:, 2]) > 0.8
-    vertical = np.abs(normals[:, 2]) < 0.3
-    labels = np.full(n, sem.OBJECT, np.uint8)
-    labels[(height > 2.5) | vertical] = sem.BUILDING
-    labels[green] = sem.VEGETATION
-    labels[up & (height < 0.6)] = sem.GROUND
-    return labels
+    return heuristic_labels(mesh_world, _face_colours(mesh_world))
 
 
 def _face_colours(mesh) -> np.ndarray:

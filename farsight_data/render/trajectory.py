@@ -117,3 +117,17 @@ def trajectory_poses(
     pitch = np.radians(jitter.pitch_deg) * rng.standard_normal(spec.steps)
     positions = np.column_stack([xy, ground + spec.height_m])
     return np.stack([look_pose(p, y, q) for p, y, q in zip(positions, yaw, pitch, strict=True)])
+
+
+def orbit_poses(
+    n: int, radius_m: float, height_m: float, arc_deg: float, look_at_height_m: float = 10.0
+) -> np.ndarray:
+    """(n, 4, 4) OpenCV cam_to_world of an aerial orbit around the world origin: `arc_deg` of a
+    circle of `radius_m` at `height_m`, each camera looking at the point `look_at_height_m` above
+    the origin (how Google Earth tours and drone orbits film a city)."""
+    poses = []
+    for a in np.radians(np.linspace(-arc_deg / 2, arc_deg / 2, n)):
+        c = np.array([radius_m * np.cos(a), radius_m * np.sin(a), height_m])
+        d = np.array([-c[0], -c[1], look_at_height_m - height_m])
+        poses.append(look_pose(c, np.arctan2(d[1], d[0]), np.arctan2(d[2], np.linalg.norm(d[:2]))))
+    return np.array(poses)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import astuple, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -103,28 +103,38 @@ class ShardRenderer:
     ) -> None:
         self.city, self.render_config, self.write_range = city, render, write_range
         self._meshes = meshes if meshes is not None else load_city_meshes(city)
-        self._renderers: dict[Intrinsics, CityRenderer] = {}
+        self._renderer_now: CityRenderer | None = None
+        self._ray_cache: dict[Intrinsics, np.ndarray] = {}
         self._encoder = ThreadPoolExecutor(max_workers=1)
 
+    def _rays(self, intrinsics: Intrinsics) -> np.ndarray:
+        if intrinsics not in self._ray_cache:
+            self._ray_cache[intrinsics] = intrinsics.pixel_rays()
+        return self._ray_cache[intrinsics]
+
     def _renderer(self, camera: Intrinsics | None) -> tuple[CityRenderer, RenderConfig]:
-        """The renderer of one camera (one scene upload per distinct camera)."""
+        """The renderer of one camera. One at a time: two pyrender EGL contexts in one process break
+        each other when one is deleted (EGL_BAD_DISPLAY), so a new camera replaces the last one."""
         rc = camera_config(self.render_config, camera)
-        key = rc.intrinsics
-        if key not in self._renderers:
-            self._renderers[key] = CityRenderer(self.city, rc, self._meshes)
-        return self._renderers[key], rc
+        now = self._renderer_now
+        if now is None or now.config != rc:
+            if now is not None:
+                now.close()
+            self._renderer_now = now = CityRenderer(self.city, rc, self._meshes)
+        return now, rc
 
     def render(self, job: ShardJob, on_frame=None) -> ShardResult:
-        futures = []
         n = len(job.steps)
         labels = job.labels or tuple(f"{s:05d}" for s in job.steps)
         cameras = job.cameras or (None,) * n
         photos = job.photos or (None,) * n
+        # samples grouped by camera (one scene upload per camera), written in their own order
+        order = sorted(range(n), key=lambda i: () if cameras[i] is None else astuple(cameras[i]))
+        futures: dict[int, Any] = {}
         gl_info: dict[str, str] = {}
-        for step, pose, label, camera, photo in zip(
-            job.steps, job.poses, labels, cameras, photos, strict=True
-        ):
-            renderer, rc = self._renderer(camera)
+        for i in order:
+            step, pose, photo = job.steps[i], job.poses[i], photos[i]
+            renderer, rc = self._renderer(cameras[i])
             gl_info = renderer.gl_info
             frame = renderer.render(pose)
             meta = sample_meta(self.city, job.trajectory, step, pose, rc)
@@ -143,20 +153,18 @@ class ShardRenderer:
                     "photometric_threshold": PHOTO_MISMATCH,
                     "no_surface_px": int((frame.depth_m == 0).sum()),
                 }
-            rays = rc.intrinsics.pixel_rays() if self.write_range else None
-            rng = range_from_depth(depth, rays) if rays is not None else None
-            future = self._encoder.submit(encode_sample, rgb, depth, sem, meta, rng)
-            futures.append((f"{self.city.name}-{job.trajectory}-{label}", future))
+            rng = range_from_depth(depth, self._rays(rc.intrinsics)) if self.write_range else None
+            futures[i] = self._encoder.submit(encode_sample, rgb, depth, sem, meta, rng)
             if on_frame is not None:
                 on_frame()
-        samples = [(key, f.result()) for key, f in futures]
+        samples = [(f"{self.city.name}-{job.trajectory}-{labels[i]}", futures[i].result()) for i in range(n)]
         return ShardResult(job.name, shard_bytes(samples), len(samples), gl_info, os.getpid())
 
     def close(self) -> None:
         self._encoder.shutdown()
-        for renderer in self._renderers.values():
-            renderer.close()
-        self._renderers.clear()
+        if self._renderer_now is not None:
+            self._renderer_now.close()
+            self._renderer_now = None
 
 
 def _read_photo(path: str, rc: RenderConfig) -> np.ndarray:
