@@ -332,6 +332,7 @@ def _case_dense(name: str, work: Path) -> dict:
     from .reconstruct.build_city import BuildCityConfig, BuildExecution, build_city
     from .reconstruct.frames import FramesConfig
     from .reconstruct.sfm import SfmConfig
+    from .render.pose_sources import source_frame_set
     from .render.procedural import ProceduralCityConfig, generate_city
     from .render.renderer import CityRenderer, RenderConfig
     from .render.trajectory import orbit_poses
@@ -355,15 +356,19 @@ def _case_dense(name: str, work: Path) -> dict:
     city = load_city(root / "city")
     coverage, rel, psnr = [], [], []
     with CityRenderer(city, RenderConfig()) as r:
+        # depth against the truth at the true cameras
         for k in range(0, DENSE_FRAMES, 3):
-            built = r.render(poses[k])
-            t, d = frames[k].depth_m, built.depth_m
+            t, d = frames[k].depth_m, r.render(poses[k]).depth_m
             both = (t > 0) & (d > 0)
             coverage.append(both.sum() / (t > 0).sum())
             rel.append(np.abs(d[both] - t[both]) / t[both])
-            with Image.open(root / "city" / "frames" / f"frame_{k:06d}.jpg") as im:
+        # colour against the frames at the cameras as registered (where the texture came from)
+        sources = source_frame_set(city)
+        for pose, photo in list(zip(sources.poses, sources.photos, strict=True))[::3]:
+            built = r.render(pose)
+            with Image.open(photo) as im:
                 real = np.asarray(im.convert("RGB")).astype(np.float64)
-            covered = d > 0
+            covered = built.depth_m > 0
             mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
             psnr.append(10 * np.log10(255**2 / mse))
     rel = np.concatenate(rel)

@@ -96,6 +96,10 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
     assert code == 0, lines
     city = load_city(out)
     assert city.reconstruction["registered"] == FLY_FRAMES
+    # walking forward (26 degrees off the view direction): no stereo pair, so the sparse route,
+    # with a warning that says why
+    assert any("no dense reconstruction" in line and "too few or too close" in line for line in lines), lines
+    assert city.shading == "lit"
     # the recovered metric frame: camera centres against the truth
     names, est = world_camera_centres(city, out)
     truth = poses[[int(n[6:12]) for n in names], :3, 3]

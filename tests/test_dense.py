@@ -25,6 +25,7 @@ ORIGIN = GeoPoint(47.6, -122.3, 50.0)
 N_FRAMES, FPS = 20, 10
 MOVING = 9  # the frame with the pasted object
 BLOCK = (slice(300, 340), slice(200, 260))  # rows, cols of the pasted object
+GROUND_SEEDS = {"east": (150.0, 20.0), "west": (-50.0, 20.0)}  # world x, y (m)
 
 
 def _run(args):
@@ -32,20 +33,19 @@ def _run(args):
     return result.exit_code, [line for line in result.output.splitlines() if line.strip()]
 
 
-def seeds_file(path: Path, poses: np.ndarray, picks, trajectory, height_m: float) -> Path:
-    lines = [
-        'city = "aerial"',
-        "[origin]",
-        f"lat = {ORIGIN.lat}",
-        f"lon = {ORIGIN.lon}",
-        f"alt = {ORIGIN.alt}",
-    ]
+def seeds_file(path: Path, poses: np.ndarray, picks) -> Path:
+    """Seeds at four camera centres (they fix the similarity) and two on the ground (lat/lon only,
+    placed on the mesh), with a trajectory between those two that looks where the orbit looked."""
+    lines = ['city = "aerial"', "[origin]", f"lat = {ORIGIN.lat}", f"lon = {ORIGIN.lon}"]
+    lines.append(f"alt = {ORIGIN.alt}")
     for k in picks:
         lat, lon, alt = (float(v) for v in enu_to_geodetic(poses[k, :3, 3][None], ORIGIN)[0])
         lines += ["[[seeds]]", f'name = "f{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
         lines.append(f'frame = "frame_{k:06d}.jpg"')
-    lines += ["[[trajectories]]", f'from = "{trajectory[0]}"', f'to = "{trajectory[1]}"', "steps = 4"]
-    lines.append(f"height_m = {height_m}")
+    for name, xy in GROUND_SEEDS.items():
+        lat, lon, _ = (float(v) for v in enu_to_geodetic(np.array([[*xy, 0.0]]), ORIGIN)[0])
+        lines += ["[[seeds]]", f'name = "{name}"', f"lat = {lat!r}", f"lon = {lon!r}"]
+    lines += ["[[trajectories]]", 'from = "east"', 'to = "west"', "steps = 6", "height_m = 60.0"]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -65,7 +65,7 @@ def aerial(tmp_path_factory):
     rgb = [f.rgb.copy() for f in frames]
     rgb[MOVING][BLOCK] = (230, 20, 200)
     video = encode_video(rgb, root / "orbit.mp4", FPS)
-    seeds = seeds_file(root / "seeds.toml", poses, (0, 6, 13, 19), ("f6", "f13"), 110.0)
+    seeds = seeds_file(root / "seeds.toml", poses, (0, 6, 13, 19))
     out = root / "city"
     args = ["build-city", "--video", str(video), "--fps", str(FPS), "--focal-px", "420"]
     args += ["--up", "cameras", "--seeds", str(seeds), "--out", str(out), "--workers", "2"]
@@ -110,18 +110,41 @@ def test_dense_aerial_city_matches_the_truth_at_the_source_cameras(aerial):
     assert coverage.mean() >= 0.88  # bench target 0.90
     assert median <= 0.02
     assert within5 >= 0.85  # bench target 0.90
-    # the texture: rendered unlit at a source camera it looks like that frame
+    # and at render-trajectory's own poses between the ground seeds (60 m above the mesh under them)
+    from farsight_data.render.renderer import load_city_meshes
+    from farsight_data.render.trajectory import GroundProbe, trajectory_poses
+
+    probe = GroundProbe(city, load_city_meshes(city))
+    path = trajectory_poses(city, city.trajectories[0], probe, 0)
+    with CityRenderer(load_city(truth), RenderConfig()) as r:
+        true_path = [r.render(p).depth_m for p in path]
+    with CityRenderer(city, RenderConfig()) as r:
+        built_path = [r.render(p).depth_m for p in path]
+    coverage, median, within5 = _depth_agreement(true_path, built_path)
+    print(
+        f"trajectory: coverage mean {coverage.mean():.3f} min {coverage.min():.3f}, "
+        f"median {median:.4f}, within5 {within5:.3f}"
+    )
+    assert coverage.mean() >= 0.85 and median <= 0.02 and within5 >= 0.8
+    # the texture: rendered unlit at a source camera (as registered) it looks like that frame
     from PIL import Image
 
+    from farsight_data.render.pose_sources import source_frame_set
+
+    frames = source_frame_set(city)
     psnr = []
-    for k in keys:
-        with Image.open(out / "sfm" / "undistorted" / "images" / f"frame_{k:06d}.jpg") as im:
-            real = np.asarray(im.convert("RGB")).astype(np.float64)
-        covered = built[k].depth_m > 0
-        mse = ((built[k].rgb.astype(np.float64) - real)[covered] ** 2).mean()
-        psnr.append(10 * np.log10(255**2 / mse))
+    with CityRenderer(city, RenderConfig()) as r:
+        for pose, photo in zip(frames.poses, frames.photos, strict=True):
+            if Path(photo).name == f"frame_{MOVING:06d}.jpg":
+                continue
+            built = r.render(pose)
+            with Image.open(photo) as im:
+                real = np.asarray(im.convert("RGB")).astype(np.float64)
+            covered = built.depth_m > 0
+            mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
+            psnr.append(10 * np.log10(255**2 / mse))
     print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
-    assert np.mean(psnr) >= 21.0  # bench target 24
+    assert np.mean(psnr) >= 23.0  # bench target 24
 
 
 @pytest.mark.slow
@@ -378,3 +401,19 @@ def test_user_labels_per_face_and_per_part(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"roof": 2}))
     with pytest.raises(FarsightError, match="no part"):
         user_labels(tmp_path / "bad.json", parts)
+
+
+def test_image_folders_that_are_sequences_are_matched_sequentially():
+    from farsight_data.reconstruct.sfm import choose_matcher, looks_like_sequence
+
+    earth_studio = [f"flyby_{i:03d}.jpeg" for i in range(61)]
+    assert looks_like_sequence(earth_studio)
+    assert choose_matcher("auto", "images", earth_studio) == "sequential"
+    # every other frame exported, one dropped: still a sequence
+    assert looks_like_sequence([f"f{i:04d}.png" for i in range(0, 200, 2) if i != 50])
+    assert not looks_like_sequence(["a1.jpg", "b2.jpg", "c3.jpg"])  # no common prefix
+    assert not looks_like_sequence([f"IMG_{i}.jpg" for i in (1, 2, 3, 10, 40, 41, 90)])  # uneven steps
+    # small folders are matched exhaustively whatever their names (cheap, and more robust)
+    assert choose_matcher("auto", "images", [f"{i:02d}.jpg" for i in range(1, 30)]) == "exhaustive"
+    assert choose_matcher("exhaustive", "images", earth_studio) == "exhaustive"
+    assert choose_matcher("auto", "video", ["x.jpg"]) == "sequential"

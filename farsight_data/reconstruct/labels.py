@@ -159,8 +159,8 @@ def heuristic_labels(mesh_world, colours: np.ndarray, config: LabelConfig = Labe
     face[(height > config.roof_height_m) | (nz < 0.35)] = sem.BUILDING
     face[up & (height < config.ground_height_m)] = sem.GROUND
     votes = np.zeros((count, 5))
-    np.add.at(votes, (regions, face), area)
-    labels = np.argmax(votes, axis=1).astype(np.uint8)
+    np.add.at(votes, (regions, face), np.maximum(area, 1e-12))  # degenerate faces still vote
+    labels = (np.argmax(votes[:, 1:], axis=1) + 1).astype(np.uint8)
     # rough steep surfaces are terrain, man-made-flat ones walls and pitched roofs
     r_nz = mean(nz)
     sloped = (r_nz >= 0.35) & (r_nz < 0.85)  # 32-70 degrees: hillsides, pitched roofs, not walls

@@ -30,7 +30,8 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class SfmConfig:
     matcher: Literal["auto", "sequential", "exhaustive", "spatial"] = "auto"
-    """auto: sequential for a video, exhaustive for an image folder"""
+    """auto: sequential for a video and for an image folder that is a numbered sequence of more than
+    SEQUENCE_MIN_IMAGES images (see looks_like_sequence), exhaustive for other image folders"""
     mapper: Literal["auto", "global", "incremental"] = "auto"
     """auto: global (GLOMAP), then incremental attempts if under 90% of the frames register"""
     max_image_size: int = 1024
@@ -45,6 +46,39 @@ class SfmConfig:
     mapper_tries: int = 3
     """the mapper is rerun with the next seeds while fewer than 90% of the frames register"""
     seed: int = 0
+
+
+SEQUENCE_MIN_IMAGES = 40
+"""below this, exhaustive matching of an image folder is cheap enough (780 pairs) to always use"""
+
+
+def looks_like_sequence(names: list[str]) -> bool:
+    """True when image names are one numbered sequence: a common prefix and suffix around an integer
+    that grows by the same step from name to name in sorted order (frames exported from a video or
+    an Earth Studio render: frame_0001.jpg, frame_0002.jpg, ...), with at most 5% of the steps
+    different (dropped frames)."""
+    import re
+
+    parts = [re.fullmatch(r"(.*?)(\d+)(\D*)", n) for n in names]
+    if len(names) < 3 or not all(parts):
+        return False
+    if len({(p.group(1), p.group(3)) for p in parts}) != 1:
+        return False
+    numbers = np.array(sorted(int(p.group(2)) for p in parts))
+    steps = np.diff(numbers)
+    if (steps <= 0).any():
+        return False
+    return bool(np.mean(steps == np.median(steps)) >= 0.95)
+
+
+def choose_matcher(config_matcher: str, source: str, names: list[str]) -> str:
+    if config_matcher != "auto":
+        return config_matcher
+    if source == "video":
+        return "sequential"
+    if len(names) > SEQUENCE_MIN_IMAGES and looks_like_sequence(names):
+        return "sequential"
+    return "exhaustive"
 
 
 @dataclass
@@ -77,9 +111,10 @@ def run_sfm(
     """Reconstruct `image_names` in `image_dir`; writes out_dir/{database.db, sparse/, manifest.json}."""
     import pycolmap
 
-    matcher = (
-        config.matcher if config.matcher != "auto" else ("sequential" if source == "video" else "exhaustive")
-    )
+    matcher = choose_matcher(config.matcher, source, list(image_names))
+    if matcher == "sequential":
+        # sequential pairs follow the frames' order: the numbered order, not the listing's
+        image_names = sorted(image_names, key=_natural_key)
     mappers = (
         [config.mapper] * max(1, config.mapper_tries)
         if config.mapper != "auto"
@@ -181,6 +216,12 @@ def run_sfm(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _natural_key(name: str):
+    import re
+
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
 def _map(pycolmap, mapper: str, db: Path, image_dir: Path, models: Path, config: SfmConfig):
