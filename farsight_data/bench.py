@@ -326,13 +326,12 @@ def _case_dense(name: str, work: Path) -> dict:
     import shutil
 
     import numpy as np
-    from PIL import Image
 
     from .city import load_city
     from .reconstruct.build_city import BuildCityConfig, BuildExecution, build_city
-    from .reconstruct.frames import FramesConfig
+    from .reconstruct.frames import FramesConfig, encode_video
+    from .reconstruct.quality import depth_agreement, source_frame_psnr
     from .reconstruct.sfm import SfmConfig
-    from .render.pose_sources import source_frame_set
     from .render.procedural import ProceduralCityConfig, generate_city
     from .render.renderer import CityRenderer, RenderConfig
     from .render.trajectory import orbit_poses
@@ -345,7 +344,7 @@ def _case_dense(name: str, work: Path) -> dict:
     poses = orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0)
     with CityRenderer(truth, RenderConfig()) as r:
         frames = [r.render(p) for p in poses]
-    video = _encode(root / "orbit.mp4", [f.rgb for f in frames], 10)
+    video = encode_video([f.rgb for f in frames], root / "orbit.mp4", 10)
     seeds = _orbit_seeds(root / "seeds.toml", poses, (0, 20, 40, 59))
     config = BuildCityConfig(frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), up="cameras")
     t0 = time.perf_counter()
@@ -354,34 +353,20 @@ def _case_dense(name: str, work: Path) -> dict:
     )
     seconds = time.perf_counter() - t0
     city = load_city(root / "city")
-    coverage, rel, psnr = [], [], []
     with CityRenderer(city, RenderConfig()) as r:
-        # depth against the truth at the true cameras
-        for k in range(0, DENSE_FRAMES, 3):
-            t, d = frames[k].depth_m, r.render(poses[k]).depth_m
-            both = (t > 0) & (d > 0)
-            coverage.append(both.sum() / (t > 0).sum())
-            rel.append(np.abs(d[both] - t[both]) / t[both])
-        # colour against the frames at the cameras as registered (where the texture came from)
-        sources = source_frame_set(city)
-        for pose, photo in list(zip(sources.poses, sources.photos, strict=True))[::3]:
-            built = r.render(pose)
-            with Image.open(photo) as im:
-                real = np.asarray(im.convert("RGB")).astype(np.float64)
-            covered = built.depth_m > 0
-            mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
-            psnr.append(10 * np.log10(255**2 / mse))
-    rel = np.concatenate(rel)
+        built = [r.render(poses[k]).depth_m for k in range(0, DENSE_FRAMES, 3)]
+    agreement = depth_agreement([frames[k].depth_m for k in range(0, DENSE_FRAMES, 3)], built)
+    psnr = source_frame_psnr(city, every=3)
     dense_line = next((line for line in summary.lines if line.startswith("dense:")), "")
     return {
         "seconds": seconds,
         "frames": DENSE_FRAMES,
         "lines": summary.lines,
         "dense": dense_line,
-        "coverage": float(np.mean(coverage)),
-        "coverage_min": float(np.min(coverage)),
-        "median_rel": float(np.median(rel)),
-        "within5": float(np.mean(rel < 0.05)),
+        "coverage": float(agreement.coverage.mean()),
+        "coverage_min": float(agreement.coverage.min()),
+        "median_rel": agreement.median_rel,
+        "within5": agreement.within5,
         "psnr_db": float(np.mean(psnr)),
         "peak_rss_mb": _peak_rss_mb(),
     }
@@ -415,21 +400,6 @@ def _case_bare_sgbm(name: str, work: Path) -> dict:
         sgbm.compute(*pad)
     per_view = (time.perf_counter() - t0) / (len(grey) - 1)
     return {"seconds_per_view": per_view}
-
-
-def _encode(path: Path, frames, fps: int) -> Path:
-    import av
-
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=fps)
-        stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
-        stream.options = {"crf": "18"}
-        for rgb in frames:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    return path
 
 
 def _orbit_seeds(path: Path, poses, picks) -> Path:
@@ -684,7 +654,7 @@ def _other_rows(work: Path) -> list[dict]:
             "figure": f"{build['seconds']:.1f} s total, {build['seconds'] / build['frames']:.2f} s/frame "
             f"(SfM: extract "
             f"{st['extract']:.1f} s, match {st['match']:.1f} s, map {st['map']:.1f} s; the rest: frames, "
-            f"align, Poisson mesh, labels, city)",
+            f"align, undistortion, the stereo check (no pair: sparse route), Poisson mesh, labels, city)",
             "reference": f"bare pycolmap extract {bare_sfm['extract']:.1f} s + "
             f"match {bare_sfm['match']:.1f} s + "
             f"map {bare_sfm['map']:.1f} s = {bare_sfm['seconds']:.1f} s",
@@ -788,6 +758,11 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "- *huge mesh*: the full city with every triangle subdivided (textures kept), rendered from",
         "  street-level poses; ratio = untiled ms/frame / tiled ms/frame. Peak RSS includes the",
         "  subdivision itself.",
+        "- *build-city dense*: the filmed aerial orbit of tests/test_dense.py with 60 frames over 150",
+        "  degrees (garden city, 800 m, 220 m out, 130 m up, H.264), `--workers 1` so the per-view",
+        "  figure is one core's; depth against the true city at the true cameras (every 3rd), colour",
+        "  against the frames at the cameras as registered. Reference for the per-view cost: OpenCV",
+        "  SGBM alone on two padded 640x480 pairs (the floor: no warps, no I/O, no normals).",
         "- `python -m farsight_data.bench --only render|tiling|other|dense` reruns one group and keeps the",
         "  other rows (with their own machine and date).",
         "",

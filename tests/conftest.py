@@ -11,6 +11,7 @@ import pytest
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from farsight_data.city import City, Seed, TrajectorySpec, write_city  # noqa: E402
+from farsight_data.reconstruct.frames import encode_video  # noqa: E402, F401  (the tests' films)
 
 
 def grid_quad(origin, edge_u, edge_v, max_edge_m: float = 25.0):
@@ -109,18 +110,3 @@ def tiny_dataset(tiny_city, tmp_path_factory) -> Path:
         execution=Execution(workers=1),
     )
     return out
-
-
-def encode_video(frames: list[np.ndarray], path: Path, fps: int) -> Path:
-    import av
-
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=fps)
-        stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
-        stream.options = {"crf": "18"}
-        for rgb in frames:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    return path

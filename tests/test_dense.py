@@ -19,6 +19,7 @@ from conftest import encode_video
 from farsight_data.city import load_city
 from farsight_data.cli import main
 from farsight_data.geo.geodesy import GeoPoint, enu_to_geodetic
+from farsight_data.reconstruct.quality import depth_agreement, source_frame_psnr
 from farsight_data.render.trajectory import orbit_poses
 
 ORIGIN = GeoPoint(47.6, -122.3, 50.0)
@@ -74,16 +75,6 @@ def aerial(tmp_path_factory):
     return root, truth, poses, [f.depth_m for f in frames], out, lines
 
 
-def _depth_agreement(true_depths, built_depths):
-    coverage, rel = [], []
-    for t, d in zip(true_depths, built_depths, strict=True):
-        both = (t > 0) & (d > 0)
-        coverage.append(both.sum() / max(1, (t > 0).sum()))
-        rel.append(np.abs(d[both] - t[both]) / t[both])
-    rel = np.concatenate(rel)
-    return np.array(coverage), float(np.median(rel)), float(np.mean(rel < 0.05))
-
-
 @pytest.mark.slow
 def test_dense_aerial_city_matches_the_truth_at_the_source_cameras(aerial):
     from farsight_data.render.renderer import CityRenderer, RenderConfig
@@ -100,16 +91,11 @@ def test_dense_aerial_city_matches_the_truth_at_the_source_cameras(aerial):
     keys = [k for k in range(N_FRAMES) if k != MOVING]
     with CityRenderer(city, RenderConfig()) as r:
         built = {k: r.render(poses[k]) for k in keys}
-    coverage, median, within5 = _depth_agreement(
-        [true_depths[k] for k in keys], [built[k].depth_m for k in keys]
-    )
-    print(
-        f"coverage mean {coverage.mean():.3f} min {coverage.min():.3f}, "
-        f"median {median:.4f}, within5 {within5:.3f}"
-    )
-    assert coverage.mean() >= 0.88  # bench target 0.90
-    assert median <= 0.02
-    assert within5 >= 0.85  # bench target 0.90
+    at_sources = depth_agreement([true_depths[k] for k in keys], [built[k].depth_m for k in keys])
+    print("source cameras:", at_sources.line())
+    assert at_sources.coverage.mean() >= 0.88  # bench target 0.90
+    assert at_sources.median_rel <= 0.02
+    assert at_sources.within5 >= 0.85  # bench target 0.90
     # and at render-trajectory's own poses between the ground seeds (60 m above the mesh under them)
     from farsight_data.render.renderer import load_city_meshes
     from farsight_data.render.trajectory import GroundProbe, trajectory_poses
@@ -120,29 +106,11 @@ def test_dense_aerial_city_matches_the_truth_at_the_source_cameras(aerial):
         true_path = [r.render(p).depth_m for p in path]
     with CityRenderer(city, RenderConfig()) as r:
         built_path = [r.render(p).depth_m for p in path]
-    coverage, median, within5 = _depth_agreement(true_path, built_path)
-    print(
-        f"trajectory: coverage mean {coverage.mean():.3f} min {coverage.min():.3f}, "
-        f"median {median:.4f}, within5 {within5:.3f}"
-    )
-    assert coverage.mean() >= 0.85 and median <= 0.02 and within5 >= 0.8
+    on_path = depth_agreement(true_path, built_path)
+    print("trajectory:", on_path.line())
+    assert on_path.coverage.mean() >= 0.85 and on_path.median_rel <= 0.02 and on_path.within5 >= 0.8
     # the texture: rendered unlit at a source camera (as registered) it looks like that frame
-    from PIL import Image
-
-    from farsight_data.render.pose_sources import source_frame_set
-
-    frames = source_frame_set(city)
-    psnr = []
-    with CityRenderer(city, RenderConfig()) as r:
-        for pose, photo in zip(frames.poses, frames.photos, strict=True):
-            if Path(photo).name == f"frame_{MOVING:06d}.jpg":
-                continue
-            built = r.render(pose)
-            with Image.open(photo) as im:
-                real = np.asarray(im.convert("RGB")).astype(np.float64)
-            covered = built.depth_m > 0
-            mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
-            psnr.append(10 * np.log10(255**2 / mse))
+    psnr = source_frame_psnr(city, skip=(f"frame_{MOVING:06d}.jpg",))
     print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
     assert np.mean(psnr) >= 23.0  # bench target 24
 
@@ -162,6 +130,19 @@ def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
     assert (computed, reused) == (1, N_FRAMES - 1)  # a rerun recomputes only the missing view
     # one process gives the bytes that two worker processes gave
     assert target.read_bytes() == by_two[target.name]
+    # and so do Ray tasks (a local 2-CPU cluster)
+    import ray  # in requirements-dev.lock
+
+    others = [workspace / DEPTH_DIR / map_name(f"frame_{k:06d}.jpg") for k in (7, 15)]
+    for path in others:
+        path.unlink()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        _, _, computed, _ = depth_maps(workspace, DenseConfig(), backend="ray", progress=False)
+    finally:
+        ray.shutdown()
+    assert computed == 2
+    assert all(p.read_bytes() == by_two[p.name] for p in others)
     # build-city rerun: every stage reused
     seeds = root / "seeds.toml"
     code, again = _run(

@@ -181,3 +181,20 @@ def list_image_folder(folder: Path, out_dir: Path) -> FrameSet:
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(out_dir / "frames.csv", frames)
     return FrameSet(folder, tuple(frames), "images", next(iter(sizes)))
+
+
+def encode_video(frames: list[np.ndarray], path: Path, fps: int, crf: int = 18) -> Path:
+    """Write (H, W, 3) uint8 RGB frames as an H.264 video (for films of our own scenes: closed-loop
+    tests and benchmarks)."""
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        stream.options = {"crf": str(crf)}
+        for rgb in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path

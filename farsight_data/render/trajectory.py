@@ -20,6 +20,7 @@ from ..semantics import GROUND
 from .camera import look_pose
 
 PROBE_TOP_M = 10_000.0
+RING_RADII_M = (2.0, 5.0, 10.0, 20.0)
 
 
 @dataclass(frozen=True)
@@ -35,7 +36,9 @@ class GroundProbe:
 
     The topmost hit on the ground-class geometry counts; where that misses (reconstructed meshes have
     patchy ground labels) or the city has no labels, the topmost hit on the whole mesh; where that
-    misses too, the city's fitted ground plane (if it has one) within the mesh's extent.
+    misses too, the city's fitted ground plane (if it has one) within the mesh's extent; and where
+    there is none, the ground found on the nearest ring of probes around the point (holes of a
+    reconstructed mesh), inside the mesh's footprint.
     """
 
     def __init__(self, city: City, meshes) -> None:
@@ -74,6 +77,32 @@ class GroundProbe:
             inside = miss & np.all((xy >= lo) & (xy <= hi), axis=1)
             a, b, c = self.plane
             z[inside] = a * xy[inside, 0] + b * xy[inside, 1] + c
+        miss = np.isnan(z)
+        if miss.any():
+            z[miss] = self._around(xy[miss])
+        return z
+
+    def _around(self, xy: np.ndarray) -> np.ndarray:
+        """Holes with no plane (a street the footage never saw into): the median height found on the
+        nearest ring of probes around the point (RING_RADII_M, 8 directions), inside the mesh's
+        footprint only; NaN where no ring finds ground."""
+        lo, hi = self.mesh.bounds[0][:2], self.mesh.bounds[1][:2]
+        z = np.full(len(xy), np.nan)
+        angles = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+        ring = np.column_stack([np.cos(angles), np.sin(angles)])
+        for i, p in enumerate(xy):
+            if not np.all((p >= lo) & (p <= hi)):
+                continue
+            for radius in RING_RADII_M:
+                probes = p + radius * ring
+                found = (
+                    self._topmost(self.ground, probes) if self.ground is not None else probes[:, 0] * np.nan
+                )
+                if np.isnan(found).all():
+                    found = self._topmost(self.mesh, probes)
+                if not np.isnan(found).all():
+                    z[i] = float(np.nanmedian(found))
+                    break
         return z
 
 

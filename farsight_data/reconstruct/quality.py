@@ -1,0 +1,61 @@
+"""How close a built city is to the truth and to its footage (closed-loop tests and make bench).
+
+Depth: coverage of the true surface (pixels with true depth that the built city also covers),
+median relative error and the share within 5% on the pixels both cover. Colour: PSNR of the city
+rendered (unlit) at each registered camera against that undistorted frame, over covered pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DepthAgreement:
+    coverage: np.ndarray
+    """(N,) per frame: covered true-surface pixels / true-surface pixels"""
+    median_rel: float
+    within5: float
+
+    def line(self) -> str:
+        return (
+            f"coverage mean {self.coverage.mean():.3f} min {self.coverage.min():.3f}, "
+            f"median {self.median_rel:.4f}, within 5% {self.within5:.3f}"
+        )
+
+
+def depth_agreement(true_depths, built_depths) -> DepthAgreement:
+    """Compare (H, W) depth maps (metres, 0 = none) frame by frame; pixels pooled for the errors."""
+    coverage, rel = [], []
+    for t, d in zip(true_depths, built_depths, strict=True):
+        both = (t > 0) & (d > 0)
+        coverage.append(both.sum() / max(1, (t > 0).sum()))
+        rel.append(np.abs(d[both] - t[both]) / t[both])
+    rel = np.concatenate(rel)
+    return DepthAgreement(np.array(coverage), float(np.median(rel)), float(np.mean(rel < 0.05)))
+
+
+def source_frame_psnr(city, every: int = 1, skip: tuple[str, ...] = ()) -> list[float]:
+    """PSNR (dB) of the city rendered at its registered cameras against their undistorted frames,
+    over the pixels the mesh covers; every `every`-th camera, frames named in `skip` left out."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    from ..render.pose_sources import source_frame_set
+    from ..render.renderer import CityRenderer, RenderConfig
+
+    frames = source_frame_set(city)
+    pairs = [(p, f) for p, f in zip(frames.poses, frames.photos, strict=True) if Path(f).name not in skip]
+    out = []
+    with CityRenderer(city, RenderConfig()) as r:
+        for pose, photo in pairs[::every]:
+            built = r.render(pose)
+            with Image.open(photo) as im:
+                real = np.asarray(im.convert("RGB")).astype(np.float64)
+            covered = built.depth_m > 0
+            mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
+            out.append(float(10 * np.log10(255**2 / mse)))
+    return out
