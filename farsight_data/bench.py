@@ -367,6 +367,7 @@ def _case_dense(name: str, work: Path) -> dict:
         "coverage_min": float(agreement.coverage.min()),
         "median_rel": agreement.median_rel,
         "within5": agreement.within5,
+        "spurious": agreement.spurious,
         "psnr_db": float(np.mean(psnr)),
         "peak_rss_mb": _peak_rss_mb(),
     }
@@ -696,7 +697,8 @@ def _dense_rows(work: Path) -> list[dict]:
         {
             "what": "built city at the source cameras vs the true city (every 3rd frame)",
             "figure": f"coverage {d['coverage']:.3f} (min {d['coverage_min']:.3f}), median rel. error "
-            f"{d['median_rel'] * 100:.2f}%, within 5% {d['within5']:.3f}, texture PSNR {d['psnr_db']:.1f} dB",
+            f"{d['median_rel'] * 100:.2f}%, within 5% {d['within5']:.3f}, depth where the truth is sky "
+            f"{d['spurious'] * 100:.1f}% of pixels, texture PSNR {d['psnr_db']:.1f} dB",
             "reference": "targets: coverage 0.90, median 2%, within 5% 0.90, PSNR 24 dB",
             "ratio": d["coverage"] / 0.90,
             "target": ">= 1 (coverage); see the figure for the others",

@@ -96,6 +96,7 @@ def test_dense_aerial_city_matches_the_truth_at_the_source_cameras(aerial):
     assert at_sources.coverage.mean() >= 0.88  # bench target 0.90
     assert at_sources.median_rel <= 0.02
     assert at_sources.within5 >= 0.85  # bench target 0.90
+    assert at_sources.spurious < 0.03  # surfaces where the truth is sky
     # and at render-trajectory's own poses between the ground seeds (60 m above the mesh under them)
     from farsight_data.render.renderer import load_city_meshes
     from farsight_data.render.trajectory import GroundProbe, trajectory_poses

@@ -2,9 +2,11 @@
 
 A map file is the ASCII header "W&H&C&" followed by little-endian float32 values laid out as a
 numpy (C, H, W) array. Depth <= 0 marks an invalid pixel; normals are unit vectors in the camera
-frame (OpenCV axes) facing the camera. COLMAP back-projects the integer pixel (col, row) with the
-camera's K, i.e. its principal point is 0.5 px less than ours (pixel centres at +0.5): a depth map
-indexed [row, col] is the same array in both conventions.
+frame (OpenCV axes) facing the camera. COLMAP's fusion back-projects map[row, col] along the ray
+through the point (col, row) of the camera's K, half a pixel off the pixel centre (col + 0.5,
+row + 0.5) of the same K: our maps are computed on that grid (stereo.py), so fusion places every
+point where the depth was measured. To read a map at a continuous image point (x, y) in our
+convention, take map[round(y), round(x)].
 """
 
 from __future__ import annotations

@@ -61,11 +61,6 @@ class DenseConfig:
     """faces farther than this many local point spacings from every fused point are removed"""
     min_component_faces: int = 200
     """connected pieces with fewer faces are removed (floaters)"""
-    carve_tol: float = 0.03
-    """free-space carving: a face counts as seen through when a view's depth there is farther by
-    more than this fraction"""
-    carve_votes: int = 2
-    """faces seen through by this many views are removed"""
 
 
 @dataclass
@@ -292,32 +287,6 @@ def poisson_mesh(points_ply: Path, out_ply: Path, depth: int, trim: float):
     return mesh
 
 
-def carve_free_space(mesh, workspace: Path, names: list[str], tol: float, min_votes: int):
-    """Remove faces that lie in space the views saw through: a face whose centre projects onto a
-    pixel of `min_votes` or more depth maps whose surface is farther by more than `tol` (relative)
-    stands in front of what those views observed (Poisson's dilation at silhouettes)."""
-    from .colmap_io import read_map
-
-    views, _, _ = load_workspace(workspace)
-    centres = mesh.triangles_center
-    votes = np.zeros(len(centres), np.int32)
-    for name in names:
-        v = views[name]
-        depth = read_map(Path(workspace) / DEPTH_DIR / map_name(name))
-        p = (centres - v.centre) @ v.R.T
-        z = p[:, 2]
-        front = z > 0
-        uv = p[front] @ v.K.T
-        col = np.floor(uv[:, 0] / uv[:, 2]).astype(np.int64)
-        row = np.floor(uv[:, 1] / uv[:, 2]).astype(np.int64)
-        inside = (col >= 0) & (col < depth.shape[1]) & (row >= 0) & (row < depth.shape[0])
-        idx = np.flatnonzero(front)[inside]
-        d = depth[row[inside], col[inside]]
-        votes[idx[(d > 0) & (z[idx] < d * (1 - tol))]] += 1
-    keep = votes < min_votes
-    return mesh.submesh([np.flatnonzero(keep)], append=True, repair=False)
-
-
 def clean_mesh(mesh, points: np.ndarray, spacing_factor: float, min_component_faces: int):
     """Remove faces farther than `spacing_factor` local point spacings from every point (the
     surfaces Poisson invents into the sky and across holes), then pieces of few faces."""
@@ -361,7 +330,6 @@ def dense_mesh_cpu(
     t0 = time.perf_counter()
     work_dir.mkdir(parents=True, exist_ok=True)
     mesh = poisson_mesh(fused, work_dir / "dense_poisson.ply", config.poisson_depth, config.poisson_trim)
-    mesh = carve_free_space(mesh, workspace, names, config.carve_tol, config.carve_votes)
     mesh = clean_mesh(mesh, xyz, config.clean_spacing, config.min_component_faces)
     seconds["mesh"] = time.perf_counter() - t0
     if len(mesh.faces) == 0:

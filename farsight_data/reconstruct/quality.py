@@ -18,23 +18,29 @@ class DepthAgreement:
     """(N,) per frame: covered true-surface pixels / true-surface pixels"""
     median_rel: float
     within5: float
+    spurious: float
+    """share of all pixels where the built city has a surface and the truth has none (sky)"""
 
     def line(self) -> str:
         return (
             f"coverage mean {self.coverage.mean():.3f} min {self.coverage.min():.3f}, "
-            f"median {self.median_rel:.4f}, within 5% {self.within5:.3f}"
+            f"median {self.median_rel:.4f}, within 5% {self.within5:.3f}, spurious {self.spurious:.4f}"
         )
 
 
 def depth_agreement(true_depths, built_depths) -> DepthAgreement:
     """Compare (H, W) depth maps (metres, 0 = none) frame by frame; pixels pooled for the errors."""
-    coverage, rel = [], []
+    coverage, rel, spurious, pixels = [], [], 0, 0
     for t, d in zip(true_depths, built_depths, strict=True):
         both = (t > 0) & (d > 0)
         coverage.append(both.sum() / max(1, (t > 0).sum()))
         rel.append(np.abs(d[both] - t[both]) / t[both])
+        spurious += int(((t == 0) & (d > 0)).sum())
+        pixels += t.size
     rel = np.concatenate(rel)
-    return DepthAgreement(np.array(coverage), float(np.median(rel)), float(np.mean(rel < 0.05)))
+    return DepthAgreement(
+        np.array(coverage), float(np.median(rel)), float(np.mean(rel < 0.05)), spurious / pixels
+    )
 
 
 def source_frame_psnr(city, every: int = 1, skip: tuple[str, ...] = ()) -> list[float]:

@@ -6,7 +6,8 @@ lines are image rows; `cv2.stereoRectify` is not used because it degenerates whe
 component along the view direction. The rectified canvas is padded on the left by the largest
 disparity: without it the left-most columns of the reference image have no search range. The
 disparity range comes from the sparse points the view sees. Depth is mapped back to the reference
-view's own pixels (nearest rectified pixel; no value is interpolated across an edge).
+view's map grid (nearest rectified pixel; no value is interpolated across an edge), in COLMAP's
+convention: map[row, col] is the depth along the ray through the point (col, row) of K.
 
 A view's depth is the mean of its two pair estimates where they agree within `agree` (relative);
 with one neighbour, the pair estimate with OpenCV's left-right check. Units are the model's.
@@ -209,8 +210,9 @@ def pair_depth(
     )
     disp = sgbm.compute(left, right).astype(np.float32) / 16.0
     disp[(disp <= max(min_disp, 0) - 0.0) | (valid_left == 0)] = np.nan
-    # each reference pixel centre -> its rectified position -> disparity there
-    u, v = np.meshgrid(np.arange(ref.width) + 0.5, np.arange(ref.height) + 0.5)
+    # each map pixel -> its rectified position -> disparity there. The map is in COLMAP's convention
+    # (colmap_io): [row, col] holds the depth along the ray through the point (col, row) of K
+    u, v = np.meshgrid(np.arange(ref.width, dtype=np.float64), np.arange(ref.height, dtype=np.float64))
     p = np.stack([u, v, np.ones_like(u)], -1) @ H_ref.T
     xr, yr = p[..., 0] / p[..., 2], p[..., 1] / p[..., 2]
     # rectified pixel (col, row) has its centre at (col + 0.5, row + 0.5)
@@ -273,7 +275,7 @@ def texture(image: np.ndarray, window: int = 9) -> np.ndarray:
 def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W, 3) camera-frame unit normals facing the camera from a depth map (0 where undefined)."""
     h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))  # COLMAP's grid
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
     P = rays * depth[..., None]
     valid = depth > 0

@@ -144,7 +144,11 @@ def face_visibility(
         e1, e2 = puv[:, 1] - puv[:, 0], puv[:, 2] - puv[:, 0]
         area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
         if depth_maps is not None and depth_maps[vi] is not None:
-            own = depth_maps[vi][row[idx].astype(np.int64), col[idx].astype(np.int64)]
+            # COLMAP's map grid: map[r, c] is the depth at the image point (c, r) (colmap_io)
+            dm = depth_maps[vi]
+            mr = np.clip(np.rint(uvf[idx, 1]).astype(np.int64), 0, dm.shape[0] - 1)
+            mc = np.clip(np.rint(uvf[idx, 0]).astype(np.int64), 0, dm.shape[1] - 1)
+            own = dm[mr, mc]
             confirmed = (own > 0) & (np.abs(own - z[idx]) <= 0.05 * z[idx])
             area = np.where(confirmed, area, 0.01 * area)
         colour = _bilinear(image, uvf[idx, 0], uvf[idx, 1])
