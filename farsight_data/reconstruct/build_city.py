@@ -212,7 +212,7 @@ def build_city(
         mesh_source = f"imported {Path(mesh).name}"
     elif rec is not None:
         model_mesh, mesh_source, shading = _reconstructed_mesh(
-            out_dir, frame_set.image_dir, rec, sfm_key, config, execution, lines
+            out_dir, rec, sfm_key, config, execution, lines
         )
     else:
         raise FarsightError("no mesh: give --mesh, or --video/--images to reconstruct one")
@@ -279,7 +279,7 @@ def build_city(
     return BuildSummary(city, lines)
 
 
-def _reconstructed_mesh(out_dir, image_dir, rec, sfm_key, config, execution, lines):
+def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
     """(mesh in the model frame, description, shading) from the reconstruction: dense and textured
     when the frames allow stereo, else the sparse Poisson mesh. Reused when its key is unchanged."""
     import trimesh
@@ -293,6 +293,8 @@ def _reconstructed_mesh(out_dir, image_dir, rec, sfm_key, config, execution, lin
     method = config.dense.method
     if method == "auto":
         method = "patchmatch" if _has_cuda() else "sgbm"
+    elif method == "patchmatch" and not _has_cuda():
+        raise FarsightError("--dense patchmatch needs pycolmap built with CUDA (this one has none); use sgbm")
     key = _digest(
         {"sfm": sfm_key, "dense": to_dict(config.dense), "texture": to_dict(config.texture), "method": method}
     )

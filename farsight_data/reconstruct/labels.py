@@ -206,7 +206,7 @@ def _absorb_fragments(mesh, labels: np.ndarray, fragment: np.ndarray, area: np.n
         vote = open_[a] & ~open_[b]
         if not vote.any():
             break
-        votes = np.zeros((len(labels), 256))
+        votes = np.zeros((len(labels), 5))  # classes 0..4 (the heuristic never gives 255)
         np.add.at(votes, (a[vote], labels[b[vote]]), area[b[vote]])
         decided = open_ & (votes.sum(axis=1) > 0)
         labels[decided] = np.argmax(votes[decided], axis=1)

@@ -181,10 +181,23 @@ def face_labels(mesh_world, method: str = "heuristic", user=None) -> np.ndarray:
 
 
 def _face_colours(mesh) -> np.ndarray:
+    """(F, 3) uint8 colour per face: the texture at the centre of the face's UVs (one lookup per
+    face: trimesh's to_color() took 2 GB on a 1.2M-face footage texture), else the face colours."""
     try:
-        if mesh.visual.kind == "texture":
-            return mesh.visual.to_color().face_colors[:, :3]
-        return mesh.visual.face_colors[:, :3]
+        visual = mesh.visual
+        if visual.kind == "texture":
+            image = getattr(visual.material, "baseColorTexture", None) or getattr(
+                visual.material, "image", None
+            )
+            if image is not None and visual.uv is not None:
+                texture = np.asarray(image.convert("RGB"))
+                h, w = texture.shape[:2]
+                uv = visual.uv[mesh.faces].mean(axis=1)
+                col = np.clip((uv[:, 0] * w).astype(np.int64), 0, w - 1)
+                row = np.clip(((1.0 - uv[:, 1]) * h).astype(np.int64), 0, h - 1)  # v = 0 at the bottom
+                return texture[row, col]
+            return visual.to_color().face_colors[:, :3]
+        return visual.face_colors[:, :3]
     except Exception:  # visuals that cannot be converted: treat as grey
         return np.full((len(mesh.faces), 3), 128, np.uint8)
 

@@ -111,11 +111,8 @@ def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
     return a
 
 
-def poses_file_set(
-    path: Path, default: Intrinsics, bounds_xy: tuple[np.ndarray, np.ndarray] | None
-) -> PoseSet:
-    """A validated poses file (module docstring). bounds_xy: the mesh's world (min, max) x, y; a
-    camera farther than OUTSIDE_MARGIN_M beyond them is an error (None: not checked)."""
+def poses_file_set(path: Path, default: Intrinsics) -> PoseSet:
+    """A validated poses file (module docstring); `check_inside` checks it against the city."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -142,18 +139,6 @@ def poses_file_set(
             )
         if np.linalg.det(R) < 0:
             raise FarsightError(f"{where}: cam_to_world has a reflection (determinant -1)")
-        if (
-            bounds_xy is not None
-            and not (
-                (c2w[:2, 3] >= bounds_xy[0] - OUTSIDE_MARGIN_M)
-                & (c2w[:2, 3] <= bounds_xy[1] + OUTSIDE_MARGIN_M)
-            ).all()
-        ):
-            raise FarsightError(
-                f"{where}: camera at ({c2w[0, 3]:.1f}, {c2w[1, 3]:.1f}) is outside the city (its mesh "
-                f"spans x {bounds_xy[0][0]:.0f}..{bounds_xy[1][0]:.0f}, "
-                f"y {bounds_xy[0][1]:.0f}..{bounds_xy[1][1]:.0f} m)"
-            )
         camera = None
         if "K" in e or "width" in e or "height" in e:
             K = _matrix(e["K"], (3, 3), f"{where} K") if "K" in e else default.K
@@ -175,6 +160,18 @@ def poses_file_set(
     identity = {"source": "poses", "file": path.name, "sha256": sha256_file(path)}
     n = len(poses)
     return PoseSet(POSES, tuple(poses), tuple(labels), tuple(cameras), (None,) * n, identity)
+
+
+def check_inside(poses: PoseSet, bounds_xy: tuple[np.ndarray, np.ndarray], path: Path) -> None:
+    """Refuse a camera farther than OUTSIDE_MARGIN_M beyond the mesh's world footprint (min, max x, y)."""
+    lo, hi = bounds_xy[0] - OUTSIDE_MARGIN_M, bounds_xy[1] + OUTSIDE_MARGIN_M
+    for name, c2w in zip(poses.labels, poses.poses, strict=True):
+        if not ((c2w[:2, 3] >= lo) & (c2w[:2, 3] <= hi)).all():
+            raise FarsightError(
+                f"{path}: pose {name!r}: camera at ({c2w[0, 3]:.1f}, {c2w[1, 3]:.1f}) is outside the city "
+                f"(its mesh spans x {bounds_xy[0][0]:.0f}..{bounds_xy[1][0]:.0f}, "
+                f"y {bounds_xy[0][1]:.0f}..{bounds_xy[1][1]:.0f} m)"
+            )
 
 
 def camera_config(render, camera: Intrinsics | None):

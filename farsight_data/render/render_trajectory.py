@@ -318,7 +318,7 @@ def render_trajectories(
     `city_dir` into `out_dir`."""
     from tqdm import tqdm
 
-    from .pose_sources import poses_file_set, source_frame_set
+    from .pose_sources import check_inside, poses_file_set, source_frame_set
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -338,7 +338,7 @@ def render_trajectories(
         if source.source_frames:
             pose_set = source_frame_set(city)
         else:
-            pose_set = poses_file_set(source.poses_file, config.render.intrinsics, None)
+            pose_set = poses_file_set(source.poses_file, config.render.intrinsics)
     trajectories = trajectories if trajectories is not None else city.trajectories
     for t in trajectories:
         check_key_part(t.start, "seed name")
@@ -380,9 +380,7 @@ def render_trajectories(
     else:
         if source.poses_file is not None:
             bounds = world_mesh(city, meshes).bounds
-            pose_set = poses_file_set(
-                source.poses_file, config.render.intrinsics, (bounds[0][:2], bounds[1][:2])
-            )
+            check_inside(pose_set, (bounds[0][:2], bounds[1][:2]), source.poses_file)
         sets = {pose_set.name: pose_set}
     recorded, complete = _prepare_out_dir(out_dir, identity, overwrite, execution)
     if complete:
