@@ -17,10 +17,11 @@ Heuristic (`labels="heuristic"`), in the world frame (metres, z up):
    area-weighted majority class of their neighbours. `tops` (off by default) also turns raised
    up-facing surfaces bordered mostly by ground into ground (hill tops), at a cost on cities.
 
-Water (flat, low, featureless) is ground by rule 2: DESIGN's classes have no water. Measured on the
-filmed orbit of tests/test_dense.py (labels of the built city against the true city's, pixels of
-every 4th source camera): 85.2% agree (88.1% without the terrain rule, which takes Poisson-rounded
-building corners for slopes; 77.4% for the per-face rule this replaced; 83.3% with `tops`).
+Water (flat, low, featureless) is ground by rule 2: DESIGN's classes have no water. Measured once by
+hand on a 24-frame version of the orbit of tests/test_dense.py (labels of the built city against the
+true city's, pixels of every 4th source camera): 85.2% agree (88.1% without the terrain rule, which
+takes Poisson-rounded building corners for slopes; 77.4% for the per-face rule this replaced; 83.3%
+with `tops`).
 
 User labels (`labels_file`): a `.npy` or text file of one class id per face of the mesh given with
 --mesh (in its face order; for a file of several parts, parts in order of their node names), or a
