@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, Literal
 
 from .errors import FarsightError
@@ -67,14 +68,24 @@ def import_ray(option: str = "--backend ray"):
     return ray
 
 
-def map_ray_tasks(fn: Callable[[Any], Any], jobs: Iterable[Any], address: str | None) -> Iterator[Any]:
-    """fn(job) as one Ray task per job (one CPU each), yielded as they finish. Uses this process's
-    Ray session, else `address` (or $RAY_ADDRESS), else a new local cluster."""
+@contextmanager
+def ray_session(address: str | None):
+    """The Ray module, connected: this process's Ray session if it has one, else `address` (or
+    $RAY_ADDRESS), else a new local cluster, which is shut down on exit."""
     ray = import_ray()
     started_here = not ray.is_initialized()
     if started_here:
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     try:
+        yield ray
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def map_ray_tasks(fn: Callable[[Any], Any], jobs: Iterable[Any], address: str | None) -> Iterator[Any]:
+    """fn(job) as one Ray task per job (one CPU each), yielded as they finish (see ray_session)."""
+    with ray_session(address) as ray:
         task = ray.remote(num_cpus=1)(fn)
         pending = [task.remote(job) for job in jobs]
         while pending:
@@ -83,9 +94,6 @@ def map_ray_tasks(fn: Callable[[Any], Any], jobs: Iterable[Any], address: str | 
                 yield ray.get(done[0])
             except ray.exceptions.RayError as exc:
                 raise FarsightError(f"a Ray task failed: {exc}") from None
-    finally:
-        if started_here:
-            ray.shutdown()
 
 
 def map_jobs(

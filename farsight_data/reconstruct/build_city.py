@@ -284,7 +284,7 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
     when the frames allow stereo, else the sparse Poisson mesh. Reused when its key is unchanged."""
     import trimesh
 
-    from .dense import TooLittleStereo, dense_mesh_cpu
+    from .dense import TooLittleStereo, dense_mesh_cpu, load_workspace
     from .mesh import dense_mesh, sparse_poisson_mesh
     from .texture import texture_mesh
 
@@ -336,7 +336,7 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
         source = "Poisson of the sparse points (coarse; vertex colours)"
         shading = "lit"
     else:
-        views = _workspace_views(workspace)
+        views = load_workspace(workspace)[0]
         depth_dir = workspace / "stereo" / "depth_maps"
         model_mesh, info = texture_mesh(dense_model, views, workspace / "images", config.texture, depth_dir)
         lines.append(
@@ -352,12 +352,6 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
     tmp.replace(cached)
     write_json_atomic(work / "stage.json", {"key": key, "source": source, "shading": shading})
     return model_mesh, source, shading
-
-
-def _workspace_views(workspace: Path):
-    from .dense import load_workspace
-
-    return load_workspace(workspace)[0]
 
 
 def _has_cuda() -> bool:

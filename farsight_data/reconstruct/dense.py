@@ -25,7 +25,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -72,9 +72,6 @@ class DenseReport:
     fused_points: int
     faces: int
     seconds: dict[str, float]
-
-    def to_json(self) -> dict[str, Any]:
-        return dict(self.__dict__)
 
 
 class TooLittleStereo(FarsightError):
@@ -249,22 +246,11 @@ def fuse(workspace: Path, config: DenseConfig) -> Path:
     return out
 
 
-def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(xyz, normals, rgb uint8) of a point-cloud PLY (fused.ply)."""
+def fused_points(path: Path) -> np.ndarray:
+    """(N, 3) positions of a point-cloud PLY (fused.ply)."""
     import trimesh
 
-    cloud = trimesh.load(path, process=False)
-    xyz = np.asarray(cloud.vertices, dtype=np.float64)
-    attrs = cloud.metadata.get("_ply_raw", {}).get("vertex", {}).get("data", None)
-    if attrs is not None and "nx" in attrs.dtype.names:
-        normals = np.column_stack([attrs["nx"], attrs["ny"], attrs["nz"]]).astype(np.float64)
-    else:
-        normals = np.zeros_like(xyz)
-    colours = getattr(cloud, "colors", None)
-    rgb = np.asarray(colours)[:, :3].astype(np.uint8) if colours is not None and len(colours) else None
-    if rgb is None:
-        rgb = np.full((len(xyz), 3), 128, np.uint8)
-    return xyz, normals, rgb
+    return np.asarray(trimesh.load(path, process=False).vertices, dtype=np.float64).reshape(-1, 3)
 
 
 def poisson_mesh(points_ply: Path, out_ply: Path, depth: int, trim: float):
@@ -323,7 +309,7 @@ def dense_mesh_cpu(
     seconds["depth"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     fused = fuse(workspace, config)
-    xyz, _, _ = read_ply_points(fused)
+    xyz = fused_points(fused)
     seconds["fusion"] = time.perf_counter() - t0
     if len(xyz) < 100:
         raise TooLittleStereo(f"stereo fusion kept only {len(xyz)} points")

@@ -177,10 +177,10 @@ def face_labels(mesh_world, method: str = "heuristic", user=None) -> np.ndarray:
         return np.asarray(user, np.uint8)
     if method == "none":
         return np.full(n, sem.UNKNOWN, np.uint8)
-    return heuristic_labels(mesh_world, _face_colours(mesh_world))
+    return heuristic_labels(mesh_world, face_colours(mesh_world))
 
 
-def _face_colours(mesh) -> np.ndarray:
+def face_colours(mesh) -> np.ndarray:
     """(F, 3) uint8 colour per face: the texture at the centre of the face's UVs (one lookup per
     face: trimesh's to_color() took 2 GB on a 1.2M-face footage texture), else the face colours."""
     try:

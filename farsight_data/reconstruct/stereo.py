@@ -67,14 +67,6 @@ class ViewGeometry:
         return self.R[2]
 
 
-@dataclass(frozen=True)
-class PairPlan:
-    reference: str
-    neighbour: str
-    min_disparity: int
-    num_disparities: int
-
-
 def choose_neighbours(
     views: dict[str, ViewGeometry],
     points: np.ndarray,

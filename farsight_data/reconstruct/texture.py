@@ -28,6 +28,8 @@ from typing import Literal
 import numpy as np
 
 from ..errors import FarsightError
+from ..render.camera import pixel_rays
+from .mesh import face_colours
 from .stereo import ViewGeometry
 
 log = logging.getLogger(__name__)
@@ -116,8 +118,7 @@ def face_visibility(
         tqdm(list(zip(views, images, strict=True)), desc="texture views", unit="view", disable=None)
     ):
         # one ray per pixel centre: the hit distance along each ray, in model units
-        u, v = np.meshgrid(np.arange(view.width) + 0.5, np.arange(view.height) + 0.5)
-        rays_cam = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(view.K).T
+        rays_cam = pixel_rays(view.K, view.width, view.height).reshape(-1, 3)
         dirs = rays_cam @ view.R  # camera -> model frame
         origins = np.broadcast_to(view.centre, dirs.shape)
         hit_face = intersector.intersects_first(origins, dirs)
@@ -238,9 +239,8 @@ def texture_mesh(
     pb = (tb.ravel() / (s - 1)).astype(np.float64)
     tri = mesh.triangles
     fx, fy = cell_x * s, cell_y * s  # cell origin, texels (x right, y down in the image)
-    face_view = chosen
     chunk = 100_000
-    fallback = np.asarray(_face_fallback_colours(mesh), np.float32)
+    fallback = np.asarray(face_colours(mesh), np.float32)  # faces no view sees
     for start in range(0, F, chunk):
         sl = slice(start, min(F, start + chunk))
         t = tri[sl]
@@ -250,7 +250,7 @@ def texture_mesh(
             + pb[None, :, None] * (t[:, None, 2] - t[:, None, 0])
         )  # (n, s*s, 3)
         colours = np.repeat(fallback[sl][:, None, :], s * s, axis=1)
-        fv = face_view[sl]
+        fv = chosen[sl]
         for vi in np.unique(fv[fv >= 0]):
             m = fv == vi
             p = pts[m].reshape(-1, 3)
@@ -278,11 +278,3 @@ def texture_mesh(
     seen = int((chosen >= 0).sum())
     log.info("textured %d of %d faces from %d views (%dx%d atlas)", seen, F, len(names), W, H)
     return out, {"faces": F, "faces_seen": seen, "atlas_px": [W, H], "views": len(names)}
-
-
-def _face_fallback_colours(mesh) -> np.ndarray:
-    """(F, 3) colours for faces no view sees: the mesh's own vertex/face colours, else grey."""
-    try:
-        return np.asarray(mesh.visual.face_colors[:, :3], np.float32)
-    except Exception:
-        return np.full((len(mesh.faces), 3), 128.0, np.float32)

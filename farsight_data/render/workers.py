@@ -21,7 +21,7 @@ import numpy as np
 from ..city import City, load_city
 from ..dataset.shards import encode_sample, shard_bytes
 from ..errors import FarsightError
-from ..executors import cores_available, import_ray, map_processes
+from ..executors import cores_available, map_processes, ray_session
 from ..semantics import CLASS_NAMES, UNKNOWN
 from .camera import Intrinsics
 from .pose_sources import camera_config
@@ -261,13 +261,9 @@ def render_ray(
     each keeping the city's mesh loaded. Uses the Ray session this process already has, else
     connects to `address` (or $RAY_ADDRESS), else starts a local one. The city directory must be
     readable at the same path on every node; shards come back through Ray's object store."""
-    ray = import_ray()
-    from ray.util import ActorPool
+    with ray_session(address) as ray:
+        from ray.util import ActorPool
 
-    started_here = not ray.is_initialized()
-    if started_here:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
-    try:
         if workers is None:
             workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         n_actors = max(1, min(workers, len(jobs)))
@@ -284,9 +280,6 @@ def render_ray(
         finally:
             for actor in actors:
                 ray.kill(actor)
-    finally:
-        if started_here:
-            ray.shutdown()
 
 
 def resolve_gl(render: RenderConfig) -> RenderConfig:
