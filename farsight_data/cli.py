@@ -501,7 +501,7 @@ def train_cmd(
 @click.option(
     "--predictions",
     type=click.Path(path_type=Path),
-    help="A folder of <key>.depth.exr predictions (channel Z, metres) to score.",
+    help="A folder of <key>.depth.exr predictions (one float channel, Y or Z, metres) to score.",
 )
 @click.option(
     "--data", "data_dirs", multiple=True, type=click.Path(path_type=Path), help="Dataset directory (repeat)."

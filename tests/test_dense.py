@@ -116,6 +116,37 @@ def test_dense_aerial_city_matches_the_truth_at_the_source_cameras(aerial):
     assert np.mean(psnr) >= 23.0  # bench target 24
 
 
+def _colmap_read_array(path: Path) -> np.ndarray:
+    """A depth or normal map read the way COLMAP's scripts/python/read_write_dense.py reads one:
+    "W&H&C&", then the floats in Fortran order over (W, H, C), transposed to (H, W, C)."""
+    width, height, channels, body = path.read_bytes().split(b"&", 3)
+    shape = (int(width), int(height), int(channels))
+    return np.frombuffer(body, np.float32).reshape(shape, order="F").transpose(1, 0, 2).squeeze()
+
+
+@pytest.mark.slow
+def test_built_city_files_open_in_colmap_readers_and_open3d(aerial):
+    import open3d as o3d
+    import pycolmap
+
+    from farsight_data.reconstruct.colmap_io import read_map
+
+    root, truth, poses, true_depths, out, lines = aerial
+    sparse = pycolmap.Reconstruction(out / "sfm" / "sparse")
+    assert sparse.num_reg_images() == N_FRAMES and sparse.num_points3D() > 1000
+    undistorted = pycolmap.Reconstruction(out / "sfm" / "undistorted" / "sparse")
+    assert undistorted.num_reg_images() == N_FRAMES
+    stereo = out / "sfm" / "undistorted" / "stereo"
+    for kind in ("depth_maps", "normal_maps"):
+        for path in sorted((stereo / kind).glob("*.geometric.bin"))[:3]:
+            ours, colmaps = read_map(path), _colmap_read_array(path)
+            assert colmaps.shape == ours.shape and np.array_equal(colmaps, ours)
+            assert np.isfinite(ours).all() and (ours != 0).any()
+    mesh = o3d.io.read_triangle_mesh(str(out / "mesh.glb"), enable_post_processing=True)
+    assert mesh.has_textures() and mesh.has_triangle_uvs() and len(mesh.triangles) > 10_000
+    assert np.asarray(mesh.textures[0]).std() > 0
+
+
 @pytest.mark.slow
 def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
     from farsight_data.reconstruct.colmap_io import DEPTH_DIR, map_name

@@ -1,6 +1,11 @@
-"""float32 single-channel EXR (channel `Z`, ZIP compression: lossless) with the OpenEXR 3 API.
+"""float32 single-channel EXR depth (ZIP compression: lossless) with the OpenEXR 3 API.
 
-PXR24 would be lossy (1.5e-5 relative) and is never used for ground truth.
+The channel is named `Y`, EXR's name for a lone luminance channel, because that is the only name
+OpenCV reads a one-channel file by: with `Z`, `cv2.imread(path, cv2.IMREAD_UNCHANGED)` returns
+zeros and no warning (measured with OpenCV 4.12; `Y` is also what FFmpeg, hence imageio's pyav
+plugin, decodes to float32). Datasets written before this layout have one channel `Z`; readers here
+take the channel a sample's json names (`depth_channel`) and, given none, whichever of the two the
+file has. PXR24 would be lossy (1.5e-5 relative) and is never used for ground truth.
 """
 
 from __future__ import annotations
@@ -9,6 +14,11 @@ import io
 from pathlib import Path
 
 import numpy as np
+
+DEPTH_CHANNEL = "Y"
+"""the channel every depth and range EXR is written with"""
+LEGACY_DEPTH_CHANNEL = "Z"
+"""the channel of datasets written before `depth_channel` was recorded; still read"""
 
 
 def _file(depth_m: np.ndarray, channel: str):
@@ -21,7 +31,7 @@ def _file(depth_m: np.ndarray, channel: str):
     return OpenEXR.File(header, {channel: data})
 
 
-def encode_depth_exr(depth_m: np.ndarray, channel: str = "Z") -> bytes:
+def encode_depth_exr(depth_m: np.ndarray, channel: str = DEPTH_CHANNEL) -> bytes:
     """EXR file bytes of (H, W) float32 metres."""
     buf = io.BytesIO()
     with _file(depth_m, channel) as f:
@@ -29,26 +39,38 @@ def encode_depth_exr(depth_m: np.ndarray, channel: str = "Z") -> bytes:
     return buf.getvalue()
 
 
-def write_depth_exr(path: Path, depth_m: np.ndarray, channel: str = "Z") -> None:
+def write_depth_exr(path: Path, depth_m: np.ndarray, channel: str = DEPTH_CHANNEL) -> None:
     with _file(depth_m, channel) as f:
         f.write(str(path))
 
 
-def _channel(f, channel: str, where: str) -> np.ndarray:
+def _channel(f, channel: str | None, where: str) -> np.ndarray:
     channels = f.channels()
+    if channel is None:
+        found = [c for c in (DEPTH_CHANNEL, LEGACY_DEPTH_CHANNEL) if c in channels]
+        if not found and len(channels) == 1:
+            found = list(channels)
+        if not found:
+            raise KeyError(
+                f"{where}: no depth channel {DEPTH_CHANNEL!r} or {LEGACY_DEPTH_CHANNEL!r} "
+                f"(has {', '.join(channels)})"
+            )
+        channel = found[0]
     if channel not in channels:
         raise KeyError(f"{where}: no channel {channel!r} (has {', '.join(channels)})")
     return np.array(channels[channel].pixels, dtype=np.float32)
 
 
-def decode_depth_exr(data: bytes, channel: str = "Z") -> np.ndarray:
+def decode_depth_exr(data: bytes, channel: str | None = None) -> np.ndarray:
+    """(H, W) float32 metres from EXR bytes; `channel` None takes `Y`, else `Z`, else a lone channel."""
     import OpenEXR
 
     with OpenEXR.File(io.BytesIO(data), separate_channels=True) as f:
         return _channel(f, channel, "EXR bytes")
 
 
-def read_depth_exr(path: Path, channel: str = "Z") -> np.ndarray:
+def read_depth_exr(path: Path, channel: str | None = None) -> np.ndarray:
+    """(H, W) float32 metres from an EXR file; `channel` as in `decode_depth_exr`."""
     import OpenEXR
 
     with OpenEXR.File(str(path), separate_channels=True) as f:

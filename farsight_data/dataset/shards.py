@@ -1,9 +1,12 @@
 """WebDataset shards: sample encoding, deterministic tar writing and a plain-numpy reader.
 
 A sample keyed `<city>-<from>-<to>-<step:05d>` has members `<key>.rgb.png` (uint8 RGB),
-`<key>.depth.exr` (float32 channel Z, metres, ZIP), `<key>.sem.png` (uint8 class ids), optionally
-`<key>.range.exr`, and `<key>.json` (camera and provenance). Tars are written with a fixed mtime and
-owner so the same frames give the same bytes.
+`<key>.depth.exr` (float32 channel `Y`, metres, ZIP; see exr.py), `<key>.sem.png` (uint8 class ids),
+optionally `<key>.range.exr`, and `<key>.json` (camera and provenance, and `depth_channel`). Tars are
+written with a fixed mtime and owner so the same frames give the same bytes.
+
+`wds_decode` is the handler that makes `webdataset.WebDataset(urls).decode(wds_decode)` yield
+float32 metres, uint8 class ids, uint8 RGB and the json as a dict.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import read_json
-from .exr import decode_depth_exr, encode_depth_exr
+from .exr import DEPTH_CHANNEL, LEGACY_DEPTH_CHANNEL, decode_depth_exr, encode_depth_exr
 
 DATASET_FORMAT = "farsight-dataset/1"
 SHARD_MTIME = 0  # fixed tar member time: reproducible bytes
@@ -65,7 +68,7 @@ def encode_sample(
         "rgb.png": _png(np.ascontiguousarray(rgb, dtype=np.uint8)),
         "depth.exr": encode_depth_exr(depth_m),
         "sem.png": _png(np.ascontiguousarray(semantics, dtype=np.uint8)),
-        "json": json.dumps(meta, sort_keys=True).encode(),
+        "json": json.dumps({**meta, "depth_channel": DEPTH_CHANNEL}, sort_keys=True).encode(),
     }
     if range_m is not None:
         members["range.exr"] = encode_depth_exr(range_m)
@@ -89,11 +92,6 @@ def shard_bytes(samples: list[tuple[str, dict[str, bytes]]]) -> bytes:
                 info.uname = info.gname = "farsight"
                 tar.addfile(info, io.BytesIO(data))
     return buf.getvalue()
-
-
-def write_shard(path: Path, samples: list[tuple[str, dict[str, bytes]]]) -> None:
-    """Write (key, members) samples into one WebDataset tar at `path`."""
-    Path(path).write_bytes(shard_bytes(samples))
 
 
 @dataclass
@@ -123,14 +121,40 @@ def decode_sample(key: str, members: dict[str, bytes]) -> Sample:
     def png(name: str) -> np.ndarray:
         return np.array(Image.open(io.BytesIO(members[name])))
 
+    meta = json.loads(members["json"])
+    # samples written before the json named the channel have `Z`
+    channel = meta.get("depth_channel", LEGACY_DEPTH_CHANNEL)
     return Sample(
         key=key,
         rgb=png("rgb.png"),
-        depth_m=decode_depth_exr(members["depth.exr"]),
+        depth_m=decode_depth_exr(members["depth.exr"], channel),
         semantics=png("sem.png"),
-        meta=json.loads(members["json"]),
-        range_m=decode_depth_exr(members["range.exr"]) if "range.exr" in members else None,
+        meta=meta,
+        range_m=decode_depth_exr(members["range.exr"], channel) if "range.exr" in members else None,
     )
+
+
+def wds_decode(key: str, data: bytes) -> Any:
+    """A webdataset decoder handler for our members; None for any other key (the next handler's).
+
+        dataset = webdataset.WebDataset(urls).decode(wds_decode)
+
+    gives `depth.exr` and `range.exr` as (H, W) float32 metres (0 = no surface), `sem.png` as
+    (H, W) uint8 class ids, `rgb.png` as (H, W, 3) uint8 and `json` as a dict. It is a plain
+    module-level function, so it pickles into DataLoader worker processes.
+    """
+    from PIL import Image
+
+    name = "." + key.lower().lstrip(".")  # webdataset passes ".depth.exr"; accept "depth.exr" too
+    if name.endswith((".depth.exr", ".range.exr")):
+        return decode_depth_exr(data)
+    if name.endswith(".sem.png"):
+        return np.array(Image.open(io.BytesIO(data)), dtype=np.uint8)
+    if name.endswith(".rgb.png"):
+        return np.array(Image.open(io.BytesIO(data)).convert("RGB"), dtype=np.uint8)
+    if name.endswith(".json"):
+        return json.loads(data)
+    return None
 
 
 def read_shard_members(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:

@@ -103,7 +103,7 @@ def _file_predictor(pred_dir: Path, keys: list[str]):
         shown = ", ".join(missing[:10]) + (f" ... ({len(missing)} in all)" if len(missing) > 10 else "")
         raise FarsightError(
             f"{pred_dir}: no prediction for {len(missing)} of {len(keys)} test frames "
-            f"(expected <key>.depth.exr, channel Z): {shown}"
+            f"(expected <key>.depth.exr, one float channel, Y or Z, in metres): {shown}"
         )
 
     def predict(item) -> dict[str, np.ndarray]:

@@ -25,6 +25,7 @@ from typing import Any, Literal
 
 from ..city import City, TrajectorySpec, load_city
 from ..config import to_dict
+from ..dataset.exr import DEPTH_CHANNEL
 from ..dataset.shards import DATASET_FORMAT, check_key_part, shard_name
 from ..errors import FarsightError
 from ..fileio import (
@@ -214,6 +215,7 @@ def _identity(city: City, trajectories, config: RenderTrajectoryConfig, source=N
         },
         "trajectories": [t.to_json() for t in trajectories],
         "config": to_dict(config),
+        "depth_channel": DEPTH_CHANNEL,
     }
     if source is not None:
         identity["poses"] = source.identity
@@ -468,6 +470,7 @@ def render_trajectories(
     shards = [finished[shard_name(city.name, spec.name, index)] for spec, index, _ in all_jobs]
     dataset = {
         "format": DATASET_FORMAT,
+        "depth_channel": DEPTH_CHANNEL,
         "city": city.name,
         "n_samples": sum(len(r) for _, _, r in all_jobs),
         "shards": shards,
