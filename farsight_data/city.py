@@ -15,6 +15,7 @@ import numpy as np
 from .errors import FarsightError
 from .fileio import read_json, write_json_atomic
 from .semantics import UNKNOWN
+from .untrusted import resolve_inside
 
 CITY_FORMAT = "farsight-city/1"
 SHADINGS = ("lit", "unlit")
@@ -102,7 +103,7 @@ def load_city(directory: Path) -> City:
     m2w = np.asarray(data["model_to_world"], dtype=np.float64)
     if m2w.shape != (4, 4) or not np.allclose(m2w[3], [0, 0, 0, 1]):
         raise FarsightError(f"{where}: field 'model_to_world' must be a 4x4 affine matrix")
-    mesh_path = directory / data["mesh"]
+    mesh_path = resolve_inside(directory, data["mesh"], f"{where}: field 'mesh'")
     if not mesh_path.exists():
         raise FarsightError(f"{where}: mesh file {mesh_path} does not exist")
     seeds = {}

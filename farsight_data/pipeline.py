@@ -21,6 +21,7 @@ from typing import Any, Literal
 from .config import from_mapping, to_dict
 from .errors import FarsightError
 from .fileio import read_json, write_json_atomic
+from .untrusted import check_plain_name
 
 
 @dataclass(frozen=True)
@@ -122,6 +123,13 @@ def load_recipe(path: Path) -> Recipe:
         if not isinstance(items, list) or not items:
             raise FarsightError(f"{path}: needs at least one [[{key}]]")
     recipe = from_mapping(Recipe, data, str(path))
+    # names become folders under the workdir (cities/<name>, runs/<run>, reports/<run>): one plain
+    # component each, so a recipe from elsewhere writes nowhere else
+    check_plain_name(recipe.name, f"{path}: recipe name")
+    for c in recipe.cities:
+        check_plain_name(c.name, f"{path}: city name")
+    for m in recipe.models:
+        check_plain_name(m.run_name, f"{path}: run name")
     names = [c.name for c in recipe.cities]
     if len(set(names)) != len(names):
         raise FarsightError(f"{path}: city names must be unique")

@@ -12,6 +12,7 @@ from click.testing import CliRunner
 from farsight_data import models
 from farsight_data.cli import main
 from farsight_data.errors import FarsightError
+from farsight_data.learn.checkpoint import load_checkpoint
 from farsight_data.learn.train import TrainConfig, read_log, train
 from farsight_data.models.losses import expected_depth, scale_invariant_log_loss
 
@@ -39,7 +40,7 @@ def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, 
     assert [r["step"] for r in logs] == [1, 2] and all(
         np.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in logs
     )
-    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     w, h = _size(name)["width"], _size(name)["height"]
     fresh = models.build(name, {}, (w, h))
     fresh.load_state_dict(ckpt["model"])

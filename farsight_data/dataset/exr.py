@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import FarsightError
+
 DEPTH_CHANNEL = "Y"
 """the channel every depth and range EXR is written with"""
 LEGACY_DEPTH_CHANNEL = "Z"
@@ -61,10 +63,26 @@ def _channel(f, channel: str | None, where: str) -> np.ndarray:
     return np.array(channels[channel].pixels, dtype=np.float32)
 
 
+def _check_size(source, where: str) -> None:
+    """Refuse a data window too large to decode before any pixel is read (a ZIP-compressed EXR of
+    a few kB can declare gigabytes of pixels)."""
+    import OpenEXR
+
+    from ..untrusted import check_image_size
+
+    try:
+        with OpenEXR.File(source, header_only=True) as f:
+            lo, hi = f.header()["dataWindow"]
+    except Exception as exc:  # the binding raises bare Exceptions for unreadable files
+        raise FarsightError(f"{where}: not a readable EXR file ({exc})") from None
+    check_image_size(int(hi[0]) - int(lo[0]) + 1, int(hi[1]) - int(lo[1]) + 1, where)
+
+
 def decode_depth_exr(data: bytes, channel: str | None = None) -> np.ndarray:
     """(H, W) float32 metres from EXR bytes; `channel` None takes `Y`, else `Z`, else a lone channel."""
     import OpenEXR
 
+    _check_size(io.BytesIO(data), "EXR bytes")
     with OpenEXR.File(io.BytesIO(data), separate_channels=True) as f:
         return _channel(f, channel, "EXR bytes")
 
@@ -73,5 +91,6 @@ def read_depth_exr(path: Path, channel: str | None = None) -> np.ndarray:
     """(H, W) float32 metres from an EXR file; `channel` as in `decode_depth_exr`."""
     import OpenEXR
 
+    _check_size(str(path), str(path))
     with OpenEXR.File(str(path), separate_channels=True) as f:
         return _channel(f, channel, str(path))

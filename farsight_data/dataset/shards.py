@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import read_json
+from ..untrusted import check_tar_member, open_image, resolve_inside
 from .exr import DEPTH_CHANNEL, LEGACY_DEPTH_CHANNEL, decode_depth_exr, encode_depth_exr
 
 DATASET_FORMAT = "farsight-dataset/1"
@@ -116,10 +117,9 @@ class Sample:
 
 
 def decode_sample(key: str, members: dict[str, bytes]) -> Sample:
-    from PIL import Image
-
     def png(name: str) -> np.ndarray:
-        return np.array(Image.open(io.BytesIO(members[name])))
+        with open_image(members[name], f"sample {key}: {name}") as im:
+            return np.array(im)
 
     meta = json.loads(members["json"])
     # samples written before the json named the channel have `Z`
@@ -143,15 +143,15 @@ def wds_decode(key: str, data: bytes) -> Any:
     (H, W) uint8 class ids, `rgb.png` as (H, W, 3) uint8 and `json` as a dict. It is a plain
     module-level function, so it pickles into DataLoader worker processes.
     """
-    from PIL import Image
-
     name = "." + key.lower().lstrip(".")  # webdataset passes ".depth.exr"; accept "depth.exr" too
     if name.endswith((".depth.exr", ".range.exr")):
         return decode_depth_exr(data)
     if name.endswith(".sem.png"):
-        return np.array(Image.open(io.BytesIO(data)), dtype=np.uint8)
+        with open_image(data, name) as im:
+            return np.array(im, dtype=np.uint8)
     if name.endswith(".rgb.png"):
-        return np.array(Image.open(io.BytesIO(data)).convert("RGB"), dtype=np.uint8)
+        with open_image(data, name) as im:
+            return np.array(im.convert("RGB"), dtype=np.uint8)
     if name.endswith(".json"):
         return json.loads(data)
     return None
@@ -160,10 +160,12 @@ def wds_decode(key: str, data: bytes) -> Any:
 def read_shard_members(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
     """(key, {extension: bytes}) per sample, in tar order."""
     current, members = None, {}
+    size = Path(path).stat().st_size
     with tarfile.open(path, "r") as tar:
         for info in tar:
             if not info.isfile():
                 continue
+            check_tar_member(info, path, size)
             name = info.name.rsplit("/", 1)[-1]
             key, _, ext = name.partition(".")
             if current is not None and key != current:
@@ -182,6 +184,7 @@ class DatasetReader:
     directory: Path
     info: dict[str, Any] = field(init=False)
     _index: dict[str, Path] | None = field(init=False, default=None)
+    _shard_paths: list[Path] = field(init=False, default_factory=list)
 
     def __post_init__(self) -> None:
         self.directory = Path(self.directory)
@@ -195,10 +198,14 @@ class DatasetReader:
         self.info = read_json(path, "dataset")
         if self.info.get("format") != DATASET_FORMAT:
             raise FarsightError(f"{path}: format must be {DATASET_FORMAT!r}")
+        self._shard_paths = [
+            resolve_inside(self.directory, s.get("file"), f"{path}: shards[{i}].file")
+            for i, s in enumerate(self.info.get("shards") or [])
+        ]
 
     @property
     def shard_paths(self) -> list[Path]:
-        return [self.directory / s["file"] for s in self.info["shards"]]
+        return list(self._shard_paths)
 
     def __len__(self) -> int:
         return int(sum(s["samples"] for s in self.info["shards"]))
@@ -228,10 +235,12 @@ class DatasetReader:
             raise KeyError(f"no sample {key!r} in {self.directory}")
         path = index[key]
         members = {}
+        size = path.stat().st_size
         with tarfile.open(path, "r") as tar:
             for info in tar:
                 name = info.name.rsplit("/", 1)[-1]
                 k, _, ext = name.partition(".")
-                if k == key:
+                if k == key and info.isfile():
+                    check_tar_member(info, path, size)
                     members[ext] = tar.extractfile(info).read()
         return decode_sample(key, members)

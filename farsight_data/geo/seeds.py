@@ -36,6 +36,7 @@ import numpy as np
 
 from ..city import TrajectorySpec
 from ..errors import FarsightError
+from ..untrusted import check_relative_name
 from .geodesy import GeoPoint, geodetic_to_enu
 
 SEED_KEYS = {"name", "lat", "lon", "alt", "enu", "model", "frame", "pixels"}
@@ -130,6 +131,11 @@ class _Checker:
             self.fail(what, f"field '{field}' must be a non-empty string, got {value!r}")
         return value
 
+    def frame_name(self, value: Any, what: str, field: str) -> str:
+        """A frame's file name, relative to the frames folder and inside it."""
+        check_relative_name(self.text(value, what, field), f"{self.path}: {what}: field '{field}'")
+        return value
+
 
 def _seed(c: _Checker, raw: Any, index: int) -> SeedSpec:
     what = f"seed {index}"
@@ -159,7 +165,7 @@ def _seed(c: _Checker, raw: Any, index: int) -> SeedSpec:
     if "model" in raw:
         model = c.vec3(raw["model"], what, "model")
     if "frame" in raw:
-        frame = c.text(raw["frame"], what, "frame")
+        frame = c.frame_name(raw["frame"], what, "frame")
     if "pixels" in raw:
         obs = raw["pixels"]
         if not isinstance(obs, list) or len(obs) < 2:
@@ -174,7 +180,7 @@ def _seed(c: _Checker, raw: Any, index: int) -> SeedSpec:
                 c.fail(what, f"field 'pixels' observation {k}: uv must be [u, v]")
             pixels.append(
                 PixelObservation(
-                    c.text(o["frame"], what, "pixels.frame"),
+                    c.frame_name(o["frame"], what, "pixels.frame"),
                     (c.number(uv[0], what, "pixels.uv"), c.number(uv[1], what, "pixels.uv")),
                 )
             )

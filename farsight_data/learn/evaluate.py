@@ -28,15 +28,14 @@ DEPTH_BIN_EDGES_M = np.geomspace(1.0, 1000.0, 16)
 
 def load_run_model(run_dir: Path):
     """The trained model of a run directory, in eval mode."""
-    import torch
-
     from .. import models
+    from .checkpoint import load_checkpoint
 
     cfg = read_json(run_dir / "config.json", "run config")
     ckpt_path = run_dir / "checkpoint.pt"
     if not ckpt_path.exists():
         raise FarsightError(f"{run_dir} has no checkpoint.pt (the run never saved)")
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(ckpt_path)
     train = cfg["train"]
     model = models.build(train["model"], train["model_config"], tuple(cfg["size"]))
     model.load_state_dict(ckpt["model"])

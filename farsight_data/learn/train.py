@@ -1,7 +1,8 @@
 """`farsight train`: the one training loop. Any registered model, any dataset directories, resumable.
 
 A run directory holds config.json (everything the run depends on), checkpoint.pt (model, optimiser
-and RNG state, written atomically every `checkpoint_every` steps and at the end) and log.jsonl (one
+and RNG state, written atomically every `checkpoint_every` steps and at the end; tensors and plain
+data only, read with weights_only: checkpoint.py) and log.jsonl (one
 line per step: step, epoch, each loss term, samples/s). The data order is a permutation per epoch
 drawn from (seed, epoch), so a resumed run continues exactly where the stopped one was.
 
@@ -23,6 +24,7 @@ import numpy as np
 from ..config import to_dict
 from ..errors import FarsightError
 from ..fileio import atomic_path, package_versions, read_json, write_json_atomic
+from .checkpoint import load_checkpoint, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -128,10 +130,10 @@ def train(
     total = per_stage * len(stages)
     step = 0
     if resume and ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        ckpt = load_checkpoint(ckpt_path, map_location=device)
         model.load_state_dict(ckpt["model"])
         model.load_optimizer_state(ckpt["optimizers"])
-        torch.set_rng_state(ckpt["torch_rng"])
+        torch.set_rng_state(ckpt["torch_rng"].cpu())
         if ckpt.get("stage"):
             model.set_stage(ckpt["stage"])
         step = int(ckpt["step"])
@@ -192,18 +194,17 @@ def _loop(
     ckpt_path = out_dir / "checkpoint.pt"
 
     def save() -> None:
-        with atomic_path(ckpt_path) as tmp:
-            torch.save(
-                {
-                    "step": step,
-                    "model": model.state_dict(),
-                    "optimizers": model.optimizer_state(),
-                    "torch_rng": torch.get_rng_state(),
-                    "model_name": config.model,
-                    "size": [config.width, config.height],
-                },
-                tmp,
-            )
+        save_checkpoint(
+            ckpt_path,
+            {
+                "step": step,
+                "model": model.state_dict(),
+                "optimizers": model.optimizer_state(),
+                "torch_rng": torch.get_rng_state(),
+                "model_name": config.model,
+                "size": [config.width, config.height],
+            },
+        )
 
     bar = tqdm(
         total=total,

@@ -155,7 +155,7 @@ def extract_video_frames(
 
 def list_image_folder(folder: Path, out_dir: Path) -> FrameSet:
     """Use an image folder in place: sorted image names, EXIF GPS; writes out_dir/frames.csv."""
-    from PIL import Image
+    from ..untrusted import open_image
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -166,11 +166,8 @@ def list_image_folder(folder: Path, out_dir: Path) -> FrameSet:
     sizes = {}
     frames = []
     for i, p in enumerate(files):
-        try:
-            with Image.open(p) as im:
-                sizes.setdefault(im.size, []).append(p.name)
-        except OSError as exc:
-            raise FarsightError(f"image {p} cannot be read: {exc}") from None
+        with open_image(p, f"image {p}") as im:  # size checked before pycolmap decodes it
+            sizes.setdefault(im.size, []).append(p.name)
         g = read_exif_gps(p)
         frames.append(Frame(i, None, p.name, None if g is None else (g.lat, g.lon, g.alt)))
     if len(sizes) > 1:

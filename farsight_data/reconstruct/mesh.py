@@ -38,8 +38,13 @@ def load_mesh_file(path: Path):
     path = Path(path)
     if not path.is_file():
         raise FarsightError(f"mesh {path} does not exist")
+    from ..untrusted import check_gltf_file
+
     try:
+        check_gltf_file(path)  # lengths and URIs before trimesh reads anything
         loaded = trimesh.load(path, process=False)
+    except FarsightError as exc:
+        raise FarsightError(f"mesh does not load: {exc}") from None
     except Exception as exc:
         raise FarsightError(f"mesh {path} does not load: {exc}") from None
     parts_info = None

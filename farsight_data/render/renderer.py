@@ -92,8 +92,13 @@ def load_city_meshes(city: City) -> list[LabelledMesh]:
     """The city's mesh file as named geometries in the model frame, each with its semantic class."""
     import trimesh
 
+    from ..untrusted import check_gltf_file
+
     try:
+        check_gltf_file(city.mesh_path)  # lengths and URIs before trimesh reads anything
         loaded = trimesh.load(city.mesh_path, force="scene", process=False)
+    except FarsightError as exc:
+        raise FarsightError(f"mesh does not load: {exc}") from None
     except Exception as exc:
         raise FarsightError(f"mesh {city.mesh_path} does not load: {exc}") from None
     meshes = []

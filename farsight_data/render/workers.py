@@ -168,9 +168,9 @@ class ShardRenderer:
 
 
 def _read_photo(path: str, rc: RenderConfig) -> np.ndarray:
-    from PIL import Image
+    from ..untrusted import open_image
 
-    with Image.open(path) as im:
+    with open_image(path, str(path)) as im:
         rgb = np.asarray(im.convert("RGB"))
     if rgb.shape[:2] != (rc.height, rc.width):
         raise FarsightError(
