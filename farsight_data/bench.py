@@ -14,6 +14,7 @@ import json
 import os
 import platform
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -488,6 +489,78 @@ def _case_mae_latency(name: str, work: Path) -> dict:
     return out
 
 
+def _tileset(name: str, work: Path) -> Path:
+    """The round-trip tileset of tests/test_tiles.py (tests/tileset_writer.py, loaded by path: the
+    writer is test code) of the `name` city."""
+    import importlib.util
+
+    out = work / f"tiles-{name}"
+    if (out / "tileset.json").exists():
+        return out / "tileset.json"
+    writer = Path(__file__).resolve().parents[1] / "tests" / "tileset_writer.py"
+    spec = importlib.util.spec_from_file_location("tileset_writer", writer)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    shutil.rmtree(out, ignore_errors=True)
+    return module.write_tileset(_city(name, work), out)
+
+
+def _case_tiles(name: str, work: Path) -> dict:
+    """build-city --tiles on the round-trip tileset: walk, decode (b3dm, glb, Draco), place in ENU,
+    label, write the city."""
+    from .reconstruct.build_city import build_city_from_tiles
+    from .reconstruct.tiles import TilesConfig
+
+    tileset = _tileset(name, work)
+    config = TilesConfig(center=(47.3769, 8.5417, 408.0), radius_m=5000.0)  # the writer's origin
+    t0 = time.perf_counter()
+    summary = build_city_from_tiles(
+        work / f"tiles-city-{name}", tileset, config, overwrite=True, progress=False
+    )
+    seconds = time.perf_counter() - t0
+    tiles = summary.city.provenance["tileset"]["contents"]
+    triangles = int(summary.lines[0].split(" tiles visited, ")[1].split(" triangles")[0])
+    from .reconstruct.tiles import load_tiles
+
+    t0 = time.perf_counter()
+    load_tiles(tileset, config, progress=False)
+    load_seconds = time.perf_counter() - t0
+    return {
+        "tiles": tiles,
+        "triangles": triangles,
+        "seconds": seconds,
+        "load_seconds": load_seconds,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _case_bare_tiles(name: str, work: Path) -> dict:
+    """The bare library calls on the same files: the glb bytes of each content handed to trimesh and
+    its geometries placed by their node matrices (textures decoded), Draco decoded by DracoPy; no
+    tree walk, no RTC or tile transforms, no ENU, no checks."""
+    import io
+
+    import trimesh
+
+    from .reconstruct.tiles import _b3dm, _glb_chunks, _write_glb, decode_draco
+
+    tileset = _tileset(name, work)
+    files = sorted(
+        p for p in tileset.parent.rglob("*") if p.suffix in (".b3dm", ".glb") and "coarse" not in p.name
+    )
+    t0 = time.perf_counter()
+    triangles = 0
+    for path in files:
+        data = path.read_bytes()
+        glb = _b3dm(data, path)[0] if path.suffix == ".b3dm" else data
+        doc, binary = decode_draco(*_glb_chunks(glb, path), path)
+        scene = trimesh.load(
+            io.BytesIO(_write_glb(doc, binary)), file_type="glb", force="scene", process=False
+        )
+        triangles += sum(len(g.faces) for g in scene.dump(concatenate=False))  # node matrices applied
+    return {"files": len(files), "triangles": triangles, "seconds": time.perf_counter() - t0}
+
+
 def _run_one(kind: str, name: str, work: Path, cores: int | None = None) -> dict:
     pin = ["--cores", str(cores)] if cores else []
     out = subprocess.run(
@@ -506,7 +579,7 @@ def machine() -> str:
     return f"{platform.node()} ({cores} cores, {arch}, Python {py})"
 
 
-GROUPS = ("render", "tiling", "other", "dense")
+GROUPS = ("render", "tiling", "other", "dense", "tiles")
 
 
 def run_all(work: Path, only: str | None = None) -> list[dict]:
@@ -520,6 +593,8 @@ def run_all(work: Path, only: str | None = None) -> list[dict]:
         rows += [{**r, "group": "other"} for r in _other_rows(work)]
     if only in (None, "dense"):
         rows += [{**r, "group": "dense"} for r in _dense_rows(work)]
+    if only in (None, "tiles"):
+        rows += [{**r, "group": "tiles"} for r in _tiles_rows(work)]
     stamp = {"machine": machine(), "date": dt.date.today().isoformat()}
     return [{**r, **stamp} for r in rows]
 
@@ -708,6 +783,28 @@ def _dense_rows(work: Path) -> list[dict]:
     ]
 
 
+def _tiles_rows(work: Path) -> list[dict]:
+    rows = []
+    for name in ("tiny", "full"):
+        t = _run_one("tiles", name, work)
+        bare = _run_one("bare-tiles", name, work)
+        rows.append(
+            {
+                "what": f"build-city --tiles, round-trip tileset of the {name} city ({t['tiles']} contents, "
+                f"{t['triangles']} triangles, 2 of 4 Draco)",
+                "figure": f"{t['tiles'] / t['load_seconds']:.1f} tiles/s, "
+                f"{t['triangles'] / t['load_seconds'] / 1e3:.0f}k triangles/s loaded into ENU; "
+                f"{t['seconds']:.1f} s to a city (with labels), peak RSS {t['peak_rss_mb']:.0f} MB",
+                "reference": f"bare trimesh (+DracoPy) on the same content: {bare['seconds']:.2f} s",
+                "ratio": t["load_seconds"] / bare["seconds"],
+                "target": "close to 1: the walk, RTC, transforms and ENU in float64 cost little",
+                "pipeline": t,
+                "bare": bare,
+            }
+        )
+    return rows
+
+
 def merge_rows(new: list[dict], out_json: Path) -> list[dict]:
     """The new rows, with the rows of other groups kept from an earlier bench.json (--only)."""
     groups = {r["group"] for r in new}
@@ -801,6 +898,8 @@ def main(argv: list[str] | None = None) -> None:
             "bare-sgbm": _case_bare_sgbm,
             "train": _case_train,
             "mae-latency": _case_mae_latency,
+            "tiles": _case_tiles,
+            "bare-tiles": _case_bare_tiles,
         }
         result = cases[kind](name, args.work)
         print(json.dumps(result))

@@ -232,11 +232,24 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "--mesh", type=click.Path(path_type=Path), help="An existing mesh in the reconstruction's frame."
 )
 @click.option(
+    "--tiles",
+    type=click.Path(path_type=Path),
+    help="An OGC 3D Tiles tileset.json (1.0/1.1) you have the rights to: the city comes from it, "
+    "already metric (give --center and --radius-m).",
+)
+@click.option("--center", help="--tiles: LAT,LON[,ALT] of the city's centre (ALT: the ENU origin's height).")
+@click.option("--radius-m", type=float, help="--tiles: keep tiles within this distance of --center.")
+@click.option(
+    "--max-error-m",
+    type=float,
+    help="--tiles: refine while a tile's geometric error exceeds this (default: one pixel at its distance).",
+)
+@click.option("--crs", help="--tiles: the tileset's CRS (e.g. EPSG:2056) when it is not ECEF.")
+@click.option(
     "--seeds",
     "seeds_path",
-    required=True,
     type=click.Path(path_type=Path),
-    help="city_seeds/<city>.toml: reference points with latitude/longitude.",
+    help="city_seeds/<city>.toml: reference points with latitude/longitude (optional with --tiles).",
 )
 @click.option(
     "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="City directory to write."
@@ -309,6 +322,11 @@ def build_city(
     video,
     images,
     mesh,
+    tiles,
+    center,
+    radius_m,
+    max_error_m,
+    crs,
     seeds_path,
     out_dir,
     fps,
@@ -339,6 +357,16 @@ def build_city(
 
     if workers is not None and workers < 1:
         raise FarsightError(f"--workers must be >= 1, got {workers}")
+    if tiles is not None:
+        if video is not None or images is not None or mesh is not None:
+            raise FarsightError("--tiles is a city of its own: give it without --video, --images or --mesh")
+        return _build_city_from_tiles(
+            tiles, center, radius_m, max_error_m, crs, seeds_path, labels, out_dir, resume
+        )
+    if center is not None or radius_m is not None or crs is not None or max_error_m is not None:
+        raise FarsightError("--center, --radius-m, --max-error-m and --crs go with --tiles")
+    if seeds_path is None:
+        raise FarsightError("--seeds is needed to fix the scale (only --tiles is metric without seeds)")
     labels_file = None
     if labels not in ("heuristic", "none"):
         labels_file, labels = Path(labels), "file"
@@ -359,6 +387,31 @@ def build_city(
     summary = run(
         out_dir, seeds_path, video, images, mesh, gps_csv, config, overwrite=not resume, execution=execution
     )
+    for line in summary.lines:
+        click.echo(line)
+    click.echo(f"city {summary.city.name} -> {out_dir}")
+
+
+def _build_city_from_tiles(tiles, center, radius_m, max_error_m, crs, seeds_path, labels, out_dir, resume):
+    from .fileio import read_json
+    from .reconstruct.build_city import build_city_from_tiles
+    from .reconstruct.tiles import TilesConfig
+
+    if center is None or radius_m is None:
+        raise FarsightError("--tiles needs --center LAT,LON and --radius-m")
+    try:
+        centre = tuple(float(v) for v in center.split(","))
+    except ValueError:
+        raise FarsightError(f"--center must be LAT,LON[,ALT] in degrees, got {center!r}") from None
+    if labels not in ("heuristic", "none"):
+        raise FarsightError("--tiles labels its faces by the heuristic or none (--labels FILE is for --mesh)")
+    config = TilesConfig(center=centre, radius_m=radius_m, max_error_m=max_error_m, crs=crs)
+    previous = Path(out_dir) / "city.json"
+    rebuild = not resume or (
+        previous.exists()
+        and "--tiles" in str(read_json(previous, "city").get("provenance", {}).get("generator"))
+    )
+    summary = build_city_from_tiles(out_dir, tiles, config, seeds_path, labels, overwrite=rebuild)
     for line in summary.lines:
         click.echo(line)
     click.echo(f"city {summary.city.name} -> {out_dir}")

@@ -90,6 +90,24 @@ def check_writable_dir(path: Path, what: str) -> None:
         raise FarsightError(f"{what}: cannot write to {path} ({exc.strerror or exc})") from None
 
 
+@contextlib.contextmanager
+def atomic_dir(final: Path, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a temporary directory beside `final`; on success it replaces `final` (which must be
+    absent or empty unless `overwrite`), on failure it is removed: never a half-written directory."""
+    final = Path(final)
+    if final.exists() and any(final.iterdir()) and not overwrite:
+        raise FarsightError(f"output {final} exists and is not empty")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    try:
+        yield tmp
+        tmp.chmod(0o755)  # mkdtemp makes owner-only folders; outputs are ordinary folders
+        replace_dir(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def replace_dir(tmp_dir: Path, final_dir: Path) -> None:
     """Move a completed temporary directory into place, removing what was there."""
     if final_dir.exists():

@@ -59,6 +59,34 @@ def enu_to_geodetic(enu, origin: GeoPoint) -> np.ndarray:
     return np.stack([lat, lon, alt], axis=-1)
 
 
+def geodetic_to_ecef(lat, lon, alt) -> np.ndarray:
+    """(N, 3) ECEF metres (EPSG:4978) of lat, lon (degrees) and ellipsoidal alt (m)."""
+    to_ecef, _ = _transformers()
+    lat, lon, alt = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (lat, lon, alt))
+    x, y, z = to_ecef.transform(lon, lat, alt)
+    return np.stack([x, y, z], axis=-1)
+
+
+def ecef_to_geodetic(ecef) -> np.ndarray:
+    """(N, 3) lat, lon (degrees), ellipsoidal alt (m) of (N, 3) ECEF points."""
+    _, from_ecef = _transformers()
+    ecef = np.atleast_2d(np.asarray(ecef, dtype=np.float64))
+    lon, lat, alt = from_ecef.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+    return np.stack([lat, lon, alt], axis=-1)
+
+
+def ecef_to_enu(ecef, origin: GeoPoint) -> np.ndarray:
+    """(N, 3) ENU metres at `origin` of (N, 3) ECEF points (float64 throughout)."""
+    ecef = np.atleast_2d(np.asarray(ecef, dtype=np.float64))
+    return (ecef - geodetic_to_ecef(origin.lat, origin.lon, origin.alt)[0]) @ _enu_rotation(origin).T
+
+
+def enu_to_ecef(enu, origin: GeoPoint) -> np.ndarray:
+    """(N, 3) ECEF metres of (N, 3) ENU points at `origin`."""
+    enu = np.atleast_2d(np.asarray(enu, dtype=np.float64))
+    return enu @ _enu_rotation(origin) + geodetic_to_ecef(origin.lat, origin.lon, origin.alt)[0]
+
+
 def geodesic_distance_m(a: GeoPoint, b: GeoPoint) -> float:
     """Distance on the WGS84 ellipsoid (pyproj Geod.inv), metres; heights are ignored."""
     from pyproj import Geod

@@ -26,7 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..city import City, Seed, write_city
+from ..city import City, Seed, load_city, write_city
 from ..config import to_dict
 from ..errors import FarsightError
 from ..fileio import package_versions, read_json, sha256_file, write_json_atomic
@@ -512,3 +512,175 @@ def _ground_height(world_mesh, xy: np.ndarray, name: str) -> float:
     if len(locations) == 0:
         raise FarsightError(f"seed '{name}' is outside the mesh: no ground under it")
     return float(locations[:, 2].min())
+
+
+DEFAULT_TILES_STEPS = 20
+"""frames of the default trajectory of a tiles city (west to east across the radius)"""
+
+
+def build_city_from_tiles(
+    out_dir: Path,
+    tileset: Path,
+    config,
+    seeds_path: Path | None = None,
+    labels: Literal["heuristic", "none"] = "heuristic",
+    overwrite: bool = False,
+    progress: bool | None = None,
+) -> BuildSummary:
+    """A city directory from an OGC 3D Tiles tileset (tiles.py): the mesh in ENU metres at the
+    centre (model_to_world = identity, alignment "3d-tiles"), seeds from `seeds_path` (lat/lon,
+    placed on the mesh) or a default pair across the radius, labels by the heuristic."""
+    import trimesh
+
+    from ..fileio import atomic_dir
+    from .mesh import CLASS_GEOMETRY, face_colours
+    from .tiles import load_tiles
+
+    out_dir, tileset = Path(out_dir), Path(tileset)
+    if not tileset.is_file():
+        raise FarsightError(f"--tiles: {tileset} does not exist")
+    seeds = load_seeds(seeds_path) if seeds_path is not None else None
+    if seeds is not None:
+        placed = [n for n, s in seeds.seeds.items() if s.lat is None or s.location is not None]
+        if placed:
+            raise FarsightError(
+                f"{seeds_path}: with --tiles every seed is a lat/lon point (the tileset is already "
+                f"metric); seed(s) {', '.join(placed)} give model, frame, pixels or enu"
+            )
+    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
+        raise FarsightError(f"output {out_dir} exists and is not empty; use --overwrite or another --out")
+    lat, lon = config.center[:2]
+    probe = GeoPoint(lat, lon, 0.0)
+    if seeds is not None:
+        viewpoints = [(s.lat, s.lon) for s in seeds.seeds.values()]
+    else:
+        ends = enu_to_geodetic(
+            np.array([[-0.5 * config.radius_m, 0, 0], [0.5 * config.radius_m, 0, 0]]), probe
+        )
+        viewpoints = [tuple(e[:2]) for e in ends]
+    lines = []
+    loaded = load_tiles(tileset, config, _along(viewpoints), progress=progress)
+    origin = loaded.origin
+    plan = loaded.plan
+    lines.append(
+        f"tiles: {len(plan.contents)} contents from {plan.tilesets} tileset file(s), "
+        f"{plan.tiles_visited} tiles visited, {loaded.triangles} triangles"
+        + (f", {plan.skipped_point_clouds} point cloud tile(s) skipped" if plan.skipped_point_clouds else "")
+    )
+    lines += [f"  warning: {w}" for w in plan.warnings]
+    combined = trimesh.Trimesh(
+        np.concatenate([m.vertices for _, m in loaded.meshes]),
+        np.concatenate(
+            [m.faces + off for (_, m), off in zip(loaded.meshes, _offsets(loaded.meshes), strict=True)]
+        ),
+        process=False,
+    )
+    if labels == "heuristic":
+        from .labels import heuristic_labels
+
+        colours = np.concatenate([face_colours(m) for _, m in loaded.meshes])
+        face_class = heuristic_labels(combined, colours)
+    else:
+        face_class = np.full(len(combined.faces), 255, np.uint8)
+    scene, classes, start = trimesh.Scene(), {}, 0
+    for i, (_name, mesh) in enumerate(loaded.meshes):
+        part = face_class[start : start + len(mesh.faces)]
+        start += len(mesh.faces)
+        for c in sorted(set(part.tolist())):
+            geom = f"t{i:05d}-{CLASS_GEOMETRY.get(c, 'mesh')}"
+            scene.add_geometry(
+                mesh.submesh([np.flatnonzero(part == c)], append=True), geom_name=geom, node_name=geom
+            )
+            classes[geom] = int(c)
+    counts = np.bincount(face_class, minlength=256)
+    lines.append(
+        "labels: "
+        + ", ".join(f"{CLASS_GEOMETRY.get(c, 'unknown')} {counts[c]}" for c in np.flatnonzero(counts))
+    )
+    city_seeds, trajectories = _tiles_seeds(seeds, combined, origin, config.radius_m)
+    with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+        scene.export(tmp / "mesh.glb", file_type="glb")
+        city = City(
+            directory=tmp,
+            name=seeds.city if seeds is not None else tileset.parent.name or "tiles",
+            mesh_path=tmp / "mesh.glb",
+            model_to_world=np.eye(4),
+            scale_m_per_unit=1.0,
+            geo_origin={"lat": origin.lat, "lon": origin.lon, "alt": origin.alt},
+            seeds=city_seeds,
+            trajectories=trajectories,
+            alignment={
+                "method": "3d-tiles",
+                "n_points": 0,
+                "residual_rms_m": 0.0,
+                "per_seed_residual_m": {},
+                "crs": config.crs or "EPSG:4978",
+            },
+            semantics={"source": "geometry-names", "method": labels, "geometry_classes": classes},
+            provenance={
+                "generator": "farsight build-city --tiles",
+                "tileset": {
+                    "path": str(tileset.resolve()),
+                    "sha256": sha256_file(tileset),
+                    "contents": len(plan.contents),
+                    "files": sorted({c.path.relative_to(tileset.parent).as_posix() for c in plan.contents}),
+                    "copyright": plan.copyright,
+                    "warnings": plan.warnings,
+                },
+                "config": to_dict(config),
+                "seeds_file": None if seeds_path is None else str(Path(seeds_path).resolve()),
+                "versions": package_versions(),
+            },
+        )
+        write_city(city)
+    city = load_city(out_dir)
+    lines.append(
+        f"city: origin {origin.lat:.6f}, {origin.lon:.6f}, {origin.alt:.2f} m; seeds "
+        + ", ".join(city.seeds)
+        + (f"; (c) {'; '.join(plan.copyright)}" if plan.copyright else "")
+    )
+    return BuildSummary(city, lines)
+
+
+def _offsets(meshes) -> list[int]:
+    sizes = [len(m.vertices) for _, m in meshes]
+    return list(np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int))
+
+
+def _along(points: list[tuple[float, float]], n: int = 10) -> list[tuple[float, float]]:
+    """Points along the path through `points` (lat/lon), for the level-of-detail distances."""
+    out = list(points)
+    for a, b in zip(points[:-1], points[1:], strict=True):
+        for t in np.linspace(0, 1, n)[1:-1]:
+            out.append((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])))
+    return out
+
+
+def _tiles_seeds(seeds: SeedsFile | None, mesh, origin: GeoPoint, radius_m: float):
+    """(seeds, trajectories) of a tiles city: the seeds file's lat/lon points, or a west-east pair
+    across the radius (within the mesh's extent; pulled in until there is ground under both)."""
+    from ..city import TrajectorySpec
+
+    out = {}
+    if seeds is not None:
+        for s in seeds.seeds.values():
+            world = geodetic_to_enu(s.lat, s.lon, s.alt if s.alt is not None else origin.alt, origin)[0]
+            if s.alt is None:
+                world[2] = _ground_height(mesh, world[:2], s.name)
+            out[s.name] = Seed(s.name, tuple(map(float, world)), tuple(map(float, world)), s.lat, s.lon)
+        return out, seeds.trajectories
+    lo, hi = mesh.bounds[0][0], mesh.bounds[1][0]
+    west, east = max(-0.5 * radius_m, 0.8 * min(lo, 0.0)), min(0.5 * radius_m, 0.8 * max(hi, 0.0))
+    for fraction in (1.0, 0.7, 0.4, 0.2):
+        try:
+            for name, x in (("west", fraction * west), ("east", fraction * east)):
+                world = np.array([x, 0.0, 0.0])
+                world[2] = _ground_height(mesh, world[:2], name)
+                lat, lon, _ = enu_to_geodetic(world[None], origin)[0]
+                out[name] = Seed(
+                    name, tuple(map(float, world)), tuple(map(float, world)), float(lat), float(lon)
+                )
+            return out, (TrajectorySpec("west", "east", DEFAULT_TILES_STEPS),)
+        except FarsightError:
+            out = {}
+    raise FarsightError("no ground under a west-east pair of seeds near the centre; give --seeds")
