@@ -561,6 +561,112 @@ def _case_bare_tiles(name: str, work: Path) -> dict:
     return {"files": len(files), "triangles": triangles, "seconds": time.perf_counter() - t0}
 
 
+ES_ORIGIN = (47.3769, 8.5417, 408.0)
+ES_FRAMES = 60  # over SEQUENCE_MIN_IMAGES: matched sequentially, as the bare reference is
+
+
+def _earth_studio_footage(work: Path) -> tuple[Path, Path]:
+    """(images, export): an aerial orbit of the tiny city (ES_FRAMES frames) and its export."""
+    import math
+
+    from PIL import Image
+
+    from .city import load_city
+    from .geo.geodesy import GeoPoint
+    from .reconstruct.earth_studio import write_export
+    from .render.renderer import CityRenderer, RenderConfig
+    from .render.trajectory import orbit_poses
+
+    root = work / "earth-studio"
+    images, export = root / "images", root / "export.json"
+    if export.exists():
+        return images, export
+    images.mkdir(parents=True, exist_ok=True)
+    poses = orbit_poses(ES_FRAMES, radius_m=160.0, height_m=90.0, arc_deg=120.0)
+    with CityRenderer(load_city(_city("tiny", work)), RenderConfig()) as r:
+        for k, pose in enumerate(poses):
+            Image.fromarray(r.render(pose).rgb).save(images / f"tour_{k:04d}.jpeg", quality=95)
+    fov = 2 * math.degrees(math.atan(240 / 420))
+    write_export(export, poses, GeoPoint(*ES_ORIGIN), fov)
+    return images, export
+
+
+def _case_earth_studio(name: str, work: Path) -> dict:
+    """build-city --images --earth-studio --dense sparse: frames, features, matches, fixed-pose
+    triangulation, city."""
+    from .reconstruct.build_city import BuildCityConfig, build_city
+    from .reconstruct.dense import DenseConfig
+
+    images, export = _earth_studio_footage(work)
+    out = work / "earth-studio-city"
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    summary = build_city(
+        out,
+        None,
+        images=images,
+        config=BuildCityConfig(dense=DenseConfig(method="sparse")),
+        earth_studio=export,
+    )
+    seconds = time.perf_counter() - t0
+    sfm = json.loads((out / "sfm" / "manifest.json").read_text())
+    return {"seconds": seconds, "sfm": sfm, "lines": summary.lines, "peak_rss_mb": _peak_rss_mb()}
+
+
+def _case_bare_earth_studio(name: str, work: Path) -> dict:
+    """The bare pycolmap calls build-city makes on the same frames: extract (PINHOLE, fixed), match
+    (sequential, overlap 10), triangulate at the given poses."""
+    import pycolmap
+
+    from .geo.geodesy import GeoPoint
+    from .reconstruct.earth_studio import load_export
+
+    images, export_path = _earth_studio_footage(work)
+    export = load_export(export_path)
+    poses = export.cam_to_world(GeoPoint(*ES_ORIGIN))
+    names = sorted(p.name for p in images.iterdir())
+    root = work / "earth-studio-bare"
+    shutil.rmtree(root, ignore_errors=True)
+    root.mkdir()
+    db = root / "database.db"
+    t0 = time.perf_counter()
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = ",".join(str(v) for v in export.intrinsics())
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = 1024
+    pycolmap.extract_features(
+        db,
+        images,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap, pairing.quadratic_overlap = 10, False
+    pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+    rec = pycolmap.Reconstruction()
+    database = pycolmap.Database.open(str(db))
+    for camera in database.read_all_cameras():
+        rec.add_camera(camera)
+    for rig in database.read_all_rigs():
+        rec.add_rig(rig)
+    frames = database.read_all_frames()
+    for image in database.read_all_images():
+        pose = poses[names.index(image.name)]
+        frame = next(f for f in frames if any(d.id == image.image_id for d in f.data_ids))
+        rot = pose[:3, :3].T
+        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rot), -rot @ pose[:3, 3])
+        rec.add_frame(frame)
+        rec.add_image(image)
+    database.close()
+    (root / "tri").mkdir()
+    rec = pycolmap.triangulate_points(rec, db, images, root / "tri")
+    return {"seconds": time.perf_counter() - t0, "points": rec.num_points3D()}
+
+
 def _run_one(kind: str, name: str, work: Path, cores: int | None = None) -> dict:
     pin = ["--cores", str(cores)] if cores else []
     out = subprocess.run(
@@ -802,6 +908,22 @@ def _tiles_rows(work: Path) -> list[dict]:
                 "bare": bare,
             }
         )
+    es = _run_one("earth-studio", "tiny", work)
+    bare = _run_one("bare-earth-studio", "tiny", work)
+    rows.append(
+        {
+            "what": f"build-city --images --earth-studio --dense sparse, {ES_FRAMES}-frame aerial orbit of "
+            "the tiny city (frames, SIFT, sequential matching, fixed-pose triangulation, city)",
+            "figure": f"{es['seconds']:.1f} s, {es['sfm']['points']} points at "
+            f"{es['sfm']['mean_reprojection_error_px']:.2f} px, peak RSS {es['peak_rss_mb']:.0f} MB",
+            "reference": f"the bare pycolmap calls (extract, match, triangulate): {bare['seconds']:.1f} s, "
+            f"{bare['points']} points",
+            "ratio": es["seconds"] / bare["seconds"],
+            "target": "close to 1 (the sparse mesh, labels and city files on top)",
+            "pipeline": es,
+            "bare": bare,
+        }
+    )
     return rows
 
 
@@ -899,6 +1021,8 @@ def main(argv: list[str] | None = None) -> None:
             "train": _case_train,
             "mae-latency": _case_mae_latency,
             "tiles": _case_tiles,
+            "earth-studio": _case_earth_studio,
+            "bare-earth-studio": _case_bare_earth_studio,
             "bare-tiles": _case_bare_tiles,
         }
         result = cases[kind](name, args.work)

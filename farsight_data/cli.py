@@ -232,6 +232,18 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "--mesh", type=click.Path(path_type=Path), help="An existing mesh in the reconstruction's frame."
 )
 @click.option(
+    "--earth-studio",
+    "earth_studio",
+    type=click.Path(path_type=Path),
+    help="The Google Earth Studio 3D camera export (JSON) of the footage: its cameras are used as "
+    "they are (metric, on the map; --seeds become optional checks).",
+)
+@click.option(
+    "--origin",
+    "origin_text",
+    help="--earth-studio with a local export: LAT,LON,ALT of its origin track point.",
+)
+@click.option(
     "--tiles",
     type=click.Path(path_type=Path),
     help="An OGC 3D Tiles tileset.json (1.0/1.1) you have the rights to: the city comes from it, "
@@ -322,6 +334,8 @@ def build_city(
     video,
     images,
     mesh,
+    earth_studio,
+    origin_text,
     tiles,
     center,
     radius_m,
@@ -365,8 +379,23 @@ def build_city(
         )
     if center is not None or radius_m is not None or crs is not None or max_error_m is not None:
         raise FarsightError("--center, --radius-m, --max-error-m and --crs go with --tiles")
-    if seeds_path is None:
-        raise FarsightError("--seeds is needed to fix the scale (only --tiles is metric without seeds)")
+    if seeds_path is None and earth_studio is None:
+        raise FarsightError(
+            "--seeds is needed to fix the scale (--tiles and --earth-studio are metric without)"
+        )
+    if origin_text is not None and earth_studio is None:
+        raise FarsightError("--origin goes with --earth-studio (the origin of a local export)")
+    origin = None
+    if origin_text is not None:
+        from .geo.geodesy import GeoPoint
+
+        try:
+            lat, lon, alt = (float(v) for v in origin_text.split(","))
+        except ValueError:
+            raise FarsightError(
+                f"--origin must be LAT,LON,ALT (degrees, degrees, metres), got {origin_text!r}"
+            ) from None
+        origin = GeoPoint(lat, lon, alt)
     labels_file = None
     if labels not in ("heuristic", "none"):
         labels_file, labels = Path(labels), "file"
@@ -385,7 +414,17 @@ def build_city(
     )
     execution = BuildExecution(backend=backend, workers=workers, ray_address=ray_address)
     summary = run(
-        out_dir, seeds_path, video, images, mesh, gps_csv, config, overwrite=not resume, execution=execution
+        out_dir,
+        seeds_path,
+        video,
+        images,
+        mesh,
+        gps_csv,
+        config,
+        overwrite=not resume,
+        execution=execution,
+        earth_studio=earth_studio,
+        origin=origin,
     )
     for line in summary.lines:
         click.echo(line)

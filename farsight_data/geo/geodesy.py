@@ -32,6 +32,11 @@ def _transformers():
     return to_ecef, from_ecef
 
 
+def enu_rotation(origin: GeoPoint) -> np.ndarray:
+    """(3, 3) rows are the east, north, up unit vectors in ECEF at `origin` (ECEF -> ENU axes)."""
+    return _enu_rotation(origin)
+
+
 def _enu_rotation(origin: GeoPoint) -> np.ndarray:
     """(3, 3) rows are the east, north, up unit vectors in ECEF at `origin`."""
     lat, lon = np.radians(origin.lat), np.radians(origin.lon)

@@ -31,7 +31,7 @@ from ..config import to_dict
 from ..errors import FarsightError
 from ..fileio import package_versions, read_json, sha256_file, write_json_atomic
 from ..geo.align import AlignConfig, align, find_ground, plane_support, up_from_cameras, up_from_ground
-from ..geo.geodesy import GeoPoint, enu_to_geodetic, geodetic_to_enu
+from ..geo.geodesy import GeoPoint, ecef_to_enu, enu_to_geodetic, geodetic_to_enu
 from ..geo.locate import locate_seed
 from ..geo.seeds import SeedsFile, load_seeds
 from .dense import DenseConfig
@@ -97,7 +97,7 @@ def _stage_done(manifest: Path, key: str) -> bool:
 
 def build_city(
     out_dir: Path,
-    seeds_path: Path,
+    seeds_path: Path | None,
     video: Path | None = None,
     images: Path | None = None,
     mesh: Path | None = None,
@@ -105,13 +105,26 @@ def build_city(
     config: BuildCityConfig = BuildCityConfig(),
     overwrite: bool = False,
     execution: BuildExecution = BuildExecution(),
+    earth_studio: Path | None = None,
+    origin: GeoPoint | None = None,
 ) -> BuildSummary:
+    """`earth_studio`: an Earth Studio camera export of the footage (earth_studio.py); its poses and
+    intrinsics become the reconstruction's, so seeds are optional (given, they are checks);
+    `origin`: the origin of a local export."""
+    from .earth_studio import load_export
+
     out_dir = Path(out_dir)
     if sum(x is not None for x in (video, images)) > 1:
         raise FarsightError("give one of --video and --images")
     if video is None and images is None and mesh is None:
         raise FarsightError("give --video, --images or --mesh")
-    seeds = load_seeds(seeds_path)
+    if earth_studio is not None and (mesh is not None or (video is None and images is None)):
+        raise FarsightError("--earth-studio gives the cameras of --video or --images footage (not --mesh)")
+    if seeds_path is None and earth_studio is None:
+        raise FarsightError("--seeds is needed to fix the scale (an --earth-studio export makes it optional)")
+    export = load_export(earth_studio, origin) if earth_studio is not None else None
+    world_origin = export.enu_origin() if export is not None else None
+    seeds = load_seeds(seeds_path) if seeds_path is not None else None
     if out_dir.exists() and not out_dir.is_dir():
         raise FarsightError(f"output {out_dir} exists and is not a directory")
     if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "build.json").exists():
@@ -121,10 +134,13 @@ def build_city(
     if overwrite and out_dir.exists():
         shutil.rmtree(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out_dir / "build.json", {"seeds": str(Path(seeds_path).resolve()), "complete": False})
+    seeds_record = None if seeds_path is None else str(Path(seeds_path).resolve())
+    write_json_atomic(out_dir / "build.json", {"seeds": seeds_record, "complete": False})
     (out_dir / "city.json").unlink(missing_ok=True)  # rebuilt last: never a stale "finished" city
     lines: list[str] = []
-    inputs = {"seeds": sha256_file(seeds_path)}
+    inputs = {"seeds": None if seeds_path is None else sha256_file(seeds_path)}
+    if export is not None:
+        inputs["earth_studio"] = sha256_file(earth_studio)
 
     views = rec = frame_set = sfm_report = None
     if video is not None or images is not None:
@@ -150,7 +166,7 @@ def build_city(
             f"frames: {len(frame_set.frames)} ({frame_set.source}, {frame_set.size[0]}x{frame_set.size[1]})"
         )
         names = set(frame_set.names)
-        for s in seeds.seeds.values():
+        for s in seeds.seeds.values() if seeds is not None else ():
             needed = [s.frame] if s.frame else [p.frame for p in s.pixels] if s.pixels else []
             missing = [f for f in needed if f not in names]
             if missing:
@@ -165,10 +181,35 @@ def build_city(
                 "dir": str(frame_set.image_dir),
                 "sizes": sha256_file(frames_dir / "frames.csv"),
                 "config": to_dict(config.sfm),
+                "earth_studio": inputs.get("earth_studio"),
+                "origin": None if world_origin is None else to_dict(world_origin),
             }
         )
         if _stage_done(sfm_dir / "stage.json", key):
             lines.append("sfm: unchanged, reused")
+        elif export is not None:
+            from .sfm import run_sfm_fixed_poses
+
+            times = [f.time_s for f in frame_set.frames] if frame_set.source == "video" else None
+            index = export.frame_for(frame_set.names, times, f"{frame_set.source} {frame_set.image_dir}")
+            poses = export.cam_to_world(world_origin)
+            by_name = {n: poses[i] for n, i in zip(frame_set.names, index, strict=True)}
+            result = run_sfm_fixed_poses(
+                frame_set.image_dir,
+                frame_set.names,
+                sfm_dir,
+                frame_set.source,
+                config.sfm,
+                export.intrinsics(),
+                by_name,
+            )
+            write_json_atomic(sfm_dir / "stage.json", {"key": key})
+            lines.append(
+                f"sfm: {result.registered}/{result.total} frames at the Earth Studio export's poses "
+                f"({export.kind} export, fy {export.fy:.1f} px), {result.points} points triangulated, "
+                f"reprojection error {result.mean_reprojection_error_px:.2f} px "
+                f"({', '.join(f'{k} {v:.1f} s' for k, v in result.seconds.items())})"
+            )
         else:
             result = run_sfm(
                 frame_set.image_dir, frame_set.names, sfm_dir, frame_set.source, config.sfm, frame_set.size
@@ -197,8 +238,11 @@ def build_city(
             raise FarsightError("--labels FILE labels the faces of your own mesh: give it with --mesh")
         user_labels = read_user_labels(config.labels_file, dict(imported.metadata["parts"]))
         inputs["labels"] = sha256_file(config.labels_file)
-    located = locate_seeds(seeds, views)
-    similarity, report, up = _align(seeds, located, views, rec, frame_set, config, imported)
+    located = locate_seeds(seeds, views) if seeds is not None else {}
+    if export is not None:
+        similarity, report, up = _earth_studio_alignment(export, seeds, located, world_origin)
+    else:
+        similarity, report, up = _align(seeds, located, views, rec, frame_set, config, imported)
     lines.append(
         f"align: {report.method}; scale {report.scale_m_per_unit:.6g} m/unit, "
         f"residual RMS {report.residual_rms_m:.3f} m over {report.n_points} points"
@@ -229,7 +273,7 @@ def build_city(
         + ", ".join(f"{k} {int((labels == v).sum())}" for k, v in classes.items())
     )
 
-    origin = seeds.origin
+    origin = world_origin if export is not None else seeds.origin
     ground_plane = None
     if rec is not None:
         pts = similarity.apply(np.array([p.xyz for p in rec.points3D.values()]))
@@ -242,6 +286,8 @@ def build_city(
             )
         elif shading == "unlit":
             lines.append("ground plane: none in the sparse points (the dense mesh carries the ground)")
+        elif export is not None:
+            lines.append("ground plane: none in the sparse points (aerial footage: no eye height to assume)")
         else:
             # no road in the sparse points: assume the footage was filmed at eye height over level ground
             ground_plane = (0.0, 0.0, float(np.median(cams[:, 2]) - ASSUMED_CAMERA_HEIGHT_M))
@@ -249,16 +295,22 @@ def build_city(
                 f"  warning: no ground plane in the sparse points; assuming level ground "
                 f"{ASSUMED_CAMERA_HEIGHT_M} m below the median camera (z = {ground_plane[2]:.2f})"
             )
-    city_seeds = _city_seeds(seeds, located, similarity, world_mesh, origin)
+    if export is not None:
+        city_seeds, trajectories = _earth_studio_seeds(export, seeds, located, world_mesh, origin)
+    else:
+        city_seeds, trajectories = (
+            _city_seeds(seeds, located, similarity, world_mesh, origin),
+            seeds.trajectories,
+        )
     city = City(
         directory=out_dir,
-        name=seeds.city,
+        name=seeds.city if seeds is not None else Path(earth_studio).stem.replace(".", "_"),
         mesh_path=mesh_path,
         model_to_world=similarity.matrix,
         scale_m_per_unit=similarity.scale,
         geo_origin=None if origin is None else {"lat": origin.lat, "lon": origin.lon, "alt": origin.alt},
         seeds=city_seeds,
-        trajectories=seeds.trajectories,
+        trajectories=trajectories,
         alignment=report.to_json() | {"up_model": up.tolist()},
         reconstruction=None
         if sfm_report is None
@@ -270,13 +322,79 @@ def build_city(
             "generator": "farsight build-city",
             "inputs": inputs,
             "config": to_dict(config),
-            "seeds_file": str(Path(seeds_path).resolve()),
+            "seeds_file": seeds_record,
+            "earth_studio": None
+            if export is None
+            else {
+                "file": str(Path(earth_studio).resolve()),
+                "kind": export.kind,
+                "frames": export.num_frames + 1,
+            },
             "versions": package_versions(),
         },
     )
     write_city(city)
-    write_json_atomic(out_dir / "build.json", {"seeds": str(Path(seeds_path).resolve()), "complete": True})
+    write_json_atomic(out_dir / "build.json", {"seeds": seeds_record, "complete": True})
     return BuildSummary(city, lines)
+
+
+def _earth_studio_alignment(export, seeds: SeedsFile | None, located, origin: GeoPoint):
+    """The identity (the model is built in ENU metres at `origin`) and a report whose residuals
+    are the seeds' distances from where their lat/lon/alt put them (seeds are checks here)."""
+    from ..geo.align import AlignmentReport, Similarity
+
+    residuals = {}
+    for name, loc in located.items():
+        s = seeds.seeds[name]
+        if s.lat is None:
+            continue
+        truth = geodetic_to_enu(s.lat, s.lon, s.alt if s.alt is not None else 0.0, origin)[0]
+        d = np.asarray(loc.model, dtype=np.float64) - truth
+        residuals[name] = float(np.linalg.norm(d if s.alt is not None else d[:2]))
+    rms = float(np.sqrt(np.mean(np.square(list(residuals.values()))))) if residuals else 0.0
+    report = AlignmentReport(
+        method=f"earth-studio ({export.kind} export: poses and intrinsics fixed)",
+        n_points=len(residuals),
+        residual_rms_m=rms,
+        per_seed_residual_m=residuals,
+        scale_m_per_unit=1.0,
+    )
+    return Similarity(1.0, np.eye(3), np.zeros(3)), report, np.array([0.0, 0.0, 1.0])
+
+
+EARTH_STUDIO_STEPS = 20
+"""frames of the default trajectory between the first two track points"""
+
+
+def _earth_studio_seeds(export, seeds: SeedsFile | None, located, world_mesh, origin: GeoPoint):
+    """(seeds, trajectories): the export's track points (at their own positions) and the seeds
+    file's seeds (where they were located, else on the ground at their lat/lon); the seeds file's
+    trajectories, else one between the first two track points."""
+    from ..city import TrajectorySpec
+
+    out = {}
+    for name, ecef in export.track_points.items():
+        world = ecef_to_enu(ecef[None], origin)[0]
+        lat, lon, _ = enu_to_geodetic(world[None], origin)[0]
+        out[name] = Seed(name, tuple(map(float, world)), tuple(map(float, world)), float(lat), float(lon))
+    for s in seeds.seeds.values() if seeds is not None else ():
+        if s.name in located:
+            world = np.asarray(located[s.name].model, dtype=np.float64)
+        elif s.lat is not None:
+            world = geodetic_to_enu(s.lat, s.lon, s.alt if s.alt is not None else 0.0, origin)[0]
+            if s.alt is None:
+                world[2] = _ground_height(world_mesh, world[:2], s.name)
+        else:
+            raise FarsightError(
+                f"{seeds.path}: seed '{s.name}' has no lat/lon to place it by (with --earth-studio)"
+            )
+        lat, lon, _ = enu_to_geodetic(world[None], origin)[0]
+        out[s.name] = Seed(s.name, tuple(map(float, world)), tuple(map(float, world)), float(lat), float(lon))
+    if seeds is not None and seeds.trajectories:
+        return out, seeds.trajectories
+    names = list(export.track_points)
+    trajectories = (TrajectorySpec(names[0], names[1], EARTH_STUDIO_STEPS),) if len(names) >= 2 else ()
+    return out, trajectories
 
 
 def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):

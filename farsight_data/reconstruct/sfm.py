@@ -137,28 +137,9 @@ def run_sfm(
                 raise FarsightError("a known focal length needs the image size")
             reader.camera_model = "SIMPLE_PINHOLE"
             reader.camera_params = f"{config.focal_px},{image_size[0] / 2},{image_size[1] / 2}"
-        t0 = time.perf_counter()
-        pycolmap.extract_features(
-            db,
-            image_dir,
-            image_names=image_names,
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=extraction,
-            device=pycolmap.Device.cpu,
+        _features_and_matches(
+            pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds
         )
-        seconds["extract"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if matcher == "sequential":
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = config.overlap
-            pairing.quadratic_overlap = False
-            pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
-        elif matcher == "spatial":
-            pycolmap.match_spatial(db, device=pycolmap.Device.cpu)
-        else:
-            pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-        seconds["match"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         total = len(image_names)
         best = None
@@ -207,6 +188,123 @@ def run_sfm(
         write_json_atomic(
             tmp / "manifest.json",
             {"matcher": matcher, "mapper": used, **result.report(), "pycolmap": pycolmap.__version__},
+        )
+        tmp.chmod(0o755)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+        return result
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _features_and_matches(pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds):
+    t0 = time.perf_counter()
+    pycolmap.extract_features(
+        db,
+        image_dir,
+        image_names=image_names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
+    seconds["extract"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if matcher == "sequential":
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = config.overlap
+        pairing.quadratic_overlap = False
+        pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+    elif matcher == "spatial":
+        pycolmap.match_spatial(db, device=pycolmap.Device.cpu)
+    else:
+        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    seconds["match"] = time.perf_counter() - t0
+
+
+def run_sfm_fixed_poses(
+    image_dir: Path,
+    image_names: list[str],
+    out_dir: Path,
+    source: str,
+    config: SfmConfig,
+    intrinsics: tuple[float, float, float, float],
+    cam_to_world: dict[str, np.ndarray],
+) -> SfmResult:
+    """Features and matches as in run_sfm, then points triangulated with every camera held at its
+    known pose and pinhole intrinsics (fx, fy, cx, cy) (an Earth Studio export): the model is in
+    the poses' own frame, metric, with no mapping and no scale to fix."""
+    import pycolmap
+
+    matcher = choose_matcher(config.matcher, source, list(image_names))
+    if matcher == "sequential":
+        image_names = sorted(image_names, key=_natural_key)
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    seconds: dict[str, float] = {}
+    try:
+        pycolmap.set_random_seed(config.seed)
+        db = tmp / "database.db"
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.max_image_size = config.max_image_size
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "PINHOLE"  # the database's model must be the reconstruction's
+        reader.camera_params = ",".join(repr(float(v)) for v in intrinsics)
+        _features_and_matches(
+            pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds
+        )
+        t0 = time.perf_counter()
+        rec = pycolmap.Reconstruction()
+        database = pycolmap.Database.open(str(db))
+        try:
+            for camera in database.read_all_cameras():
+                rec.add_camera(camera)
+            for rig in database.read_all_rigs():
+                rec.add_rig(rig)
+            frames = database.read_all_frames()
+            for image in database.read_all_images():
+                pose = np.asarray(cam_to_world[image.name], dtype=np.float64)
+                rotation = pose[:3, :3].T
+                frame = next(f for f in frames if any(d.id == image.image_id for d in f.data_ids))
+                # pycolmap 4.2: one Frame per image, its rig_from_world the world-to-camera pose
+                frame.rig_from_world = pycolmap.Rigid3d(
+                    pycolmap.Rotation3d(rotation), -rotation @ pose[:3, 3]
+                )
+                rec.add_frame(frame)
+                rec.add_image(image)
+        finally:
+            database.close()
+        (tmp / "triangulated").mkdir()
+        rec = pycolmap.triangulate_points(rec, db, image_dir, tmp / "triangulated")
+        shutil.rmtree(tmp / "triangulated")
+        seconds["triangulate"] = time.perf_counter() - t0
+        if rec.num_points3D() == 0:
+            raise FarsightError(
+                f"no points triangulated from {len(image_names)} frames at the given poses: do the frames "
+                "belong to this camera path (same order, same footage)?"
+            )
+        sparse = tmp / "sparse"
+        sparse.mkdir()
+        rec.write(sparse)
+        result = SfmResult(
+            out_dir / "sparse",
+            rec.num_reg_images(),
+            len(image_names),
+            rec.num_points3D(),
+            float(rec.compute_mean_reprojection_error()),
+            seconds,
+        )
+        write_json_atomic(
+            tmp / "manifest.json",
+            {
+                "matcher": matcher,
+                "mapper": "fixed poses",
+                **result.report(),
+                "pycolmap": pycolmap.__version__,
+            },
         )
         tmp.chmod(0o755)
         if out_dir.exists():

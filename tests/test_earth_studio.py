@@ -1,0 +1,150 @@
+"""build-city --earth-studio: an Earth Studio camera export fixes the cameras exactly.
+
+The test films a procedural city along an orbit, writes the export Earth Studio would have written
+for those frames (global and local variants) and builds the city from the frames and the export:
+every camera must come back where it was filmed from.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+
+from farsight_data.city import load_city
+from farsight_data.cli import main
+from farsight_data.geo.geodesy import GeoPoint, enu_rotation
+from farsight_data.reconstruct import earth_studio
+from farsight_data.reconstruct.earth_studio import degrees_from_rotation, load_export, rotation_from_degrees
+from farsight_data.render.trajectory import orbit_poses
+
+ORIGIN = GeoPoint(47.3769, 8.5417, 408.0)
+N_FRAMES = 12
+FOV_DEG = 2 * math.degrees(math.atan(240 / 420))  # the renderer's fy = 420 at 480 rows
+
+
+def _run(args):
+    result = CliRunner().invoke(main, args, catch_exceptions=False)
+    return result.exit_code, [line for line in result.output.splitlines() if line.strip()]
+
+
+def write_export(path: Path, poses_enu: np.ndarray, local: bool, tracks: dict[str, np.ndarray]) -> Path:
+    """The export Earth Studio would have written for cameras at `poses_enu` (ENU at ORIGIN)."""
+    return earth_studio.write_export(path, poses_enu, ORIGIN, FOV_DEG, local=local, track_points=tracks)
+
+
+@pytest.fixture(scope="module")
+def filmed(tiny_city, tmp_path_factory):
+    """(images dir, poses, true depth per pose)"""
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    root = tmp_path_factory.mktemp("earth-studio")
+    poses = orbit_poses(N_FRAMES, radius_m=160.0, height_m=90.0, arc_deg=80.0)
+    images = root / "images"
+    images.mkdir()
+    depths = []
+    with CityRenderer(load_city(tiny_city), RenderConfig()) as r:
+        for k, pose in enumerate(poses):
+            frame = r.render(pose)
+            Image.fromarray(frame.rgb).save(images / f"tour_{k:04d}.jpeg", quality=95)
+            depths.append(frame.depth_m.copy())
+    return root, images, poses, depths
+
+
+def test_rotation_convention_nadir_and_heading():
+    """Rx(x) Ry(y) Rz(z) on cameras whose directions are known by construction."""
+    up, north, east = enu_rotation(ORIGIN)[2], enu_rotation(ORIGIN)[1], enu_rotation(ORIGIN)[0]
+    # nadir (Earth Studio tilt 0), image top to the north: forward = down, right = east, down = south
+    nadir = np.column_stack([east, -north, -up])
+    r = rotation_from_degrees(*degrees_from_rotation(nadir))
+    assert np.allclose(r @ [0, 0, 1], -up, atol=1e-12) and np.allclose(r @ [1, 0, 0], east, atol=1e-12)
+    # level, heading 90 (east): forward = east, right = south, down = -up
+    level_east = np.column_stack([-north, -up, east])
+    r = rotation_from_degrees(*degrees_from_rotation(level_east))
+    assert np.allclose(r @ [0, 0, 1], east, atol=1e-12) and np.allclose(r @ [0, 1, 0], -up, atol=1e-12)
+    # the composition order: Rx(90) alone turns the forward axis (z) onto -y
+    assert np.allclose(rotation_from_degrees(90, 0, 0) @ [0, 0, 1], [0, -1, 0], atol=1e-12)
+    assert np.allclose(rotation_from_degrees(0, 0, 90) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+
+
+def test_full_vertical_field_of_view(tmp_path, filmed):
+    _, _, poses, _ = filmed
+    export = load_export(write_export(tmp_path / "e.json", poses, False, {}))
+    assert np.isclose(export.fy, 420.0) and export.intrinsics()[2:] == (320.0, 240.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("local", [False, True], ids=["global", "local"])
+def test_cameras_come_back_exactly(filmed, tiny_city, tmp_path, local):
+    from farsight_data.reconstruct.sfm import load_views
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    root, images, poses, depths = filmed
+    tracks = {"plaza": np.array([0.0, 0.0, 0.0]), "tower": np.array([60.0, 40.0, 0.0])}
+    export = write_export(tmp_path / "export.json", poses, local, tracks)
+    out = tmp_path / "city"
+    args = ["build-city", "--images", str(images), "--earth-studio", str(export), "--dense", "sparse"]
+    if local:
+        args += ["--origin", f"{ORIGIN.lat},{ORIGIN.lon},{ORIGIN.alt}"]
+    else:  # seeds become checks: one at a camera centre (frame), with its lat/lon/alt
+        from farsight_data.geo.geodesy import enu_to_geodetic
+
+        text = 'city = "tour"\n'
+        for k in (3, 8):
+            lat, lon, alt = (float(v) for v in enu_to_geodetic(poses[k][:3, 3][None], ORIGIN)[0])
+            text += f'[[seeds]]\nname = "cam{k}"\nlat = {lat!r}\nlon = {lon!r}\nalt = {alt!r}\n'
+            text += f'frame = "tour_{k:04d}.jpeg"\n'
+        seeds = tmp_path / "seeds.toml"
+        seeds.write_text(text)
+        args += ["--seeds", str(seeds)]
+    code, lines = _run(args + ["--out", str(out)])
+    assert code == 0, lines
+    print("\n".join(lines))
+    city = load_city(out)
+    assert city.alignment["method"].startswith("earth-studio") and np.array_equal(
+        city.model_to_world, np.eye(4)
+    )
+    assert set(city.seeds) == ({"plaza", "tower"} if local else {"plaza", "tower", "cam3", "cam8"})
+    if not local:
+        assert city.alignment["per_seed_residual_m"]["cam3"] < 0.01
+    assert np.allclose(city.seeds["tower"].world, [60.0, 40.0, 0.0], atol=1e-6)
+    views, rec = load_views(out / "sfm" / "sparse")
+    assert len(views) == N_FRAMES and rec.num_points3D() > 500
+    with CityRenderer(load_city(tiny_city), RenderConfig()) as r:
+        for k, pose in enumerate(poses):
+            view = views[f"tour_{k:04d}.jpeg"]
+            assert np.linalg.norm(view.centre - pose[:3, 3]) < 0.01  # 1 cm
+            registered = np.linalg.inv(np.vstack([view.world_to_cam, [0, 0, 0, 1]]))
+            depth = r.render(registered).depth_m
+            valid = depths[k] > 0
+            assert np.array_equal(depth > 0, valid)
+            assert np.max(np.abs(depth[valid] - depths[k][valid]) / depths[k][valid]) < 1e-3
+
+
+def test_bad_exports(filmed, tmp_path):
+    root, images, poses, _ = filmed
+    base = ["build-city", "--images", str(images), "--dense", "sparse", "--out", str(tmp_path / "c")]
+    local = write_export(tmp_path / "local.json", poses, True, {})
+    code, lines = _run(base + ["--earth-studio", str(local)])
+    assert code == 2 and "local export" in lines[-1] and "--origin" in lines[-1], lines
+    short = write_export(tmp_path / "short.json", poses[:-3], False, {})
+    code, lines = _run(base + ["--earth-studio", str(short)])
+    assert code == 2 and f"{N_FRAMES} images" in lines[-1] and "numFrames = 8" in lines[-1], lines
+    doc = json.loads(write_export(tmp_path / "rot.json", poses, False, {}).read_text())
+    del doc["cameraFrames"][3]["rotation"]
+    (tmp_path / "rot.json").write_text(json.dumps(doc))
+    code, lines = _run(base + ["--earth-studio", str(tmp_path / "rot.json")])
+    assert code == 2 and "cameraFrames[3]: no rotation" in lines[-1], lines
+    doc["numFrames"] = 20
+    (tmp_path / "rot.json").write_text(json.dumps(doc))
+    code, lines = _run(base + ["--earth-studio", str(tmp_path / "rot.json")])
+    assert code == 2 and "camera frames for numFrames = 20" in lines[-1], lines
+    (tmp_path / "bad.json").write_text("{")
+    code, lines = _run(base + ["--earth-studio", str(tmp_path / "bad.json")])
+    assert code == 2 and "not valid JSON" in lines[-1], lines
+    assert not (tmp_path / "c" / "city.json").exists()
