@@ -286,7 +286,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "--up",
     default="auto",
     show_default=True,
-    type=click.Choice(["auto", "cameras", "ground"]),
+    type=click.Choice(["auto", "image-axes", "cameras", "ground"]),
     help="How the reconstruction's up direction is found.",
 )
 @click.option(

@@ -164,3 +164,29 @@ def test_up_estimators():
     cams = np.array([[0, 0, 1.7], [10, 0, 1.7]]) @ truth.T
     assert np.degrees(np.arccos(up_from_ground(pts, cams) @ up_model)) < 0.5
     assert np.allclose(rotation_between([0, 0, 1.0], [0, 0, -1.0]) @ [0, 0, 1.0], [0, 0, -1])
+
+
+def test_up_from_image_axes_is_not_tilted_by_the_pitch():
+    """Upright cameras pitched 15 degrees down, turning along a pass: the image x-axes give the
+    model's up exactly (and zero roll); minus the mean down vector is off by the pitch."""
+    from farsight_data.geo.align import roll_deg, up_from_image_axes
+    from farsight_data.render.camera import look_pose
+
+    rng = np.random.default_rng(4)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    model_from_world = q * np.sign(np.linalg.det(q))  # an arbitrary model orientation
+    rotations = []
+    for yaw in np.radians(np.linspace(40, 140, 20)):
+        c2w = look_pose(np.zeros(3), yaw, np.radians(-15.0))
+        rotations.append((model_from_world @ c2w[:3, :3]).T)  # world_to_cam in model axes
+    rotations = np.array(rotations)
+    true_up = model_from_world @ [0.0, 0.0, 1.0]
+    up, spread = up_from_image_axes(rotations)
+    assert spread > 0.5 and np.degrees(np.arccos(min(1.0, up @ true_up))) < 1e-6
+    assert roll_deg(rotations, up) < 1e-6
+    mean_up = up_from_cameras(rotations)
+    assert np.degrees(np.arccos(mean_up @ true_up)) > 10.0  # the bias this replaces (13 degrees here)
+    # cameras that all face one way: the axes fix only the roll; up is the mean up in their plane
+    same = np.array([rotations[3]] * 5)
+    up, spread = up_from_image_axes(same)
+    assert spread < 0.05 and abs(up @ same[0][0]) < 1e-9 and up @ true_up > 0.95

@@ -63,6 +63,10 @@ class AlignmentReport:
     warnings: list[str] = field(default_factory=list)
     collinearity: float = 1.0
     """second / first singular value of the centred world points (0 = on a line)"""
+    up_method: str | None = None
+    """how the reconstruction's up was found (used when the seeds cannot fix it)"""
+    up_roll_deg: float | None = None
+    """median absolute camera roll that up implies (large: footage not upright)"""
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -74,6 +78,8 @@ class AlignmentReport:
             "outliers": self.outliers,
             "warnings": self.warnings,
             "collinearity": self.collinearity,
+            "up_method": self.up_method,
+            "up_roll_deg": self.up_roll_deg,
         }
 
 
@@ -281,6 +287,42 @@ def up_from_cameras(world_to_cam_rotations: np.ndarray) -> np.ndarray:
     down = r[:, 1, :]  # row 1 of world_to_cam = the camera's y axis in model coordinates
     up = -down.mean(0)
     return up / np.linalg.norm(up)
+
+
+IMAGE_AXES_MIN_SPREAD = 0.05
+"""x-axes of the cameras must span a plane this well (second / first singular value, about 3
+degrees of heading change) for the image-axes up to stand on its own"""
+
+
+def up_from_image_axes(world_to_cam_rotations: np.ndarray) -> tuple[np.ndarray, float]:
+    """(up, spread) in the model frame for upright footage (every image's x axis horizontal, the
+    usual case: drone, Earth Studio and street video are shot with the horizon level): the direction
+    most nearly perpendicular to all camera x-axes, the smallest singular vector of the stacked
+    axes (COLMAP's "image orientation" alignment), signed to agree with the cameras' mean up.
+
+    Unlike minus the mean down vector it is not tilted by the cameras' pitch (footage pitched 15
+    degrees down puts that mean 15 degrees off). `spread` (second / first singular value) is near
+    0 when every camera faces one way; the up is then taken in the plane perpendicular to their
+    common x axis, nearest the cameras' mean up (the pitch is then unobservable from the axes)."""
+    r = np.asarray(world_to_cam_rotations, np.float64)
+    x = r[:, 0, :]  # row 0 of world_to_cam = the camera's x axis in model coordinates
+    mean_up = up_from_cameras(r)
+    _, s, vt = np.linalg.svd(x, full_matrices=False)
+    spread = float(s[1] / s[0]) if len(s) > 1 and s[0] > 0 else 0.0
+    if spread >= IMAGE_AXES_MIN_SPREAD:
+        up = vt[-1]
+    else:
+        common = vt[0]
+        up = mean_up - (mean_up @ common) * common
+    up = up / np.linalg.norm(up)
+    return (up if up @ mean_up >= 0 else -up), spread
+
+
+def roll_deg(world_to_cam_rotations: np.ndarray, up: np.ndarray) -> float:
+    """Median absolute roll of the cameras about their optical axes, degrees, given `up`: the angle
+    of each image x axis out of the horizontal plane."""
+    x = np.asarray(world_to_cam_rotations, np.float64)[:, 0, :]
+    return float(np.degrees(np.median(np.abs(np.arcsin(np.clip(x @ up, -1.0, 1.0))))))
 
 
 def up_from_ground(

@@ -30,7 +30,17 @@ from ..city import City, Seed, load_city, write_city
 from ..config import to_dict
 from ..errors import FarsightError
 from ..fileio import package_versions, read_json, sha256_file, write_json_atomic
-from ..geo.align import AlignConfig, align, find_ground, plane_support, up_from_cameras, up_from_ground
+from ..geo.align import (
+    IMAGE_AXES_MIN_SPREAD,
+    AlignConfig,
+    align,
+    find_ground,
+    plane_support,
+    roll_deg,
+    up_from_cameras,
+    up_from_ground,
+    up_from_image_axes,
+)
 from ..geo.geodesy import GeoPoint, ecef_to_enu, enu_to_geodetic, geodetic_to_enu
 from ..geo.locate import locate_seed
 from ..geo.seeds import SeedsFile, load_seeds
@@ -49,10 +59,11 @@ class BuildCityConfig:
     frames: FramesConfig = field(default_factory=FramesConfig)
     sfm: SfmConfig = field(default_factory=SfmConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
-    up: Literal["auto", "cameras", "ground"] = "auto"
-    """the reconstruction's up: the cameras' mean down vector (cameras), the best-supported plane under
-    the cameras within 60 degrees of it (ground: aerial footage), or auto (that plane when within 5
-    degrees of the cameras' up and clearly better supported than the cameras' own level, else cameras)"""
+    up: Literal["auto", "image-axes", "cameras", "ground"] = "auto"
+    """the reconstruction's up: perpendicular to the image x-axes of upright footage (image-axes),
+    the cameras' mean down vector (cameras), the best-supported plane under the cameras within 60
+    degrees of it (ground: aerial footage), or auto (image-axes when the cameras turn enough to fix
+    it, else the ground plane within 5 degrees of the axes' estimate, else that estimate)"""
     labels: Literal["heuristic", "none", "file"] = "heuristic"
     """face labels of the mesh: the per-surface heuristic (labels.py), none (255 = unknown), or the
     user's own from labels_file"""
@@ -247,6 +258,8 @@ def build_city(
         f"align: {report.method}; scale {report.scale_m_per_unit:.6g} m/unit, "
         f"residual RMS {report.residual_rms_m:.3f} m over {report.n_points} points"
     )
+    if report.up_roll_deg is not None:
+        lines.append(f"  up: {report.up_method}; median camera roll {report.up_roll_deg:.2f} degrees")
     lines += [f"  warning: {w}" for w in report.warnings]
 
     shading = "lit"
@@ -504,11 +517,19 @@ def _export_undistorted(sfm_dir: Path, image_dir: Path) -> None:
     tmp.rename(sfm_dir / "undistorted")
 
 
-def _up(rec, views, mode: str) -> np.ndarray:
-    """The reconstruction's up: cameras' mean down vector, refined by the ground plane under them."""
-    cams = up_from_cameras(np.array([v.world_to_cam[:, :3] for v in views.values()]))
+def _up(rec, views, mode: str) -> tuple[np.ndarray, str]:
+    """The reconstruction's up and how it was found: the image x-axes of upright footage (auto, when
+    the cameras turn enough for the axes to fix it; image-axes), the ground plane under the cameras
+    (auto otherwise, or ground), or minus the cameras' mean down vector (cameras, and the last
+    resort of auto)."""
+    rotations = np.array([v.world_to_cam[:, :3] for v in views.values()])
+    cams = up_from_cameras(rotations)
     if mode == "cameras":
-        return cams
+        return cams, "cameras' mean down vector"
+    axes, spread = up_from_image_axes(rotations)
+    if mode == "image-axes" or (mode == "auto" and spread >= IMAGE_AXES_MIN_SPREAD):
+        return axes, f"image x-axes (spread {spread:.2f})"
+    cams = axes  # the pitch-free estimate where the axes fix only the roll
     points = np.array([p.xyz for p in rec.points3D.values()])
     centres = np.array([v.centre for v in views.values()])
     extent = float(np.linalg.norm(centres.max(0) - centres.min(0))) or float(np.ptp(points, axis=0).max())
@@ -519,10 +540,10 @@ def _up(rec, views, mode: str) -> np.ndarray:
     max_angle = 60.0 if mode == "ground" else 5.0
     found = find_ground(points, centres, cams, tol=tol, radius=radius, max_angle_deg=max_angle)
     if found is not None and found[2] > 1.5 * plane_support(points, centres, cams, tol, radius):
-        return found[0]
+        return found[0], "ground plane under the cameras"
     if mode == "ground":
         raise FarsightError("--up ground: no ground plane found under the cameras; use --up cameras")
-    return cams
+    return cams, f"image x-axes, cameras' mean up in their plane (spread {spread:.2f})"
 
 
 def _mesh_up(mesh) -> np.ndarray:
@@ -548,20 +569,27 @@ def locate_seeds(seeds: SeedsFile, views) -> dict[str, object]:
 
 
 def _align(seeds: SeedsFile, located_seeds, views, rec, frame_set, config: BuildCityConfig, mesh=None):
+    up_method, roll = "mesh's dominant plane", None
     if views is not None:
-        up = _up(rec, views, config.up)
+        up, up_method = _up(rec, views, config.up)
+        roll = roll_deg(np.array([v.world_to_cam[:, :3] for v in views.values()]), up)
     elif mesh is not None:
         up = _mesh_up(mesh)
     else:
-        up = np.array([0.0, 0.0, 1.0])
+        up, up_method = np.array([0.0, 0.0, 1.0]), "none"
+    sim, report = _fit(seeds, located_seeds, views, frame_set, config, up)
+    report.up_method, report.up_roll_deg = up_method, roll
+    return sim, report, up
+
+
+def _fit(seeds: SeedsFile, located_seeds, views, frame_set, config: BuildCityConfig, up: np.ndarray):
     located = list(located_seeds.items())
     if len(located) >= 2:
         names = [n for n, _ in located]
         model = np.array([loc.model for _, loc in located])
         world = np.array([seeds.world(n) for n in names])
         known = np.array([seeds.has_height(n) for n in names])
-        sim, report = align(names, model, world, up, known, config.align)
-        return sim, report, up
+        return align(names, model, world, up, known, config.align)
     if frame_set is not None and views is not None:
         fixes = [(f.file, f.gps) for f in frame_set.frames if f.gps is not None and f.file in views]
         if len(fixes) >= 3:
@@ -572,7 +600,7 @@ def _align(seeds: SeedsFile, located_seeds, views, rec, frame_set, config: Build
             cfg = AlignConfig(**{**to_dict(config.align), "robust": "ransac"})
             sim, report = align([n for n, _ in fixes], model, world, up, None, cfg, what="GPS fixes")
             report.method = "per-frame GPS: " + report.method
-            return sim, report, up
+            return sim, report
     raise FarsightError(
         f"{seeds.path}: need two seeds located in the model (model, frame or pixels) or "
         f"per-frame GPS to fix the scale; {len(located)} seed(s) could be located"
