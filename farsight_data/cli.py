@@ -258,6 +258,11 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option("--crs", help="--tiles: the tileset's CRS (e.g. EPSG:2056) when it is not ECEF.")
 @click.option(
+    "--classes-from",
+    help="--tiles: face classes from a batch-table PROPERTY (class ids, or names such as building, "
+    "tree, road) or 'node-name'; faces it does not name are labelled by the heuristic.",
+)
+@click.option(
     "--seeds",
     "seeds_path",
     type=click.Path(path_type=Path),
@@ -341,6 +346,7 @@ def build_city(
     radius_m,
     max_error_m,
     crs,
+    classes_from,
     seeds_path,
     out_dir,
     fps,
@@ -375,10 +381,10 @@ def build_city(
         if video is not None or images is not None or mesh is not None:
             raise FarsightError("--tiles is a city of its own: give it without --video, --images or --mesh")
         return _build_city_from_tiles(
-            tiles, center, radius_m, max_error_m, crs, seeds_path, labels, out_dir, resume
+            tiles, center, radius_m, max_error_m, crs, classes_from, seeds_path, labels, out_dir, resume
         )
-    if center is not None or radius_m is not None or crs is not None or max_error_m is not None:
-        raise FarsightError("--center, --radius-m, --max-error-m and --crs go with --tiles")
+    if any(v is not None for v in (center, radius_m, crs, max_error_m, classes_from)):
+        raise FarsightError("--center, --radius-m, --max-error-m, --crs and --classes-from go with --tiles")
     if seeds_path is None and earth_studio is None:
         raise FarsightError(
             "--seeds is needed to fix the scale (--tiles and --earth-studio are metric without)"
@@ -431,7 +437,9 @@ def build_city(
     click.echo(f"city {summary.city.name} -> {out_dir}")
 
 
-def _build_city_from_tiles(tiles, center, radius_m, max_error_m, crs, seeds_path, labels, out_dir, resume):
+def _build_city_from_tiles(
+    tiles, center, radius_m, max_error_m, crs, classes_from, seeds_path, labels, out_dir, resume
+):
     from .fileio import read_json
     from .reconstruct.build_city import build_city_from_tiles
     from .reconstruct.tiles import TilesConfig
@@ -444,7 +452,9 @@ def _build_city_from_tiles(tiles, center, radius_m, max_error_m, crs, seeds_path
         raise FarsightError(f"--center must be LAT,LON[,ALT] in degrees, got {center!r}") from None
     if labels not in ("heuristic", "none"):
         raise FarsightError("--tiles labels its faces by the heuristic or none (--labels FILE is for --mesh)")
-    config = TilesConfig(center=centre, radius_m=radius_m, max_error_m=max_error_m, crs=crs)
+    config = TilesConfig(
+        center=centre, radius_m=radius_m, max_error_m=max_error_m, crs=crs, classes_from=classes_from
+    )
     previous = Path(out_dir) / "city.json"
     rebuild = not resume or (
         previous.exists()

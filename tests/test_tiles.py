@@ -307,3 +307,58 @@ def test_ecef_helpers_round_trip():
         from farsight_data.reconstruct.tiles import TilesConfig
 
         TilesConfig(center=(100.0, 0.0), radius_m=10.0)
+
+
+def _labels_agreement(city_a: Path, city_b: Path, poses) -> float:
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    labels = []
+    for city in (city_a, city_b):  # one renderer at a time (EGL)
+        with CityRenderer(load_city(city), RenderConfig()) as r:
+            labels.append([r.render(p).semantics.copy() for p in poses])
+    agree = sum(int((a == b).sum()) for a, b in zip(*labels, strict=True))
+    return agree / sum(a.size for a in labels[0])
+
+
+def test_classes_from_node_names_match_the_original_labels(tiny_city, truth, tmp_path):
+    """The writer names each glTF node after the city geometry it came from (building_glass_0,
+    ground_asphalt, ...): --classes-from node-name must give back the original labels, which the
+    heuristic alone does not."""
+    from farsight_data.reconstruct.tiles import class_of_value
+
+    values = ("Street light", "oak tree", "Roof", "road", 2, "x")
+    assert [class_of_value(v) for v in values] == [4, 3, 2, 1, 2, 255]
+    tileset = write_tileset(tiny_city, tmp_path / "tiles")
+    code, lines = _build(tileset, tmp_path / "named", "--classes-from", "node-name")
+    assert code == 0, lines
+    assert any(line.startswith("classes from 'node-name'") for line in lines), lines
+    poses = truth[0][:3]
+    named = _labels_agreement(tiny_city, tmp_path / "named", poses)
+    code, lines = _build(tileset, tmp_path / "heuristic")
+    assert code == 0, lines
+    heuristic = _labels_agreement(tiny_city, tmp_path / "heuristic", poses)
+    print(f"labels agree: node names {named:.4f}, heuristic {heuristic:.4f}")
+    assert named > 0.999 and heuristic < named
+
+
+def test_classes_from_a_batch_table_property():
+    """The sample's city tiles have a batch table whose `id` runs 0, 1, 2, ... per building: ids 0-4
+    read as class ids, the rest name no class (left to the heuristic)."""
+    from farsight_data.reconstruct.tiles import TilesConfig, load_tiles
+
+    path = SAMPLES / "TilesetWithRequestVolume" / "tileset.json"
+    lat, lon = (float(v) for v in _building_center().split(","))
+    loaded = load_tiles(
+        path, TilesConfig(center=(lat, lon), radius_m=300.0, classes_from="id"), progress=False
+    )
+    start = 0
+    checked = 0
+    for name, mesh in loaded.meshes:
+        classes = loaded.face_classes[start : start + len(mesh.faces)]
+        start += len(mesh.faces)
+        ids = mesh.vertex_attributes.get("_BATCHID")
+        if name.startswith("city/") and ids is not None:
+            face_ids = np.asarray(ids).reshape(-1)[mesh.faces[:, 0]].astype(int)
+            assert np.array_equal(classes, np.where(face_ids < 5, face_ids, 255))
+            checked += len(face_ids)
+    assert checked > 0 and start == len(loaded.face_classes)

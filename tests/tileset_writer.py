@@ -39,9 +39,9 @@ def _glb_bytes(
         if i == 0 and node_matrix is not None:
             if not node_undone:
                 m.apply_transform(np.linalg.inv(node_matrix))
-            scene.add_geometry(m, geom_name=f"g{i}", node_name=f"n{i}", transform=node_matrix)
+            scene.add_geometry(m, geom_name=_name(m, i), node_name=_name(m, i), transform=node_matrix)
         else:
-            scene.add_geometry(m, geom_name=f"g{i}", node_name=f"n{i}")
+            scene.add_geometry(m, geom_name=_name(m, i), node_name=_name(m, i))
     glb = scene.export(file_type="glb")
     if cesium_rtc is None and not draco:
         return glb
@@ -54,6 +54,11 @@ def _glb_bytes(
     if draco:
         binary = _draco_everything(doc, bytearray(binary), scene)
     return _write_glb(doc, bytes(binary))
+
+
+def _name(mesh, i: int) -> str:
+    """The node name: the city geometry's (building_glass_0, ground_asphalt, ...) and an index."""
+    return f"{mesh.metadata.get('name') or 'g'}-{i}"
 
 
 def _draco_everything(doc, binary: bytearray, scene) -> bytes:
@@ -166,7 +171,9 @@ def write_tileset(city_dir: Path, out: Path, undo: str | None = None) -> Path:
             if len(quadrant) <= q:
                 quadrant.append([])
             if len(keep):
-                quadrant[q].append(part.submesh([keep], append=True))
+                sub = part.submesh([keep], append=True)
+                sub.metadata["name"] = part.metadata.get("name", "")  # the class is in the name
+                quadrant[q].append(sub)
     node = np.eye(4)
     node[:3, 3] = [12.0, -7.0, 3.0]
     children = []

@@ -721,13 +721,19 @@ def build_city_from_tiles(
         ),
         process=False,
     )
-    if labels == "heuristic":
+    given = loaded.face_classes
+    if labels == "heuristic" and (given is None or (given == 255).any()):
         from .labels import heuristic_labels
 
         colours = np.concatenate([face_colours(m) for _, m in loaded.meshes])
         face_class = heuristic_labels(combined, colours)
     else:
         face_class = np.full(len(combined.faces), 255, np.uint8)
+    if given is not None:  # --classes-from wins where its value names a class
+        face_class = np.where(given != 255, given, face_class).astype(np.uint8)
+        lines.append(
+            f"classes from {config.classes_from!r}: {int((given != 255).sum())} of {len(given)} faces"
+        )
     scene, classes, start = trimesh.Scene(), {}, 0
     for i, (_name, mesh) in enumerate(loaded.meshes):
         part = face_class[start : start + len(mesh.faces)]
@@ -762,7 +768,11 @@ def build_city_from_tiles(
                 "per_seed_residual_m": {},
                 "crs": config.crs or "EPSG:4978",
             },
-            semantics={"source": "geometry-names", "method": labels, "geometry_classes": classes},
+            semantics={
+                "source": "geometry-names",
+                "method": labels if config.classes_from is None else f"{config.classes_from} + {labels}",
+                "geometry_classes": classes,
+            },
             provenance={
                 "generator": "farsight build-city --tiles",
                 "tileset": {

@@ -57,6 +57,30 @@ REFUSED_EXTENSIONS = {
     "3DTILES_implicit_tiling": "implicit tiling (subtree files) is not supported yet",
 }
 DRACO = "KHR_draco_mesh_compression"
+NODE_NAME = "node-name"
+CLASS_WORDS = (
+    # first match wins: objects before the ground words in their names ("street light")
+    (4, ("object", "car", "vehicle", "truck", "bus", "pole", "sign", "light", "bench", "furniture")),
+    (3, ("vegetation", "tree", "grass", "park", "forest", "plant", "bush", "hedge", "garden")),
+    (2, ("building", "roof", "wall", "facade", "house", "tower", "bridge", "structure")),
+    (1, ("ground", "terrain", "road", "street", "pavement", "sidewalk", "water", "river", "sea", "lake")),
+    (0, ("sky",)),
+)
+"""keyword -> class id (semantics.py) for --classes-from values given as text"""
+UNLABELLED = 255
+
+
+def class_of_value(value) -> int:
+    """Our class id for one property value: a class id itself, or text with a class keyword."""
+    if isinstance(value, bool):
+        return UNLABELLED
+    if isinstance(value, int | float) and float(value).is_integer() and int(value) in range(5):
+        return int(value)
+    text = str(value).lower()
+    for class_id, words in CLASS_WORDS:
+        if any(w in text for w in words):
+            return class_id
+    return UNLABELLED
 
 
 @dataclass(frozen=True)
@@ -73,6 +97,10 @@ class TilesConfig:
     """the tileset's CRS (e.g. "EPSG:2056") when it is not ECEF"""
     fy_px: float = 420.0
     """focal length of the renders, for the one-pixel rule"""
+    classes_from: str | None = None
+    """face classes from a b3dm batch-table property (per _BATCHID), or "node-name" (the glTF node
+    or mesh name); values are our class ids or names matched by keyword (CLASS_WORDS); faces whose
+    value matches nothing are labelled by the heuristic"""
 
     def __post_init__(self) -> None:
         if len(self.center) not in (2, 3):
@@ -465,17 +493,17 @@ def decode_draco(doc: dict, binary: bytes, path: Path) -> tuple[dict, bytes]:
     return doc, bytes(out)
 
 
-def _content_meshes(ref: ContentRef) -> tuple[list, np.ndarray]:
+def _content_meshes(ref: ContentRef) -> tuple[list, np.ndarray, dict]:
     """(trimesh geometries in the content's z-up tile frame before the tile transform, the matrix
-    that takes them into the tileset frame)."""
+    that takes them into the tileset frame, the b3dm batch table)."""
     import trimesh
 
     path = ref.path
     data = path.read_bytes()
     suffix = path.suffix.lower()
-    centre = None
+    centre, batch = None, {}
     if suffix == ".b3dm":
-        glb, centre, _batch = _b3dm(data, path)
+        glb, centre, batch = _b3dm(data, path)
     elif suffix == ".glb":
         glb = data
     elif suffix == ".gltf":
@@ -541,7 +569,23 @@ def _content_meshes(ref: ContentRef) -> tuple[list, np.ndarray]:
         )
     if ref.gltf_up != "Z":
         to_tileset = to_tileset @ Y_UP_TO_Z_UP
-    return meshes, to_tileset
+    return meshes, to_tileset, batch
+
+
+def _face_classes(mesh, batch: dict, prop: str, path: Path) -> np.ndarray:
+    """(F,) class per face from --classes-from (UNLABELLED where the value names no class)."""
+    n = len(mesh.faces)
+    if prop == NODE_NAME:
+        names = " ".join(str(mesh.metadata.get(k, "")) for k in ("node", "name"))
+        return np.full(n, class_of_value(names), np.uint8)
+    ids = mesh.vertex_attributes.get("_BATCHID")
+    values = batch.get(prop)
+    if ids is None or not isinstance(values, list):
+        return np.full(n, UNLABELLED, np.uint8)
+    per_batch = np.array([class_of_value(v) for v in values] + [UNLABELLED], np.uint8)
+    face_ids = np.asarray(ids, dtype=np.float64).reshape(-1)[mesh.faces[:, 0]].astype(np.int64)
+    face_ids[(face_ids < 0) | (face_ids >= len(values))] = len(values)
+    return per_batch[face_ids]
 
 
 @dataclass
@@ -551,6 +595,8 @@ class LoadedTiles:
     """(name, trimesh.Trimesh in ENU metres, float64 until written) per content geometry"""
     plan: TilesetPlan
     triangles: int
+    face_classes: np.ndarray | None = None
+    """(F,) over all meshes in order: the --classes-from class per face (UNLABELLED: none)"""
 
 
 def load_tiles(
@@ -571,13 +617,22 @@ def load_tiles(
     view_enu = geodetic_to_enu([v[0] for v in views], [v[1] for v in views], [probe.alt] * len(views), probe)
     plan = plan_tileset(path, config, probe, view_enu)
     frame = _Frame(config.crs)
-    placed = []
+    placed, classes = [], []
     for ref in tqdm(plan.contents, unit="tile", desc="3D Tiles", disable=progress is False or None):
-        meshes, to_tileset = _content_meshes(ref)
+        meshes, to_tileset, batch = _content_meshes(ref)
+        if (
+            config.classes_from
+            and config.classes_from != NODE_NAME
+            and batch
+            and config.classes_from not in batch
+        ):
+            plan.warnings.append(f"{ref.path.name}: no batch-table property {config.classes_from!r}")
         for k, g in enumerate(meshes):
             ecef = frame.to_ecef(_apply(to_tileset, np.asarray(g.vertices, dtype=np.float64)))
             name = f"{ref.path.relative_to(path.parent).as_posix()}:{ref.tile}:{k}"
             placed.append((name, g, ecef))
+            if config.classes_from:
+                classes.append(_face_classes(g, batch, config.classes_from, ref.path))
     if not placed:
         raise FarsightError(f"{path}: the chosen tiles hold no triangles")
     sample = np.concatenate([e[:: max(1, len(e) // 200)] for _, _, e in placed])
@@ -591,7 +646,8 @@ def load_tiles(
         mesh.vertices = ecef_to_enu(ecef, origin)  # float64 all the way from the file's floats
         triangles += len(mesh.faces)
         out.append((name, mesh))
-    return LoadedTiles(origin, out, plan, triangles)
+    face_classes = np.concatenate(classes) if classes else None
+    return LoadedTiles(origin, out, plan, triangles, face_classes)
 
 
 def _ground_height_ecef(placed, probe: GeoPoint) -> float:
