@@ -241,7 +241,8 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option(
     "--origin",
     "origin_text",
-    help="--earth-studio with a local export: LAT,LON,ALT of its origin track point.",
+    help="--earth-studio: LAT,LON,ALT of a local export's origin track point (needed), or of the "
+    "city's ENU origin for a global export (default: its first track point).",
 )
 @click.option(
     "--tiles",

@@ -148,3 +148,48 @@ def test_bad_exports(filmed, tmp_path):
     code, lines = _run(base + ["--earth-studio", str(tmp_path / "bad.json")])
     assert code == 2 and "not valid JSON" in lines[-1], lines
     assert not (tmp_path / "c" / "city.json").exists()
+
+
+@pytest.mark.slow
+def test_video_frames_match_camera_frames_by_timestamp(filmed, tmp_path):
+    """A 10 fps video of the export's frames (frameRate 10), decoded at 10 fps: each decoded frame
+    is the camera frame of its timestamp."""
+    from farsight_data.reconstruct.frames import encode_video
+    from farsight_data.reconstruct.sfm import load_views
+
+    root, images, poses, _ = filmed
+    frames = [np.asarray(Image.open(images / f"tour_{k:04d}.jpeg")) for k in range(N_FRAMES)]
+    video = encode_video(frames, tmp_path / "tour.mp4", 10)
+    export = earth_studio.write_export(tmp_path / "export.json", poses, ORIGIN, FOV_DEG, frame_rate=10.0)
+    out = tmp_path / "city"
+    args = [
+        "build-city",
+        "--video",
+        str(video),
+        "--fps",
+        "10",
+        "--origin",
+        f"{ORIGIN.lat},{ORIGIN.lon},{ORIGIN.alt}",
+    ]
+    args += ["--earth-studio", str(export)]  # a global export: --origin sets the city's ENU origin
+    code, lines = _run(args + ["--dense", "sparse", "--out", str(out)])
+    assert code == 0, lines
+    views, _ = load_views(out / "sfm" / "sparse")
+    assert len(views) == N_FRAMES
+    for name, view in views.items():
+        k = int(name.split("_")[-1].split(".")[0])  # frame_000003.jpg: decoded frame 3, at t = 0.3 s
+        assert np.linalg.norm(view.centre - poses[k][:3, 3]) < 0.01, name
+    few = earth_studio.write_export(tmp_path / "few.json", poses[:4], ORIGIN, FOV_DEG, frame_rate=10.0)
+    code, lines = _run(args[:-1] + [str(few), "--dense", "sparse", "--out", str(tmp_path / "c2")])
+    assert code == 2 and "camera frames 0..3" in lines[-1], lines
+
+
+def test_timestamps_pick_camera_frames(tmp_path, filmed):
+    _, _, poses, _ = filmed
+    export = load_export(
+        earth_studio.write_export(tmp_path / "e.json", poses, ORIGIN, FOV_DEG, frame_rate=24.0)
+    )
+    names = [f"frame_{k:06d}.jpg" for k in range(4)]
+    assert export.frame_for(names, [0.0, 0.125, 0.25, 0.4583], "video") == [0, 3, 6, 11]
+    folder = [f"tour_{k:04d}.jpeg" for k in range(N_FRAMES)][::-1]  # listed in any order
+    assert export.frame_for(folder, None, "folder") == list(range(N_FRAMES))[::-1]

@@ -76,7 +76,7 @@ class EarthStudioExport:
     """name -> ECEF"""
     kind: str = "global"
     origin: GeoPoint | None = None
-    """the local export's origin, as given"""
+    """as given: the local export's origin, or the city's chosen ENU origin for a global one"""
 
     @property
     def fy(self) -> float:
