@@ -193,3 +193,63 @@ def test_timestamps_pick_camera_frames(tmp_path, filmed):
     assert export.frame_for(names, [0.0, 0.125, 0.25, 0.4583], "video") == [0, 3, 6, 11]
     folder = [f"tour_{k:04d}.jpeg" for k in range(N_FRAMES)][::-1]  # listed in any order
     assert export.frame_for(folder, None, "folder") == list(range(N_FRAMES))[::-1]
+
+
+@pytest.mark.slow
+def test_seeds_on_a_smooth_path_align_by_the_image_axes(tmp_path):
+    """Footage without an export: a 400 m fly-by 130 m up, 220 m from the centre of an 800 m city,
+    gently curved, pitched down to keep the centre in view, horizon level; three seeds at camera
+    centres along it are nearly collinear, so the roll about their line comes from the
+    reconstruction's up. From the image x-axes: centres within 0.1% of the range (measured 0.025%,
+    0.05 degrees); the cameras' mean down vector put them 0.85% off (2.3 m) and 24 degrees."""
+    from farsight_data.geo.geodesy import enu_to_geodetic
+    from farsight_data.reconstruct.sfm import load_views
+    from farsight_data.render.camera import look_pose
+    from farsight_data.render.procedural import ProceduralCityConfig, generate_city
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    truth = tmp_path / "garden"
+    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, steps=4), truth)
+    poses = []
+    for x in np.linspace(-200.0, 200.0, 48):
+        centre = np.array([x, -220.0 + 0.0004 * x * x, 130.0])
+        yaw = math.atan2(-centre[1], -centre[0])
+        poses.append(look_pose(centre, yaw, -math.atan2(120.0, np.hypot(centre[0], centre[1]))))
+    images = tmp_path / "images"
+    images.mkdir()
+    with CityRenderer(load_city(truth), RenderConfig()) as r:
+        for k, pose in enumerate(poses):
+            Image.fromarray(r.render(pose).rgb).save(images / f"pass_{k:04d}.jpeg", quality=95)
+    text = 'city = "pass"\n[origin]\n' + f"lat = {ORIGIN.lat}\nlon = {ORIGIN.lon}\nalt = {ORIGIN.alt}\n"
+    for k in (2, 24, 45):
+        lat, lon, alt = (float(v) for v in enu_to_geodetic(poses[k][:3, 3][None], ORIGIN)[0])
+        text += f'[[seeds]]\nname = "c{k}"\nlat = {lat!r}\nlon = {lon!r}\nalt = {alt!r}\n'
+        text += f'frame = "pass_{k:04d}.jpeg"\n'
+    (tmp_path / "seeds.toml").write_text(text)
+    out = tmp_path / "city"
+    args = [
+        "build-city",
+        "--images",
+        str(images),
+        "--seeds",
+        str(tmp_path / "seeds.toml"),
+        "--focal-px",
+        "420",
+    ]
+    code, lines = _run(args + ["--dense", "sparse", "--out", str(out)])
+    assert code == 0, lines
+    city = load_city(out)
+    assert city.alignment["up_method"].startswith("image x-axes") and city.alignment["up_roll_deg"] < 0.5
+    views, _ = load_views(out / "sfm" / "sparse")
+    m2w = city.model_to_world
+    rotation = m2w[:3, :3] / np.cbrt(np.linalg.det(m2w[:3, :3]))
+    centre_err, angle_err = [], []
+    for k, pose in enumerate(poses):
+        view = views[f"pass_{k:04d}.jpeg"]
+        centre_err.append(np.linalg.norm(m2w[:3, :3] @ view.centre + m2w[:3, 3] - pose[:3, 3]))
+        r = rotation @ view.world_to_cam[:, :3].T
+        angle_err.append(np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ r) - 1) / 2, -1, 1))))
+    range_m = float(np.median(np.linalg.norm(np.array(poses)[:, :3, 3], axis=1)))
+    median = float(np.median(centre_err))
+    print(f"centres {median:.3f} m ({median / range_m:.4%}), {np.median(angle_err):.3f} deg")
+    assert np.median(centre_err) <= 0.001 * range_m and np.median(angle_err) < 0.5
