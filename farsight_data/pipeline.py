@@ -146,16 +146,21 @@ def load_recipe(path: Path) -> Recipe:
             raise FarsightError(f"{where}: build-city needs seeds and one of video or images")
         if c.frames is not None and c.frames < 1:
             raise FarsightError(f"{where}: frames must be >= 1")
+    r = recipe.render
+    if r.steps < 1 or r.samples_per_shard < 1 or (r.workers is not None and r.workers < 1):
+        raise FarsightError(f"{path}: [render] steps, samples_per_shard and workers must be >= 1")
     for m in recipe.models:
         if m.max_steps is not None and m.max_steps < 1 or m.epochs < 1:
             raise FarsightError(f"{path}: model {m.run_name}: max_steps and epochs must be >= 1")
-        if m.stages:
-            _check_stages(m, path)
+        if m.batch_size < 1 or (m.lr is not None and not m.lr > 0):
+            raise FarsightError(f"{path}: model {m.run_name}: batch_size must be >= 1 and lr > 0")
+        _check_model(m, path)
     return recipe
 
 
-def _check_stages(m: ModelStep, path: Path) -> None:
-    """A stage the model does not have fails here, not after the cities are rendered."""
+def _check_model(m: ModelStep, path: Path) -> None:
+    """A misspelt model, setting or stage, or a size the model cannot take, fails here, not after
+    the cities are rendered: the model is built once from the recipe's entry."""
     from . import models
 
     try:
@@ -179,6 +184,13 @@ def _file_key(path: Path, what: str) -> str:
     if path.is_dir():
         return _key(sorted((p.name, sha256_file(p)) for p in path.iterdir() if p.is_file()))
     return sha256_file(path)
+
+
+def _mesh_key(city_dir: Path) -> str:
+    """The mesh file a city directory's city.json names (a replaced mesh.glb is a new city)."""
+    from .city import load_city
+
+    return _file_key(load_city(city_dir).mesh_path, "city mesh")
 
 
 def _key(*parts: Any) -> str:
@@ -206,7 +218,9 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
         city_dir, ds_dir = workdir / "cities" / c.name, workdir / "datasets" / c.name
         if c.source == "dir":
             city_dir = Path(c.dir)
-            ck = _key("city-dir", _file_key(city_dir / "city.json", f"city {c.name}: dir"))
+            ck = _key(
+                "city-dir", _file_key(city_dir / "city.json", f"city {c.name}: dir"), _mesh_key(city_dir)
+            )
         elif c.source == "build":
             ck = _key("build", _build_inputs_key(c))
             steps.append(Step(f"build {c.name}", ck, city_dir / "city.json", _builder(c, city_dir)))
@@ -240,7 +254,6 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
     eval_keys = []
     for m in recipe.models:
         run_dir = workdir / "runs" / m.run_name
-        tk = _key("train", data_keys, recipe.split, recipe.seed, to_dict(m))
         tcfg = TrainConfig(
             model=m.name,
             model_config=dict(m.settings),
@@ -255,6 +268,9 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
             seed=recipe.seed,
             checkpoint_every=m.max_steps or 1000,
         )
+        # what the weights depend on: the data and the training config, not the run's name or the
+        # input sets it is evaluated with
+        tk = _key("train", data_keys, to_dict(tcfg))
 
         def do_train(r=run_dir, t=tcfg):
             shutil.rmtree(r, ignore_errors=True)

@@ -114,6 +114,9 @@ def test_eval_of_a_run_writes_the_report(short_run, tiny_dataset, tmp_path):
         main, ["eval", "--compare", str(out), "--compare", str(out), "--out", str(both)]
     )
     assert result.exit_code == 0 and (both / "rmse_vs_depth.png").exists()
+    # a method scored identically by two reports (here: the same report twice) appears once
+    compared = json.loads((both / "metrics.json").read_text())["methods"]
+    assert sorted(compared) == sorted(f"{out.name}: {n}" for n in metrics["methods"])
 
 
 def test_eval_of_prediction_files(tiny_dataset, tmp_path):

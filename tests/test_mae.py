@@ -182,3 +182,26 @@ def test_sparse_depth_training_mode_and_partial_semantics():
         partial = model.predict(batch, ("rgb", "partial-sem"))
         full = model.predict(batch, ("rgb", "sem"))
     assert not torch.equal(partial["depth"], full["depth"])
+
+
+def test_random_choices_come_from_the_models_seeded_generator(tiny_dataset):
+    """Input corruption and the missing-modality modes draw from model.generator: the global RNG's
+    state does not change a training step, the model's seed does."""
+    import torch
+
+    from farsight_data import models
+    from farsight_data.learn.data import DepthFrames, keys_by_city
+
+    keys = [k for ks in keys_by_city([tiny_dataset]).values() for k in ks][:4]
+    data = DepthFrames([tiny_dataset], keys, (60, 18))
+    batch = {k: torch.stack([data[i][k] for i in range(4)]) for k in ("rgb", "depth", "valid", "semantics")}
+
+    def step(model_seed: int, global_seed: int) -> dict:
+        torch.manual_seed(0)
+        model = models.build("mae-flat", {"hidden": 64, "missing_modalities": True}, (60, 18))
+        model.set_seed(model_seed)
+        torch.manual_seed(global_seed)
+        return model.train_step(batch)
+
+    assert step(1, 5) == step(1, 99)
+    assert step(1, 5) != step(2, 5)

@@ -179,3 +179,52 @@ def test_how_a_render_runs_is_not_part_of_its_key(tmp_path):
     assert keys[0] == keys[1] == keys[2]
     path.write_text(RECIPE.read_text().replace("samples_per_shard = 8", "samples_per_shard = 4"))
     assert next(s.key for s in plan(load_recipe(path), tmp_path / "w") if s.name == "render tiny") != keys[0]
+
+
+def test_the_train_key_is_what_the_weights_depend_on(tmp_path):
+    """Adding an input set to evaluate with reruns that evaluation only, not the training."""
+    from farsight_data.pipeline import plan
+
+    def keys(models_toml: str) -> dict[str, str]:
+        path = tmp_path / "r.toml"
+        path.write_text('name = "k"\n[[cities]]\nname = "c"\n' + models_toml)
+        return {s.name: s.key for s in plan(load_recipe(path), tmp_path / "w")}
+
+    base = '[[models]]\nname = "mae-full"\nwidth = 60\nheight = 18\nmax_steps = 2\n'
+    one = keys(base + 'eval_inputs = ["rgb"]\n')
+    two = keys(base + 'eval_inputs = ["rgb", "rgb,sem"]\n')
+    assert one["train mae-full"] == two["train mae-full"]
+    assert one["eval mae-full@rgb"] == two["eval mae-full@rgb"] and "eval mae-full@rgb+sem" in two
+    assert keys(base.replace("max_steps = 2", "max_steps = 3"))["train mae-full"] != one["train mae-full"]
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (('name = "cnn"', 'name = "cnnn"'), "unknown model 'cnnn'"),
+        (('name = "cnn"', 'name = "cnn"\nsettings = { binz = 2 }'), "binz"),
+        (("steps = 4\nsamples_per_shard = 8", "steps = 0\nsamples_per_shard = 8"), r"\[render\] steps"),
+    ],
+)
+def test_a_misspelt_model_or_setting_fails_when_the_recipe_loads(tmp_path, change, message):
+    text = RECIPE.read_text()
+    assert change[0] in text
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace(change[0], change[1], 1))
+    with pytest.raises(FarsightError, match=message):
+        load_recipe(bad)
+
+
+def test_a_city_directory_is_keyed_by_its_mesh_too(tiny_city, tmp_path):
+    import shutil
+
+    from farsight_data.pipeline import plan
+
+    city = tmp_path / "city"
+    shutil.copytree(tiny_city, city)
+    recipe = tmp_path / "dir.toml"
+    recipe.write_text(f'name = "d"\n[[cities]]\nname = "mine"\ndir = "{city}"\n[[models]]\nname = "cnn"\n')
+    before = {s.name: s.key for s in plan(load_recipe(recipe), tmp_path / "w")}
+    (city / "mesh.glb").write_bytes((city / "mesh.glb").read_bytes() + b"\0\0\0\0")
+    after = {s.name: s.key for s in plan(load_recipe(recipe), tmp_path / "w")}
+    assert after["render mine"] != before["render mine"]

@@ -12,8 +12,8 @@ from click.testing import CliRunner
 from farsight_data import models
 from farsight_data.cli import main
 from farsight_data.errors import FarsightError
-from farsight_data.learn.checkpoint import load_checkpoint
 from farsight_data.learn.train import TrainConfig, read_log, train
+from farsight_data.models.checkpoint import load_checkpoint
 from farsight_data.models.losses import expected_depth, scale_invariant_log_loss
 
 SMALL = dict(width=64, height=48)
@@ -27,6 +27,17 @@ def _size(name: str) -> dict:
 
 def _quick(name: str) -> dict:
     return {"hidden": 256, "semantic_code": 64} if name in MAE else {}
+
+
+PREDICTS = {
+    "cnn": {"depth"},
+    "cgan": {"depth"},
+    "seg": {"semantics"},
+    "mae-flat": {"depth", "semantics"},
+    "mae-full": {"depth", "semantics"},
+    "rgb2sd": {"depth", "semantics"},
+    "rgb2d": {"depth"},
+}
 
 
 @pytest.mark.parametrize("name", models.names())
@@ -46,7 +57,7 @@ def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, 
     fresh.load_state_dict(ckpt["model"])
     fresh.load_optimizer_state(ckpt["optimizers"])
     rgb = torch.rand(1, 3, h, w)
-    assert fresh.predicts
+    assert set(fresh.predicts) == PREDICTS[name]  # and each is exercised below
     if "depth" in fresh.predicts:
         depth = fresh.predict_depth(rgb)
         assert depth.shape == (1, 1, h, w) and torch.all(depth > 0)
@@ -57,15 +68,16 @@ def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, 
     assert run["train"]["model"] == name and run["split"] == {"train": 12, "test": 12}
 
 
-# loss falls by at least this factor when overfitting 4 frames (CPU budget: ~10 s per model)
+# loss falls by at least this factor in 60 steps when overfitting 4 frames (CPU: ~4 s per model); each
+# bound is about twice the ratio measured here (in the comment), so a model that stops learning fails
 OVERFIT = {
-    "cnn": ("si_log", 60, 0.3),
-    "cgan": ("g_l1", 60, 0.3),
-    "seg": ("ce", 60, 0.3),
-    "mae-flat": ("depth", 60, 0.3),
-    "mae-full": ("depth", 60, 0.3),
-    "rgb2sd": ("depth", 60, 0.3),
-    "rgb2d": ("depth", 60, 0.3),
+    "cnn": ("si_log", 60, 0.3),  # 0.157
+    "cgan": ("g_l1", 60, 0.4),  # 0.215 (adversarial: noisier)
+    "seg": ("ce", 60, 0.08),  # 0.036
+    "mae-flat": ("depth", 60, 0.1),  # 0.048
+    "mae-full": ("depth", 60, 0.1),  # 0.044
+    "rgb2sd": ("depth", 60, 0.08),  # 0.035
+    "rgb2d": ("depth", 60, 0.02),  # 0.004
 }
 
 

@@ -78,7 +78,7 @@ def test_a_hostile_checkpoint_is_refused_by_eval_and_resume(trained_run, tiny_da
 
 
 def test_an_old_checkpoint_is_refused_until_converted(trained_run, tiny_dataset, tmp_path):
-    from farsight_data.learn import checkpoint
+    from farsight_data.models import checkpoint
 
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)
@@ -87,7 +87,7 @@ def test_an_old_checkpoint_is_refused_until_converted(trained_run, tiny_dataset,
     torch.save(state, run / "checkpoint.pt")
     report = tmp_path / "rep"
     code, lines = _run(["eval", "--run", str(run), "--data", str(tiny_dataset), "--out", str(report)])
-    _failed(code, lines, "python -m farsight_data.learn.checkpoint --trust")
+    _failed(code, lines, "python -m farsight_data.models.checkpoint --trust")
     assert checkpoint.main(["--trust", str(run / "checkpoint.pt")]) == 0
     code, lines = _run(["eval", "--run", str(run), "--data", str(tiny_dataset), "--out", str(report)])
     assert code == 0, lines

@@ -1,6 +1,6 @@
 """Alignment: model points + world points (ENU metres) -> the similarity model->world, with a report.
 
-A pure library (numpy only). Which fit is used:
+A pure library (numpy; scipy's KD-tree for the ground-plane searches). Which fit is used:
 
 - two points: the paper's scale ratio (world distance / model distance, both measured horizontally),
   with "up" taken from the reconstruction and heading from the two points;
@@ -158,7 +158,8 @@ class AlignConfig:
     collinear_below: float = 0.1
     """collinearity under which 'up' is fixed first (the points are nearly on a line)"""
     outlier_factor: float = 5.0
-    """a point is an outlier when its residual exceeds this many times the median (and outlier_min_m)"""
+    """leave-one-out: the worst point is an outlier when its residual, left out of the fit, exceeds
+    this many times the RMS residual of the fit without it (and outlier_min_m)"""
     outlier_min_m: float = 1.0
     ransac_threshold_m: float = 10.0
     """inlier distance for RANSAC (about 2x the GPS error)"""

@@ -26,23 +26,6 @@ BASELINES = ("median", "pixel-median", "ground-plane")
 DEPTH_BIN_EDGES_M = np.geomspace(1.0, 1000.0, 16)
 
 
-def load_run_model(run_dir: Path):
-    """The trained model of a run directory, in eval mode."""
-    from .. import models
-    from .checkpoint import load_checkpoint
-
-    cfg = read_json(run_dir / "config.json", "run config")
-    ckpt_path = run_dir / "checkpoint.pt"
-    if not ckpt_path.exists():
-        raise FarsightError(f"{run_dir} has no checkpoint.pt (the run never saved)")
-    ckpt = load_checkpoint(ckpt_path)
-    train = cfg["train"]
-    model = models.build(train["model"], train["model_config"], tuple(cfg["size"]))
-    model.load_state_dict(ckpt["model"])
-    model.eval()
-    return model
-
-
 INPUT_SETS = {
     "rgb": ("rgb",),
     "rgb,sem": ("rgb", "sem"),
@@ -58,6 +41,8 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
     import torch
 
     cfg = read_json(run_dir / "config.json", "run config")
+    from ..models import load_run_model
+
     model = load_run_model(run_dir)
     size = tuple(cfg["size"])
     if inputs is not None:

@@ -24,7 +24,7 @@ import numpy as np
 from ..config import to_dict
 from ..errors import FarsightError
 from ..fileio import atomic_path, package_versions, read_json, write_json_atomic
-from .checkpoint import load_checkpoint, save_checkpoint
+from ..models.checkpoint import load_checkpoint, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +117,7 @@ def train(
     torch.manual_seed(config.seed)
     size = (config.width, config.height)
     model = models.build(config.model, config.model_config, size, config.lr)
+    model.set_seed(config.seed)
     if ctx.enabled and device.type == "cuda":
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     model = model.to(device)
@@ -134,6 +135,8 @@ def train(
         model.load_state_dict(ckpt["model"])
         model.load_optimizer_state(ckpt["optimizers"])
         torch.set_rng_state(ckpt["torch_rng"].cpu())
+        if "model_rng" in ckpt:
+            model.rng.set_state(ckpt["model_rng"].cpu())
         if ckpt.get("stage"):
             model.set_stage(ckpt["stage"])
         step = int(ckpt["step"])
@@ -201,6 +204,7 @@ def _loop(
                 "model": model.state_dict(),
                 "optimizers": model.optimizer_state(),
                 "torch_rng": torch.get_rng_state(),
+                "model_rng": model.rng.get_state(),
                 "model_name": config.model,
                 "size": [config.width, config.height],
             },

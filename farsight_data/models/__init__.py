@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from ..config import from_mapping
@@ -45,6 +46,26 @@ def config_class(name: str) -> type:
     if name not in _REGISTRY:
         raise FarsightError(f"unknown model {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
     return _REGISTRY[name][1]
+
+
+def load_run_model(run_dir: Path):
+    """The trained model of a run directory (config.json + checkpoint.pt), in eval mode. Here, not
+    in learn, so that a model built on another run's (seg's frozen depth network) needs no import
+    of the training side."""
+    from ..fileio import read_json
+    from .checkpoint import load_checkpoint
+
+    run_dir = Path(run_dir)
+    cfg = read_json(run_dir / "config.json", "run config")
+    ckpt_path = run_dir / "checkpoint.pt"
+    if not ckpt_path.exists():
+        raise FarsightError(f"{run_dir} has no checkpoint.pt (the run never saved)")
+    ckpt = load_checkpoint(ckpt_path)
+    train = cfg["train"]
+    model = build(train["model"], train["model_config"], tuple(cfg["size"]))
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model
 
 
 def build(name: str, config: dict[str, Any] | None, size: tuple[int, int], lr: float | None = None):

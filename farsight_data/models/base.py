@@ -36,8 +36,14 @@ class DepthModel(nn.Module):
                 f"model {self.registry_name} needs images of at least {self.min_size} px a side, got {w}x{h}"
             )
         self.lr = lr
+        self.rng = torch.Generator().manual_seed(0)
+        """the model's own random choices (input corruption, masks, modes) draw from this; the
+        training loop seeds it (set_seed) and checkpoints its state"""
         self.gradient_sync = None
         """set by the training loop when it runs on several processes: averages gradients in place"""
+
+    def set_seed(self, seed: int) -> None:
+        self.rng = torch.Generator().manual_seed(int(seed))
 
     def optimize(self, optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
         """Backpropagate `loss` and step `optimizer` (its gradients averaged over the processes

@@ -147,7 +147,8 @@ class MultiModalAE(DepthModel):
                 x["inv_depth"][i] *= torch.from_numpy(corners).to(x["inv_depth"].dtype)
         if corrupt and self.config.corruption > 0:
             for m in x:
-                keep = torch.rand(x[m].shape[0], 1, *x[m].shape[2:], generator=gen) >= self.config.corruption
+                draw = torch.rand(x[m].shape[0], 1, *x[m].shape[2:], generator=gen)  # CPU generator
+                keep = (draw >= self.config.corruption).to(x[m].device)
                 x[m] = x[m] * keep
         return x
 
@@ -231,13 +232,14 @@ class MultiModalAE(DepthModel):
         pretraining = self.stage in ("channels", "semantic")  # denoising only: every channel present
         choices = MODES + (("sparse-depth",) if self.config.train_sparse_depth else ())
         modes = [
-            choices[int(torch.randint(len(choices), (1,)))]
+            choices[int(torch.randint(len(choices), (1,), generator=self.rng))]
             if self.config.missing_modalities and not pretraining
             else "all"
             for _ in range(b)
         ]
         xs = [
-            self._inputs({k: v[i : i + 1] for k, v in mods.items()}, modes[i], corrupt=True) for i in range(b)
+            self._inputs({k: v[i : i + 1] for k, v in mods.items()}, modes[i], corrupt=True, gen=self.rng)
+            for i in range(b)
         ]
         x = {m: torch.cat([xi[m] for xi in xs]) for m in self.inputs}
         terms = (

@@ -120,7 +120,7 @@ class ConsistentSegmentation(DepthModel):
 def _frozen_depth(run_dir: str):
     from pathlib import Path
 
-    from ..learn.evaluate import load_run_model
+    from . import load_run_model
 
     model = load_run_model(Path(run_dir))
     for p in model.parameters():

@@ -3,7 +3,7 @@
 An export has `width`, `height`, `frameRate`, `numFrames`, `cameraFrames[]` (`position{x,y,z}`,
 `rotation{x,y,z}`, `fovVertical`, optionally `coordinate`) and `trackPoints[]` (`name`,
 `position`). There are numFrames + 1 camera frames (frame 0 to numFrames inclusive); frame k is
-the k-th rendered image. The conventions (checked on real footage, DESIGN.md):
+the k-th rendered image. The conventions (checked on real Earth Studio footage):
 
 - `position` is ECEF metres (EPSG:4978) in a "global" export. A "local" export is ECEF minus the
   ECEF of its origin track point (axes still ECEF); the file does not hold that origin, so the

@@ -1,12 +1,14 @@
 """The sfm stage: pycolmap feature extraction, matching and mapping on the CPU.
 
-Defaults measured on real footage (DESIGN.md) and here: a video -> sequential matching with linear
-overlap 10; an unordered image set -> exhaustive matching. Mapper: global (GLOMAP) first, for both:
-on the 29 Lund photographs it registered 29/29 with every seed tried, while pycolmap 4.2.1's
-incremental mapper registered 2, 3, 21, 28 or 29 depending on the seed (its initial pair search fails
-on forward walking). When the global mapper registers under 90%, the incremental mapper is tried
-with successive seeds. The largest model (most registered images; not always key 0) is kept and
-written in COLMAP binary format under sparse/.
+Defaults measured on real footage (docs/architecture.md, "build-city") and here: a video ->
+sequential matching with linear overlap 10; an unordered image set -> exhaustive matching.
+Mapper: global (GLOMAP) first, for both: on the 29 Lund photographs it registered 29/29 with every
+seed tried, while pycolmap 4.2.1's incremental mapper registered 2, 3, 21, 28 or 29 depending on
+the seed (its initial pair search fails on forward walking). When the global mapper registers
+under 90%, the incremental mapper is tried with successive seeds. The largest model (most
+registered images; not always key 0) is kept and written in COLMAP binary format under sparse/.
+With an Earth Studio export (run_sfm_fixed_poses) no mapper runs: points are triangulated at the
+export's poses.
 """
 
 from __future__ import annotations

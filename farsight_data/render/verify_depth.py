@@ -169,7 +169,8 @@ def report(checks: list[FrameCheck], rel_tol: float) -> str:
             px = sum(b["pixels"] for b in bs)
             med = float(np.median([b["median"] for b in bs]))
             lines.append(
-                f"  {name:>9s} m  {px:9d} px  median {med:.2e}  p99 {max(b['p99'] for b in bs):.2e}  "
+                f"  {name:>9s} m  {px:9d} px  median of frame medians {med:.2e}  "
+                f"worst frame p99 {max(b['p99'] for b in bs):.2e}  "
                 f"max {max(b['max'] for b in bs):.2e}"
             )
     lines.append(

@@ -6,7 +6,7 @@ refuses all but tensors and plain containers). A file that is not a plain checkp
 one line naming it. Checkpoints written before the format was recorded are refused too (they were
 read with full pickle); one that you trust is converted in place by
 
-    python -m farsight_data.learn.checkpoint --trust RUN/checkpoint.pt
+    python -m farsight_data.models.checkpoint --trust RUN/checkpoint.pt
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from ..errors import FarsightError
 from ..fileio import atomic_path
 
 CHECKPOINT_FORMAT = "farsight-checkpoint/1"
-CONVERT_COMMAND = "python -m farsight_data.learn.checkpoint --trust {path}"
+CONVERT_COMMAND = "python -m farsight_data.models.checkpoint --trust {path}"
 _KEYS = ("step", "model", "optimizers", "torch_rng")
 
 
@@ -76,7 +76,7 @@ def convert_trusted(path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m farsight_data.learn.checkpoint",
+        prog="python -m farsight_data.models.checkpoint",
         description="Convert a trusted older checkpoint.pt to the plain format (loads it with full pickle).",
     )
     parser.add_argument("--trust", type=Path, required=True, metavar="CHECKPOINT", help="the file to convert")
