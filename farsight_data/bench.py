@@ -17,7 +17,6 @@ import resource
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -647,21 +646,9 @@ def _case_bare_earth_studio(name: str, work: Path) -> dict:
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap, pairing.quadratic_overlap = 10, False
     pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
-    rec = pycolmap.Reconstruction()
-    database = pycolmap.Database.open(str(db))
-    for camera in database.read_all_cameras():
-        rec.add_camera(camera)
-    for rig in database.read_all_rigs():
-        rec.add_rig(rig)
-    frames = database.read_all_frames()
-    for image in database.read_all_images():
-        pose = poses[names.index(image.name)]
-        frame = next(f for f in frames if any(d.id == image.image_id for d in f.data_ids))
-        rot = pose[:3, :3].T
-        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rot), -rot @ pose[:3, 3])
-        rec.add_frame(frame)
-        rec.add_image(image)
-    database.close()
+    from .reconstruct.sfm import reconstruction_at_poses  # pycolmap's own objects, posed
+
+    rec = reconstruction_at_poses(db, {n: poses[k] for k, n in enumerate(names)})
     (root / "tri").mkdir()
     rec = pycolmap.triangulate_points(rec, db, images, root / "tri")
     return {"seconds": time.perf_counter() - t0, "points": rec.num_points3D()}
@@ -1029,8 +1016,7 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(result))
         return
     args.work.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=args.work):
-        rows = merge_rows(run_all(args.work, args.only), args.out_json)
+    rows = merge_rows(run_all(args.work, args.only), args.out_json)
     write_reports(rows, args.out_md, args.out_json)
     for r in rows:
         print(f"{r['what']}: {r['figure']}; {r['reference']}; ratio {r['ratio']:.2f}")

@@ -45,12 +45,6 @@ class Similarity:
     def apply(self, points: np.ndarray) -> np.ndarray:
         return self.scale * np.asarray(points, dtype=np.float64) @ self.rotation.T + self.translation
 
-    @staticmethod
-    def from_matrix(m: np.ndarray) -> Similarity:
-        m = np.asarray(m, dtype=np.float64)
-        scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
-        return Similarity(scale, m[:3, :3] / scale, m[:3, 3].copy())
-
 
 @dataclass
 class AlignmentReport:

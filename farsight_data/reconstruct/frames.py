@@ -58,9 +58,6 @@ class FrameSet:
     def names(self) -> list[str]:
         return [f.file for f in self.frames]
 
-    def gps_fraction(self) -> float:
-        return sum(f.gps is not None for f in self.frames) / max(len(self.frames), 1)
-
 
 def frame_name(index: int) -> str:
     return f"frame_{index:06d}.jpg"

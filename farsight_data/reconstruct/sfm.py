@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +23,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import FarsightError
-from ..fileio import write_json_atomic
+from ..fileio import atomic_dir, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -113,10 +112,7 @@ def run_sfm(
     """Reconstruct `image_names` in `image_dir`; writes out_dir/{database.db, sparse/, manifest.json}."""
     import pycolmap
 
-    matcher = choose_matcher(config.matcher, source, list(image_names))
-    if matcher == "sequential":
-        # sequential pairs follow the frames' order: the numbered order, not the listing's
-        image_names = sorted(image_names, key=_natural_key)
+    matcher, image_names = _matching_order(config, source, image_names)
     mappers = (
         [config.mapper] * max(1, config.mapper_tries)
         if config.mapper != "auto"
@@ -124,16 +120,9 @@ def run_sfm(
     )
     mapper = "/".join(dict.fromkeys(mappers))  # for messages
     used = mappers[0]
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
     seconds: dict[str, float] = {}
-    try:
-        pycolmap.set_random_seed(config.seed)
-        db = tmp / "database.db"
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.max_image_size = config.max_image_size
-        reader = pycolmap.ImageReaderOptions()
+    with atomic_dir(Path(out_dir), overwrite=True) as tmp:
+        db, extraction, reader = _database(pycolmap, tmp, config)
         if config.focal_px is not None:
             if image_size is None:
                 raise FarsightError("a known focal length needs the image size")
@@ -180,7 +169,7 @@ def run_sfm(
         for models in tmp.glob("models*"):
             shutil.rmtree(models)
         result = SfmResult(
-            out_dir / "sparse",
+            Path(out_dir) / "sparse",
             registered,
             total,
             best.num_points3D(),
@@ -191,14 +180,7 @@ def run_sfm(
             tmp / "manifest.json",
             {"matcher": matcher, "mapper": used, **result.report(), "pycolmap": pycolmap.__version__},
         )
-        tmp.chmod(0o755)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-        return result
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return result
 
 
 def _features_and_matches(pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds):
@@ -240,45 +222,17 @@ def run_sfm_fixed_poses(
     the poses' own frame, metric, with no mapping and no scale to fix."""
     import pycolmap
 
-    matcher = choose_matcher(config.matcher, source, list(image_names))
-    if matcher == "sequential":
-        image_names = sorted(image_names, key=_natural_key)
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    matcher, image_names = _matching_order(config, source, image_names)
     seconds: dict[str, float] = {}
-    try:
-        pycolmap.set_random_seed(config.seed)
-        db = tmp / "database.db"
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.max_image_size = config.max_image_size
-        reader = pycolmap.ImageReaderOptions()
+    with atomic_dir(Path(out_dir), overwrite=True) as tmp:
+        db, extraction, reader = _database(pycolmap, tmp, config)
         reader.camera_model = "PINHOLE"  # the database's model must be the reconstruction's
         reader.camera_params = ",".join(repr(float(v)) for v in intrinsics)
         _features_and_matches(
             pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds
         )
         t0 = time.perf_counter()
-        rec = pycolmap.Reconstruction()
-        database = pycolmap.Database.open(str(db))
-        try:
-            for camera in database.read_all_cameras():
-                rec.add_camera(camera)
-            for rig in database.read_all_rigs():
-                rec.add_rig(rig)
-            frames = database.read_all_frames()
-            for image in database.read_all_images():
-                pose = np.asarray(cam_to_world[image.name], dtype=np.float64)
-                rotation = pose[:3, :3].T
-                frame = next(f for f in frames if any(d.id == image.image_id for d in f.data_ids))
-                # pycolmap 4.2: one Frame per image, its rig_from_world the world-to-camera pose
-                frame.rig_from_world = pycolmap.Rigid3d(
-                    pycolmap.Rotation3d(rotation), -rotation @ pose[:3, 3]
-                )
-                rec.add_frame(frame)
-                rec.add_image(image)
-        finally:
-            database.close()
+        rec = reconstruction_at_poses(db, cam_to_world)
         (tmp / "triangulated").mkdir()
         rec = pycolmap.triangulate_points(rec, db, image_dir, tmp / "triangulated")
         shutil.rmtree(tmp / "triangulated")
@@ -292,7 +246,7 @@ def run_sfm_fixed_poses(
         sparse.mkdir()
         rec.write(sparse)
         result = SfmResult(
-            out_dir / "sparse",
+            Path(out_dir) / "sparse",
             rec.num_reg_images(),
             len(image_names),
             rec.num_points3D(),
@@ -308,14 +262,51 @@ def run_sfm_fixed_poses(
                 "pycolmap": pycolmap.__version__,
             },
         )
-        tmp.chmod(0o755)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-        return result
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return result
+
+
+def reconstruction_at_poses(db: Path, cam_to_world: dict[str, np.ndarray]):
+    """A pycolmap Reconstruction of the database's cameras and images, each image at its known
+    pose (OpenCV cam_to_world by image name), with no points: ready for triangulate_points."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    database = pycolmap.Database.open(str(db))
+    try:
+        for camera in database.read_all_cameras():
+            rec.add_camera(camera)
+        for rig in database.read_all_rigs():
+            rec.add_rig(rig)
+        frames = database.read_all_frames()
+        for image in database.read_all_images():
+            pose = np.asarray(cam_to_world[image.name], dtype=np.float64)
+            rotation = pose[:3, :3].T
+            frame = next(f for f in frames if any(d.id == image.image_id for d in f.data_ids))
+            # pycolmap 4.2: one Frame per image, its rig_from_world the world-to-camera pose, and
+            # the Rig in the reconstruction before add_image
+            frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), -rotation @ pose[:3, 3])
+            rec.add_frame(frame)
+            rec.add_image(image)
+    finally:
+        database.close()
+    return rec
+
+
+def _matching_order(config: SfmConfig, source: str, image_names: list[str]) -> tuple[str, list[str]]:
+    """(matcher, names in the order it pairs them): sequential pairs follow the frames' numbered
+    order, not the listing's."""
+    matcher = choose_matcher(config.matcher, source, list(image_names))
+    if matcher == "sequential":
+        image_names = sorted(image_names, key=_natural_key)
+    return matcher, list(image_names)
+
+
+def _database(pycolmap, tmp: Path, config: SfmConfig):
+    """(database path, extraction options, reader options) of a run in `tmp`, seeded."""
+    pycolmap.set_random_seed(config.seed)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = config.max_image_size
+    return tmp / "database.db", extraction, pycolmap.ImageReaderOptions()
 
 
 def _natural_key(name: str):

@@ -14,7 +14,6 @@ import numpy as np
 
 from ..city import City
 from ..errors import FarsightError
-from ..semantics import UNKNOWN
 from .backend import BackendName, make_offscreen
 from .camera import Intrinsics, opencv_to_opengl
 
@@ -225,8 +224,7 @@ class CityRenderer:
             pm = _pyrender_mesh(pyrender, m.mesh, materials)
             # unique, ordered names: the backend draws nodes sorted by name (deterministic ties)
             node = self.scene.add(pm, name=f"{i:06d}-{m.name}", pose=m2w)
-            class_id = m.class_id if m.class_id is not None else UNKNOWN
-            self.seg_node_map[node] = [class_id] * 3
+            self.seg_node_map[node] = [m.class_id] * 3  # an int always (city.geometry_class)
             if self.tile_m > 0:
                 v = m.mesh.vertices @ m2w[:3, :3].T + m2w[:3, 3]
                 boxes.append((v.min(axis=0), v.max(axis=0)))

@@ -10,7 +10,6 @@ errs beyond `rel_tol` or has depth in one method and none in the other.
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -178,7 +177,3 @@ def report(checks: list[FrameCheck], rel_tol: float) -> str:
         "or a depth jump) are not compared"
     )
     return "\n".join(lines)
-
-
-def checks_json(checks: list[FrameCheck]) -> str:
-    return json.dumps([c.__dict__ for c in checks], indent=2)
