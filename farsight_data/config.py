@@ -10,6 +10,7 @@ import dataclasses
 import types
 import typing
 from collections.abc import Mapping
+from pathlib import PurePath
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
 from .errors import FarsightError
@@ -54,6 +55,8 @@ def _jsonable(value: Any) -> Any:
         return {k: _jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [_jsonable(v) for v in value]
+    if isinstance(value, PurePath):  # a file a config names (build-city --labels FILE)
+        return str(value)
     return value
 
 

@@ -397,3 +397,49 @@ def test_mesh_that_does_not_load(tmp_path, any_seeds):
         out=tmp_path / "c",
     )
     shutil.rmtree(tmp_path / "c", ignore_errors=True)
+
+
+def test_seeds_and_cameras_stand_on_the_same_ground(tmp_path):
+    """A bridge deck (labelled ground) 8 m over a road: build-city places a lat/lon seed on the deck,
+    where render-trajectory's ground probe stands its cameras (the topmost ground), not on the road
+    under it (the lowest hit, which build-city took before)."""
+    import trimesh
+    from conftest import grid_quad
+
+    from farsight_data.render.renderer import load_city_meshes
+    from farsight_data.render.trajectory import GroundProbe
+
+    road = grid_quad([-150, -150, 0], [300, 0, 0], [0, 300, 0])
+    deck = grid_quad([-10, -150, 8], [20, 0, 0], [0, 300, 0], max_edge_m=5.0)
+    block = trimesh.creation.box((30, 30, 20))
+    block.apply_translation([80, 60, 10])
+    scene = trimesh.Scene()
+    for name, part in (("road", road), ("deck", deck), ("block", block)):
+        scene.add_geometry(part, geom_name=name, node_name=name)
+    scene.export(tmp_path / "bridge.glb")
+    (tmp_path / "labels.json").write_text(json.dumps({"road": 1, "deck": 1, "block": 2}))
+    lines = [
+        'city = "bridge"',
+        "[origin]",
+        f"lat = {ORIGIN.lat}",
+        f"lon = {ORIGIN.lon}",
+        f"alt = {ORIGIN.alt}",
+    ]
+    for name, xyz in {"a": (-100.0, -100.0, 0.0), "b": (100.0, -100.0, 0.0), "c": (0.0, 50.0, None)}.items():
+        lat, lon, _ = (float(v) for v in enu_to_geodetic(np.array([[xyz[0], xyz[1], 0.0]]), ORIGIN)[0])
+        lines += ["[[seeds]]", f'name = "{name}"', f"lat = {lat!r}", f"lon = {lon!r}"]
+        if xyz[2] is not None:
+            lines.append(f"model = [{xyz[0]}, {xyz[1]}, {xyz[2]}]")
+    lines += ["[[trajectories]]", 'from = "a"', 'to = "c"', "steps = 2"]
+    (tmp_path / "seeds.toml").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "city"
+    code, printed = _run(
+        ["build-city", "--mesh", str(tmp_path / "bridge.glb"), "--seeds", str(tmp_path / "seeds.toml")]
+        + ["--labels", str(tmp_path / "labels.json"), "--out", str(out)]
+    )
+    assert code == 0, printed
+    city = load_city(out)
+    seed = np.array(city.seeds["c"].world)
+    probe = GroundProbe(city, load_city_meshes(city))
+    assert np.isclose(seed[2], 8.0, atol=0.05), seed
+    assert np.isclose(probe.heights(seed[None, :2])[0], seed[2], atol=1e-6)

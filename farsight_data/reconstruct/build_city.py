@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from .. import semantics as sem
 from ..city import City, Seed, load_city, write_city
 from ..config import to_dict
 from ..errors import FarsightError
@@ -308,13 +309,14 @@ def build_city(
                 f"  warning: no ground plane in the sparse points; assuming level ground "
                 f"{ASSUMED_CAMERA_HEIGHT_M} m below the median camera (z = {ground_plane[2]:.2f})"
             )
+    from ..render.trajectory import GroundProbe
+
+    # the probe render-trajectory stands its cameras with: seeds on the same ground
+    probe = GroundProbe.of_mesh(world_mesh, labels == sem.GROUND, ground_plane)
     if export is not None:
-        city_seeds, trajectories = _earth_studio_seeds(export, seeds, located, world_mesh, origin)
+        city_seeds, trajectories = _earth_studio_seeds(export, seeds, located, probe, origin)
     else:
-        city_seeds, trajectories = (
-            _city_seeds(seeds, located, similarity, world_mesh, origin),
-            seeds.trajectories,
-        )
+        city_seeds, trajectories = _city_seeds(seeds, located, similarity, probe, origin), seeds.trajectories
     city = City(
         directory=out_dir,
         name=seeds.city if seeds is not None else Path(earth_studio).stem.replace(".", "_"),
@@ -379,7 +381,7 @@ EARTH_STUDIO_STEPS = 20
 """frames of the default trajectory between the first two track points"""
 
 
-def _earth_studio_seeds(export, seeds: SeedsFile | None, located, world_mesh, origin: GeoPoint):
+def _earth_studio_seeds(export, seeds: SeedsFile | None, located, probe, origin: GeoPoint):
     """(seeds, trajectories): the export's track points (at their own positions) and the seeds
     file's seeds (where they were located, else on the ground at their lat/lon); the seeds file's
     trajectories, else one between the first two track points."""
@@ -396,7 +398,7 @@ def _earth_studio_seeds(export, seeds: SeedsFile | None, located, world_mesh, or
         elif s.lat is not None:
             world = geodetic_to_enu(s.lat, s.lon, s.alt if s.alt is not None else 0.0, origin)[0]
             if s.alt is None:
-                world[2] = _ground_height(world_mesh, world[:2], s.name)
+                world[2] = _ground_height(probe, world[:2], s.name)
         else:
             raise FarsightError(
                 f"{seeds.path}: seed '{s.name}' has no lat/lon to place it by (with --earth-studio)"
@@ -607,7 +609,7 @@ def _fit(seeds: SeedsFile, located_seeds, views, frame_set, config: BuildCityCon
     )
 
 
-def _city_seeds(seeds: SeedsFile, located, sim, world_mesh, origin) -> dict[str, Seed]:
+def _city_seeds(seeds: SeedsFile, located, sim, probe, origin) -> dict[str, Seed]:
     """Every seed with model and world positions; lat/lon-only seeds are placed on the ground."""
     out = {}
     inv = np.linalg.inv(sim.matrix)
@@ -618,7 +620,7 @@ def _city_seeds(seeds: SeedsFile, located, sim, world_mesh, origin) -> dict[str,
             world = sim.apply(model[None])[0]
         else:
             world = seeds.world(s.name)
-            world[2] = _ground_height(world_mesh, world[:2], s.name)
+            world[2] = _ground_height(probe, world[:2], s.name)
             model = (inv @ np.append(world, 1.0))[:3]
         lat, lon = s.lat, s.lon
         if lat is None and origin is not None:
@@ -652,12 +654,13 @@ def fit_ground_plane(points_world: np.ndarray, cameras_world: np.ndarray, seed: 
     return (float(a), float(b), float(centre[2] - a * centre[0] - b * centre[1]))
 
 
-def _ground_height(world_mesh, xy: np.ndarray, name: str) -> float:
-    origins = np.array([[xy[0], xy[1], 1e4]])
-    locations, _, _ = world_mesh.ray.intersects_location(origins, np.array([[0.0, 0.0, -1.0]]))
-    if len(locations) == 0:
+def _ground_height(probe, xy: np.ndarray, name: str) -> float:
+    """The ground under a lat/lon seed, by render-trajectory's GroundProbe (topmost ground-class
+    hit, then topmost hit, then the fitted plane or the ground around a hole)."""
+    z = float(probe.heights(np.asarray(xy, dtype=np.float64)[None, :2])[0])
+    if np.isnan(z):
         raise FarsightError(f"seed '{name}' is outside the mesh: no ground under it")
-    return float(locations[:, 2].min())
+    return z
 
 
 DEFAULT_TILES_STEPS = 20
@@ -749,7 +752,10 @@ def build_city_from_tiles(
         "labels: "
         + ", ".join(f"{CLASS_GEOMETRY.get(c, 'unknown')} {counts[c]}" for c in np.flatnonzero(counts))
     )
-    city_seeds, trajectories = _tiles_seeds(seeds, combined, origin, config.radius_m)
+    from ..render.trajectory import GroundProbe
+
+    probe = GroundProbe.of_mesh(combined, face_class == sem.GROUND)
+    city_seeds, trajectories = _tiles_seeds(seeds, probe, origin, config.radius_m)
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         scene.export(tmp / "mesh.glb", file_type="glb")
         city = City(
@@ -812,7 +818,7 @@ def _along(points: list[tuple[float, float]], n: int = 10) -> list[tuple[float, 
     return out
 
 
-def _tiles_seeds(seeds: SeedsFile | None, mesh, origin: GeoPoint, radius_m: float):
+def _tiles_seeds(seeds: SeedsFile | None, probe, origin: GeoPoint, radius_m: float):
     """(seeds, trajectories) of a tiles city: the seeds file's lat/lon points, or a west-east pair
     across the radius (within the mesh's extent; pulled in until there is ground under both)."""
     from ..city import TrajectorySpec
@@ -822,16 +828,16 @@ def _tiles_seeds(seeds: SeedsFile | None, mesh, origin: GeoPoint, radius_m: floa
         for s in seeds.seeds.values():
             world = geodetic_to_enu(s.lat, s.lon, s.alt if s.alt is not None else origin.alt, origin)[0]
             if s.alt is None:
-                world[2] = _ground_height(mesh, world[:2], s.name)
+                world[2] = _ground_height(probe, world[:2], s.name)
             out[s.name] = Seed(s.name, tuple(map(float, world)), tuple(map(float, world)), s.lat, s.lon)
         return out, seeds.trajectories
-    lo, hi = mesh.bounds[0][0], mesh.bounds[1][0]
+    lo, hi = probe.mesh.bounds[0][0], probe.mesh.bounds[1][0]
     west, east = max(-0.5 * radius_m, 0.8 * min(lo, 0.0)), min(0.5 * radius_m, 0.8 * max(hi, 0.0))
     for fraction in (1.0, 0.7, 0.4, 0.2):
         try:
             for name, x in (("west", fraction * west), ("east", fraction * east)):
                 world = np.array([x, 0.0, 0.0])
-                world[2] = _ground_height(mesh, world[:2], name)
+                world[2] = _ground_height(probe, world[:2], name)
                 lat, lon, _ = enu_to_geodetic(world[None], origin)[0]
                 out[name] = Seed(
                     name, tuple(map(float, world)), tuple(map(float, world)), float(lat), float(lon)

@@ -44,9 +44,22 @@ class GroundProbe:
     def __init__(self, city: City, meshes) -> None:
         from .renderer import world_mesh
 
-        self.ground = world_mesh(city, [m for m in meshes if m.class_id == GROUND])
-        self.mesh = world_mesh(city, meshes)
-        self.plane = city.ground_plane
+        ground = world_mesh(city, [m for m in meshes if m.class_id == GROUND])
+        self._setup(world_mesh(city, meshes), ground, city.ground_plane)
+
+    @classmethod
+    def of_mesh(cls, mesh_world, ground_faces: np.ndarray, plane=None) -> GroundProbe:
+        """The same probe over a mesh in world metres and a (F,) mask of its ground-class faces:
+        build-city places lat/lon seeds with it before the city exists, so seeds and cameras stand
+        on the same ground."""
+        probe = cls.__new__(cls)
+        faces = np.flatnonzero(np.asarray(ground_faces, dtype=bool))
+        ground = mesh_world.submesh([faces], append=True) if len(faces) else None
+        probe._setup(mesh_world, ground, plane)
+        return probe
+
+    def _setup(self, mesh, ground, plane) -> None:
+        self.ground, self.mesh, self.plane = ground, mesh, plane
         lo, hi = self.mesh.bounds
         margin = 25.0  # metres: a reconstructed mesh stops short of where the cameras stood
         self._extent = (lo[:2] - margin, hi[:2] + margin)
