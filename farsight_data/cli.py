@@ -367,7 +367,8 @@ def build_city(
     seed,
     resume,
 ) -> None:
-    """Reconstruct a metric city directory from a video, an image folder or a mesh, and seeds."""
+    """Build a metric city directory: from a video or image folder and seeds (or an Earth Studio
+    camera export), from a mesh and seeds, or from a 3D Tiles tileset."""
     from .geo.align import AlignConfig
     from .reconstruct.build_city import BuildCityConfig, BuildExecution
     from .reconstruct.build_city import build_city as run

@@ -80,6 +80,19 @@ def read_json(path: Path, what: str) -> Any:
         raise FarsightError(f"{what}: {path} is not valid JSON ({exc})") from None
 
 
+def read_toml(path: Path, what: str) -> dict[str, Any]:
+    """A TOML file as a dict; a missing or invalid file is one error naming it (seeds, recipes).
+    The bytes are parsed as data only: TOML has no way to run anything."""
+    import tomllib
+
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise FarsightError(f"{what} {path} does not exist") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise FarsightError(f"{path}: not valid TOML ({exc})") from None
+
+
 def check_writable_dir(path: Path, what: str) -> None:
     """Create `path` if needed and make sure we can write into it, with one clear error otherwise."""
     try:

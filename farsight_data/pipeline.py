@@ -13,14 +13,13 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from .config import from_mapping, to_dict
 from .errors import FarsightError
-from .fileio import read_json, write_json_atomic
+from .fileio import read_json, read_toml, write_json_atomic
 from .untrusted import check_plain_name
 
 
@@ -112,12 +111,7 @@ class Recipe:
 
 def load_recipe(path: Path) -> Recipe:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise FarsightError(f"recipe {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise FarsightError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, "recipe")
     for key in ("cities", "models"):
         items = data.get(key)
         if not isinstance(items, list) or not items:

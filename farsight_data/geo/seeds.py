@@ -27,7 +27,6 @@ per-frame GPS georeferences the reconstruction (build-city checks that).
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ import numpy as np
 
 from ..city import TrajectorySpec
 from ..errors import FarsightError
+from ..fileio import read_toml
 from ..untrusted import check_relative_name
 from .geodesy import GeoPoint, geodetic_to_enu
 
@@ -218,12 +218,7 @@ def _trajectory(c: _Checker, raw: Any, index: int, names: set[str]) -> Trajector
 def load_seeds(path: Path) -> SeedsFile:
     path = Path(path)
     c = _Checker(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise FarsightError(f"seeds file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise FarsightError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, "seeds file")
     c.keys(data, TOP_KEYS, "file")
     if "city" not in data:
         c.fail("file", "missing field 'city'")

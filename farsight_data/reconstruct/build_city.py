@@ -1,17 +1,21 @@
-"""`farsight build-city`: a video, an image folder or an existing mesh + seeds -> a metric city directory.
+"""`farsight build-city`: a video, an image folder or an existing mesh + seeds (or an Earth Studio
+camera export instead of seeds), or a 3D Tiles tileset -> a metric city directory.
 
 Stages, each in its own folder under the output with a manifest; a rerun skips a stage whose inputs
 and settings are unchanged (`resume`), `overwrite` starts again:
 
 1. frames/   PyAV decoding at --fps (video), or the image folder listed in place; frames.csv with GPS
-2. sfm/      pycolmap (database.db, sparse/ in COLMAP format, undistorted/ for external densifiers)
+2. sfm/      pycolmap (database.db, sparse/ in COLMAP format, undistorted/ for external densifiers);
+             with an Earth Studio export, points triangulated at its poses instead of mapping
 3. align     seeds located in the model (model, frame centre, triangulated pixels) -> similarity to ENU;
-             per-frame GPS when fewer than two seeds can be placed
+             per-frame GPS when fewer than two seeds can be placed; the identity with an export
 4. mesh      --mesh (in the reconstruction's frame); else dense: per-view depth maps in
              sfm/undistorted/stereo (SGBM on the CPU, PatchMatch with CUDA), fused, Poisson-meshed
              and cleaned (dense.py), textured from the frames (texture.py); frames too few or too
              close for stereo: Poisson of the sparse points (coarse), with a warning
 5. city      mesh.glb (one geometry per semantic class) + city.json, written last
+
+A tileset (build_city_from_tiles) skips all of that: tiles.py reads the meshes in ENU metres.
 """
 
 from __future__ import annotations

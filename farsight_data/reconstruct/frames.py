@@ -10,15 +10,13 @@ from __future__ import annotations
 
 import csv
 import logging
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import FarsightError
-from ..fileio import write_json_atomic
+from ..fileio import atomic_dir, write_json_atomic
 from ..geo.gps import interpolate_gps, read_exif_gps, read_gps_csv
 
 log = logging.getLogger(__name__)
@@ -93,11 +91,9 @@ def extract_video_frames(
     except (av.error.FFmpegError, OSError) as exc:
         raise FarsightError(f"video {video} cannot be read: {exc}") from None
     out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
     frames: list[Frame] = []
     size = None
-    try:
+    with atomic_dir(out_dir, overwrite=True) as tmp:
         with container:
             if not container.streams.video:
                 raise FarsightError(f"video {video} has no video stream")
@@ -140,13 +136,6 @@ def extract_video_frames(
             tmp / "manifest.json",
             {"source": "video", "video": str(video.resolve()), "frames": len(frames), "size": list(size)},
         )
-        tmp.chmod(0o755)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return FrameSet(out_dir, tuple(frames), "video", size)
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -23,7 +22,7 @@ from .. import semantics as sem
 from ..city import City, Seed, TrajectorySpec, write_city
 from ..config import to_dict
 from ..errors import FarsightError
-from ..fileio import package_versions, replace_dir
+from ..fileio import atomic_dir, package_versions
 from ..geo.geodesy import GeoPoint, enu_to_geodetic
 from . import textures as tex
 
@@ -640,9 +639,7 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
     }
     trajectories = tuple(TrajectorySpec(a, b, config.steps, config.height_m) for a, b in TRAJECTORY_PAIRS)
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-    try:
+    with atomic_dir(out_dir, overwrite=True) as tmp:
         mesh_path = tmp / "mesh.glb"
         scene.export(mesh_path, file_type="glb")
         city = City(
@@ -672,13 +669,6 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
             },
         )
         write_city(city)
-        tmp.chmod(0o755)
-        replace_dir(tmp, out_dir)
-    except BaseException:
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dataclasses.replace(city, directory=out_dir, mesh_path=out_dir / "mesh.glb")
 
 
