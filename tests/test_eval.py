@@ -27,6 +27,33 @@ def test_metrics_by_hand():
     )
 
 
+def test_field_metrics_and_cumulative_caps_by_hand_on_3x3():
+    """sq_rel, rmse_log, log10, KITTI's SILog and the 0-80 / 0-250 m caps, computed by hand."""
+    g = np.array([[2.0, 10.0, 40.0], [79.0, 80.0, 120.0], [250.0, 600.0, 0.0]])  # one sky pixel
+    p = np.array([[1.0, 10.0, 50.0], [79.0, 100.0, 120.0], [200.0, 600.0, 9.0]])
+    acc = DepthAccumulator()
+    acc.add(p, g)
+    r = acc.result()
+    gv, pv = g.ravel()[:8], p.ravel()[:8]
+    e = np.log(pv) - np.log(gv)
+    px = r["pixels"]
+    assert np.isclose(px["sq_rel"], np.mean([1 / 2, 0, 100 / 40, 0, 400 / 80, 0, 2500 / 250, 0]))
+    assert np.isclose(px["rmse_log"], np.sqrt(np.mean(e**2)))
+    assert np.isclose(px["log10"], np.mean(np.abs(np.log10(pv / gv))))
+    silog = 100 * np.sqrt(np.mean(e**2) - np.mean(e) ** 2)
+    assert np.isclose(px["silog"], silog) and np.isclose(px["silog"], 100 * px["si_log_rmse"])
+    assert np.isclose(
+        silog, 100 * np.sqrt(np.mean((np.log([0.5, 1, 1.25, 1, 1.25, 1, 0.8, 1]) - np.mean(e)) ** 2))
+    )
+    caps = r["ranges"]
+    # cumulative: every pixel up to the cap, across the bands (80 m is in both caps, 250 m in 0-250)
+    assert caps["0-80"]["n_pixels"] == 5 and caps["0-250"]["n_pixels"] == 7 and caps["0-80"]["cumulative"]
+    near = np.arange(5)
+    assert np.isclose(caps["0-80"]["abs_rel"], np.mean(np.abs(pv[near] - gv[near]) / gv[near]))
+    assert np.isclose(caps["0-250"]["rmse"], np.sqrt(np.mean((pv[:7] - gv[:7]) ** 2)))
+    assert sum(caps[k]["n_pixels"] for k in ("0-10", "10-100", "100-250", "250-500", "500-1000")) == 8
+
+
 def test_ten_percent_too_far():
     rng = np.random.default_rng(0)
     acc = DepthAccumulator()
@@ -105,7 +132,8 @@ def test_eval_of_a_run_writes_the_report(short_run, tiny_dataset, tmp_path):
     assert metrics["split"]["test"] == 12 and metrics["resolution"] == [64, 48]
     for r in metrics["methods"].values():
         assert set(r["images"]) >= {"abs_rel", "rmse", "si_mse", "si_log_rmse", "delta1", "delta2", "delta3"}
-        assert set(r["ranges"]) == {"0-10", "10-100", "100-250", "250-500", "500-1000"}
+        assert set(r["ranges"]) == {"0-10", "10-100", "100-250", "250-500", "500-1000", "0-80", "0-250"}
+        assert {"sq_rel", "rmse_log", "log10", "silog"} <= set(r["images"])
     report = (out / "report.md").read_text()
     assert "| median |" in report and "Command:" in report and "rmse_vs_depth.png" in report
     assert (out / "rmse_vs_depth.png").stat().st_size > 10_000 and (out / "examples.png").exists()
@@ -115,6 +143,9 @@ def test_eval_of_a_run_writes_the_report(short_run, tiny_dataset, tmp_path):
     )
     assert result.exit_code == 0 and (both / "rmse_vs_depth.png").exists()
     # a method scored identically by two reports (here: the same report twice) appears once
+    summary = (both / "report.md").read_text()
+    assert "resolution -x-" not in summary and "each method at its own" in summary
+    assert "0-80 m (cap)" in summary and "cumulative" in summary
     compared = json.loads((both / "metrics.json").read_text())["methods"]
     assert sorted(compared) == sorted(f"{out.name}: {n}" for n in metrics["methods"])
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import atomic_path, package_versions, read_json, write_json_atomic
-from .metrics import NAMES, RANGES_M, DepthAccumulator, semantic_metrics
+from .metrics import NAMES, RANGE_CAPS_M, RANGES_M, DepthAccumulator, semantic_metrics
 
 BASELINES = ("median", "pixel-median", "ground-plane")
 DEPTH_BIN_EDGES_M = np.geomspace(1.0, 1000.0, 16)
@@ -301,13 +301,17 @@ def _table(results: dict[str, dict], key: str) -> list[str]:
     return lines
 
 
+def _resolution(metrics: dict) -> str:
+    w, h = metrics["resolution"]
+    return f"resolution {w}x{h}" if w != "-" else "resolution: each method at its own (see its report)"
+
+
 def write_report(metrics: dict, out_md: Path) -> None:
     res = metrics["methods"]
     lines = [
         "# Depth evaluation",
         "",
-        f"Data: {', '.join(metrics['data'])}; split {metrics['split']}; "
-        f"resolution {metrics['resolution'][0]}x{metrics['resolution'][1]}.",
+        f"Data: {', '.join(metrics['data'])}; split {metrics['split']}; " + _resolution(metrics) + ".",
         "",
         "## Averaged over images (as in the papers)",
         "",
@@ -319,13 +323,20 @@ def write_report(metrics: dict, out_md: Path) -> None:
         "",
         "## RMSE (m) by true depth",
         "",
-        "| method | " + " | ".join(f"{lo:g}-{hi:g} m" for lo, hi in RANGES_M) + " |",
-        "|---" * (len(RANGES_M) + 1) + "|",
+        "Bands hold each true depth once; the caps 0-80 m (KITTI's) and 0-250 m (DDAD's) are cumulative:",
+        "every pixel nearer than the cap, for comparison with published results (their abs_rel and",
+        "SILog are in metrics.json under `ranges`).",
+        "",
+        "| method | "
+        + " | ".join([f"{lo:g}-{hi:g} m" for lo, hi in RANGES_M] + [f"0-{c:g} m (cap)" for c in RANGE_CAPS_M])
+        + " |",
+        "|---" * (len(RANGES_M) + len(RANGE_CAPS_M) + 1) + "|",
     ]
+    keys = [f"{lo:g}-{hi:g}" for lo, hi in RANGES_M] + [f"0-{c:g}" for c in RANGE_CAPS_M]
     for name, r in res.items():
         cells = []
-        for lo, hi in RANGES_M:
-            b = r.get("ranges", {}).get(f"{lo:g}-{hi:g}", {})
+        for key in keys:
+            b = r.get("ranges", {}).get(key, {})
             cells.append(f"{b['rmse']:.3g} ({b['n_pixels']} px)" if "rmse" in b else "-")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     sem = {n: r["semantics"] for n, r in res.items() if "semantics" in r}

@@ -8,6 +8,12 @@ convention) and pooled over pixels, overall and per true-depth range.
 - si_mse: Eigen's scale-invariant MSE, mean (log p - log g + alpha)^2 with alpha = mean(log g - log p)
   (the FarSight paper prints alpha without the logs, which is not scale invariant)
 - si_log_rmse = sqrt(si_mse);  delta_k = fraction with max(p / g, g / p) < 1.25^k
+- sq_rel = mean (p - g)^2 / g;  rmse_log = sqrt(mean (log p - log g)^2);  log10 = mean |log10 p - log10 g|
+- silog = 100 sqrt(mean(e^2) - mean(e)^2), e = log p - log g: KITTI's ranking metric (100 si_log_rmse)
+
+Depth ranges: the bands RANGES_M (0-10, 10-100, 100-250, 250-500, 500-1000 m: each true depth in one),
+and the field's cumulative caps RANGE_CAPS_M ("0-80" as KITTI, "0-250" as DDAD: every pixel nearer
+than the cap), so a figure can sit next to published ones.
 """
 
 from __future__ import annotations
@@ -17,7 +23,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 RANGES_M = ((0.0, 10.0), (10.0, 100.0), (100.0, 250.0), (250.0, 500.0), (500.0, 1000.0))
-NAMES = ("abs_rel", "rmse", "si_mse", "si_log_rmse", "delta1", "delta2", "delta3")
+RANGE_CAPS_M = (80.0, 250.0)
+"""cumulative ranges 0 to the cap, reported as "0-80" and "0-250" beside the bands"""
+NAMES = (
+    "abs_rel",
+    "sq_rel",
+    "rmse",
+    "rmse_log",
+    "log10",
+    "silog",
+    "si_mse",
+    "si_log_rmse",
+    "delta1",
+    "delta2",
+    "delta3",
+)
 
 
 def _metrics(p: np.ndarray, g: np.ndarray) -> dict[str, float]:
@@ -27,7 +47,11 @@ def _metrics(p: np.ndarray, g: np.ndarray) -> dict[str, float]:
     ratio = np.maximum(p / g, g / p)
     return {
         "abs_rel": float(np.mean(np.abs(p - g) / g)),
+        "sq_rel": float(np.mean((p - g) ** 2 / g)),
         "rmse": float(np.sqrt(np.mean((p - g) ** 2))),
+        "rmse_log": float(np.sqrt(np.mean(d**2))),
+        "log10": float(np.mean(np.abs(np.log10(p) - np.log10(g)))),
+        "silog": 100.0 * float(np.sqrt(max(np.mean(d**2) - np.mean(d) ** 2, 0.0))),
         "si_mse": si,
         "si_log_rmse": float(np.sqrt(si)),
         "delta1": float(np.mean(ratio < 1.25)),
@@ -80,6 +104,13 @@ class DepthAccumulator:
             m = (g >= lo) & (g < hi) if hi < RANGES_M[-1][1] else (g >= lo) & (g <= hi)
             out["ranges"][f"{lo:g}-{hi:g}"] = {
                 "n_pixels": int(m.sum()),
+                **(_metrics(p[m], g[m]) if m.any() else {}),
+            }
+        for cap in RANGE_CAPS_M:
+            m = g <= cap
+            out["ranges"][f"0-{cap:g}"] = {
+                "n_pixels": int(m.sum()),
+                "cumulative": True,
                 **(_metrics(p[m], g[m]) if m.any() else {}),
             }
         return out
