@@ -317,12 +317,9 @@ def plan_tileset(
         return own, complete
 
     contents, complete = walk_tileset(path, np.eye(4), "REPLACE", (), "--tiles")
-    if not complete and not contents:
-        raise FarsightError(f"{path}: content files are missing ({'; '.join(plan.warnings[:3])})")
-    if not complete:
+    if not complete:  # a missing file that no coarser REPLACE level stands in for (walk absorbs those)
         missing = [w for w in plan.warnings if w.endswith("is missing")]
-        if missing and not any("finer level" in w for w in plan.warnings):
-            raise FarsightError(f"{missing[0]}")
+        raise FarsightError(missing[0] if missing else f"{path}: content files are missing")
     plan.contents = contents
     if not contents:
         raise FarsightError(
