@@ -491,8 +491,10 @@ def _without_option(argv: list[str], name: str) -> list[str]:
 @click.option(
     "--split", default="random:0.6", show_default=True, help="random:F, city:NAME, keys:FILE or all."
 )
-@click.option("--width", default=160, show_default=True)
-@click.option("--height", default=120, show_default=True)
+@click.option(
+    "--width", type=int, help="Training width (with --height; default: the model's native size, --list)."
+)
+@click.option("--height", type=int, help="Training height (with --width).")
 @click.option("--batch-size", default=4, show_default=True)
 @click.option("--max-steps", type=int, help="Stop after this many steps (default: --epochs).")
 @click.option("--epochs", default=1, show_default=True)
@@ -502,6 +504,17 @@ def _without_option(argv: list[str], name: str) -> list[str]:
 @click.option("--checkpoint-every", default=100, show_default=True)
 @click.option(
     "--set", "overrides", multiple=True, help='Model setting KEY=VALUE (JSON value), e.g. --set bins="log".'
+)
+@click.option(
+    "--depth-source",
+    type=click.Choice(["gt", "run"]),
+    help="seg: the depth its consistency loss follows: the ground truth, or a trained depth run's "
+    "predictions (--depth-run). Default gt.",
+)
+@click.option(
+    "--depth-run",
+    type=click.Path(path_type=Path),
+    help="seg: a trained depth model's run directory (frozen); implies --depth-source run.",
 )
 @click.option("--no-augment", is_flag=True, help="No horizontal flips.")
 @click.option(
@@ -532,6 +545,8 @@ def train_cmd(
     device,
     checkpoint_every,
     overrides,
+    depth_source,
+    depth_run,
     no_augment,
     stages,
     resume,
@@ -549,7 +564,8 @@ def train_cmd(
         for name in models.names():
             cfg = models.config_class(name)
             fields = ", ".join(f"{f.name}={f.default!r}" for f in dataclasses.fields(cfg))
-            click.echo(f"{name}: {fields}")
+            w, h = models.native_size(name)
+            click.echo(f"{name} (native {w}x{h}): {fields}")
         return
     if not model_name or not data_dirs or not out_dir:
         raise FarsightError("give --model, --data and --out (or --list)")
@@ -562,6 +578,19 @@ def train_cmd(
             model_config[key] = json.loads(value)
         except json.JSONDecodeError:
             model_config[key] = value
+    if depth_source is not None or depth_run is not None:
+        fields = {f.name for f in dataclasses.fields(models.config_class(model_name))}
+        if "depth_source" not in fields:
+            raise FarsightError(
+                f"--depth-source and --depth-run are seg settings; model {model_name} has none"
+            )
+        if depth_run is not None and depth_source == "gt":
+            raise FarsightError("--depth-run goes with --depth-source run, not gt")
+        if depth_run is not None and not (Path(depth_run) / "checkpoint.pt").is_file():
+            raise FarsightError(f"--depth-run {depth_run}: not a training run (no checkpoint.pt)")
+        model_config["depth_source"] = depth_source or "run"
+        if depth_run is not None:
+            model_config["depth_run"] = str(depth_run)
     if nproc < 1:
         raise FarsightError(f"--nproc must be >= 1, got {nproc}")
     if nproc > 1 and int(os.environ.get("WORLD_SIZE", "1")) == 1:

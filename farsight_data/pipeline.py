@@ -71,8 +71,9 @@ class ModelStep:
     run: str | None = None
     """name of the run (runs/<run>, reports/<run>); default: the model's name. Two runs of one model
     (say seg with and without the consistency loss) need two names."""
-    width: int = 64
-    height: int = 48
+    width: int | None = None
+    height: int | None = None
+    """None (both): the model's native size"""
     batch_size: int = 4
     max_steps: int | None = None
     """None: train for `epochs`"""
@@ -158,7 +159,8 @@ def _check_model(m: ModelStep, path: Path) -> None:
     from . import models
 
     try:
-        model = models.build(m.name, dict(m.settings), (m.width, m.height), m.lr)
+        size = models.resolve_size(m.name, m.width, m.height)
+        model = models.build(m.name, dict(m.settings), size, m.lr)
         for stage in m.stages:
             model.set_stage(stage)
     except FarsightError as exc:

@@ -21,7 +21,7 @@ def test_depth_missing_still_gives_a_full_depth_map():
     for name in ("mae-flat", "mae-full", "rgb2sd", "rgb2d"):
         model = models.build(name, {"hidden": 64, "semantic_code": 16}, (60, 18)).eval()
         batch = _batch()
-        for given in (("rgb",), ("rgb", "sem"), ("rgb", "sem", "inv_depth")):
+        for given in (("rgb",), ("rgb", "sem"), ("rgb", "sem", "depth")):
             with torch.no_grad():
                 out = model.predict(batch, given)
             assert out["depth"].shape == (2, 1, 18, 60) and torch.all(out["depth"] > 0), (name, given)
@@ -30,12 +30,12 @@ def test_depth_missing_still_gives_a_full_depth_map():
 def test_depth_loss_ignores_invalid_pixels_exactly():
     model = models.build("mae-full", {"hidden": 64, "semantic_code": 16}, (60, 18))
     batch = _batch()
-    mods = modalities(batch, model.config.inv_depth_mean)
+    mods = modalities(batch, model.config)
     x = {m: mods[m] for m in model.inputs}
     out = model(x)
-    out["inv_depth"].retain_grad()
+    out["depth"].retain_grad()
     model.loss(out, mods)["depth"].backward()
-    grad = out["inv_depth"].grad
+    grad = out["depth"].grad
     assert torch.all(grad[~batch["valid"]] == 0) and torch.any(grad[batch["valid"]] != 0)
 
 
@@ -43,7 +43,7 @@ def test_corruption_zeroes_ten_percent_of_pixels():
     model = models.build("mae-flat", {"hidden": 64}, (60, 18))
     mods = {
         "rgb": torch.ones(64, 3, 18, 60),
-        "inv_depth": torch.ones(64, 1, 18, 60),
+        "depth": torch.ones(64, 1, 18, 60),
         "sem": torch.ones(64, 5, 18, 60),
     }
     x = model._inputs(mods, "all", corrupt=True, gen=torch.Generator().manual_seed(1))
@@ -52,7 +52,7 @@ def test_corruption_zeroes_ten_percent_of_pixels():
         assert abs(zeroed - 0.1) < 0.01, (m, zeroed)
         assert torch.all((v == 0).all(dim=1) | (v == 1).all(dim=1))  # whole pixels, all channels together
     rgb_only = model._inputs(mods, "rgb-only", corrupt=False)
-    assert rgb_only["inv_depth"].abs().sum() == 0 and rgb_only["sem"].abs().sum() == 0
+    assert rgb_only["depth"].abs().sum() == 0 and rgb_only["sem"].abs().sum() == 0
 
 
 def test_shi_tomasi_corners_find_the_corners_of_a_square():
@@ -172,9 +172,9 @@ def test_stage_wise_training_keeps_each_stage_and_freezes_what_it_should(tiny_da
 def test_sparse_depth_training_mode_and_partial_semantics():
     model = models.build("mae-full", {"hidden": 32, "semantic_code": 8, "train_sparse_depth": True}, (60, 18))
     batch = _batch()
-    mods = modalities(batch, model.config.inv_depth_mean)
+    mods = modalities(batch, model.config)
     x = model._inputs(mods, "sparse-depth", corrupt=False)
-    kept = (x["inv_depth"] != 0).flatten(1).sum(1)
+    kept = (x["depth"] != 0).flatten(1).sum(1)
     assert torch.all(kept > 0) and torch.all(kept <= 50)  # depth only at (at most 50) corners
     terms = model.train_step(batch)
     assert np.isfinite(terms["loss"])

@@ -52,10 +52,25 @@ def test_holistic_loss_vanishes_where_depth_edges_meet_semantic_edges():
 def test_seg_with_a_frozen_depth_run_and_its_evaluation(tiny_dataset, tmp_path):
     small = dict(width=64, height=48, batch_size=4, max_steps=3, split="random:0.5")
     train([tiny_dataset], tmp_path / "depth", TrainConfig(model="cnn", **small), progress=False)
-    cfg = TrainConfig(
-        model="seg", model_config={"depth_source": "run", "depth_run": str(tmp_path / "depth")}, **small
+    # the documented options (not --set): --depth-run implies --depth-source run
+    args = ["train", "--data", str(tiny_dataset), "--width", "64", "--height", "48", "--max-steps", "3"]
+    args += ["--split", "random:0.5"]
+    wrong = CliRunner().invoke(
+        main,
+        [*args, "--model", "cnn", "--out", str(tmp_path / "x")] + ["--depth-run", str(tmp_path / "depth")],
     )
-    train([tiny_dataset], tmp_path / "seg", cfg, progress=False)
+    assert wrong.exit_code == 2 and "seg settings; model cnn has none" in wrong.output
+    not_a_run = CliRunner().invoke(
+        main, [*args, "--model", "seg", "--out", str(tmp_path / "x"), "--depth-run", str(tmp_path)]
+    )
+    assert not_a_run.exit_code == 2 and "not a training run" in not_a_run.output
+    ok = CliRunner().invoke(
+        main,
+        [*args, "--model", "seg", "--out", str(tmp_path / "seg"), "--depth-run", str(tmp_path / "depth")],
+    )
+    assert ok.exit_code == 0, ok.output
+    saved = json.loads((tmp_path / "seg" / "config.json").read_text())["model_config"]
+    assert saved["depth_source"] == "run" and saved["depth_run"] == str(tmp_path / "depth")
     out = tmp_path / "report"
     result = CliRunner().invoke(
         main,

@@ -206,3 +206,28 @@ def test_bad_training_input(tiny_dataset, tmp_path):
         assert not (tmp_path / r / "checkpoint.pt").exists()
     with pytest.raises(FarsightError, match="random:FRACTION"):
         train([tiny_dataset], tmp_path / "r5", TrainConfig(model="cnn", split="random:x", **SMALL))
+
+
+def test_each_model_trains_at_its_native_size_when_none_is_given(tiny_dataset, tmp_path):
+    listing = CliRunner().invoke(main, ["train", "--list"])
+    assert listing.exit_code == 0
+    lines = {ln.split(" ")[0]: ln for ln in listing.output.splitlines()}
+    assert "(native 60x18)" in lines["mae-full"] and "(native 160x120)" in lines["cnn"]
+    out = tmp_path / "mae"
+    args = [
+        "train",
+        "--model",
+        "mae-full",
+        "--data",
+        str(tiny_dataset),
+        "--out",
+        str(out),
+        "--max-steps",
+        "2",
+    ]
+    result = CliRunner().invoke(main, [*args, "--set", "hidden=64", "--set", "semantic_code=16"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "config.json").read_text())["size"] == [60, 18]
+    assert load_checkpoint(out / "checkpoint.pt")["size"] == [60, 18]
+    half = CliRunner().invoke(main, [*args[:-4], "--out", str(tmp_path / "half"), "--width", "60"])
+    assert half.exit_code == 2 and "give both width and height, or neither" in half.output

@@ -37,8 +37,9 @@ class TrainConfig:
     """the model's own config fields (unknown keys are rejected by the model's config)"""
     split: str = "random:0.6"
     """random:F, city:NAME, keys:FILE or all"""
-    width: int = 160
-    height: int = 120
+    width: int | None = None
+    height: int | None = None
+    """None (both): the model's native size (farsight train --list)"""
     batch_size: int = 4
     max_steps: int | None = None
     epochs: int = 1
@@ -86,7 +87,7 @@ def train(
     out_dir = Path(out_dir)
     if config.batch_size < 1 or (config.max_steps is not None and config.max_steps < 1) or config.epochs < 1:
         raise FarsightError("batch size, steps and epochs must be >= 1")
-    models.config_class(config.model)  # unknown model: fail before anything loads
+    size = models.resolve_size(config.model, config.width, config.height)  # unknown model fails here
     ckpt_path = out_dir / "checkpoint.pt"
     if resume:
         if not (out_dir / "config.json").exists():
@@ -115,7 +116,6 @@ def train(
     if ctx.enabled and device.type == "cuda":
         device = torch.device("cuda", ctx.local_rank)
     torch.manual_seed(config.seed)
-    size = (config.width, config.height)
     model = models.build(config.model, config.model_config, size, config.lr)
     model.set_seed(config.seed)
     if ctx.enabled and device.type == "cuda":
@@ -148,7 +148,19 @@ def train(
     if ctx.is_main:
         _write_run_files(out_dir, config, data_dirs, split, size, device, ctx)
     summary = _loop(
-        model, data, config, stages, per_stage, total, step, steps_per_epoch, out_dir, device, ctx, progress
+        model,
+        data,
+        config,
+        size,
+        stages,
+        per_stage,
+        total,
+        step,
+        steps_per_epoch,
+        out_dir,
+        device,
+        ctx,
+        progress,
     )
     distributed.barrier_and_leave(ctx)
     return {
@@ -184,7 +196,7 @@ def _write_run_files(out_dir, config, data_dirs, split, size, device, ctx) -> No
 
 
 def _loop(
-    model, data, config, stages, per_stage, total, step, steps_per_epoch, out_dir, device, ctx, progress
+    model, data, config, size, stages, per_stage, total, step, steps_per_epoch, out_dir, device, ctx, progress
 ):
     """Train from `step` to `total`; only process 0 writes (log, stage weights, checkpoints)."""
     import contextlib
@@ -206,7 +218,7 @@ def _loop(
                 "torch_rng": torch.get_rng_state(),
                 "model_rng": model.rng.get_state(),
                 "model_name": config.model,
-                "size": [config.width, config.height],
+                "size": list(size),
             },
         )
 

@@ -48,6 +48,22 @@ def config_class(name: str) -> type:
     return _REGISTRY[name][1]
 
 
+def native_size(name: str) -> tuple[int, int]:
+    """(width, height) the model trains at when no size is given."""
+    config_class(name)
+    return tuple(_REGISTRY[name][0].native_size)
+
+
+def resolve_size(name: str, width: int | None, height: int | None) -> tuple[int, int]:
+    """The size to train `name` at: both given, or neither (the model's native size)."""
+    if (width is None) != (height is None):
+        raise FarsightError(
+            f"give both width and height, or neither (model {name}'s native size is "
+            "{}x{})".format(*native_size(name))
+        )
+    return (width, height) if width is not None else native_size(name)
+
+
 def load_run_model(run_dir: Path):
     """The trained model of a run directory (config.json + checkpoint.pt), in eval mode. Here, not
     in learn, so that a model built on another run's (seg's frozen depth network) needs no import

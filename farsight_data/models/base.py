@@ -18,6 +18,8 @@ class DepthModel(nn.Module):
 
     registry_name = "?"
     min_size = 32
+    native_size: tuple[int, int] = (160, 120)
+    """(width, height) it trains and is evaluated at when no size is given"""
     predicts: tuple[str, ...] = ("depth",)
     """what predict_<x> methods the model offers: depth (predict_depth), semantics (predict_semantics)"""
     stage_names: tuple[str, ...] = ()

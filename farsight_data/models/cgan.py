@@ -33,6 +33,8 @@ class CganConfig:
     ngf: int = 32
     ndf: int = 32
     l1_weight: float = 100.0
+    gan_weight: float = 1.0
+    """weight of the adversarial term (0: the U-Net trained on L1 alone)"""
     lr: float = 2e-4
     beta1: float = 0.5
 
@@ -161,7 +163,7 @@ class DepthPix2Pix(DepthModel):
         d_fake = self.discriminator(rgb, fake)
         loss_gan = F.binary_cross_entropy_with_logits(d_fake, torch.ones_like(d_fake))
         loss_l1 = masked_l1(fake, real, valid)
-        loss_g = loss_gan + self.config.l1_weight * loss_l1
+        loss_g = self.config.gan_weight * loss_gan + self.config.l1_weight * loss_l1
         self._g.zero_grad(set_to_none=True)
         self.optimize(self._g, loss_g)
         return {

@@ -2,10 +2,16 @@
 for robotics scene understanding"): depth and semantics estimated together from whatever inputs are
 present.
 
-Nine channels at a low resolution (60x18, 120x36, 240x72): RGB, inverse depth (1/m minus a fixed
-mean, 0 where invalid) and five binary masks (ground, object, building, vegetation, sky). Fully
-connected ReLU encoders, sigmoid decoders for RGB and semantics, a linear decoder for inverse depth
-whose loss counts valid pixels only. Training is denoising (10% of input pixels zeroed) and with
+Nine channels at a low resolution (60x18, 120x36, 240x72): RGB, depth and five binary masks
+(ground, object, building, vegetation, sky). The depth channel is log(d / depth_ref_m) (the default)
+or the paper's inverse depth 1/d - 1/depth_ref_m (`depth_target = "inverse"`), 0 where invalid or
+missing. Fully connected ReLU encoders, sigmoid decoders for RGB and semantics, a linear decoder for
+depth whose squared-error loss counts valid pixels only.
+
+Why log by default: with inverse depth a small error near 0 (far surfaces) decodes to the 1000 m
+clamp, salt-and-pepper at the far plane; on the demo's test split mae-full scored abs_rel 4.2 and
+rmse 367 m that way, and log depth is what the squared error should weigh evenly from 1 m to 1000 m
+(docs/results.md has the measurement). Training is denoising (10% of input pixels zeroed) and with
 modalities missing (RGB only in and everything out; depth missing; semantics missing).
 
 - mae-flat: all channels concatenated into one encoder;
@@ -22,7 +28,9 @@ decoders) over the frozen pre-trained encoders, and `all` everything (the defaul
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -49,28 +57,49 @@ class MaeConfig:
     """fraction of input pixels zeroed while training (denoising)"""
     missing_modalities: bool = True
     """train with modalities missing: all / RGB only / no depth / no semantics, drawn per sample"""
-    inv_depth_mean: float = 0.05
-    """subtracted from inverse depth (1/m); 0.05 = 20 m"""
+    depth_target: Literal["log", "inverse"] = "log"
+    """the depth channel: log(d / depth_ref_m), or the paper's inverse depth 1/d - 1/depth_ref_m"""
+    depth_ref_m: float = 20.0
+    """the depth that encodes as 0 (a missing or unknown depth reads as this)"""
     train_sparse_depth: bool = False
     """also train with depth given only at Shi-Tomasi corners (a fifth missing-modality mode)"""
     lr: float = 1e-3
 
 
-def modalities(batch: dict[str, torch.Tensor], inv_depth_mean: float) -> dict[str, torch.Tensor]:
-    """rgb (B, 3, H, W), inv_depth (B, 1, H, W) (0 where invalid), sem (B, 5, H, W), valid (B, 1, H, W)."""
+def encode_depth(depth: torch.Tensor, config: MaeConfig) -> torch.Tensor:
+    """Metres -> the depth channel (see MaeConfig.depth_target)."""
+    d = depth.clamp(0.1, 1000.0)
+    if config.depth_target == "log":
+        return torch.log(d / config.depth_ref_m)
+    return 1.0 / d - 1.0 / config.depth_ref_m
+
+
+def decode_depth(channel: torch.Tensor, config: MaeConfig) -> torch.Tensor:
+    """The depth channel -> metres in [0.1, 1000]."""
+    if config.depth_target == "log":
+        d = config.depth_ref_m * torch.exp(channel.clamp(max=math.log(1000.0 / config.depth_ref_m)))
+    else:
+        d = 1.0 / (channel + 1.0 / config.depth_ref_m).clamp_min(1e-3)
+    return d.clamp(0.1, 1000.0)
+
+
+def modalities(batch: dict[str, torch.Tensor], config: MaeConfig) -> dict[str, torch.Tensor]:
+    """rgb (B, 3, H, W), depth (B, 1, H, W) (the encoded channel, 0 where invalid), sem (B, 5, H, W),
+    valid (B, 1, H, W)."""
     depth, valid = batch["depth"], batch["valid"]
-    inv = torch.where(valid, 1.0 / depth.clamp_min(1e-3) - inv_depth_mean, torch.zeros_like(depth))
+    enc = torch.where(valid, encode_depth(depth, config), torch.zeros_like(depth))
     sem = torch.stack([(batch["semantics"] == c).float() for c in MASK_CLASSES], dim=1)
-    return {"rgb": batch["rgb"], "inv_depth": inv, "sem": sem, "valid": valid.float()}
+    return {"rgb": batch["rgb"], "depth": enc, "sem": sem, "valid": valid.float()}
 
 
 class MultiModalAE(DepthModel):
     predicts = ("depth", "semantics")
-    inputs: tuple[str, ...] = ("rgb", "inv_depth", "sem")
-    outputs: tuple[str, ...] = ("rgb", "inv_depth", "sem")
+    inputs: tuple[str, ...] = ("rgb", "depth", "sem")
+    outputs: tuple[str, ...] = ("rgb", "depth", "sem")
     shared_per_modality = True
     max_pixels = 240 * 72
     min_size = 8
+    native_size = (60, 18)
 
     def __init__(self, config: MaeConfig, size: tuple[int, int], lr: float | None = None) -> None:
         super().__init__(config, size, lr)
@@ -82,7 +111,7 @@ class MultiModalAE(DepthModel):
             )
         n = w * h
         self.n = n
-        chans = {"rgb": 3, "inv_depth": 1, "sem": 5}
+        chans = {"rgb": 3, "depth": 1, "sem": 5}
         hid, sc = config.hidden, config.semantic_code
         if self.shared_per_modality:
             enc = {}
@@ -132,19 +161,19 @@ class MultiModalAE(DepthModel):
         out = {}
         for m, dec in self.decoders.items():
             y = dec(code).reshape(b, -1, h, w)
-            out[m] = y if m == "inv_depth" else torch.sigmoid(y)  # linear decoder for depth
+            out[m] = y if m == "depth" else torch.sigmoid(y)  # linear decoder for depth
         return out
 
     def _inputs(self, mods, mode: str, corrupt: bool, gen: torch.Generator | None = None):
         x = {m: mods[m].clone() for m in self.inputs}
-        if mode in ("rgb-only", "no-depth") and "inv_depth" in x:
-            x["inv_depth"].zero_()
+        if mode in ("rgb-only", "no-depth") and "depth" in x:
+            x["depth"].zero_()
         if mode in ("rgb-only", "no-semantics") and "sem" in x:
             x["sem"].zero_()
-        if mode == "sparse-depth" and "inv_depth" in x:
-            for i in range(x["inv_depth"].shape[0]):
+        if mode == "sparse-depth" and "depth" in x:
+            for i in range(x["depth"].shape[0]):
                 corners = corner_mask(mods["rgb"][i].detach().cpu().numpy())
-                x["inv_depth"][i] *= torch.from_numpy(corners).to(x["inv_depth"].dtype)
+                x["depth"][i] *= torch.from_numpy(corners).to(x["depth"].dtype)
         if corrupt and self.config.corruption > 0:
             for m in x:
                 draw = torch.rand(x[m].shape[0], 1, *x[m].shape[2:], generator=gen)  # CPU generator
@@ -156,9 +185,9 @@ class MultiModalAE(DepthModel):
         terms = {}
         if "rgb" in out:
             terms["rgb"] = F.mse_loss(out["rgb"], mods["rgb"])
-        if "inv_depth" in out:
+        if "depth" in out:
             v = mods["valid"]
-            terms["depth"] = masked_mean((out["inv_depth"] - mods["inv_depth"]) ** 2, v)
+            terms["depth"] = masked_mean((out["depth"] - mods["depth"]) ** 2, v)
         if "sem" in out:
             terms["sem"] = F.binary_cross_entropy(out["sem"], mods["sem"])
         return terms
@@ -211,9 +240,9 @@ class MultiModalAE(DepthModel):
                     terms["sem"] = loss / 5
                     continue
                 y = self.pre_decoders[m](F.relu(self.encoders[m](x[m].reshape(b, -1)))).reshape(b, -1, h, w)
-                if m == "inv_depth":
+                if m == "depth":
                     v = mods["valid"]
-                    terms["depth"] = masked_mean((y - mods["inv_depth"]) ** 2, v)
+                    terms["depth"] = masked_mean((y - mods["depth"]) ** 2, v)
                 else:
                     terms[m] = F.mse_loss(torch.sigmoid(y), mods[m])
         else:  # semantic: the shared semantic code over the frozen mask encoders
@@ -227,7 +256,7 @@ class MultiModalAE(DepthModel):
 
     def train_step(self, batch):
         self.train()
-        mods = modalities(batch, self.config.inv_depth_mean)
+        mods = modalities(batch, self.config)
         b = mods["rgb"].shape[0]
         pretraining = self.stage in ("channels", "semantic")  # denoising only: every channel present
         choices = MODES + (("sparse-depth",) if self.config.train_sparse_depth else ())
@@ -259,30 +288,29 @@ class MultiModalAE(DepthModel):
     def predict(
         self, batch: dict[str, torch.Tensor], given: tuple[str, ...] = ("rgb",)
     ) -> dict[str, torch.Tensor]:
-        """Estimate from the inputs in `given`: rgb, sem, partial-sem (ground and object masks only),
-        sparse-depth (depth where batch["sparse_mask"] is 1), noisy-sparse-depth (the same, with depth
-        multiplied by batch["depth_noise"], as from visual odometry). Missing inputs are zero."""
+        """Estimate from the inputs in `given`: rgb, sem, depth (all of it), partial-sem (ground and
+        object masks only), sparse-depth (depth where batch["sparse_mask"] is 1), noisy-sparse-depth
+        (the same, with depth multiplied by batch["depth_noise"], as from visual odometry). Missing
+        inputs are zero."""
         if "noisy-sparse-depth" in given:
             batch = {**batch, "depth": batch["depth"] * batch["depth_noise"]}
-        mods = modalities(batch, self.config.inv_depth_mean) if "depth" in batch else {"rgb": batch["rgb"]}
+        mods = modalities(batch, self.config) if "depth" in batch else {"rgb": batch["rgb"]}
         b, _, h, w = batch["rgb"].shape
-        shapes = {"rgb": (b, 3, h, w), "inv_depth": (b, 1, h, w), "sem": (b, 5, h, w)}
+        shapes = {"rgb": (b, 3, h, w), "depth": (b, 1, h, w), "sem": (b, 5, h, w)}
         wanted = {
             "rgb": "rgb" in given,
-            "inv_depth": bool({"inv_depth", "sparse-depth", "noisy-sparse-depth"} & set(given)),
+            "depth": bool({"depth", "sparse-depth", "noisy-sparse-depth"} & set(given)),
             "sem": bool({"sem", "partial-sem"} & set(given)),
         }
         x = {m: mods[m].clone() if wanted[m] and m in mods else torch.zeros(shapes[m]) for m in self.inputs}
-        if "inv_depth" in x and {"sparse-depth", "noisy-sparse-depth"} & set(given):
-            x["inv_depth"] = x["inv_depth"] * batch["sparse_mask"]
+        if "depth" in x and {"sparse-depth", "noisy-sparse-depth"} & set(given):
+            x["depth"] = x["depth"] * batch["sparse_mask"]
         if "sem" in x and "partial-sem" in given:
             x["sem"][:, 2:] = 0.0  # keep ground (0) and object (1) masks only
         out = self(x)
         res = {}
-        if "inv_depth" in out:
-            res["depth"] = (1.0 / (out["inv_depth"] + self.config.inv_depth_mean).clamp_min(1e-3)).clamp(
-                0.1, 1000.0
-            )
+        if "depth" in out:
+            res["depth"] = decode_depth(out["depth"], self.config)
         if "sem" in out:
             res["semantics"] = torch.tensor(MASK_CLASSES)[out["sem"].argmax(1)]
         return res
@@ -307,14 +335,14 @@ class MaeFull(MultiModalAE):
 @register("rgb2sd", MaeConfig)
 class Rgb2SD(MultiModalAE):
     inputs = ("rgb",)
-    outputs = ("rgb", "inv_depth", "sem")
+    outputs = ("rgb", "depth", "sem")
 
 
 @register("rgb2d", MaeConfig)
 class Rgb2D(MultiModalAE):
     predicts = ("depth",)
     inputs = ("rgb",)
-    outputs = ("inv_depth",)
+    outputs = ("depth",)
 
 
 def corner_mask(rgb: np.ndarray, n: int = 50, window: int = 2) -> np.ndarray:
