@@ -111,9 +111,30 @@ def procedural_city(out_dir: Path, seed: int, style: str, size_m: float, steps: 
     show_default=True,
     help="Split the trajectories into K parts sharing --out; the last part to finish writes dataset.json.",
 )
-@click.option("--seed", default=0, show_default=True, help="Seed of the pose jitter.")
+@click.option(
+    "--seed", default=0, show_default=True, help="Seed of the pose jitter, camera heights and looks."
+)
 @click.option("--yaw-jitter-deg", default=0.0, show_default=True, help="Std. dev. of heading jitter.")
 @click.option("--pitch-jitter-deg", default=0.0, show_default=True, help="Std. dev. of pitch jitter.")
+@click.option(
+    "--height-range-m",
+    type=(float, float),
+    help="Camera height above the ground drawn per trajectory, log-uniform in LOW HIGH metres "
+    "(e.g. 1.5 150: street level to drone) [default: the trajectory's --height-m].",
+)
+@click.option(
+    "--vary-light",
+    is_flag=True,
+    help="Draw the sun's direction and colour and the sky's gradient per trajectory.",
+)
+@click.option(
+    "--haze-per-km",
+    type=(float, float),
+    default=(0.0, 0.0),
+    show_default=True,
+    help="Aerial perspective: extinction coefficient (1/km) drawn per trajectory in LOW HIGH; "
+    "visibility is about 3.9 / beta. RGB only: depth and labels are unchanged.",
+)
 @click.option("--near-m", default=0.1, show_default=True)
 @click.option("--far-m", default=1000.0, show_default=True)
 @click.option("--samples-per-shard", default=100, show_default=True)
@@ -161,6 +182,9 @@ def render_trajectory(
     seed,
     yaw_jitter_deg,
     pitch_jitter_deg,
+    height_range_m,
+    vary_light,
+    haze_per_km,
     near_m,
     far_m,
     samples_per_shard,
@@ -176,6 +200,7 @@ def render_trajectory(
     --shard-index/--num-shards), the result is byte-identical to an uninterrupted serial run.
     """
     from .city import load_city
+    from .render.look import LookConfig
     from .render.render_trajectory import (
         Execution,
         PoseSource,
@@ -196,7 +221,8 @@ def render_trajectory(
         specs = resolve_trajectories(city, start, end, steps, height_m, all_)
     config = RenderTrajectoryConfig(
         render=RenderConfig(near_m=near_m, far_m=far_m, gl=gl, tile_m=tile_m),
-        jitter=JitterConfig(yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg),
+        jitter=JitterConfig(yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg, height_m=height_range_m),
+        look=LookConfig(vary_light=vary_light, haze_per_km=haze_per_km),
         seed=seed,
         samples_per_shard=samples_per_shard,
         write_range=write_range,

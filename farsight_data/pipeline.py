@@ -20,6 +20,8 @@ from typing import Any, Literal
 from .config import from_mapping, to_dict
 from .errors import FarsightError
 from .fileio import read_json, read_toml, write_json_atomic
+from .render.look import LookConfig
+from .render.trajectory import JitterConfig
 from .untrusted import check_plain_name
 
 
@@ -54,6 +56,10 @@ class RenderStep:
     """frames per trajectory"""
     samples_per_shard: int = 100
     seed: int = 0
+    jitter: JitterConfig = field(default_factory=JitterConfig)
+    """camera variety: yaw and pitch jitter, camera heights ([render.jitter] height_m = [1.5, 150.0])"""
+    look: LookConfig = field(default_factory=LookConfig)
+    """sun, sky and haze per trajectory ([render.look] vary_light = true, haze_per_km = [0.0, 2.0])"""
     backend: Literal["local", "ray"] = "local"
     """where to render: local processes or a Ray cluster (how, not what: not part of the step's key)"""
     workers: int | None = None
@@ -234,8 +240,9 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
                 )
             )
         rk = _key("render", ck, recipe.render.key_settings(), c.frames)
+        r = recipe.render
         rcfg = RenderTrajectoryConfig(
-            seed=recipe.render.seed, samples_per_shard=recipe.render.samples_per_shard
+            jitter=r.jitter, look=r.look, seed=r.seed, samples_per_shard=r.samples_per_shard
         )
 
         execution = Execution(backend=recipe.render.backend, workers=recipe.render.workers)

@@ -110,3 +110,28 @@ def tiny_dataset(tiny_city, tmp_path_factory) -> Path:
         execution=Execution(workers=1),
     )
     return out
+
+
+@pytest.fixture(scope="session")
+def learning_datasets(tmp_path_factory) -> list[Path]:
+    """Two small cities of different styles (64 frames at 160x120): enough variety that a model has
+    to look at the image to beat the per-pixel median of the training depth."""
+    from farsight_data.render.procedural import ProceduralCityConfig, generate_city
+    from farsight_data.render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
+    from farsight_data.render.renderer import RenderConfig
+
+    root = tmp_path_factory.mktemp("learning")
+    small = RenderConfig(width=160, height=120, fx=105.0, fy=105.0, cx=80.0, cy=60.0)
+    out = []
+    for style, seed in (("highrise", 3), ("garden", 4)):
+        generate_city(ProceduralCityConfig(style=style, size_m=800.0, seed=seed, steps=8), root / style)
+        render_trajectories(
+            root / style,
+            root / f"{style}-frames",
+            None,
+            RenderTrajectoryConfig(render=small, samples_per_shard=50, seed=1),
+            progress=False,
+            execution=Execution(workers=1),
+        )
+        out.append(root / f"{style}-frames")
+    return out

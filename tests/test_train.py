@@ -231,3 +231,37 @@ def test_each_model_trains_at_its_native_size_when_none_is_given(tiny_dataset, t
     assert load_checkpoint(out / "checkpoint.pt")["size"] == [60, 18]
     half = CliRunner().invoke(main, [*args[:-4], "--out", str(tmp_path / "half"), "--width", "60"])
     assert half.exit_code == 2 and "give both width and height, or neither" in half.output
+
+
+# steps of the learning test per model (batch 4, two small cities, 38 training frames); the
+# auto-encoders run at their native 60x18 with the quick hidden sizes above
+LEARN_STEPS = {"cnn": 300, "cgan": 300, "mae-flat": 400, "mae-full": 400, "rgb2sd": 400, "rgb2d": 400}
+
+
+@pytest.mark.parametrize("name", sorted(LEARN_STEPS))
+def test_a_short_training_beats_the_per_pixel_median_of_the_training_depth(name, learning_datasets, tmp_path):
+    """The baseline that never looks at the image, on the same split at the same size: a model that
+    learns nothing but a depth template (or diverges at the far plane) fails on abs_rel or rmse."""
+    from farsight_data.learn.evaluate import evaluate
+
+    assert "depth" in models.build(name, _quick(name), (60, 18) if name in MAE else (64, 48)).predicts
+    steps = LEARN_STEPS[name]
+    size = {} if name in MAE else SMALL
+    config = TrainConfig(
+        model=name,
+        model_config=_quick(name),
+        split="random:0.6",
+        max_steps=steps,
+        checkpoint_every=steps,
+        **size,
+    )
+    train(learning_datasets, tmp_path / "run", config, progress=False)
+    evaluate(learning_datasets, tmp_path / "report", run=tmp_path / "run", baselines=("pixel-median",))
+    methods = json.loads((tmp_path / "report" / "metrics.json").read_text())["methods"]
+    ours, baseline = methods[f"{name} (run)"]["images"], methods["pixel-median"]["images"]
+    print(name, {k: (round(ours[k], 4), round(baseline[k], 4)) for k in ("abs_rel", "rmse")})
+    assert ours["abs_rel"] < baseline["abs_rel"] and ours["rmse"] < baseline["rmse"]
+
+
+def test_the_learning_test_covers_every_depth_model():
+    assert set(LEARN_STEPS) == {n for n in models.names() if "depth" in PREDICTS[n]}

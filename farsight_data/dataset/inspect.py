@@ -13,6 +13,9 @@ from ..semantics import CLASS_COLOURS, CLASS_NAMES, SKY
 from .shards import DatasetReader, Sample
 
 HIST_EDGES_M = (0.1, 1, 10, 50, 100, 250, 500, 750, 1000)
+RANGES_M = ((0, 10), (10, 100), (100, 250), (250, 500), (500, 1000))
+TEMPLATE_STRIDE = 4
+"""the variety figure samples every 4th pixel of every 4th row (memory: frames x W x H / 16 floats)"""
 
 
 @dataclass
@@ -27,6 +30,11 @@ class DatasetStats:
     histogram_edges_m: tuple[float, ...]
     histogram_fractions: tuple[float, ...]
     class_fractions: dict[str, float]
+    range_fractions: dict[str, float]
+    """fraction of valid pixels in each of the evaluation's depth bands"""
+    template_abs_rel: float | None
+    """variety: abs_rel of the per-pixel median depth of all frames against each frame (averaged
+    over frames); None when the frames differ in size"""
 
     def text(self) -> str:
         lines = [
@@ -43,6 +51,16 @@ class DatasetStats:
         for i, f in enumerate(self.histogram_fractions):
             lines.append(f"  {e[i]:7.1f} - {e[i + 1]:7.1f} m  {f:6.2%}  {'#' * int(round(40 * f / peak))}")
         lines.append("classes: " + ", ".join(f"{k} {v:.1%}" for k, v in self.class_fractions.items()))
+        lines.append(
+            "depth bands (fraction of valid pixels): "
+            + ", ".join(f"{k} m {v:.1%}" for k, v in self.range_fractions.items())
+        )
+        if self.template_abs_rel is not None:
+            lines.append(
+                f"variety: one per-pixel median depth explains the frames to abs_rel "
+                f"{self.template_abs_rel:.3f} (near 0: every frame alike; the higher, the more a model "
+                "must read depth from the image)"
+            )
         return "\n".join(lines)
 
 
@@ -51,8 +69,10 @@ def dataset_stats(samples) -> DatasetStats:
     dmax = 0.0
     hist = np.zeros(len(HIST_EDGES_M) - 1)
     classes = np.zeros(256)
+    small: list[np.ndarray] = []
     for s in samples:
         d = s.depth_m
+        small.append(d[::TEMPLATE_STRIDE, ::TEMPLATE_STRIDE].astype(np.float32))
         n += 1
         pixels += d.size
         over100 += int((d > 100).sum())
@@ -65,6 +85,9 @@ def dataset_stats(samples) -> DatasetStats:
     if n == 0:
         raise FarsightError("the dataset has no samples")
     valid = max(hist.sum(), 1)
+    bands = np.histogram(
+        np.concatenate([x[x > 0] for x in small]) if small else [], bins=[r[0] for r in RANGES_M] + [1000.0]
+    )[0]
     return DatasetStats(
         frames=n,
         pixels=pixels,
@@ -76,7 +99,31 @@ def dataset_stats(samples) -> DatasetStats:
         histogram_edges_m=HIST_EDGES_M,
         histogram_fractions=tuple(float(h / valid) for h in hist),
         class_fractions={CLASS_NAMES[c]: float(classes[c] / pixels) for c in CLASS_NAMES if classes[c] > 0},
+        range_fractions={
+            f"{a}-{b}": float(k / max(bands.sum(), 1)) for (a, b), k in zip(RANGES_M, bands, strict=True)
+        },
+        template_abs_rel=template_abs_rel(small),
     )
+
+
+def template_abs_rel(depths: list[np.ndarray]) -> float | None:
+    """abs_rel of the per-pixel median of `depths` (valid pixels only; 0 = no depth) against each
+    of them, averaged over the frames that share a valid pixel with it: the evaluation's
+    per-pixel-median baseline, fitted to the frames it is scored on."""
+    if not depths or any(d.shape != depths[0].shape for d in depths):
+        return None
+    import warnings
+
+    stack = np.where(np.stack(depths) > 0, np.stack(depths), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # pixels with no depth in any frame
+        template = np.nanmedian(stack, axis=0)
+    scores = []
+    for d in stack:
+        both = np.isfinite(d) & np.isfinite(template)
+        if both.any():
+            scores.append(float(np.mean(np.abs(template[both] - d[both]) / d[both])))
+    return float(np.mean(scores)) if scores else None
 
 
 def contact_sheet(samples: list[Sample], out_png: Path, title: str = "") -> Path:

@@ -57,10 +57,8 @@ def native_size(name: str) -> tuple[int, int]:
 def resolve_size(name: str, width: int | None, height: int | None) -> tuple[int, int]:
     """The size to train `name` at: both given, or neither (the model's native size)."""
     if (width is None) != (height is None):
-        raise FarsightError(
-            f"give both width and height, or neither (model {name}'s native size is "
-            "{}x{})".format(*native_size(name))
-        )
+        w, h = native_size(name)
+        raise FarsightError(f"give both width and height, or neither (model {name}'s native size is {w}x{h})")
     return (width, height) if width is not None else native_size(name)
 
 

@@ -2,10 +2,13 @@
 
 Generator: a U-Net with skip connections (`levels` stride-2 stages; dropout 0.5 in the three
 innermost decoder stages, as pix2pix). Discriminator: the 70x70 PatchGAN (C64-C128-C256-C512, 4x4
-kernels) on (RGB, depth) pairs. Loss: vanilla GAN + `l1_weight` x L1 on valid pixels (pix2pix: 100);
-Adam lr 2e-4, beta1 0.5. Depth is the target image: linear depth / max_depth mapped to [-1, 1] (the
-paper), or log depth. Inputs whose sides are not multiples of 2^levels are reflect-padded to the
-next multiple and the output cropped back. The alternating D/G updates live in `train_step`.
+kernels) on (RGB, depth) pairs. Loss: `gan_weight` x vanilla GAN + `l1_weight` x L1 on valid pixels
+(pix2pix: 1 and 100; here 0.05 and 100); Adam lr 1e-3 (pix2pix: 2e-4), beta1 0.5. Depth is the
+target image: log depth between min_depth_m and max_depth_m mapped to [-1, 1] (the default), or
+linear depth / max_depth_m (the paper). The defaults were chosen by measurement on the demo
+(docs/results.md): linear depth, the paper's rate and full adversarial weight scored abs_rel 0.54.
+Inputs whose sides are not multiples of 2^levels are reflect-padded to the next multiple and the
+output cropped back. The alternating D/G updates live in `train_step`.
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from .losses import masked_l1
 
 @dataclass(frozen=True)
 class CganConfig:
-    target: Literal["linear", "log"] = "linear"
+    target: Literal["linear", "log"] = "log"
+    """log depth (the default, by measurement: docs/results.md) or the paper's depth / max_depth_m"""
     max_depth_m: float = 1000.0
     min_depth_m: float = 0.1
     levels: int = 5
@@ -33,9 +37,17 @@ class CganConfig:
     ngf: int = 32
     ndf: int = 32
     l1_weight: float = 100.0
-    gan_weight: float = 1.0
-    """weight of the adversarial term (0: the U-Net trained on L1 alone)"""
-    lr: float = 2e-4
+    gan_weight: float = 0.05
+    """weight of the adversarial term (pix2pix: 1; 0: the U-Net trained on L1 alone). At 1 the
+    discriminator wins outright (its loss falls to 0.001) and the generator's far-field depth follows
+    it: rmse 44 m against 21 m at 0.05 on the demo (docs/results.md)"""
+    dropout: float = 0.5
+    """dropout in the three innermost decoder stages (pix2pix: 0.5)"""
+    tanh_output: bool = True
+    """squash the generator's output with tanh (pix2pix); False: a linear output, clamped to the
+    depth range only when decoded"""
+    lr: float = 1e-3
+    """pix2pix: 2e-4, which at a CPU run's length (a few hundred steps) leaves the U-Net far from fit"""
     beta1: float = 0.5
 
 
@@ -47,17 +59,18 @@ def _down(cin, cout, norm=True):
     return nn.Sequential(*layers)
 
 
-def _up(cin, cout, dropout):
+def _up(cin, cout, dropout: float):
     layers = [nn.ConvTranspose2d(cin, cout, 4, 2, 1), nn.InstanceNorm2d(cout, affine=True)]
-    if dropout:
-        layers.append(nn.Dropout(0.5))
+    if dropout > 0:
+        layers.append(nn.Dropout(dropout))
     layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
 
 
 class UNet(nn.Module):
-    def __init__(self, levels: int, ngf: int) -> None:
+    def __init__(self, levels: int, ngf: int, dropout: float = 0.5, tanh_output: bool = True) -> None:
         super().__init__()
+        self.tanh_output = tanh_output
         chans = [min(ngf * 2**i, ngf * 8) for i in range(levels)]
         self.downs = nn.ModuleList(
             [_down(3 if i == 0 else chans[i - 1], chans[i], norm=i > 0) for i in range(levels)]
@@ -65,7 +78,7 @@ class UNet(nn.Module):
         ups = []
         for i in reversed(range(1, levels)):
             cin = chans[i] if i == levels - 1 else chans[i] * 2
-            ups.append(_up(cin, chans[i - 1], dropout=i >= levels - 3))
+            ups.append(_up(cin, chans[i - 1], dropout=dropout if i >= levels - 3 else 0.0))
         self.ups = nn.ModuleList(ups)
         self.out = nn.ConvTranspose2d(chans[0] * 2, 1, 4, 2, 1)
 
@@ -77,7 +90,8 @@ class UNet(nn.Module):
         x = skips.pop()
         for u in self.ups:
             x = torch.cat([u(x), skips.pop()], dim=1)
-        return torch.tanh(self.out(x))
+        y = self.out(x)
+        return torch.tanh(y) if self.tanh_output else y
 
 
 class PatchGAN(nn.Module):
@@ -108,7 +122,7 @@ class PatchGAN(nn.Module):
 class DepthPix2Pix(DepthModel):
     def __init__(self, config: CganConfig, size: tuple[int, int], lr: float | None = None) -> None:
         super().__init__(config, size, lr)
-        self.generator = UNet(config.levels, config.ngf)
+        self.generator = UNet(config.levels, config.ngf, config.dropout, config.tanh_output)
         self.discriminator = PatchGAN(config.ndf)
         rate = lr if lr is not None else config.lr
         self._g = torch.optim.Adam(self.generator.parameters(), lr=rate, betas=(config.beta1, 0.999))
@@ -127,7 +141,7 @@ class DepthPix2Pix(DepthModel):
 
     def decode(self, img: torch.Tensor) -> torch.Tensor:
         c = self.config
-        x = (img + 1) / 2
+        x = ((img + 1) / 2).clamp(0, 1)
         if c.target == "log":
             lo, hi = math.log(c.min_depth_m), math.log(c.max_depth_m)
             return torch.exp(lo + x * (hi - lo))

@@ -31,8 +31,9 @@ class CnnConfig:
     max_depth_m: float = 1000.0
     min_depth_m: float = 1.0
     """smallest bin centre of log bins"""
-    lam: float = 0.5
-    """scale-invariant loss weight (0: plain log L2; 1: fully scale invariant)"""
+    lam: float = 0.0
+    """scale-invariant loss weight (0: plain log L2, the default by measurement; Eigen's 0.5 leaves
+    the scale half free, which costs abs_rel and rmse on metric data: docs/results.md)"""
     width: int = 32
     """channels of the first layer (doubles with depth)"""
     optimizer: Literal["adam", "sgd"] = "adam"

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from ..city import City, TrajectorySpec, load_city
 from ..config import to_dict
 from ..dataset.exr import DEPTH_CHANNEL
@@ -36,9 +38,10 @@ from ..fileio import (
     sha256_file,
     write_json_atomic,
 )
+from .look import LookConfig, draw_look
 from .pose_sources import trajectory_set
 from .renderer import RenderConfig, load_city_meshes, world_mesh
-from .trajectory import GroundProbe, JitterConfig, trajectory_poses
+from .trajectory import GroundProbe, JitterConfig, trajectory_poses, trajectory_seed
 from .workers import (
     ShardJob,
     cores_available,
@@ -61,8 +64,10 @@ class RenderTrajectoryConfig:
 
     render: RenderConfig = field(default_factory=RenderConfig)
     jitter: JitterConfig = field(default_factory=JitterConfig)
+    look: LookConfig = field(default_factory=LookConfig)
+    """sun, sky and haze per trajectory (default: the one clear-day look)"""
     seed: int = 0
-    """seed of every random choice (pose jitter)"""
+    """seed of every random choice (pose jitter, camera heights, looks)"""
     samples_per_shard: int = 100
     """samples per tar shard (a shard never spans two trajectories)"""
     write_range: bool = False
@@ -398,6 +403,7 @@ def render_trajectories(
             finished[name] = rec
         else:
             ps = sets[spec.name]
+            look_rng = np.random.default_rng(trajectory_seed(config.seed, city.name, spec.name).spawn(1)[0])
             todo.append(
                 ShardJob(
                     name,
@@ -407,6 +413,7 @@ def render_trajectories(
                     tuple(ps.labels[s] for s in steps),
                     tuple(ps.cameras[s] for s in steps),
                     tuple(ps.photos[s] for s in steps),
+                    draw_look(config.look, look_rng),
                 )
             )
     reused = len(finished)

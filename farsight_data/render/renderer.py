@@ -16,10 +16,10 @@ from ..city import City
 from ..errors import FarsightError
 from .backend import BackendName, make_offscreen
 from .camera import Intrinsics, opencv_to_opengl
+from .look import DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB, SKY_RGB
 
 log = logging.getLogger(__name__)
 
-SKY_RGB = (0.62, 0.76, 0.92)
 # The precise pass still needs the 24-bit depth test to accept a fragment; a surface at 999.9 m
 # quantises to 1.0 (= the cleared value) with far = 1000, so the raster far plane sits 10% further
 # out and the [near, far] cut is made on the exact depth instead.
@@ -230,9 +230,11 @@ class CityRenderer:
                 boxes.append((v.min(axis=0), v.max(axis=0)))
                 self._tile_meshes.append(pm)
         # daylight: a warm sun from the south-east, a cool fill from the opposite side
-        sun = pyrender.DirectionalLight(color=[1.0, 0.97, 0.9], intensity=3.2)
+        self._sun = pyrender.DirectionalLight(color=list(DEFAULT_SUN_RGB), intensity=3.2)
         fill = pyrender.DirectionalLight(color=[0.8, 0.85, 1.0], intensity=1.0)
-        self.scene.add(sun, pose=_light_pose(azimuth_deg=135.0, elevation_deg=50.0))
+        self._sun_node = self.scene.add(
+            self._sun, pose=_light_pose(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG)
+        )
         self.scene.add(fill, pose=_light_pose(azimuth_deg=-45.0, elevation_deg=30.0))
         c = config
         zfar = c.far_m * RASTER_FAR_MARGIN if c.depth == "precise" else c.far_m
@@ -288,6 +290,12 @@ class CityRenderer:
         return Frame(
             rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg[..., 0])
         )
+
+    def set_sun(self, azimuth_deg: float, elevation_deg: float, rgb) -> None:
+        """Move the sun (azimuth from +x towards +y, elevation above the horizon) and set its colour;
+        the fill light stays. A look (look.py) sets this per trajectory."""
+        self.scene.set_pose(self._sun_node, _light_pose(azimuth_deg, elevation_deg))
+        self._sun.color = np.asarray(rgb, dtype=np.float64)
 
     def close(self) -> None:
         if self._offscreen is not None:

@@ -29,6 +29,17 @@ class JitterConfig:
     """standard deviation of heading jitter, degrees"""
     pitch_deg: float = 0.0
     """standard deviation of pitch jitter, degrees"""
+    height_m: tuple[float, float] | None = None
+    """camera height above the ground drawn per trajectory, log-uniform in [low, high] metres (1.5 to
+    150: street level to drone); None: the trajectory's own height"""
+
+    def __post_init__(self) -> None:
+        if self.yaw_deg < 0 or self.pitch_deg < 0:
+            raise FarsightError("jitter yaw_deg and pitch_deg are standard deviations: >= 0")
+        if self.height_m is not None and not 0 < self.height_m[0] <= self.height_m[1]:
+            raise FarsightError(
+                f"jitter height_m must be [low, high] with 0 < low <= high, got {list(self.height_m)}"
+            )
 
 
 class GroundProbe:
@@ -157,7 +168,11 @@ def trajectory_poses(
     rng = np.random.default_rng(trajectory_seed(seed, city.name, spec.name))
     yaw = heading + np.radians(jitter.yaw_deg) * rng.standard_normal(spec.steps)
     pitch = np.radians(jitter.pitch_deg) * rng.standard_normal(spec.steps)
-    positions = np.column_stack([xy, ground + spec.height_m])
+    height = spec.height_m
+    if jitter.height_m is not None:  # drawn after the angles: their draws stay what they were
+        lo, hi = jitter.height_m
+        height = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    positions = np.column_stack([xy, ground + height])
     return np.stack([look_pose(p, y, q) for p, y, q in zip(positions, yaw, pitch, strict=True)])
 
 

@@ -22,8 +22,9 @@ from ..city import City, load_city
 from ..dataset.shards import encode_sample, shard_bytes
 from ..errors import FarsightError
 from ..executors import cores_available, map_processes, ray_session
-from ..semantics import CLASS_NAMES, UNKNOWN
+from ..semantics import CLASS_NAMES, SKY, UNKNOWN
 from .camera import Intrinsics
+from .look import DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB, Look, apply_look
 from .pose_sources import camera_config
 from .renderer import CityRenderer, LabelledMesh, RenderConfig, load_city_meshes
 
@@ -53,6 +54,8 @@ class ShardJob:
     """per sample: its own intrinsics (None or empty: the render config's)"""
     photos: tuple[str | None, ...] = ()
     """per sample: the image whose pixels become the RGB (source frames); None: the render"""
+    look: Look | None = None
+    """the pose set's sun, sky and haze (look.py); None: the default rendering"""
 
 
 @dataclass(frozen=True)
@@ -136,11 +139,19 @@ class ShardRenderer:
             step, pose, photo = job.steps[i], job.poses[i], photos[i]
             renderer, rc = self._renderer(cameras[i])
             gl_info = renderer.gl_info
+            look = job.look
+            if look is None:
+                renderer.set_sun(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB)
+            else:
+                renderer.set_sun(look.sun_azimuth_deg, look.sun_elevation_deg, look.sun_rgb)
             frame = renderer.render(pose)
             meta = sample_meta(self.city, job.trajectory, step, pose, rc)
             rgb, depth, sem = frame.rgb, frame.depth_m, frame.semantics
             if photo is None:
                 meta["rgb_source"] = "render"
+                if look is not None:
+                    rgb = apply_look(rgb, depth, sem == SKY, self._rays(rc.intrinsics), pose, look, rc.far_m)
+                    meta["look"] = look.to_json()
             else:
                 rgb = _read_photo(photo, rc)
                 mismatch = photo_mismatch(frame.rgb, rgb) & (depth > 0)
