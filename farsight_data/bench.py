@@ -28,6 +28,8 @@ CASES = {
     "scale": ("highrise", 2400.0, 30),
 }
 RENDER_CASES = ("tiny", "full")
+STYLES = ("highrise", "sprawl", "garden", "oldtown")
+"""the variety group: every style's full city (2.4 km, 10 steps per trajectory)"""
 
 
 def _peak_rss_mb() -> float:
@@ -68,6 +70,48 @@ def _case_pipeline(name: str, work: Path) -> dict:
         "fps": summary.frames_rendered / seconds,
         "workers": int(workers or 1),
         "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _case_look(name: str, work: Path) -> dict:
+    """render-trajectory of one style's full city, name STYLE:plain or STYLE:varied (camera heights,
+    a sun and sky per trajectory and haze at 1/km on every frame)."""
+    from .render.look import LookConfig
+    from .render.procedural import ProceduralCityConfig, generate_city
+    from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
+    from .render.trajectory import JitterConfig
+
+    style, _, kind = name.partition(":")
+    city_dir = work / f"city-style-{style}"
+    if not (city_dir / "city.json").exists():
+        generate_city(ProceduralCityConfig(style=style, size_m=2400.0, seed=0, steps=10), city_dir)
+    config = RenderTrajectoryConfig()
+    if kind == "varied":
+        config = RenderTrajectoryConfig(
+            jitter=JitterConfig(height_m=(1.5, 150.0)),
+            look=LookConfig(vary_light=True, haze_per_km=(1.0, 1.0)),
+        )
+    t0 = time.perf_counter()
+    summary = render_trajectories(
+        city_dir,
+        work / f"ds-style-{style}-{kind}",
+        None,
+        config,
+        overwrite=True,
+        progress=False,
+        execution=Execution(workers=1),
+    )
+    seconds = time.perf_counter() - t0
+    import trimesh
+
+    triangles = sum(
+        len(g.faces) for g in trimesh.load(city_dir / "mesh.glb", force="scene").geometry.values()
+    )
+    return {
+        "frames": summary.frames_rendered,
+        "seconds": seconds,
+        "fps": summary.frames_rendered / seconds,
+        "triangles": triangles,
     }
 
 
@@ -672,7 +716,7 @@ def machine() -> str:
     return f"{platform.node()} ({cores} cores, {arch}, Python {py})"
 
 
-GROUPS = ("render", "tiling", "other", "dense", "tiles")
+GROUPS = ("render", "tiling", "other", "dense", "tiles", "variety")
 
 
 def run_all(work: Path, only: str | None = None) -> list[dict]:
@@ -688,6 +732,8 @@ def run_all(work: Path, only: str | None = None) -> list[dict]:
         rows += [{**r, "group": "dense"} for r in _dense_rows(work)]
     if only in (None, "tiles"):
         rows += [{**r, "group": "tiles"} for r in _tiles_rows(work)]
+    if only in (None, "variety"):
+        rows += [{**r, "group": "variety"} for r in _variety_rows(work)]
     stamp = {"machine": machine(), "date": dt.date.today().isoformat()}
     return [{**r, **stamp} for r in rows]
 
@@ -743,6 +789,28 @@ def _render_rows(work: Path) -> list[dict]:
 
 
 TILING_SUBDIVISIONS = (1, 2, 3)  # 4x triangles each: ~1.3M, 5.1M, 20.5M from the 320k-triangle city
+
+
+def _variety_rows(work: Path) -> list[dict]:
+    rows = []
+    for style in STYLES:
+        plain = _run_one("look", f"{style}:plain", work, cores=1)  # first: builds the city
+        varied = _run_one("look", f"{style}:varied", work, cores=1)
+        plain = _run_one("look", f"{style}:plain", work, cores=1)  # again, warm like the varied run
+        rows.append(
+            {
+                "what": f"render-trajectory on one core, {style} (2.4 km, {plain['triangles']} triangles, "
+                f"{plain['frames']} frames), camera heights 1.5-150 m + light + haze 1/km",
+                "figure": f"{varied['fps']:.2f} frames/s",
+                "reference": f"the same city and poses plain (street level, one look, no haze): "
+                f"{plain['fps']:.2f} frames/s",
+                "ratio": varied["fps"] / plain["fps"],
+                "target": ">= 0.9 (the look costs little next to rendering; the poses differ in height)",
+                "pipeline": varied,
+                "bare": plain,
+            }
+        )
+    return rows
 
 
 def _tiling_rows(work: Path) -> list[dict]:
@@ -997,6 +1065,7 @@ def main(argv: list[str] | None = None) -> None:
         kind, name = args.one
         cases = {
             "pipeline": _case_pipeline,
+            "look": _case_look,
             "bare-renderer": _case_bare_renderer,
             "tiling": _case_tiling,
             "bare": _case_bare,

@@ -114,11 +114,15 @@ def tiny_dataset(tiny_city, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def learning_datasets(tmp_path_factory) -> list[Path]:
-    """Two small cities of different styles (64 frames at 160x120): enough variety that a model has
-    to look at the image to beat the per-pixel median of the training depth."""
+    """Two small cities of different styles (64 frames at 160x120), camera heights from 1.5 to 150 m
+    and a sun, sky and haze per trajectory: enough variety that one depth template does not explain
+    the frames (test_look checks the figure), so a model has to look at the image to beat the
+    per-pixel median of the training depth."""
+    from farsight_data.render.look import LookConfig
     from farsight_data.render.procedural import ProceduralCityConfig, generate_city
     from farsight_data.render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
     from farsight_data.render.renderer import RenderConfig
+    from farsight_data.render.trajectory import JitterConfig
 
     root = tmp_path_factory.mktemp("learning")
     small = RenderConfig(width=160, height=120, fx=105.0, fy=105.0, cx=80.0, cy=60.0)
@@ -129,7 +133,13 @@ def learning_datasets(tmp_path_factory) -> list[Path]:
             root / style,
             root / f"{style}-frames",
             None,
-            RenderTrajectoryConfig(render=small, samples_per_shard=50, seed=1),
+            RenderTrajectoryConfig(
+                render=small,
+                jitter=JitterConfig(pitch_deg=4.0, height_m=(1.5, 150.0)),
+                look=LookConfig(vary_light=True, haze_per_km=(0.0, 2.0)),
+                samples_per_shard=50,
+                seed=1,
+            ),
             progress=False,
             execution=Execution(workers=1),
         )
