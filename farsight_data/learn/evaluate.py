@@ -237,7 +237,7 @@ def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = (len(curves) + 1) // 2  # legend rows below the plots, two columns
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2 + 0.2 * rows), layout="constrained")
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4.2 + 0.2 * rows), layout="constrained")
     # more curves than the default cycle's 10 colours: 20 distinct ones
     colours = plt.cm.tab20(np.arange(len(curves)) % 20) if len(curves) > 10 else [None] * len(curves)
     for (name, b), colour in zip(curves.items(), colours, strict=True):
@@ -245,14 +245,18 @@ def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
         centres = np.sqrt(e[:-1] * e[1:])
         axes[0].plot(centres, b["rmse"], marker="o", label=name, color=colour)
         axes[1].plot(centres, b["abs_rel"], marker="o", label=name, color=colour)
-        axes[2].bar(centres, b["n_pixels"], width=np.diff(e) * 0.8, alpha=0.4, label=name)
-    for ax, title in zip(axes, ("RMSE (m)", "absolute relative error", "pixels per bin"), strict=True):
+        if "delta1" in b:  # reports from before it was binned have none
+            axes[2].plot(centres, b["delta1"], marker="o", label=name, color=colour)
+        axes[3].bar(centres, b["n_pixels"], width=np.diff(e) * 0.8, alpha=0.4, label=name)
+    titles = ("RMSE (m)", "absolute relative error", "delta1 (share within 25%)", "pixels per bin")
+    for ax, title in zip(axes, titles, strict=True):
         ax.set_xscale("log")
         ax.set_xlabel("true depth (m)")
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_yscale("log")
-    axes[2].set_yscale("log")
+    axes[2].set_ylim(0, 1)
+    axes[3].set_yscale("log")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=2, fontsize=8)
     with atomic_path(out_png) as tmp:

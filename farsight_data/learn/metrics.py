@@ -116,16 +116,19 @@ class DepthAccumulator:
         return out
 
     def binned(self, edges: np.ndarray) -> dict[str, list[float]]:
-        """RMSE and abs_rel per true-depth bin (for the plots)."""
+        """RMSE, abs_rel and delta1 per true-depth bin (for the plots)."""
         p, g = np.concatenate(self.pred), np.concatenate(self.true)
         idx = np.digitize(g, edges) - 1
-        rmse, rel, count = [], [], []
+        rmse, rel, delta1, count = [], [], [], []
         for b in range(len(edges) - 1):
             m = idx == b
             count.append(int(m.sum()))
             rmse.append(float(np.sqrt(np.mean((p[m] - g[m]) ** 2))) if m.any() else float("nan"))
             rel.append(float(np.mean(np.abs(p[m] - g[m]) / g[m])) if m.any() else float("nan"))
-        return {"edges_m": edges.tolist(), "rmse": rmse, "abs_rel": rel, "n_pixels": count}
+            delta1.append(
+                float(np.mean(np.maximum(p[m] / g[m], g[m] / p[m]) < 1.25)) if m.any() else float("nan")
+            )
+        return {"edges_m": edges.tolist(), "rmse": rmse, "abs_rel": rel, "delta1": delta1, "n_pixels": count}
 
 
 def semantic_metrics(pred: np.ndarray, truth: np.ndarray, classes=(0, 1, 2, 3, 4)) -> dict:
