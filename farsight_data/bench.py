@@ -74,8 +74,9 @@ def _case_pipeline(name: str, work: Path) -> dict:
 
 
 def _case_look(name: str, work: Path) -> dict:
-    """render-trajectory of one style's full city, name STYLE:plain or STYLE:varied (camera heights,
-    a sun and sky per trajectory and haze at 1/km on every frame)."""
+    """render-trajectory of one style's full city, name STYLE:KIND: plain (street level), heights
+    (camera heights 1.5-150 m per trajectory) or varied (those heights, and a sun, sky and haze at
+    1/km per trajectory: the look's cost is varied against heights, at the same poses)."""
     from .render.look import LookConfig
     from .render.procedural import ProceduralCityConfig, generate_city
     from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
@@ -85,12 +86,14 @@ def _case_look(name: str, work: Path) -> dict:
     city_dir = work / f"city-style-{style}"
     if not (city_dir / "city.json").exists():
         generate_city(ProceduralCityConfig(style=style, size_m=2400.0, seed=0, steps=10), city_dir)
-    config = RenderTrajectoryConfig()
-    if kind == "varied":
-        config = RenderTrajectoryConfig(
-            jitter=JitterConfig(height_m=(1.5, 150.0)),
-            look=LookConfig(vary_light=True, haze_per_km=(1.0, 1.0)),
-        )
+    heights = JitterConfig(height_m=(1.5, 150.0))
+    config = {
+        "plain": RenderTrajectoryConfig(),
+        "heights": RenderTrajectoryConfig(jitter=heights),
+        "varied": RenderTrajectoryConfig(
+            jitter=heights, look=LookConfig(vary_light=True, haze_per_km=(1.0, 1.0))
+        ),
+    }[kind]
     t0 = time.perf_counter()
     summary = render_trajectories(
         city_dir,
@@ -794,20 +797,21 @@ TILING_SUBDIVISIONS = (1, 2, 3)  # 4x triangles each: ~1.3M, 5.1M, 20.5M from th
 def _variety_rows(work: Path) -> list[dict]:
     rows = []
     for style in STYLES:
-        plain = _run_one("look", f"{style}:plain", work, cores=1)  # first: builds the city
+        _run_one("look", f"{style}:plain", work, cores=1)  # builds the city; then all run warm
+        plain = _run_one("look", f"{style}:plain", work, cores=1)
+        heights = _run_one("look", f"{style}:heights", work, cores=1)
         varied = _run_one("look", f"{style}:varied", work, cores=1)
-        plain = _run_one("look", f"{style}:plain", work, cores=1)  # again, warm like the varied run
         rows.append(
             {
                 "what": f"render-trajectory on one core, {style} (2.4 km, {plain['triangles']} triangles, "
-                f"{plain['frames']} frames), camera heights 1.5-150 m + light + haze 1/km",
+                f"{plain['frames']} frames), camera heights 1.5-150 m, with a look (sun, sky, haze 1/km)",
                 "figure": f"{varied['fps']:.2f} frames/s",
-                "reference": f"the same city and poses plain (street level, one look, no haze): "
-                f"{plain['fps']:.2f} frames/s",
-                "ratio": varied["fps"] / plain["fps"],
-                "target": ">= 0.9 (the look costs little next to rendering; the poses differ in height)",
+                "reference": f"the same poses without the look {heights['fps']:.2f} frames/s; "
+                f"street level, no look {plain['fps']:.2f} frames/s",
+                "ratio": varied["fps"] / heights["fps"],
+                "target": ">= 0.9 (the look, on the RGB array, costs little next to rendering)",
                 "pipeline": varied,
-                "bare": plain,
+                "bare": {"heights": heights, "plain": plain},
             }
         )
     return rows

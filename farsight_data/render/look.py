@@ -90,33 +90,41 @@ def draw_look(config: LookConfig, rng: np.random.Generator) -> Look | None:
     )
 
 
-def sky_colours(look: Look, rays_world: np.ndarray) -> np.ndarray:
-    """(H, W, 3) float sky colour per pixel: horizon colour at and below the horizon, blending to the
-    zenith colour with the sine of the ray's elevation (square root: a bright band near the horizon)."""
-    up = rays_world[..., 2] / np.linalg.norm(rays_world, axis=-1)
-    t = np.sqrt(np.clip(up, 0.0, 1.0))[..., None]
+def sky_colours(look: Look, up: np.ndarray) -> np.ndarray:
+    """(N, 3) float sky colour of rays whose unit direction has world z component `up` (N,): the
+    horizon colour at and below the horizon, blending to the zenith colour with the sine of the
+    elevation (square root: a bright band near the horizon)."""
+    t = np.sqrt(np.clip(up, 0.0, 1.0))[:, None]
     return np.asarray(look.sky_horizon_rgb) * (1 - t) + np.asarray(look.sky_zenith_rgb) * t
+
+
+def ray_geometry(rays_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) camera-frame pixel rays with z = 1 -> unit rays (H, W, 3) and ray lengths (H, W)
+    (range = depth x length), float32; computed once per camera."""
+    lengths = np.linalg.norm(rays_cam, axis=-1)
+    return (rays_cam / lengths[..., None]).astype(np.float32), lengths.astype(np.float32)
 
 
 def apply_look(
     rgb: np.ndarray,
     depth_m: np.ndarray,
     sky: np.ndarray,
-    rays_cam: np.ndarray,
+    rays: tuple[np.ndarray, np.ndarray],
     cam_to_world: np.ndarray,
     look: Look,
     far_m: float,
 ) -> np.ndarray:
     """The rendered (H, W, 3) uint8 `rgb` under `look`: the (H, W) bool `sky` pixels painted with the
     look's gradient, every other pixel hazed by its range (a surface past the far plane, which has
-    depth 0 but is not sky, by the far plane's). `rays_cam` are the (H, W, 3) camera-frame pixel rays
-    with z = 1."""
-    rays_world = rays_cam @ np.asarray(cam_to_world, dtype=np.float64)[:3, :3].T
-    out = rgb.astype(np.float64)
+    depth 0 but is not sky, by the far plane's). `rays` is ray_geometry(camera's pixel rays)."""
+    unit, lengths = rays
+    out = rgb.astype(np.float32)
     if look.haze_per_km > 0:
-        range_m = np.where(depth_m > 0, depth_m, far_m) * np.linalg.norm(rays_cam, axis=-1)
-        keep = np.exp(-look.haze_per_km / 1000.0 * range_m)[..., None]
-        horizon = np.asarray(look.sky_horizon_rgb) * 255.0
-        out = out * keep + horizon * (1 - keep)
-    out = np.where(sky[..., None], sky_colours(look, rays_world) * 255.0, out)
+        range_m = np.where(depth_m > 0, depth_m, np.float32(far_m)) * lengths
+        keep = np.exp(np.float32(-look.haze_per_km / 1000.0) * range_m)[..., None]
+        horizon = (np.asarray(look.sky_horizon_rgb) * 255.0).astype(np.float32)
+        out = horizon + (out - horizon) * keep
+    if sky.any():
+        up = unit[sky] @ np.asarray(cam_to_world, dtype=np.float32)[2, :3]  # world z of each sky ray
+        out[sky] = sky_colours(look, up) * 255.0
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)

@@ -24,7 +24,14 @@ from ..errors import FarsightError
 from ..executors import cores_available, map_processes, ray_session
 from ..semantics import CLASS_NAMES, SKY, UNKNOWN
 from .camera import Intrinsics
-from .look import DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB, Look, apply_look
+from .look import (
+    DEFAULT_SUN_AZIMUTH_DEG,
+    DEFAULT_SUN_ELEVATION_DEG,
+    DEFAULT_SUN_RGB,
+    Look,
+    apply_look,
+    ray_geometry,
+)
 from .pose_sources import camera_config
 from .renderer import CityRenderer, LabelledMesh, RenderConfig, load_city_meshes
 
@@ -108,12 +115,18 @@ class ShardRenderer:
         self._meshes = meshes if meshes is not None else load_city_meshes(city)
         self._renderer_now: CityRenderer | None = None
         self._ray_cache: dict[Intrinsics, np.ndarray] = {}
+        self._look_cache: dict[Intrinsics, tuple[np.ndarray, np.ndarray]] = {}
         self._encoder = ThreadPoolExecutor(max_workers=1)
 
     def _rays(self, intrinsics: Intrinsics) -> np.ndarray:
         if intrinsics not in self._ray_cache:
             self._ray_cache[intrinsics] = intrinsics.pixel_rays()
         return self._ray_cache[intrinsics]
+
+    def _look_rays(self, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+        if intrinsics not in self._look_cache:
+            self._look_cache[intrinsics] = ray_geometry(self._rays(intrinsics))
+        return self._look_cache[intrinsics]
 
     def _renderer(self, camera: Intrinsics | None) -> tuple[CityRenderer, RenderConfig]:
         """The renderer of one camera. One at a time: two pyrender EGL contexts in one process break
@@ -150,7 +163,8 @@ class ShardRenderer:
             if photo is None:
                 meta["rgb_source"] = "render"
                 if look is not None:
-                    rgb = apply_look(rgb, depth, sem == SKY, self._rays(rc.intrinsics), pose, look, rc.far_m)
+                    rays = self._look_rays(rc.intrinsics)
+                    rgb = apply_look(rgb, depth, sem == SKY, rays, pose, look, rc.far_m)
                     meta["look"] = look.to_json()
             else:
                 rgb = _read_photo(photo, rc)
