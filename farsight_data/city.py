@@ -36,19 +36,26 @@ class Seed:
 
 @dataclass(frozen=True)
 class TrajectorySpec:
-    """A camera path from one seed to another in a fixed number of steps."""
+    """A camera path from one seed to another in a fixed number of steps, straight, or through the
+    `via` seeds in order (turning at each: the steps spread over the path's length)."""
 
     start: str
     end: str
     steps: int = 100
     height_m: float = 1.7
+    via: tuple[str, ...] = ()
+
+    @property
+    def seeds(self) -> tuple[str, ...]:
+        return (self.start, *self.via, self.end)
 
     @property
     def name(self) -> str:
-        return f"{self.start}-{self.end}"
+        return "-".join(self.seeds)
 
     def to_json(self) -> dict[str, Any]:
-        return {"from": self.start, "to": self.end, "steps": self.steps, "height_m": self.height_m}
+        out = {"from": self.start, "to": self.end, "steps": self.steps, "height_m": self.height_m}
+        return out | ({"via": list(self.via)} if self.via else {})
 
 
 @dataclass(frozen=True)
@@ -124,8 +131,13 @@ def load_city(directory: Path) -> City:
                 raise FarsightError(
                     f"{where}: trajectory {i} field '{key}' names unknown seed {t.get(key)!r}"
                 )
+        via = t.get("via", [])
+        if not isinstance(via, list) or any(v not in seeds for v in via):
+            raise FarsightError(f"{where}: trajectory {i} field 'via' must list known seeds, got {via!r}")
         trajectories.append(
-            TrajectorySpec(t["from"], t["to"], int(t.get("steps", 100)), float(t.get("height_m", 1.7)))
+            TrajectorySpec(
+                t["from"], t["to"], int(t.get("steps", 100)), float(t.get("height_m", 1.7)), tuple(via)
+            )
         )
     return City(
         directory=directory,

@@ -73,6 +73,11 @@ def procedural_city(out_dir: Path, seed: int, style: str, size_m: float, steps: 
 @click.option("--city", "city_dir", required=True, type=click.Path(path_type=Path), help="City directory.")
 @click.option("--from", "start", help="Seed the trajectory starts at.")
 @click.option("--to", "end", help="Seed the trajectory goes towards (not included).")
+@click.option(
+    "--via",
+    multiple=True,
+    help="Seed the trajectory passes through on the way, turning there (repeat, in order).",
+)
 @click.option("--all", "all_", is_flag=True, help="Render every trajectory listed in city.json.")
 @click.option("--steps", type=int, help="Frames per trajectory (default: the city's, or 100).")
 @click.option("--height-m", type=float, help="Camera height above the ground (default: the city's, or 1.7).")
@@ -169,6 +174,7 @@ def render_trajectory(
     city_dir,
     start,
     end,
+    via,
     all_,
     steps,
     height_m,
@@ -218,7 +224,7 @@ def render_trajectory(
             raise FarsightError("--source-frames and --poses take no --all/--from/--to/--steps/--height-m")
         source, specs = PoseSource(source_frames, poses_file), ()
     else:
-        specs = resolve_trajectories(city, start, end, steps, height_m, all_)
+        specs = resolve_trajectories(city, start, end, steps, height_m, all_, tuple(via))
     config = RenderTrajectoryConfig(
         render=RenderConfig(near_m=near_m, far_m=far_m, gl=gl, tile_m=tile_m),
         jitter=JitterConfig(yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg, height_m=height_range_m),

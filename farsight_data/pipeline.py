@@ -317,15 +317,15 @@ def _report_name(m: ModelStep, inputs: str | None) -> str:
 
 def _trajectories(city_dir: Path, steps: int, frames: int | None):
     """The city's trajectories with `steps` frames each, or `frames` in all spread over them."""
-    from .city import TrajectorySpec, load_city
+    from dataclasses import replace
+
+    from .city import load_city
 
     city = load_city(city_dir)
     if not city.trajectories:
         raise FarsightError(f"city {city_dir} lists no trajectories to render")
     counts = spread_frames(frames, len(city.trajectories)) if frames else [steps] * len(city.trajectories)
-    return tuple(
-        TrajectorySpec(t.start, t.end, n, t.height_m) for t, n in zip(city.trajectories, counts, strict=True)
-    )
+    return tuple(replace(t, steps=n) for t, n in zip(city.trajectories, counts, strict=True))
 
 
 def _build_inputs_key(c: CityStep) -> list[str]:

@@ -123,3 +123,61 @@ def test_the_default_look_is_the_flat_sky():
     assert draw_look(LookConfig(), np.random.default_rng(0)) is None
     fixed = draw_look(LookConfig(haze_per_km=(1.0, 1.0)), np.random.default_rng(0))
     assert fixed.sky_horizon_rgb == fixed.sky_zenith_rgb == SKY_RGB and fixed.haze_per_km == 1.0
+
+
+def test_a_trajectory_through_a_via_seed_turns_there(tiny_city, tmp_path):
+    from click.testing import CliRunner
+
+    from farsight_data.cli import main
+
+    city = load_city(tiny_city)
+    probe = GroundProbe(city, load_city_meshes(city))
+    spec = TrajectorySpec("west", "north", 12, 1.7, via=("center",))
+    assert spec.name == "west-center-north" and spec.to_json()["via"] == ["center"]
+    poses = trajectory_poses(city, spec, probe, 0)
+    w, c, n = (np.asarray(city.seeds[s].world)[:2] for s in ("west", "center", "north"))
+    xy = poses[:, :2, 3]
+    forward = poses[:, :3, 2]  # OpenCV: the camera looks along +z
+    first, second = np.linalg.norm(c - w), np.linalg.norm(n - c)
+    on_first = int(np.ceil(12 * first / (first + second)))  # steps spread by length
+    assert np.allclose(xy[0], w)
+    for i in range(12):
+        a, b = (w, c) if i < on_first else (c, n)
+        # on its leg, heading along it
+        t = np.dot(xy[i] - a, b - a) / np.dot(b - a, b - a)
+        assert -1e-9 <= t <= 1 and np.allclose(a + t * (b - a), xy[i], atol=1e-6)
+        assert np.allclose(forward[i, :2] / np.linalg.norm(forward[i, :2]), (b - a) / np.linalg.norm(b - a))
+    assert np.allclose(poses[:, 2, 3] - probe.heights(xy), 1.7)
+    # a two-seed trajectory is unchanged by the polyline code (bytes of old datasets stay)
+    straight = trajectory_poses(city, TrajectorySpec("west", "center", 5, 1.7), probe, 0)
+    t = np.arange(5) / 5
+    assert np.array_equal(straight[:, :2, 3], w + t[:, None] * (c - w))
+    out = tmp_path / "corner"
+    args = [
+        "render-trajectory",
+        "--city",
+        str(tiny_city),
+        "--from",
+        "west",
+        "--via",
+        "center",
+        "--to",
+        "north",
+    ]
+    result = CliRunner().invoke(main, [*args, "--steps", "4", "--out", str(out), "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    keys = DatasetReader(out).keys()
+    assert len(keys) == 4 and all("-west-center-north-" in k for k in keys)
+    again = [
+        "render-trajectory",
+        "--city",
+        str(tiny_city),
+        "--from",
+        "west",
+        "--via",
+        "west",
+        "--to",
+        "north",
+    ]
+    bad = CliRunner().invoke(main, [*again, "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "two consecutive seeds are the same" in bad.output

@@ -47,6 +47,7 @@ def test_a_good_file_loads(tmp_path):
     assert s.city == "t" and list(s.seeds) == ["a", "b"]
     assert s.seeds["a"].location == "model" and s.seeds["b"].location == "frame"
     assert s.trajectories[0].steps == 10 and s.trajectories[0].height_m == 1.7
+    assert s.trajectories[0].via == () and s.trajectories[0].name == "a-b"
     assert np.isclose(s.world("b")[1], 111.0, atol=0.5)  # 0.001 degree of latitude ~ 111 m north
 
 
@@ -72,6 +73,8 @@ def test_a_good_file_loads(tmp_path):
             "two different frames",
         ),
         (('to = "b"', 'to = "c"'), "trajectory 0: field 'to' names unknown seed 'c'"),
+        (('to = "b"', 'to = "b"\nvia = ["c"]'), "trajectory 0: field 'via' must be a list of known seeds"),
+        (('to = "b"', 'to = "b"\nvia = ["b"]'), "two consecutive seeds of the path are the same seed"),
         (("steps = 10", "steps = 0"), "trajectory 0: field 'steps' must be an integer >= 1"),
         (("lat = 41.001\n", ""), "seed 'b': field 'lat' is missing"),
         (('name = "a"\nlat', 'name = "a"\nlatt = 1.0\nlat'), "seed 'a': unknown field(s) latt"),

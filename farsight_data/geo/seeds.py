@@ -40,7 +40,7 @@ from ..untrusted import check_relative_name
 from .geodesy import GeoPoint, geodetic_to_enu
 
 SEED_KEYS = {"name", "lat", "lon", "alt", "enu", "model", "frame", "pixels"}
-TRAJECTORY_KEYS = {"from", "to", "steps", "height_m"}
+TRAJECTORY_KEYS = {"from", "to", "via", "steps", "height_m"}
 TOP_KEYS = {"city", "origin", "seeds", "trajectories"}
 
 
@@ -204,15 +204,19 @@ def _trajectory(c: _Checker, raw: Any, index: int, names: set[str]) -> Trajector
             c.fail(
                 what, f"field '{key}' names unknown seed {raw[key]!r}; seeds are {', '.join(sorted(names))}"
             )
-    if raw["from"] == raw["to"]:
-        c.fail(what, "fields 'from' and 'to' name the same seed")
+    via = raw.get("via", [])
+    if not isinstance(via, list) or any(v not in names for v in via):
+        c.fail(what, f"field 'via' must be a list of known seeds, got {via!r}")
+    path = [raw["from"], *via, raw["to"]]
+    if any(a == b for a, b in zip(path, path[1:], strict=False)):
+        c.fail(what, "two consecutive seeds of the path are the same seed")
     steps = raw.get("steps", 100)
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         c.fail(what, f"field 'steps' must be an integer >= 1, got {steps!r}")
     height = c.number(raw.get("height_m", 1.7), what, "height_m")
     if height <= 0:
         c.fail(what, f"field 'height_m' must be positive, got {height}")
-    return TrajectorySpec(raw["from"], raw["to"], steps, height)
+    return TrajectorySpec(raw["from"], raw["to"], steps, height, tuple(via))
 
 
 def load_seeds(path: Path) -> SeedsFile:

@@ -19,7 +19,7 @@ import hashlib
 import logging
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -160,11 +160,20 @@ class RenderSummary:
 
 
 def resolve_trajectories(
-    city: City, start: str | None, end: str | None, steps: int | None, height_m: float | None, all_: bool
+    city: City,
+    start: str | None,
+    end: str | None,
+    steps: int | None,
+    height_m: float | None,
+    all_: bool,
+    via: tuple[str, ...] = (),
 ) -> tuple[TrajectorySpec, ...]:
-    """The trajectories a request names: one (--from/--to) or all of the city's, with overrides."""
+    """The trajectories a request names: one (--from [--via ...] --to) or all of the city's, with
+    overrides."""
     if all_ == (start is not None or end is not None):
         raise FarsightError("give either --from and --to, or --all")
+    if all_ and via:
+        raise FarsightError("--via goes with --from and --to, not --all")
     if steps is not None and steps < 1:
         raise FarsightError(f"--steps must be >= 1, got {steps}")
     if all_:
@@ -174,21 +183,23 @@ def resolve_trajectories(
     else:
         if start is None or end is None:
             raise FarsightError("--from and --to go together")
-        for name in (start, end):
+        path = (start, *via, end)
+        if any(a == b for a, b in zip(path, path[1:], strict=False)):
+            raise FarsightError(f"trajectory {'-'.join(path)}: two consecutive seeds are the same")
+        for name in path:
             if name not in city.seeds:
                 raise FarsightError(
                     f"unknown seed {name!r}; city {city.name} has: {', '.join(sorted(city.seeds))}"
                 )
-        known = {(t.start, t.end): t for t in city.trajectories}
-        specs = [known.get((start, end), TrajectorySpec(start, end))]
+        known = {t.seeds: t for t in city.trajectories}
+        specs = [known.get(path, TrajectorySpec(start, end, via=tuple(via)))]
     out = []
     for t in specs:
         out.append(
-            TrajectorySpec(
-                t.start,
-                t.end,
-                steps if steps is not None else t.steps,
-                height_m if height_m is not None else t.height_m,
+            replace(
+                t,
+                steps=steps if steps is not None else t.steps,
+                height_m=height_m if height_m is not None else t.height_m,
             )
         )
     return tuple(out)
@@ -348,8 +359,8 @@ def render_trajectories(
             pose_set = poses_file_set(source.poses_file, config.render.intrinsics)
     trajectories = trajectories if trajectories is not None else city.trajectories
     for t in trajectories:
-        check_key_part(t.start, "seed name")
-        check_key_part(t.end, "seed name")
+        for seed in t.seeds:
+            check_key_part(seed, "seed name")
     units = (
         [_Unit(t.name, t.steps) for t in trajectories]
         if pose_set is None

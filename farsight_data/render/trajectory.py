@@ -141,22 +141,21 @@ def trajectory_poses(
     """(steps, 4, 4) OpenCV cam_to_world poses in world metres."""
     if spec.steps < 1:
         raise FarsightError(f"trajectory {spec.name}: steps must be >= 1, got {spec.steps}")
-    for name in (spec.start, spec.end):
+    for name in spec.seeds:
         if name not in city.seeds:
             raise FarsightError(
                 f"unknown seed {name!r} in city {city.name}; seeds are: {', '.join(sorted(city.seeds))}"
             )
-    a = np.asarray(city.seeds[spec.start].world)
-    b = np.asarray(city.seeds[spec.end].world)
-    if np.linalg.norm((b - a)[:2]) < 1e-6:
-        raise FarsightError(f"trajectory {spec.name}: the two seeds are at the same place")
-    for name, p in ((spec.start, a), (spec.end, b)):
+    points = [np.asarray(city.seeds[n].world) for n in spec.seeds]
+    for p, q in zip(points, points[1:], strict=False):
+        if np.linalg.norm((q - p)[:2]) < 1e-6:
+            raise FarsightError(f"trajectory {spec.name}: two consecutive seeds are at the same place")
+    for name, p in zip(spec.seeds, points, strict=True):
         if np.isnan(probe.heights(p[None, :2]))[0]:
             raise FarsightError(
                 f"seed {name!r} is outside the mesh: no ground under ({p[0]:.1f}, {p[1]:.1f})"
             )
-    t = np.arange(spec.steps) / spec.steps
-    xy = a[:2] + t[:, None] * (b - a)[:2]
+    xy, heading = _path(points, spec.steps)
     ground = probe.heights(xy)
     missing = np.flatnonzero(np.isnan(ground))
     if len(missing):
@@ -164,7 +163,6 @@ def trajectory_poses(
             f"trajectory {spec.name}: no ground under step {missing[0]} at ({xy[missing[0], 0]:.1f}, "
             f"{xy[missing[0], 1]:.1f}); the path leaves the mesh"
         )
-    heading = np.arctan2(*(b - a)[1::-1])
     rng = np.random.default_rng(trajectory_seed(seed, city.name, spec.name))
     yaw = heading + np.radians(jitter.yaw_deg) * rng.standard_normal(spec.steps)
     pitch = np.radians(jitter.pitch_deg) * rng.standard_normal(spec.steps)
@@ -174,6 +172,26 @@ def trajectory_poses(
         height = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
     positions = np.column_stack([xy, ground + height])
     return np.stack([look_pose(p, y, q) for p, y, q in zip(positions, yaw, pitch, strict=True)])
+
+
+def _path(points: list[np.ndarray], steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, 2) positions and (steps,) headings along the polyline through `points`: steps spread
+    evenly over its length from the first point (the last not included), each step heading along
+    its own segment (so the camera turns at a via seed)."""
+    a, b = points[0], points[-1]
+    if len(points) == 2:  # one straight segment, computed exactly as it always was
+        t = np.arange(steps) / steps
+        return a[:2] + t[:, None] * (b - a)[:2], np.full(steps, np.arctan2(*(b - a)[1::-1]))
+    legs = np.array([np.linalg.norm((q - p)[:2]) for p, q in zip(points, points[1:], strict=False)])
+    starts = np.concatenate([[0.0], np.cumsum(legs)[:-1]])
+    s = np.arange(steps) / steps * legs.sum()
+    leg = np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(legs) - 1)
+    xy, heading = np.empty((steps, 2)), np.empty(steps)
+    for i, k in enumerate(leg):
+        p, q = points[k], points[k + 1]
+        xy[i] = p[:2] + (s[i] - starts[k]) / legs[k] * (q - p)[:2]
+        heading[i] = np.arctan2(*(q - p)[1::-1])
+    return xy, heading
 
 
 def orbit_poses(
