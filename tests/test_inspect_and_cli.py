@@ -104,3 +104,14 @@ def test_auto_backend_falls_back_to_osmesa_when_egl_fails(tiny_city, tmp_path):
     assert done.returncode == 0, done.stderr
     assert "falling back to OSMesa" in done.stderr
     assert DatasetReader(tmp_path / "auto").info["shards"][0]["opengl"]["platform"] == "osmesa"
+
+
+def test_the_variety_figure_by_hand():
+    from farsight_data.dataset.inspect import template_abs_rel
+
+    a = np.array([[1.0, 2.0], [3.0, 4.0]], np.float32)
+    b = np.array([[3.0, 2.0], [1.0, 0.0]], np.float32)  # 0: no depth there
+    # template: medians [[2, 2], [2, 4]] (the last pixel from a alone)
+    # a: |2-1|/1, 0, |2-3|/3, 0 -> 1/3; b: 1/3, 0, 1 (three valid pixels) -> 4/9
+    assert np.isclose(template_abs_rel([a, b]), (1 / 3 + 4 / 9) / 2)
+    assert template_abs_rel([a, a]) == 0.0 and template_abs_rel([a, np.zeros((3, 3))]) is None
