@@ -54,14 +54,24 @@ def main(verbose: bool) -> None:
 @click.option(
     "--steps", default=100, show_default=True, help="Steps of each trajectory recorded in city.json."
 )
+@click.option(
+    "--terrain-m",
+    default=0.0,
+    show_default=True,
+    help="Relief of rolling hills under the city, metres (0: flat); streets follow them.",
+)
 @click.option("--overwrite", is_flag=True, help="Replace an existing directory.")
 @_user_errors
-def procedural_city(out_dir: Path, seed: int, style: str, size_m: float, steps: int, overwrite: bool) -> None:
+def procedural_city(
+    out_dir: Path, seed: int, style: str, size_m: float, steps: int, terrain_m: float, overwrite: bool
+) -> None:
     """Build a textured, labelled procedural city directory (mesh.glb + city.json)."""
     from .render.procedural import ProceduralCityConfig, generate_city
 
     city = generate_city(
-        ProceduralCityConfig(style=style, size_m=size_m, seed=seed, steps=steps), out_dir, overwrite
+        ProceduralCityConfig(style=style, size_m=size_m, seed=seed, steps=steps, terrain_m=terrain_m),
+        out_dir,
+        overwrite,
     )
     click.echo(
         f"city {city.name}: {city.provenance['triangles']} triangles, seeds {', '.join(city.seeds)}, "

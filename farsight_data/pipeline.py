@@ -34,6 +34,8 @@ class CityStep:
     style: str = "highrise"
     size_m: float = 300.0
     seed: int = 0
+    terrain_m: float = 0.0
+    """procedural: relief of rolling hills under the city (0: flat)"""
     frames: int | None = None
     """frames rendered in this city, spread evenly over its trajectories (default: render.steps each)"""
     dir: str | None = None
@@ -229,7 +231,12 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
         else:
             ck = _key("city", to_dict(c))
             cfg = ProceduralCityConfig(
-                style=c.style, size_m=c.size_m, seed=c.seed, steps=recipe.render.steps, name=c.name
+                style=c.style,
+                size_m=c.size_m,
+                seed=c.seed,
+                steps=recipe.render.steps,
+                terrain_m=c.terrain_m,
+                name=c.name,
             )
             steps.append(
                 Step(

@@ -81,3 +81,68 @@ def test_bad_generator_input(tmp_path):
     with pytest.raises(FarsightError, match="not empty"):
         generate_city(ProceduralCityConfig(size_m=300), tmp_path / "full")
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
+
+
+def test_terrain_hills_under_a_city_and_cameras_on_them(tmp_path):
+    from farsight_data.render.procedural import Terrain, _Layout
+    from farsight_data.render.trajectory import GroundProbe, JitterConfig, trajectory_poses
+
+    config = ProceduralCityConfig(style="garden", size_m=600.0, seed=2, steps=6, terrain_m=30.0)
+    city = load_city(generate_city(config, tmp_path / "hills").directory)
+    # the terrain the generator drew, from its own seed stream
+    cuts = _Layout(STYLES["garden"], 600.0, np.random.default_rng(0)).grid_lines()
+    terrain = Terrain.hills(cuts, 30.0, np.random.default_rng(np.random.SeedSequence(2).spawn(3)[2]))
+    assert np.isclose(np.ptp(terrain.heights), 30.0)
+    meshes = load_city_meshes(city)
+    for m in meshes:
+        v = np.asarray(m.mesh.vertices)
+        under = terrain.at(v[:, :2])
+        if m.class_id == GROUND:
+            assert np.allclose(v[:, 2], under, atol=1e-6)  # the streets follow the hills
+    for seed in city.seeds.values():
+        assert np.isclose(seed.world[2], terrain.at(np.array(seed.world[:2]))[0])
+    probe = GroundProbe(city, meshes)
+    rises = []
+    for spec in city.trajectories:
+        for jitter in (JitterConfig(), JitterConfig(height_m=(1.5, 150.0))):
+            poses = trajectory_poses(city, spec, probe, 0, jitter)
+            ground = terrain.at(poses[:, :2, 3])
+            above = poses[:, 2, 3] - ground
+            assert np.all(above > 1.4)  # no camera below (or in) the ground
+            assert np.allclose(above, above[0], atol=0.01)  # its height above the slope, to 1 cm
+        rises.append(np.ptp(ground))
+    assert max(rises) > 3.0  # the trajectories do climb
+    with pytest.raises(FarsightError, match="terrain_m must be >= 0"):
+        generate_city(ProceduralCityConfig(style="garden", size_m=600.0, terrain_m=-1.0), tmp_path / "bad")
+
+
+def test_terrain_draws_do_not_change_a_flat_city():
+    # the terrain's seed stream is a third child: the layout's and textures' stay the first two
+    a, b = np.random.SeedSequence(7).spawn(2), np.random.SeedSequence(7).spawn(3)[:2]
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(np.random.default_rng(x).random(4), np.random.default_rng(y).random(4))
+
+
+def test_drape_stands_each_object_on_the_lowest_ground_under_it():
+    from farsight_data.render.procedural import MeshBuilder, Terrain
+
+    cuts = np.array([-50.0, 0.0, 50.0])
+    slope = Terrain(cuts, np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 5.0], [10.0, 10.0, 10.0]]))  # +0.1 per m in x
+    assert np.allclose(slope.at(np.array([[-50, 7], [25, -3], [50, 50]])), [0.0, 7.5, 10.0])
+    b = MeshBuilder()
+    b.add_quads(
+        "ground_road",
+        np.array([[[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]]], float),
+        np.zeros((1, 4, 2)),
+    )
+    b.add_prism(
+        "object_metal", "object_metal", np.array([[10.0, 0], [20, 0], [20, 10], [10, 10]]), 0.0, 6.0, (1, 1)
+    )
+    b.drape(slope)
+    ground = b._parts["ground_road"][0][0]
+    assert np.allclose(ground[:, 2], [0.0, 10.0, 10.0, 0.0])
+    walls, roof = (v for v, _, _ in b._parts["object_metal"])
+    bottom = walls[np.isclose(walls[:, 2], walls[:, 2].min())]
+    # the whole prism rose by the ground at its downhill edge (x = 10: 6 m): no corner floats
+    assert np.isclose(walls[:, 2].min(), 6.0) and np.isclose(roof[:, 2].max(), 12.0)
+    assert np.all(bottom[:, 2] <= slope.at(bottom[:, :2]) + 1e-9)

@@ -195,6 +195,9 @@ class ProceduralCityConfig:
     """steps of each trajectory written into city.json"""
     height_m: float = 1.7
     """camera height above the ground for the trajectories in city.json"""
+    terrain_m: float = 0.0
+    """relief of rolling hills under the city (0: flat ground, the default): streets follow the
+    terrain, every building, tree and car stands on the lowest ground under its footprint"""
     name: str | None = None
     """city name; default '<style>'"""
 
@@ -248,6 +251,18 @@ class MeshBuilder:
         top = np.column_stack([polygon, np.full(n, z1)])
         fan = np.column_stack([np.zeros(n - 2, int), np.arange(1, n - 1), np.arange(2, n)])
         self.add(roof, top, fan, polygon / roof_tile)
+
+    def drape(self, terrain: Terrain) -> None:
+        """Put everything on `terrain`: ground vertices (grid points) take its height, every other
+        part (one building's walls or roof, a trunk, a car body) is lifted whole by the lowest
+        ground under its vertices, so nothing floats above a slope."""
+        for material, parts in self._parts.items():
+            ground = MATERIAL_CLASSES[material] == sem.GROUND
+            for i, (v, f, uv) in enumerate(parts):
+                h = terrain.at(v[:, :2])
+                v = v.copy()
+                v[:, 2] += h if ground else h.min()
+                parts[i] = (v, f, uv)
 
     def triangle_count(self) -> int:
         return sum(len(f) for parts in self._parts.values() for _, f, _ in parts)
@@ -304,6 +319,50 @@ def _material_images(rng: np.random.Generator) -> dict[str, np.ndarray]:
     return images
 
 
+@dataclass(frozen=True)
+class Terrain:
+    """Rolling hills under a procedural city: heights at the ground grid's points (the same cut
+    lines on both axes), piecewise linear over each cell's two triangles (0-1-2 and 0-2-3, as the
+    ground quads are split), so `at` is exactly the ground mesh's height."""
+
+    cuts: np.ndarray
+    """(n,) sorted grid lines, metres (both axes)"""
+    heights: np.ndarray
+    """(n, n) height at (cuts[i], cuts[j])"""
+
+    @classmethod
+    def hills(cls, cuts: np.ndarray, relief_m: float, rng: np.random.Generator) -> Terrain:
+        """Three sinusoidal swells, wavelengths 500-1500 m in random directions, scaled to span
+        `relief_m` over the grid, lowest point at 0."""
+        x, y = np.meshgrid(cuts, cuts, indexing="ij")
+        z = np.zeros_like(x)
+        for _ in range(3):
+            angle, wavelength, phase = (
+                rng.uniform(0, np.pi),
+                rng.uniform(500, 1500),
+                rng.uniform(0, 2 * np.pi),
+            )
+            z += np.sin(2 * np.pi * (x * np.cos(angle) + y * np.sin(angle)) / wavelength + phase)
+        span = np.ptp(z)
+        z = (z - z.min()) * (relief_m / span if span > 0 else 0.0)
+        return cls(np.asarray(cuts, np.float64), z)
+
+    def at(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) ground height under (N, 2) points (clamped to the grid)."""
+        xy = np.atleast_2d(np.asarray(xy, np.float64))
+        c = self.cuts
+        i = np.clip(np.searchsorted(c, xy[:, 0], side="right") - 1, 0, len(c) - 2)
+        j = np.clip(np.searchsorted(c, xy[:, 1], side="right") - 1, 0, len(c) - 2)
+        u = np.clip((xy[:, 0] - c[i]) / (c[i + 1] - c[i]), 0, 1)
+        v = np.clip((xy[:, 1] - c[j]) / (c[j + 1] - c[j]), 0, 1)
+        h = self.heights
+        z00, z10, z11, z01 = h[i, j], h[i + 1, j], h[i + 1, j + 1], h[i, j + 1]
+        # corners 0 (x0,y0), 1 (x1,y0), 2 (x1,y1), 3 (x0,y1); triangle 0-1-2 where u >= v
+        lower = z00 + u * (z10 - z00) + v * (z11 - z10)
+        upper = z00 + v * (z01 - z00) + u * (z11 - z01)
+        return np.where(u >= v, lower, upper)
+
+
 def _breakpoints(edges: list[float], half: float) -> np.ndarray:
     """Sorted cut positions on one axis: street and sidewalk edges, then split to <= MAX_CELL_M."""
     cuts = np.unique(np.clip(np.array(edges + [-half, half]), -half, half))
@@ -354,10 +413,15 @@ class _Layout:
         edges = [-self.half] + [e for c in self.streets for e in (c - w - sw, c + w + sw)] + [self.half]
         return [(a, b) for a, b in zip(edges[0::2], edges[1::2], strict=True) if b - a > 12.0]
 
+    def grid_lines(self) -> np.ndarray:
+        """The ground grid's cut lines (the same on both axes): street and sidewalk edges, split
+        into cells of at most MAX_CELL_M."""
+        roads, walks = self._bands()
+        return _breakpoints([e for band in roads + walks for e in band], self.half)
+
     def ground(self, park_blocks: set[tuple[int, int]]) -> None:
         roads, walks = self._bands()
-        edges = [e for band in roads + walks for e in band]
-        cuts = _breakpoints(edges, self.half)
+        cuts = self.grid_lines()
         cx = 0.5 * (cuts[:-1] + cuts[1:])
 
         def in_bands(v: np.ndarray, bands) -> np.ndarray:
@@ -612,7 +676,10 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
         raise FarsightError(f"{out_dir} exists and is not empty (use --overwrite to replace it)")
     style = STYLES[config.style]
     seeds_xy = seed_layout(style, config.size_m)
-    layout_seq, texture_seq = np.random.SeedSequence(config.seed).spawn(2)
+    if config.terrain_m < 0:
+        raise FarsightError(f"terrain_m must be >= 0, got {config.terrain_m}")
+    # a third child for the terrain: the first two (and so every flat city) stay what they were
+    layout_seq, texture_seq, terrain_seq = np.random.SeedSequence(config.seed).spawn(3)
     layout = _Layout(style, config.size_m, np.random.default_rng(layout_seq))
     rng = layout.rng
     n_blocks = len(layout.blocks())
@@ -622,6 +689,10 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
     layout.ground(park_blocks)
     layout.buildings(park_blocks)
     layout.street_furniture()
+    terrain = None
+    if config.terrain_m > 0:
+        terrain = Terrain.hills(layout.grid_lines(), config.terrain_m, np.random.default_rng(terrain_seq))
+        layout.builder.drape(terrain)
     images = _material_images(np.random.default_rng(texture_seq))
     scene = layout.builder.build(images)
     n_tris = layout.builder.triangle_count()
@@ -630,6 +701,8 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
     origin = GeoPoint(*style.geo_origin)
     names = list(seeds_xy)
     world = np.array([[*seeds_xy[n], 0.0] for n in names])
+    if terrain is not None:
+        world[:, 2] = terrain.at(world[:, :2])
     geo = enu_to_geodetic(world, origin)
     seeds = {
         n: Seed(
