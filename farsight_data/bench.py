@@ -195,7 +195,6 @@ def _case_bare(name: str, work: Path) -> dict:
     """The bare reference: pyrender's two passes (colour+depth, labels) over the same scene and poses,
     nothing else. Setup (mesh load and upload) is timed apart."""
     from .city import load_city
-    from .render.camera import opencv_to_opengl
     from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
     from .render.trajectory import GroundProbe, trajectory_poses
 
@@ -206,13 +205,10 @@ def _case_bare(name: str, work: Path) -> dict:
     setup = time.perf_counter() - t0
     probe = GroundProbe(city, meshes)
     poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
-    flags = renderer._pyrender.RenderFlags
-    offscreen, scene, node = renderer._offscreen, renderer.scene, renderer._camera_node
     t0 = time.perf_counter()
     for pose in poses:
-        scene.set_pose(node, opencv_to_opengl(pose))
-        offscreen.render(scene, flags=flags.NONE)
-        offscreen.render(scene, flags=flags.SEG, seg_node_map=renderer.seg_node_map)
+        renderer.set_camera(pose)
+        renderer.plain_pass(labels=True)
     seconds = time.perf_counter() - t0
     return {
         "frames": len(poses),
@@ -230,7 +226,6 @@ def _case_depth_cost(name: str, work: Path) -> dict:
     """Cost of the precise depth: RGB pass + precise depth pass vs. pyrender's plain RGB+depth pass,
     per frame, interleaved over the same poses so that both see the same machine load."""
     from .city import load_city
-    from .render.camera import opencv_to_opengl
     from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
     from .render.trajectory import GroundProbe, trajectory_poses
 
@@ -239,17 +234,14 @@ def _case_depth_cost(name: str, work: Path) -> dict:
     renderer = CityRenderer(city, RenderConfig(), meshes)
     probe = GroundProbe(city, meshes)
     poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
-    flags = renderer._pyrender.RenderFlags
-    offscreen, scene, node = renderer._offscreen, renderer.scene, renderer._camera_node
     plain = precise = 0.0
     for _ in range(2):
         for pose in poses:
-            gl = opencv_to_opengl(pose)
-            scene.set_pose(node, gl)
+            gl = renderer.set_camera(pose)
             t0 = time.perf_counter()
-            offscreen.render(scene, flags=flags.NONE)
+            renderer.plain_pass()
             t1 = time.perf_counter()
-            offscreen.render_eye_depth(scene, gl)
+            renderer.eye_depth_pass(gl)
             t2 = time.perf_counter()
             plain += t1 - t0
             precise += t2 - t1

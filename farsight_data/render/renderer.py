@@ -270,8 +270,7 @@ class CityRenderer:
     def render(self, cam_to_world: np.ndarray) -> Frame:
         """Render one frame from an OpenCV (4, 4) `cam_to_world` in world metres."""
         flags = self._pyrender.RenderFlags
-        pose_gl = opencv_to_opengl(cam_to_world)
-        self.scene.set_pose(self._camera_node, pose_gl)
+        pose_gl = self.set_camera(cam_to_world)
         if self._culler is not None:
             visible = self._culler.visible(np.asarray(cam_to_world, dtype=np.float64))
             for pm, shown in zip(self._tile_meshes, visible, strict=True):
@@ -290,6 +289,24 @@ class CityRenderer:
         return Frame(
             rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg[..., 0])
         )
+
+    # the bare references the benchmarks time render() against: pyrender's own passes, this scene
+    def set_camera(self, cam_to_world: np.ndarray) -> np.ndarray:
+        """Move the camera to an OpenCV `cam_to_world`; returns the OpenGL pose."""
+        pose_gl = opencv_to_opengl(cam_to_world)
+        self.scene.set_pose(self._camera_node, pose_gl)
+        return pose_gl
+
+    def plain_pass(self, labels: bool = False) -> None:
+        """pyrender's colour + 24-bit depth pass (and its label pass), nothing kept."""
+        flags = self._pyrender.RenderFlags
+        self._offscreen.render(self.scene, flags=flags.NONE)
+        if labels:
+            self._offscreen.render(self.scene, flags=flags.SEG, seg_node_map=self.seg_node_map)
+
+    def eye_depth_pass(self, pose_gl: np.ndarray) -> None:
+        """The precise depth pass alone (render()'s float32 eye-space z), nothing kept."""
+        self._offscreen.render_eye_depth(self.scene, pose_gl)
 
     def set_sun(self, azimuth_deg: float, elevation_deg: float, rgb) -> None:
         """Move the sun (azimuth from +x towards +y, elevation above the horizon) and set its colour;
