@@ -12,7 +12,6 @@ import json
 import shlex
 import sys
 import warnings
-import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -26,17 +25,6 @@ BASELINES = ("median", "pixel-median", "ground-plane")
 DEPTH_BIN_EDGES_M = np.geomspace(1.0, 1000.0, 16)
 
 
-INPUT_SETS = {
-    "rgb": ("rgb",),
-    "rgb,sem": ("rgb", "sem"),
-    "rgb,sparse-depth": ("rgb", "sparse-depth"),
-    "rgb,sem,sparse-depth": ("rgb", "sem", "sparse-depth"),
-    "rgb,partial-sem": ("rgb", "partial-sem"),
-    "rgb,noisy-sparse-depth": ("rgb", "noisy-sparse-depth"),
-}
-SPARSE_DEPTH_NOISE = 0.05  # relative standard deviation of "noisy-sparse-depth" (visual-odometry-like)
-
-
 def _run_predictor(run_dir: Path, inputs: str | None = None):
     import torch
 
@@ -46,25 +34,20 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
     model = load_run_model(run_dir)
     size = tuple(cfg["size"])
     if inputs is not None:
+        from ..models.mae import INPUT_SETS
+
         if inputs not in INPUT_SETS:
             raise FarsightError(f"--inputs {inputs!r}: choose one of {', '.join(INPUT_SETS)}")
-        if not hasattr(model, "predict"):
+        if not model.takes_partial_inputs:
             raise FarsightError(f"--inputs: model {cfg['train']['model']} takes RGB only (use an mae-* run)")
 
     def predict(item) -> dict[str, np.ndarray]:
         out = {}
         with torch.no_grad():
             if inputs is not None:
-                from ..models.mae import corner_mask
+                from ..models.mae import evaluation_batch
 
-                batch = {k: item[k][None] for k in ("rgb", "depth", "valid", "semantics")}
-                given = INPUT_SETS[inputs]
-                if {"sparse-depth", "noisy-sparse-depth"} & set(given):
-                    mask = corner_mask(item["rgb"].numpy())
-                    batch["sparse_mask"] = torch.from_numpy(mask)[None, None].float()
-                    rng = np.random.default_rng(zlib.crc32(item["key"].encode()))
-                    noise = 1.0 + SPARSE_DEPTH_NOISE * rng.standard_normal(mask.shape)
-                    batch["depth_noise"] = torch.from_numpy(noise.astype(np.float32))[None, None]
+                batch, given = evaluation_batch(item, inputs)
                 res = model.predict(batch, given)
                 return {
                     "depth": res["depth"][0, 0].numpy(),

@@ -22,6 +22,8 @@ class DepthModel(nn.Module):
     """(width, height) it trains and is evaluated at when no size is given"""
     predicts: tuple[str, ...] = ("depth",)
     """what predict_<x> methods the model offers: depth (predict_depth), semantics (predict_semantics)"""
+    takes_partial_inputs = False
+    """whether it estimates from inputs besides RGB (mae-*: eval --inputs; models/mae.py)"""
     stage_names: tuple[str, ...] = ()
     """training stages, in order, for models trained stage-wise (empty: one stage)"""
     stage: str | None = None

@@ -45,6 +45,35 @@ from .losses import masked_mean
 # semantic mask order of the paper -> our class ids
 MASK_CLASSES = (1, 4, 2, 3, 0)  # ground, object, building, vegetation, sky
 MODES = ("all", "rgb-only", "no-depth", "no-semantics")
+INPUT_SETS = {
+    "rgb": ("rgb",),
+    "rgb,sem": ("rgb", "sem"),
+    "rgb,sparse-depth": ("rgb", "sparse-depth"),
+    "rgb,sem,sparse-depth": ("rgb", "sem", "sparse-depth"),
+    "rgb,partial-sem": ("rgb", "partial-sem"),
+    "rgb,noisy-sparse-depth": ("rgb", "noisy-sparse-depth"),
+}
+"""the inputs an auto-encoder is evaluated with (eval --inputs; a recipe's eval_inputs)"""
+SPARSE_DEPTH_NOISE = 0.05
+"""relative standard deviation of "noisy-sparse-depth" (visual-odometry-like)"""
+
+
+def evaluation_batch(item: dict, inputs: str) -> tuple[dict[str, torch.Tensor], tuple[str, ...]]:
+    """One test frame as `predict` takes it under input set `inputs`: sparse depth at its
+    Shi-Tomasi corners, with noise drawn from the frame's key (the same for every run)."""
+    import zlib
+
+    if inputs not in INPUT_SETS:
+        raise FarsightError(f"--inputs {inputs!r}: choose one of {', '.join(INPUT_SETS)}")
+    batch = {k: item[k][None] for k in ("rgb", "depth", "valid", "semantics")}
+    given = INPUT_SETS[inputs]
+    if {"sparse-depth", "noisy-sparse-depth"} & set(given):
+        mask = corner_mask(item["rgb"].numpy())
+        batch["sparse_mask"] = torch.from_numpy(mask)[None, None].float()
+        rng = np.random.default_rng(zlib.crc32(item["key"].encode()))
+        noise = 1.0 + SPARSE_DEPTH_NOISE * rng.standard_normal(mask.shape)
+        batch["depth_noise"] = torch.from_numpy(noise.astype(np.float32))[None, None]
+    return batch, given
 
 
 @dataclass(frozen=True)
@@ -94,6 +123,7 @@ def modalities(batch: dict[str, torch.Tensor], config: MaeConfig) -> dict[str, t
 
 class MultiModalAE(DepthModel):
     predicts = ("depth", "semantics")
+    takes_partial_inputs = True
     inputs: tuple[str, ...] = ("rgb", "depth", "sem")
     outputs: tuple[str, ...] = ("rgb", "depth", "sem")
     shared_per_modality = True
