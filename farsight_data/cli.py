@@ -115,17 +115,16 @@ def procedural_city(
 )
 @click.option("--ray-address", help="Ray cluster to join (default: $RAY_ADDRESS, else a new local one).")
 @click.option(
-    "--shard-index",
-    default=0,
-    show_default=True,
-    help="Render only part I of --num-shards (e.g. $SLURM_ARRAY_TASK_ID).",
+    "--part", type=int, help="Render only part I of --parts (e.g. $SLURM_ARRAY_TASK_ID) [default: 0]."
 )
 @click.option(
-    "--num-shards",
-    default=1,
-    show_default=True,
-    help="Split the trajectories into K parts sharing --out; the last part to finish writes dataset.json.",
+    "--parts",
+    type=int,
+    help="Split the trajectories into K parts sharing --out; the last part to finish writes "
+    "dataset.json [default: 1].",
 )
+@click.option("--shard-index", "old_part", type=int, hidden=True, help="Deprecated: --part.")
+@click.option("--num-shards", "old_parts", type=int, hidden=True, help="Deprecated: --parts.")
 @click.option(
     "--seed", default=0, show_default=True, help="Seed of the pose jitter, camera heights and looks."
 )
@@ -193,8 +192,10 @@ def render_trajectory(
     workers,
     backend,
     ray_address,
-    shard_index,
-    num_shards,
+    part,
+    parts,
+    old_part,
+    old_parts,
     seed,
     yaw_jitter_deg,
     pitch_jitter_deg,
@@ -213,7 +214,7 @@ def render_trajectory(
     """Render RGB, metric depth and semantics along trajectories into WebDataset shards.
 
     Rerunning an interrupted render resumes it. However the work is split (--workers, --backend ray,
-    --shard-index/--num-shards), the result is byte-identical to an uninterrupted serial run.
+    --part/--parts), the result is byte-identical to an uninterrupted serial run.
     """
     from .city import load_city
     from .render.look import LookConfig
@@ -243,11 +244,24 @@ def render_trajectory(
         samples_per_shard=samples_per_shard,
         write_range=write_range,
     )
-    execution = Execution(backend, workers, ray_address, shard_index, num_shards)
+    part = _renamed(part, old_part, "--shard-index", "--part", 0)
+    parts = _renamed(parts, old_parts, "--num-shards", "--parts", 1)
+    execution = Execution(backend, workers, ray_address, part, parts)
     summary = render_trajectories(
         city_dir, out_dir, specs, config, overwrite=overwrite, execution=execution, source=source
     )
     click.echo(summary.line())
+
+
+def _renamed(new, old, old_flag: str, new_flag: str, default):
+    """The value of an option renamed this release: the new flag's, else the old one's (with a
+    deprecation message on stderr), else the default. Both at once is an error."""
+    if old is None:
+        return default if new is None else new
+    if new is not None:
+        raise FarsightError(f"give {new_flag} only ({old_flag} is its old name)")
+    click.echo(f"warning: {old_flag} is deprecated and goes in the next release; use {new_flag}", err=True)
+    return old
 
 
 @main.command("inspect")

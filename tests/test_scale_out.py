@@ -63,7 +63,7 @@ def test_array_job_parts_share_one_output_and_the_last_writes_dataset_json(tiny_
             None,
             CONFIG,
             progress=False,
-            execution=Execution(workers=1, shard_index=i, num_shards=k),
+            execution=Execution(workers=1, part=i, parts=k),
         )
         frames += s.frames_rendered
         assert s.part == f"part-{i:05d}-of-{k:05d}"
@@ -79,7 +79,7 @@ def test_an_unfinished_part_resumes_in_a_whole_run(tiny_city, tiny_dataset, tmp_
         None,
         CONFIG,
         progress=False,
-        execution=Execution(workers=1, shard_index=1, num_shards=2),
+        execution=Execution(workers=1, part=1, parts=2),
     )
     assert s.parts_waiting == 1 and not (out / "dataset.json").exists()
     whole = render_trajectories(tiny_city, out, None, CONFIG, progress=False, execution=Execution(workers=1))
@@ -106,8 +106,8 @@ def test_ray_local_cluster_matches_the_serial_run(tiny_city, tiny_dataset, tmp_p
     "execution, message",
     [
         (Execution(workers=0), "--workers must be >= 1"),
-        (Execution(shard_index=3, num_shards=3), "--shard-index must be in 0..2"),
-        (Execution(num_shards=0), "--num-shards must be >= 1"),
+        (Execution(part=3, parts=3), "--part must be in 0..2"),
+        (Execution(parts=0), "--parts must be >= 1"),
         (Execution(backend="spark"), "unknown execution backend"),
     ],
 )
@@ -125,7 +125,7 @@ def test_overwrite_is_refused_for_one_part(tiny_city, tiny_dataset, tmp_path):
         None,
         CONFIG,
         progress=False,
-        execution=Execution(workers=1, shard_index=0, num_shards=2),
+        execution=Execution(workers=1, part=0, parts=2),
     )
     before = json.loads(next((out / "parts").glob("*.json")).read_text())
     with pytest.raises(FarsightError, match="delete the other parts' work"):
@@ -136,7 +136,7 @@ def test_overwrite_is_refused_for_one_part(tiny_city, tiny_dataset, tmp_path):
             CONFIG,
             overwrite=True,
             progress=False,
-            execution=Execution(workers=1, shard_index=1, num_shards=2),
+            execution=Execution(workers=1, part=1, parts=2),
         )
     assert json.loads(next((out / "parts").glob("*.json")).read_text()) == before
 
@@ -147,8 +147,14 @@ def test_render_trajectory_cli_rejects_a_part_out_of_range(tiny_city, tmp_path):
     from farsight_data.cli import main
 
     args = ["render-trajectory", "--city", str(tiny_city), "--all", "--out", str(tmp_path / "o")]
-    result = CliRunner().invoke(main, [*args, "--shard-index", "2", "--num-shards", "2"])
-    assert result.exit_code == 2 and "--shard-index must be in 0..1" in result.output
+    result = CliRunner().invoke(main, [*args, "--part", "2", "--parts", "2"])
+    assert result.exit_code == 2 and "--part must be in 0..1" in result.output
+    # the old names still work for one release, with a deprecation message
+    old = CliRunner().invoke(main, [*args, "--shard-index", "2", "--num-shards", "2"])
+    assert old.exit_code == 2 and "--part must be in 0..1" in old.output
+    assert "--shard-index is deprecated" in old.output and "use --part" in old.output
+    both = CliRunner().invoke(main, [*args, "--part", "1", "--shard-index", "1", "--parts", "2"])
+    assert both.exit_code == 2 and "give --part only" in both.output
     result = CliRunner().invoke(main, [*args, "--backend", "spark"])
     assert result.exit_code == 2 and "spark" in result.output
     assert not (tmp_path / "o").exists()

@@ -8,7 +8,7 @@ and renders the rest; since poses and pixels depend only on the inputs and the s
 byte-identical to an uninterrupted serial run however the work was split. `dataset.json` is written
 last: a directory without it is unfinished.
 
-`--shard-index I --num-shards K` renders only every K-th trajectory (from the I-th), so that K jobs of
+`--part I --parts K` renders only every K-th trajectory (from the I-th), so that K jobs of
 any scheduler can share one output directory on a shared filesystem: each records its progress in
 `parts/`, and whichever part finishes last writes `dataset.json` (the same bytes a single run writes).
 """
@@ -83,40 +83,38 @@ class Execution:
     """local: processes (None: all cores; 1: this process); ray: actors (None: one per cluster CPU)"""
     ray_address: str | None = None
     """Ray cluster to connect to (None: $RAY_ADDRESS, else a new local cluster)"""
-    shard_index: int = 0
-    num_shards: int = 1
-    """render only trajectories i with i % num_shards == shard_index"""
+    part: int = 0
+    parts: int = 1
+    """render only trajectories i with i % parts == part (an array job's task)"""
 
     def validate(self) -> None:
         if self.backend not in ("local", "ray"):
             raise FarsightError(f"unknown execution backend {self.backend!r}; use local or ray")
         if self.workers is not None and self.workers < 1:
             raise FarsightError(f"--workers must be >= 1, got {self.workers}")
-        if self.num_shards < 1:
-            raise FarsightError(f"--num-shards must be >= 1, got {self.num_shards}")
-        if not 0 <= self.shard_index < self.num_shards:
+        if self.parts < 1:
+            raise FarsightError(f"--parts must be >= 1, got {self.parts}")
+        if not 0 <= self.part < self.parts:
             raise FarsightError(
-                f"--shard-index must be in 0..{self.num_shards - 1} for --num-shards {self.num_shards}, "
-                f"got {self.shard_index}"
+                f"--part must be in 0..{self.parts - 1} for --parts {self.parts}, got {self.part}"
             )
 
     @property
     def partitioned(self) -> bool:
-        return self.num_shards > 1
+        return self.parts > 1
 
     @property
     def part_name(self) -> str:
-        return part_name(self.shard_index, self.num_shards)
+        return part_name(self.part, self.parts)
 
 
 def part_name(index: int, count: int) -> str:
     return f"part-{index:05d}-of-{count:05d}"
 
 
-def partition(trajectories: tuple, shard_index: int, num_shards: int):
-    """The trajectories (or pose sets) part `shard_index` of `num_shards` renders: every
-    num_shards-th, from shard_index."""
-    return tuple(t for i, t in enumerate(trajectories) if i % num_shards == shard_index)
+def partition(trajectories: tuple, part: int, parts: int):
+    """The trajectories (or pose sets) part `part` of `parts` renders: every parts-th, from part."""
+    return tuple(t for i, t in enumerate(trajectories) if i % parts == part)
 
 
 @dataclass
@@ -129,7 +127,7 @@ class RenderSummary:
     seconds: float
     already_complete: bool = False
     part: str | None = None
-    """the part rendered (`part-I-of-K`) when the work was split with --num-shards"""
+    """the part rendered (`part-I-of-K`) when the work was split with --parts"""
     parts_waiting: int = 0
     """parts not finished yet (dataset.json is written by the last one)"""
     render_pids: tuple[int, ...] = ()
@@ -281,7 +279,7 @@ def _prepare_out_dir(
         if overwrite:
             if execution.partitioned:
                 raise FarsightError(
-                    "--overwrite with --num-shards would delete the other parts' work; "
+                    "--overwrite with --parts would delete the other parts' work; "
                     f"empty {out_dir} once, before starting the parts"
                 )
             done_path.unlink(missing_ok=True)
@@ -366,7 +364,7 @@ def render_trajectories(
         if pose_set is None
         else [_Unit(pose_set.name, len(pose_set))]
     )
-    mine = partition(tuple(units), execution.shard_index, execution.num_shards)
+    mine = partition(tuple(units), execution.part, execution.parts)
     identity = _identity(city, trajectories, config, pose_set)
     all_jobs = _plan(units, config.samples_per_shard)
     jobs = _plan(mine, config.samples_per_shard)
@@ -465,7 +463,7 @@ def render_trajectories(
             _done_part_path(out_dir, part), {"identity": identity, "part": part, "shards": finished}
         )
         progress_path.unlink(missing_ok=True)
-        count = execution.num_shards
+        count = execution.parts
         waiting = [k for k in range(count) if not _done_part_path(out_dir, part_name(k, count)).exists()]
         if waiting:
             return RenderSummary(
