@@ -153,31 +153,15 @@ def test_a_trajectory_through_a_via_seed_turns_there(tiny_city, tmp_path):
     t = np.arange(5) / 5
     assert np.array_equal(straight[:, :2, 3], w + t[:, None] * (c - w))
     out = tmp_path / "corner"
-    args = [
-        "render-trajectory",
-        "--city",
-        str(tiny_city),
-        "--from",
-        "west",
-        "--via",
-        "center",
-        "--to",
-        "north",
-    ]
-    result = CliRunner().invoke(main, [*args, "--steps", "4", "--out", str(out), "--workers", "1"])
+
+    def path(*via: str) -> list[str]:
+        args = ["render-trajectory", "--city", str(tiny_city), "--from", "west", "--to", "north"]
+        return args + [a for v in via for a in ("--via", v)]
+
+    result = CliRunner().invoke(main, [*path("center"), "--steps", "4", "--out", str(out), "--workers", "1"])
     assert result.exit_code == 0, result.output
     keys = DatasetReader(out).keys()
     assert len(keys) == 4 and all("-west-center-north-" in k for k in keys)
-    again = [
-        "render-trajectory",
-        "--city",
-        str(tiny_city),
-        "--from",
-        "west",
-        "--via",
-        "west",
-        "--to",
-        "north",
-    ]
+    again = path("west")
     bad = CliRunner().invoke(main, [*again, "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "two consecutive seeds are the same" in bad.output
