@@ -84,10 +84,19 @@ def draw_look(config: LookConfig, rng: np.random.Generator) -> Look | None:
         zenith = horizon = SKY_RGB
     lo, hi = config.haze_per_km
     beta = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
-    clip = lambda c: tuple(round(float(np.clip(x, 0.0, 1.0)), 4) for x in c)  # noqa: E731
     return Look(
-        round(azimuth, 3), round(elevation, 3), clip(sun), clip(zenith), clip(horizon), round(beta, 5)
+        round(azimuth, 3),
+        round(elevation, 3),
+        _colour(sun),
+        _colour(zenith),
+        _colour(horizon),
+        round(beta, 5),
     )
+
+
+def _colour(rgb) -> tuple[float, float, float]:
+    """An RGB triple in [0, 1], rounded to 4 decimals (as it is recorded in the sample json)."""
+    return tuple(round(float(np.clip(x, 0.0, 1.0)), 4) for x in rgb)
 
 
 def sky_colours(look: Look, up: np.ndarray) -> np.ndarray:
