@@ -60,16 +60,34 @@ def main(verbose: bool) -> None:
     show_default=True,
     help="Relief of rolling hills under the city, metres (0: flat); streets follow them.",
 )
+@click.option(
+    "--layout",
+    default="grid",
+    show_default=True,
+    type=click.Choice(["grid", "varied"]),
+    help="grid: one regular street grid (the paper's setup). varied: irregular blocks, wide and "
+    "diagonal avenues, a river with bridges, plazas, gable roofs, towers to 300 m, and trajectories "
+    "that turn a corner at the centre.",
+)
 @click.option("--overwrite", is_flag=True, help="Replace an existing directory.")
 @_user_errors
 def procedural_city(
-    out_dir: Path, seed: int, style: str, size_m: float, steps: int, terrain_m: float, overwrite: bool
+    out_dir: Path,
+    seed: int,
+    style: str,
+    size_m: float,
+    steps: int,
+    terrain_m: float,
+    layout: str,
+    overwrite: bool,
 ) -> None:
     """Build a textured, labelled procedural city directory (mesh.glb + city.json)."""
     from .render.procedural import ProceduralCityConfig, generate_city
 
     city = generate_city(
-        ProceduralCityConfig(style=style, size_m=size_m, seed=seed, steps=steps, terrain_m=terrain_m),
+        ProceduralCityConfig(
+            style=style, size_m=size_m, seed=seed, steps=steps, terrain_m=terrain_m, layout=layout
+        ),
         out_dir,
         overwrite,
     )

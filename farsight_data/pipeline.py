@@ -36,6 +36,9 @@ class CityStep:
     seed: int = 0
     terrain_m: float = 0.0
     """procedural: relief of rolling hills under the city (0: flat)"""
+    layout: str = "grid"
+    """procedural: 'grid' (one regular grid) or 'varied' (irregular blocks, avenues, river, plazas,
+    gable roofs, corner trajectories)"""
     frames: int | None = None
     """frames rendered in this city, spread evenly over its trajectories (default: render.steps each)"""
     dir: str | None = None
@@ -139,6 +142,9 @@ def load_recipe(path: Path) -> Recipe:
     runs = [m.run_name for m in recipe.models]
     if len(set(runs)) != len(runs):
         raise FarsightError(f"{path}: run names must be unique (give two runs of one model a run = name)")
+    r = recipe.render
+    if r.steps < 1 or r.samples_per_shard < 1 or (r.workers is not None and r.workers < 1):
+        raise FarsightError(f"{path}: [render] steps, samples_per_shard and workers must be >= 1")
     for c in recipe.cities:
         where = f"{path}: city {c.name}"
         if c.dir is not None and (c.video or c.images or c.seeds):
@@ -149,9 +155,11 @@ def load_recipe(path: Path) -> Recipe:
             raise FarsightError(f"{where}: build-city needs seeds and one of video or images")
         if c.frames is not None and c.frames < 1:
             raise FarsightError(f"{where}: frames must be >= 1")
-    r = recipe.render
-    if r.steps < 1 or r.samples_per_shard < 1 or (r.workers is not None and r.workers < 1):
-        raise FarsightError(f"{path}: [render] steps, samples_per_shard and workers must be >= 1")
+        if c.source == "procedural":
+            try:
+                _procedural_config(c, recipe.render)
+            except FarsightError as exc:
+                raise FarsightError(f"{where}: {exc}") from None
     for m in recipe.models:
         if m.max_steps is not None and m.max_steps < 1 or m.epochs < 1:
             raise FarsightError(f"{path}: model {m.run_name}: max_steps and epochs must be >= 1")
@@ -159,6 +167,21 @@ def load_recipe(path: Path) -> Recipe:
             raise FarsightError(f"{path}: model {m.run_name}: batch_size must be >= 1 and lr > 0")
         _check_model(m, path)
     return recipe
+
+
+def _procedural_config(c: CityStep, render: RenderStep):
+    """The generator's config of a procedural recipe city (checked when it is made)."""
+    from .render.procedural import ProceduralCityConfig
+
+    return ProceduralCityConfig(
+        style=c.style,
+        size_m=c.size_m,
+        seed=c.seed,
+        steps=render.steps,
+        terrain_m=c.terrain_m,
+        layout=c.layout,
+        name=c.name,
+    )
 
 
 def _check_model(m: ModelStep, path: Path) -> None:
@@ -213,7 +236,7 @@ class Step:
 def plan(recipe: Recipe, workdir: Path) -> list[Step]:
     from .learn.evaluate import evaluate
     from .learn.train import TrainConfig, train
-    from .render.procedural import ProceduralCityConfig, generate_city
+    from .render.procedural import generate_city
     from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
 
     steps: list[Step] = []
@@ -230,14 +253,7 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
             steps.append(Step(f"build {c.name}", ck, city_dir / "city.json", _builder(c, city_dir)))
         else:
             ck = _key("city", to_dict(c))
-            cfg = ProceduralCityConfig(
-                style=c.style,
-                size_m=c.size_m,
-                seed=c.seed,
-                steps=recipe.render.steps,
-                terrain_m=c.terrain_m,
-                name=c.name,
-            )
+            cfg = _procedural_config(c, recipe.render)
             steps.append(
                 Step(
                     f"city {c.name}",

@@ -1,3 +1,4 @@
+import hashlib
 import json
 
 import numpy as np
@@ -84,14 +85,15 @@ def test_bad_generator_input(tmp_path):
 
 
 def test_terrain_hills_under_a_city_and_cameras_on_them(tmp_path):
-    from farsight_data.render.procedural import Terrain, _Layout
+    from farsight_data.render.procedural import StreetPlan, Terrain, _Layout
     from farsight_data.render.trajectory import GroundProbe, JitterConfig, trajectory_poses
 
     config = ProceduralCityConfig(style="garden", size_m=600.0, seed=2, steps=6, terrain_m=30.0)
     city = load_city(generate_city(config, tmp_path / "hills").directory)
     # the terrain the generator drew, from its own seed stream
-    cuts = _Layout(STYLES["garden"], 600.0, np.random.default_rng(0)).grid_lines()
-    terrain = Terrain.hills(cuts, 30.0, np.random.default_rng(np.random.SeedSequence(2).spawn(3)[2]))
+    plan = StreetPlan.grid(STYLES["garden"], 600.0)
+    cuts = _Layout(STYLES["garden"], 600.0, np.random.default_rng(0), plan).grid_lines()
+    terrain = Terrain.hills(*cuts, 30.0, np.random.default_rng(np.random.SeedSequence(2).spawn(3)[2]))
     assert np.isclose(np.ptp(terrain.heights), 30.0)
     meshes = load_city_meshes(city)
     for m in meshes:
@@ -116,18 +118,33 @@ def test_terrain_hills_under_a_city_and_cameras_on_them(tmp_path):
         generate_city(ProceduralCityConfig(style="garden", size_m=600.0, terrain_m=-1.0), tmp_path / "bad")
 
 
-def test_terrain_draws_do_not_change_a_flat_city():
-    # the terrain's seed stream is a third child: the layout's and textures' stay the first two
-    a, b = np.random.SeedSequence(7).spawn(2), np.random.SeedSequence(7).spawn(3)[:2]
-    for x, y in zip(a, b, strict=True):
-        assert np.array_equal(np.random.default_rng(x).random(4), np.random.default_rng(y).random(4))
+def _geometry_hash(glb) -> str:
+    """sha256 over every geometry's name, vertices, faces, uv and texture pixels (not the PNG bytes)."""
+    h = hashlib.sha256()
+    for name, g in sorted(trimesh.load(glb, force="scene").geometry.items()):
+        h.update(name.encode())
+        for a in (g.vertices, g.faces, g.visual.uv, np.asarray(g.visual.material.baseColorTexture)):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def test_the_default_grid_city_is_the_one_drawn_before_terrain_and_varied_layouts(tmp_path):
+    # the grid layout's draws come first in the seed's streams, so what later features added (the
+    # terrain's and the varied plan's streams, two materials) leaves it unchanged; recorded from the
+    # generator before those features existed. Change it only when the grid city is meant to change.
+    generate_city(ProceduralCityConfig(style="oldtown", size_m=200, seed=7), tmp_path / "a")
+    assert _geometry_hash(tmp_path / "a" / "mesh.glb") == (
+        "2400968c2ada7bdb839d40e39adcc8909ad5eeaf0644bc04310c9838f267e6bd"
+    )
 
 
 def test_drape_stands_each_object_on_the_lowest_ground_under_it():
     from farsight_data.render.procedural import MeshBuilder, Terrain
 
     cuts = np.array([-50.0, 0.0, 50.0])
-    slope = Terrain(cuts, np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 5.0], [10.0, 10.0, 10.0]]))  # +0.1 per m in x
+    slope = Terrain(
+        cuts, cuts, np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 5.0], [10.0, 10.0, 10.0]])
+    )  # +0.1 per m in x
     assert np.allclose(slope.at(np.array([[-50, 7], [25, -3], [50, 50]])), [0.0, 7.5, 10.0])
     b = MeshBuilder()
     b.add_quads(
@@ -146,3 +163,81 @@ def test_drape_stands_each_object_on_the_lowest_ground_under_it():
     # the whole prism rose by the ground at its downhill edge (x = 10: 6 m): no corner floats
     assert np.isclose(walls[:, 2].min(), 6.0) and np.isclose(roof[:, 2].max(), 12.0)
     assert np.all(bottom[:, 2] <= slope.at(bottom[:, :2]) + 1e-9)
+
+
+def _varied_plan(style: str, size_m: float, seed: int):
+    """The plan generate_city draws for a varied city (its fourth seed stream)."""
+    from farsight_data.render.procedural import StreetPlan
+
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[3])
+    return StreetPlan.varied(STYLES[style], size_m, rng)
+
+
+def test_varied_plans_keep_the_seeds_on_streets_and_out_of_the_river():
+    rivers = avenues = 0
+    for style in STYLES:
+        block = STYLES[style].block_m
+        for seed in range(12):
+            plan = _varied_plan(style, 2400.0, seed)
+            seeds = plan.seeds(2400.0)
+            for axis in (0, 1):
+                c = plan.streets[axis]
+                assert 0.0 in c and np.all(np.diff(c) >= 0.6 * block - 1e-9)  # irregular, never closer
+                assert np.isclose(plan.widths[axis][c == 0.0], 1.7 * STYLES[style].street_m).all()
+                for x, y in seeds.values():  # every seed stands on a crossing of two streets
+                    assert (x, y)[axis] in c
+            if plan.river is not None:
+                rivers += 1
+                axis, lo, hi = plan.river
+                assert hi - lo > 0.3 * block
+                for xy in seeds.values():
+                    assert not lo - STYLES[style].sidewalk_m < xy[axis] < hi + STYLES[style].sidewalk_m
+                reach = plan.widths[axis] / 2 + plan.sidewalk_m
+                assert np.all((plan.streets[axis] + reach <= lo) | (plan.streets[axis] - reach >= hi))
+            avenues += plan.avenue is not None
+    assert 0.6 * 48 < rivers < 48 and 0.6 * 48 < avenues < 48  # drawn with probability 0.8 each
+
+
+def test_varied_city_river_avenue_plazas_gable_roofs_and_corner_trajectories(tmp_path):
+    # the first seed whose plan has a river and a diagonal avenue
+    seed = next(s for s in range(40) if (p := _varied_plan("oldtown", 1200.0, s)).river and p.avenue)
+    plan = _varied_plan("oldtown", 1200.0, seed)
+    config = ProceduralCityConfig(style="oldtown", size_m=1200.0, seed=seed, steps=4, layout="varied")
+    city = load_city(generate_city(config, tmp_path / "a").directory)
+    generate_city(config, tmp_path / "b")
+    assert (tmp_path / "a" / "mesh.glb").read_bytes() == (tmp_path / "b" / "mesh.glb").read_bytes()
+    meshes = {m.name: m for m in load_city_meshes(city)}
+    assert meshes["ground_water"].class_id == GROUND and meshes["building_roof_tiles"].class_id == BUILDING
+    axis, lo, hi = plan.river
+    water = np.asarray(meshes["ground_water"].mesh.vertices)
+    assert np.all((water[:, axis] >= lo - 1e-6) & (water[:, axis] <= hi + 1e-6))
+    assert np.ptp(water[:, 1 - axis]) > 1000  # across the whole city
+    heading, width = plan.avenue
+    normal = np.array([-np.sin(heading), np.cos(heading)])
+    for m in meshes.values():
+        if m.class_id != BUILDING:
+            continue
+        v = np.asarray(m.mesh.vertices)
+        assert not np.any((v[:, axis] > lo) & (v[:, axis] < hi))  # nothing built in the river
+        assert np.all(np.abs(v[:, :2] @ normal) > width / 2)  # nor on the avenue
+    # gable roofs slope: their faces are neither flat nor vertical
+    normals = meshes["building_roof_tiles"].mesh.face_normals
+    assert np.all((np.abs(normals[:, 2]) > 0.5) & (np.abs(normals[:, 2]) < 0.95)) and np.all(
+        normals[:, 2] > 0
+    )
+    arms = {"west", "east", "south", "north"}
+    assert len(city.trajectories) == 4
+    for t in city.trajectories:
+        assert t.via == ("center",) and t.start in arms and t.end in arms - {t.start}
+    seeds = plan.seeds(1200.0)
+    assert {n: s.world[:2] for n, s in city.seeds.items()} == {n: tuple(xy) for n, xy in seeds.items()}
+
+
+def test_varied_towers_stop_at_300_m(tmp_path):
+    city = generate_city(
+        ProceduralCityConfig(style="highrise", size_m=1200.0, seed=3, layout="varied"), tmp_path / "h"
+    )
+    top = max(m.mesh.vertices[:, 2].max() for m in load_city_meshes(city) if m.class_id == BUILDING)
+    assert 150.0 < top <= 300.0 + 1e-6
+    with pytest.raises(FarsightError, match="unknown layout"):
+        ProceduralCityConfig(layout="radial")

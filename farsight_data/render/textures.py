@@ -185,3 +185,23 @@ def swatches(colours: np.ndarray, rng: np.random.Generator, per: int = 16) -> np
     img = np.repeat(np.repeat(colours[None, :, :], per, axis=0), per, axis=1).astype(np.float32)
     img *= 0.9 + 0.2 * rng.random(img.shape[:2], dtype=np.float32)[..., None]
     return _to_uint8(img.reshape(per, n * per, 3))
+
+
+def water(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """Dark green-blue water with long ripples (stretched noise) and a few bright glints."""
+    ripples = fractal_noise(rng, (size // 8, size), 1.6)
+    ripples = np.repeat(ripples, 8, axis=0)
+    img = _tint((0.16, 0.26, 0.30), 0.7 * ripples + 0.3 * fractal_noise(rng, (size, size), 2.4), 0.35)
+    glint = rng.random((size, size), dtype=np.float32) > 0.995
+    img[glint] = (0.75, 0.80, 0.82)
+    return _to_uint8(img)
+
+
+def roof_tiles(rng: np.random.Generator, size: int = 256, rows: int = 16) -> np.ndarray:
+    """Terracotta or slate roof tiles: rows of overlapping tiles, each with its own shade."""
+    base = ((0.55, 0.24, 0.16), (0.30, 0.30, 0.33), (0.45, 0.30, 0.22))[int(rng.integers(3))]
+    per = size // rows
+    shade = np.kron(rng.random((rows, rows * 2)).astype(np.float32), np.ones((per, per // 2), np.float32))
+    img = _tint(base, 0.6 * shade + 0.4 * fractal_noise(rng, (size, size), 1.5), 0.25)
+    img[(np.arange(size) % per) > per - 3] *= 0.6  # the shadow line under each row
+    return _to_uint8(img)
