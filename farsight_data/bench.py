@@ -693,6 +693,35 @@ def _case_bare_earth_studio(name: str, work: Path) -> dict:
     return {"seconds": time.perf_counter() - t0, "points": rec.num_points3D()}
 
 
+DEMO_RECIPE = Path(__file__).resolve().parents[1] / "pipelines" / "demo.toml"
+DEMO_BUDGET_S = 15 * 60.0
+"""issue 15: the demo stays under 15 minutes on a 2-core CPU"""
+
+
+def _case_demo(name: str, work: Path) -> dict:
+    """`make demo`'s recipe from nothing, in its own workdir under `work`: the wall time, the peak
+    RSS of this process and its render workers, and the summary's test-split numbers."""
+    import shutil
+
+    from .pipeline import run_recipe
+
+    workdir = (work / "demo").resolve()
+    shutil.rmtree(workdir, ignore_errors=True)
+    recipe = work / "demo.toml"
+    # top-level keys come before the first table: the workdir goes first
+    recipe.write_text(f"workdir = {json.dumps(str(workdir))}\n" + DEMO_RECIPE.read_text())
+    t0 = time.perf_counter()
+    run_recipe(recipe, echo=lambda line: print(line, file=sys.stderr))
+    seconds = time.perf_counter() - t0
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    summary = json.loads((workdir / "reports" / "summary" / "metrics.json").read_text())
+    scores = {
+        method: {k: m["images"][k] for k in ("abs_rel", "rmse", "delta1")}
+        for method, m in summary["methods"].items()
+    }
+    return {"seconds": seconds, "peak_rss_mb": max(_peak_rss_mb(), children), "scores": scores}
+
+
 def _run_one(kind: str, name: str, work: Path, cores: int | None = None) -> dict:
     pin = ["--cores", str(cores)] if cores else []
     out = subprocess.run(
@@ -711,7 +740,7 @@ def machine() -> str:
     return f"{platform.node()} ({cores} cores, {arch}, Python {py})"
 
 
-GROUPS = ("render", "tiling", "other", "dense", "tiles", "variety")
+GROUPS = ("render", "tiling", "other", "dense", "tiles", "variety", "demo")
 
 
 def run_all(work: Path, only: str | None = None) -> list[dict]:
@@ -729,6 +758,8 @@ def run_all(work: Path, only: str | None = None) -> list[dict]:
         rows += [{**r, "group": "tiles"} for r in _tiles_rows(work)]
     if only in (None, "variety"):
         rows += [{**r, "group": "variety"} for r in _variety_rows(work)]
+    if only in (None, "demo"):
+        rows += [{**r, "group": "demo"} for r in _demo_rows(work)]
     stamp = {"machine": machine(), "date": dt.date.today().isoformat()}
     return [{**r, **stamp} for r in rows]
 
@@ -807,6 +838,32 @@ def _variety_rows(work: Path) -> list[dict]:
             }
         )
     return rows
+
+
+def _demo_rows(work: Path) -> list[dict]:
+    demo = _run_one("demo", "demo", work)
+    minutes, secs = divmod(demo["seconds"], 60)
+    s = demo["scores"]
+
+    def pair(method: str) -> str:
+        return f"{s[method]['abs_rel']:.3f} / {s[method]['rmse']:.1f} m"
+
+    return [
+        {
+            "what": "make demo from nothing (pipelines/demo.toml in a fresh workdir: four 2.4 km varied "
+            "cities, renders, cnn, cgan and mae-full trained, evaluated; all cores)",
+            "figure": f"{int(minutes)} min {secs:.0f} s, peak RSS {demo['peak_rss_mb']:.0f} MB; test split "
+            f"abs_rel / rmse: cnn {pair('cnn: cnn (cnn)')}, cgan {pair('cgan: cgan (cgan)')}, "
+            f"mae-full {pair('mae-full: mae-full (mae-full)')}",
+            "reference": f"the budget, 15 min on a 2-core CPU; no-training baselines: per-pixel median "
+            f"{pair('cnn: pixel-median')} (128x96), {pair('mae-full: pixel-median')} (60x18); "
+            f"median {pair('cnn: median')}",
+            "ratio": demo["seconds"] / DEMO_BUDGET_S,
+            "target": "<= 1 (wall time / 15 min)",
+            "pipeline": demo,
+            "bare": {},
+        }
+    ]
 
 
 def _tiling_rows(work: Path) -> list[dict]:
@@ -1035,7 +1092,11 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "  figure is one core's; depth against the true city at the true cameras (every 3rd), colour",
         "  against the frames at the cameras as registered. Reference for the per-view cost: OpenCV",
         "  SGBM alone on two padded 640x480 pairs (the floor: no warps, no I/O, no normals).",
-        "- `python -m farsight_data.bench --only render|tiling|other|dense` reruns one group and keeps the",
+        "- *make demo from nothing*: `farsight run pipelines/demo.toml` with its workdir under `.bench`,",
+        "  removed first; ratio = wall time / the 15-minute budget. Peak RSS: the largest of the run's",
+        "  process and its render workers.",
+        "- `python -m farsight_data.bench --only GROUP` (render, tiling, other, dense, tiles, variety,",
+        "  demo) reruns one group and keeps the",
         "  other rows (with their own machine and date).",
         "",
     ]
@@ -1076,6 +1137,7 @@ def main(argv: list[str] | None = None) -> None:
             "earth-studio": _case_earth_studio,
             "bare-earth-studio": _case_bare_earth_studio,
             "bare-tiles": _case_bare_tiles,
+            "demo": _case_demo,
         }
         result = cases[kind](name, args.work)
         print(json.dumps(result))

@@ -155,6 +155,13 @@ def procedural_city(
     "(e.g. 1.5 150: street level to drone) [default: the trajectory's --height-m].",
 )
 @click.option(
+    "--climb",
+    is_flag=True,
+    help="With --height-range-m: each trajectory climbs or descends between a height in the lowest "
+    "third of the range and one in the highest third (every trajectory sees from the street and "
+    "from above the roofs).",
+)
+@click.option(
     "--vary-light",
     is_flag=True,
     help="Draw the sun's direction and colour and the sky's gradient per trajectory.",
@@ -218,6 +225,7 @@ def render_trajectory(
     yaw_jitter_deg,
     pitch_jitter_deg,
     height_range_m,
+    climb,
     vary_light,
     haze_per_km,
     near_m,
@@ -256,7 +264,9 @@ def render_trajectory(
         specs = resolve_trajectories(city, start, end, steps, height_m, all_, tuple(via))
     config = RenderTrajectoryConfig(
         render=RenderConfig(near_m=near_m, far_m=far_m, gl=gl, tile_m=tile_m),
-        jitter=JitterConfig(yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg, height_m=height_range_m),
+        jitter=JitterConfig(
+            yaw_deg=yaw_jitter_deg, pitch_deg=pitch_jitter_deg, height_m=height_range_m, climb=climb
+        ),
         look=LookConfig(vary_light=vary_light, haze_per_km=haze_per_km),
         seed=seed,
         samples_per_shard=samples_per_shard,
@@ -361,6 +371,14 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "--mapper", default="auto", show_default=True, type=click.Choice(["auto", "global", "incremental"])
 )
 @click.option("--max-image-size", default=1024, show_default=True, help="Longest image side for SIFT.")
+@click.option(
+    "--reproducible/--no-reproducible",
+    default=True,
+    show_default=True,
+    help="The same frames give the same city: SfM's random draws seeded from --seed, its matcher, "
+    "mapper and the Poisson meshing on one thread (about 7% slower SfM on 2 cores); "
+    "--no-reproducible: all cores, results vary slightly from run to run.",
+)
 @click.option("--focal-px", type=float, help="Known focal length in pixels (fixed); default: estimated.")
 @click.option(
     "--up",
@@ -430,6 +448,7 @@ def build_city(
     matcher,
     mapper,
     max_image_size,
+    reproducible,
     focal_px,
     up,
     labels,
@@ -485,7 +504,12 @@ def build_city(
     config = BuildCityConfig(
         frames=FramesConfig(fps=fps, max_frames=max_frames),
         sfm=SfmConfig(
-            matcher=matcher, mapper=mapper, max_image_size=max_image_size, focal_px=focal_px, seed=seed
+            matcher=matcher,
+            mapper=mapper,
+            max_image_size=max_image_size,
+            focal_px=focal_px,
+            seed=seed,
+            reproducible=reproducible,
         ),
         align=AlignConfig(seed=seed),
         up=up,

@@ -143,6 +143,37 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
 
 
 @pytest.mark.slow
+def test_the_same_video_builds_the_same_city(fly_through, tmp_path):
+    # pycolmap numbered the images in the order their features finished and seeded its RANSAC and
+    # mappers from the clock: two builds of one video differed. Now every byte of the city is the same.
+    root, video, seeds, _ = fly_through
+    built = []
+    for name in ("a", "b"):
+        args = ["build-city", "--video", str(video), "--fps", str(FLY_FPS), "--focal-px", str(FOCAL_PX)]
+        code, lines = _run([*args, "--seeds", str(seeds), "--out", str(tmp_path / name)])
+        assert code == 0, lines
+        built.append(tmp_path / name)
+    a, b = built
+    frames = sorted(p.relative_to(a) for p in (a / "frames").rglob("*") if p.is_file())
+    assert frames
+    for rel in [
+        *frames,
+        "sfm/sparse/images.bin",
+        "sfm/sparse/points3D.bin",
+        "mesh_work/poisson.ply",
+        "mesh.glb",
+    ]:
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    ja, jb = (json.loads((d / "city.json").read_text()) for d in built)
+    assert ja["provenance"]["config"]["sfm"]["reproducible"] is True
+    for j in (ja, jb):
+        j["provenance"].pop("versions", None)
+    assert json.dumps(ja, sort_keys=True).replace(str(a), "") == json.dumps(jb, sort_keys=True).replace(
+        str(b), ""
+    )
+
+
+@pytest.mark.slow
 @pytest.mark.skipif(not LUND.exists(), reason="../shared/data/lund is not beside this checkout")
 def test_real_photographs_of_lund(tmp_path):
     from farsight_data.geo.gps import read_exif_gps

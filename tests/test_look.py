@@ -104,9 +104,30 @@ def test_camera_heights_stand_above_the_ground_under_them(tiny_city):
     assert np.allclose(plain[:, 2, 3] - probe.heights(plain[:, :2, 3]), city.trajectories[0].height_m)
 
 
+def test_a_climbing_camera_spans_the_street_and_the_roofs(tiny_city):
+    city = load_city(tiny_city)
+    probe = GroundProbe(city, load_city_meshes(city))
+    jitter = JitterConfig(height_m=(1.5, 150.0), climb=True)
+    directions = set()
+    for t in city.trajectories:
+        poses = trajectory_poses(city, t, probe, 3, jitter)
+        above = poses[:, 2, 3] - probe.heights(poses[:, :2, 3])
+        ends = sorted([above[0], above[-1]])
+        assert 1.5 - 1e-6 <= ends[0] <= 1.5 * 100 ** (1 / 3) and 150 / 100 ** (1 / 3) <= ends[1] <= 150 + 1e-6
+        ratios = above[1:] / above[:-1]
+        assert np.allclose(ratios, ratios[0], rtol=1e-6)  # log-linear: one ratio per step
+        directions.add(bool(ratios[0] > 1))
+        assert np.array_equal(poses, trajectory_poses(city, t, probe, 3, jitter))
+        # the angles are the same draws as without the climb
+        held = trajectory_poses(city, t, probe, 3, JitterConfig(height_m=(1.5, 150.0)))
+        assert np.allclose(held[:, :3, :3], poses[:, :3, :3])
+    assert directions == {True, False}  # some climb, some descend (tiny city, seed 3)
+
+
 @pytest.mark.parametrize(
     "make",
     [
+        lambda: JitterConfig(climb=True),
         lambda: LookConfig(haze_per_km=(2.0, 1.0)),
         lambda: LookConfig(haze_per_km=(-1.0, 1.0)),
         lambda: JitterConfig(height_m=(0.0, 10.0)),

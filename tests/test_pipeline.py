@@ -204,6 +204,9 @@ def test_the_train_key_is_what_the_weights_depend_on(tmp_path):
         (('name = "cnn"', 'name = "cnnn"'), "unknown model 'cnnn'"),
         (('name = "cnn"', 'name = "cnn"\nsettings = { binz = 2 }'), "binz"),
         (("steps = 4\nsamples_per_shard = 8", "steps = 0\nsamples_per_shard = 8"), r"\[render\] steps"),
+        (('style = "highrise"', 'style = "highrise"\nlayout = "radial"'), "city .*unknown layout 'radial'"),
+        (('style = "highrise"', 'style = "highrize"'), "city .*unknown style 'highrize'"),
+        (("size_m = 300.0", "size_m = 150.0"), "city .*too small"),
     ],
 )
 def test_a_misspelt_model_or_setting_fails_when_the_recipe_loads(tmp_path, change, message):

@@ -241,3 +241,28 @@ def test_varied_towers_stop_at_300_m(tmp_path):
     assert 150.0 < top <= 300.0 + 1e-6
     with pytest.raises(FarsightError, match="unknown layout"):
         ProceduralCityConfig(layout="radial")
+
+
+def test_varied_cities_give_every_trajectory_an_open_view(tmp_path):
+    """Along every trajectory of a varied city filmed as the demo films it (climbing cameras), some
+    frame sees 500-1000 m of city on at least 1% of its pixels. Measured on the four 2400 m demo
+    cities (seed 0): 1.5-10% per trajectory varied, against 0.2-11% for the grid (whose canyons
+    leave garden and highrise trajectories under 1%). Oldtown, the densest, is tested here."""
+    from farsight_data.dataset.shards import DatasetReader
+    from farsight_data.render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
+    from farsight_data.render.renderer import RenderConfig
+    from farsight_data.render.trajectory import JitterConfig
+
+    config = ProceduralCityConfig(style="oldtown", size_m=2400.0, seed=0, steps=10, layout="varied")
+    generate_city(config, tmp_path / "city")
+    render = RenderTrajectoryConfig(
+        render=RenderConfig(width=160, height=120, fx=105.0, fy=105.0, cx=80.0, cy=60.0),
+        jitter=JitterConfig(yaw_deg=5.0, pitch_deg=4.0, height_m=(1.5, 150.0), climb=True),
+    )
+    render_trajectories(tmp_path / "city", tmp_path / "ds", None, render, execution=Execution(workers=1))
+    best: dict[str, float] = {}
+    for sample in DatasetReader(tmp_path / "ds"):
+        far = float(((sample.depth_m >= 500) & (sample.depth_m <= 1000)).mean())
+        name = sample.key.rsplit("-", 1)[0]
+        best[name] = max(best.get(name, 0.0), far)
+    assert len(best) == 4 and min(best.values()) >= 0.01, best

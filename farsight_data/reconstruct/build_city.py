@@ -453,6 +453,7 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
                 execution.workers,
                 execution.ray_address,
                 execution.progress,
+                config.sfm.reproducible,
             )
             s = report.seconds
             lines.append(
@@ -469,7 +470,7 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
         dense_model = dense_mesh(workspace, work)
         source = "dense: pycolmap PatchMatch stereo + fusion + Poisson (CUDA)"
     if dense_model is None:
-        model_mesh = sparse_poisson_mesh(rec, work)
+        model_mesh = sparse_poisson_mesh(rec, work, reproducible=config.sfm.reproducible)
         source = "Poisson of the sparse points (coarse; vertex colours)"
         shading = "lit"
     else:

@@ -253,14 +253,17 @@ def fused_points(path: Path) -> np.ndarray:
     return np.asarray(trimesh.load(path, process=False).vertices, dtype=np.float64).reshape(-1, 3)
 
 
-def poisson_mesh(points_ply: Path, out_ply: Path, depth: int, trim: float):
-    """pycolmap Poisson meshing of an oriented point cloud -> trimesh.Trimesh."""
+def poisson_mesh(points_ply: Path, out_ply: Path, depth: int, trim: float, reproducible: bool = True):
+    """pycolmap Poisson meshing of an oriented point cloud -> trimesh.Trimesh. Reproducible: on one
+    thread (its multi-threaded solve gives a different mesh from the same points each run)."""
     import pycolmap
     import trimesh
 
     options = pycolmap.PoissonMeshingOptions()
     options.depth = depth
     options.trim = trim
+    if reproducible:
+        options.num_threads = 1
     tmp = out_ply.with_name(f".{out_ply.name}.tmp.ply")
     pycolmap.poisson_meshing(points_ply, tmp, options)
     if not tmp.exists() or tmp.stat().st_size < 200:
@@ -301,6 +304,7 @@ def dense_mesh_cpu(
     workers: int | None = None,
     ray_address: str | None = None,
     progress: bool | None = None,
+    reproducible: bool = True,
 ):
     """Steps 1-3 of the module docstring -> (trimesh.Trimesh in the model frame, DenseReport)."""
     seconds = {}
@@ -315,7 +319,9 @@ def dense_mesh_cpu(
         raise TooLittleStereo(f"stereo fusion kept only {len(xyz)} points")
     t0 = time.perf_counter()
     work_dir.mkdir(parents=True, exist_ok=True)
-    mesh = poisson_mesh(fused, work_dir / "dense_poisson.ply", config.poisson_depth, config.poisson_trim)
+    mesh = poisson_mesh(
+        fused, work_dir / "dense_poisson.ply", config.poisson_depth, config.poisson_trim, reproducible
+    )
     mesh = clean_mesh(mesh, xyz, config.clean_spacing, config.min_component_faces)
     seconds["mesh"] = time.perf_counter() - t0
     if len(mesh.faces) == 0:

@@ -112,10 +112,11 @@ def _write_ply(path: Path, xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray
         f.write(data.tobytes())
 
 
-def sparse_poisson_mesh(reconstruction, work_dir: Path, depth: int = 9, trim: float = 7.0):
+def sparse_poisson_mesh(
+    reconstruction, work_dir: Path, depth: int = 9, trim: float = 7.0, reproducible: bool = True
+):
     """A Poisson mesh of the sparse points (model frame), with colours; see the module docstring."""
-    import pycolmap
-    import trimesh
+    from .dense import poisson_mesh
 
     pts = list(reconstruction.points3D.values())
     if len(pts) < 100:
@@ -128,15 +129,12 @@ def sparse_poisson_mesh(reconstruction, work_dir: Path, depth: int = 9, trim: fl
     work_dir.mkdir(parents=True, exist_ok=True)
     ply_in, ply_out = work_dir / "sparse_points.ply", work_dir / "poisson.ply"
     _write_ply(ply_in, xyz, normals, rgb)
-    options = pycolmap.PoissonMeshingOptions()
-    options.depth = depth
-    options.trim = trim
-    pycolmap.poisson_meshing(ply_in, ply_out, options)
-    if not ply_out.exists() or ply_out.stat().st_size < 200:
-        raise FarsightError("Poisson meshing of the sparse points produced an empty mesh; give --mesh")
-    mesh = trimesh.load(ply_out, process=False)
-    if len(mesh.faces) == 0:
-        raise FarsightError("Poisson meshing of the sparse points produced an empty mesh; give --mesh")
+    try:
+        mesh = poisson_mesh(ply_in, ply_out, depth, trim, reproducible)
+    except FarsightError:
+        raise FarsightError(
+            "Poisson meshing of the sparse points produced an empty mesh; give --mesh"
+        ) from None
     log.warning(
         "mesh from sparse points only: quality is limited; densify sfm/undistorted with an "
         "external tool and rerun with --mesh for better depth"

@@ -47,8 +47,17 @@ class SfmConfig:
     mapper_tries: int = 3
     """the mapper is rerun with the next seeds while fewer than 90% of the frames register"""
     seed: int = 0
+    reproducible: bool = True
+    """the same frames give the same city: images numbered in name order (not in the order their
+    features finish), every RANSAC and mapper draws from `seed` (pycolmap's default, -1, seeds from
+    the clock), and the matcher, the mapper and build-city's Poisson meshing run on one thread
+    (with more, their results vary from run to run). Costs about 7% of the SfM time on 2 cores (a
+    40-frame video: 14.4 s against 13.5 s). False: all cores, not reproducible"""
 
 
+MAPPER_THREADS = 1
+"""reproducible runs: pycolmap's multi-threaded bundle adjustment differs in the last bits from run
+to run (4e-12 in the poses of a 40-frame video); one thread gives the same bytes"""
 SEQUENCE_MIN_IMAGES = 40
 """below this, exhaustive matching of an image folder is cheap enough (780 pairs) to always use"""
 
@@ -139,7 +148,7 @@ def run_sfm(
             pycolmap.set_random_seed(config.seed + attempt)
             models = tmp / f"models{attempt}"
             models.mkdir()
-            recs = _map(pycolmap, mapper, db, image_dir, models, config)
+            recs = _map(pycolmap, mapper, db, image_dir, models, config, config.seed + attempt)
             for rec in recs.values():
                 if best is None or (rec.num_reg_images(), rec.num_points3D()) > (
                     best.num_reg_images(),
@@ -185,6 +194,12 @@ def run_sfm(
 
 def _features_and_matches(pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds):
     t0 = time.perf_counter()
+    # image ids in name order before the (multi-threaded) extraction, which would otherwise number
+    # the images in the order their features finish: the mapper's order, and so its result, varied
+    pycolmap.Database.open(str(db)).close()  # import_images needs the file
+    pycolmap.import_images(
+        db, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=image_names, options=reader
+    )
     pycolmap.extract_features(
         db,
         image_dir,
@@ -196,15 +211,29 @@ def _features_and_matches(pycolmap, db, image_dir, image_names, matcher, reader,
     )
     seconds["extract"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    verification, matching = pycolmap.TwoViewGeometryOptions(), pycolmap.FeatureMatchingOptions()
+    if config.reproducible:
+        # the CPU matcher on several threads returns slightly different matches from run to run
+        verification.ransac.random_seed, matching.num_threads = config.seed, 1
     if matcher == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = config.overlap
         pairing.quadratic_overlap = False
-        pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(
+            db,
+            matching_options=matching,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
     elif matcher == "spatial":
-        pycolmap.match_spatial(db, device=pycolmap.Device.cpu)
+        pycolmap.match_spatial(
+            db, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+        )
     else:
-        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(
+            db, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+        )
     seconds["match"] = time.perf_counter() - t0
 
 
@@ -315,14 +344,18 @@ def _natural_key(name: str):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
-def _map(pycolmap, mapper: str, db: Path, image_dir: Path, models: Path, config: SfmConfig):
+def _map(pycolmap, mapper: str, db: Path, image_dir: Path, models: Path, config: SfmConfig, seed: int):
     if mapper == "global":
         options = pycolmap.GlobalPipelineOptions()
+        if config.reproducible:
+            options.random_seed, options.num_threads = seed, MAPPER_THREADS
         if config.focal_px is not None:
             ba = options.mapper.bundle_adjustment
             ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
         return pycolmap.global_mapping(db, image_dir, models, options)
     options = pycolmap.IncrementalPipelineOptions()
+    if config.reproducible:
+        options.random_seed, options.num_threads = seed, MAPPER_THREADS
     if config.focal_px is not None:
         options.ba_refine_focal_length = options.ba_refine_principal_point = (
             options.ba_refine_extra_params

@@ -32,6 +32,11 @@ class JitterConfig:
     height_m: tuple[float, float] | None = None
     """camera height above the ground drawn per trajectory, log-uniform in [low, high] metres (1.5 to
     150: street level to drone); None: the trajectory's own height"""
+    climb: bool = False
+    """with height_m: the camera climbs or descends along each trajectory instead of holding one
+    height, log-linearly between a height drawn in the lowest third of the log range and one drawn in
+    the highest third (1.5-150 m: from 1.5-4.6 m to 48-150 m), so that every trajectory has frames
+    from the street and frames from above the roofs"""
 
     def __post_init__(self) -> None:
         if self.yaw_deg < 0 or self.pitch_deg < 0:
@@ -40,6 +45,21 @@ class JitterConfig:
             raise FarsightError(
                 f"jitter height_m must be [low, high] with 0 < low <= high, got {list(self.height_m)}"
             )
+        if self.climb and self.height_m is None:
+            raise FarsightError("jitter climb needs height_m, the range it climbs through")
+
+    def heights(self, steps: int, rng: np.random.Generator) -> float | np.ndarray | None:
+        """The camera height above the ground: None (the trajectory's own), one height for the
+        whole trajectory, or (steps,) heights when it climbs."""
+        if self.height_m is None:
+            return None
+        lo, hi = np.log(self.height_m[0]), np.log(self.height_m[1])
+        if not self.climb:
+            return float(np.exp(rng.uniform(lo, hi)))
+        third = (hi - lo) / 3
+        low, high = rng.uniform(lo, lo + third), rng.uniform(hi - third, hi)
+        start, end = (high, low) if rng.random() < 0.5 else (low, high)
+        return np.exp(np.linspace(start, end, steps))
 
 
 class GroundProbe:
@@ -166,10 +186,8 @@ def trajectory_poses(
     rng = np.random.default_rng(trajectory_seed(seed, city.name, spec.name))
     yaw = heading + np.radians(jitter.yaw_deg) * rng.standard_normal(spec.steps)
     pitch = np.radians(jitter.pitch_deg) * rng.standard_normal(spec.steps)
-    height = spec.height_m
-    if jitter.height_m is not None:  # drawn after the angles: their draws stay what they were
-        lo, hi = jitter.height_m
-        height = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    drawn = jitter.heights(spec.steps, rng)  # after the angles: their draws stay what they were
+    height = spec.height_m if drawn is None else drawn
     positions = np.column_stack([xy, ground + height])
     return np.stack([look_pose(p, y, q) for p, y, q in zip(positions, yaw, pitch, strict=True)])
 
