@@ -40,6 +40,12 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def content_key(obj: Any) -> str:
+    """sha256 (hex) of `obj` as sorted-key JSON (anything JSON cannot hold as its str): the key of a
+    stage's settings and inputs, so an unchanged stage is recognised and reused."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
 def package_versions() -> dict[str, str]:
     """Versions of the packages whose behaviour shapes our outputs (absent ones are left out)."""
     versions = {"python": platform.python_version()}

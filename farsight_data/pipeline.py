@@ -10,8 +10,6 @@ everything downstream of it, so only those run again. Recipes are validated like
 
 from __future__ import annotations
 
-import hashlib
-import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +17,7 @@ from typing import Any, Literal
 
 from .config import from_mapping, to_dict
 from .errors import FarsightError
-from .fileio import read_json, read_toml, write_json_atomic
+from .fileio import content_key, read_json, read_toml, write_json_atomic
 from .render.look import LookConfig
 from .render.trajectory import JitterConfig
 from .untrusted import check_plain_name
@@ -221,7 +219,7 @@ def _mesh_key(city_dir: Path) -> str:
 
 
 def _key(*parts: Any) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return content_key(parts)[:16]
 
 
 @dataclass

@@ -210,3 +210,30 @@ def test_zbuffer_mode_is_what_a_24_bit_buffer_allows(tmp_path):
             continue
         rel = np.abs(sample.depth_m[m] - expected[m]) / expected[m]
         assert rel.max() <= 6.0 * quantum * d + 2e-6, (d, rel.max())
+
+
+def test_labels_drawn_with_the_depth_in_one_pass_are_the_label_pass_s(tiny_city):
+    """On EGL the class id is written beside the precise depth in one pass (a float target); on
+    OSMesa, and as the reference here, a label pass of its own. Every byte of RGB, depth and labels
+    is the same either way, over varied poses of the tiny city (street level to 150 m, yaw, pitch)."""
+    from farsight_data.city import load_city
+    from farsight_data.render.renderer import CityRenderer, load_city_meshes
+    from farsight_data.render.trajectory import GroundProbe, JitterConfig, trajectory_poses
+
+    city = load_city(tiny_city)
+    meshes = load_city_meshes(city)
+    probe = GroundProbe(city, meshes)
+    jitter = JitterConfig(yaw_deg=20.0, pitch_deg=8.0, height_m=(1.5, 150.0))
+    poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 5, jitter)[:4]]
+    with CityRenderer(city, RenderConfig(width=320, height=240, fx=210, fy=210, cx=160, cy=120), meshes) as r:
+        if not r.one_pass_labels:
+            pytest.skip(f"no framebuffer objects on {r.platform}: labels take their own pass there")
+        one = [r.render(p) for p in poses]
+        r.one_pass_labels = False
+        separate = [r.render(p) for p in poses]
+    for a, b in zip(one, separate, strict=True):
+        assert np.array_equal(a.rgb, b.rgb)
+        assert np.array_equal(a.depth_m.view(np.uint32), b.depth_m.view(np.uint32))
+        assert np.array_equal(a.semantics, b.semantics)
+    classes = np.unique(np.concatenate([f.semantics.ravel() for f in one]))
+    assert {0, 1, 2}.issubset(set(classes.tolist()))  # sky, ground and buildings were all drawn

@@ -20,13 +20,11 @@ A tileset (build_city_from_tiles) skips all of that: tiles.py reads the meshes i
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -34,7 +32,7 @@ from .. import semantics as sem
 from ..city import City, Seed, load_city, write_city
 from ..config import to_dict
 from ..errors import FarsightError
-from ..fileio import package_versions, read_json, sha256_file, write_json_atomic
+from ..fileio import content_key, package_versions, read_json, sha256_file, write_json_atomic
 from ..geo.align import (
     IMAGE_AXES_MIN_SPREAD,
     AlignConfig,
@@ -98,10 +96,6 @@ class BuildSummary:
     lines: list[str]
 
 
-def _digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
-
-
 def _stage_done(manifest: Path, key: str) -> bool:
     if not manifest.exists():
         return False
@@ -162,7 +156,7 @@ def build_city(
     if video is not None or images is not None:
         frames_dir = out_dir / "frames"
         if video is not None:
-            key = _digest(
+            key = content_key(
                 {
                     "video": sha256_file(video) if Path(video).is_file() else str(video),
                     "gps": sha256_file(gps_csv) if gps_csv else None,
@@ -191,7 +185,7 @@ def build_city(
                     f"the {frame_set.source} does not have (frames: {frame_set.names[0]} ...)"
                 )
         sfm_dir = out_dir / "sfm"
-        key = _digest(
+        key = content_key(
             {
                 "frames": [(f.file, f.time_s) for f in frame_set.frames],
                 "dir": str(frame_set.image_dir),
@@ -432,7 +426,7 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
         method = "patchmatch" if _has_cuda() else "sgbm"
     elif method == "patchmatch" and not _has_cuda():
         raise FarsightError("--dense patchmatch needs pycolmap built with CUDA (this one has none); use sgbm")
-    key = _digest(
+    key = content_key(
         {"sfm": sfm_key, "dense": to_dict(config.dense), "texture": to_dict(config.texture), "method": method}
     )
     cached = work / "reconstructed.glb"

@@ -19,8 +19,6 @@ On CUDA builds of pycolmap, `method="auto"` uses COLMAP's PatchMatch stereo for 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -31,7 +29,7 @@ import numpy as np
 
 from ..config import to_dict
 from ..errors import FarsightError
-from ..fileio import read_json, write_json_atomic
+from ..fileio import content_key, read_json, write_json_atomic
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
 from .stereo import StereoConfig, ViewGeometry, choose_neighbours, depth_normals, view_depth
 
@@ -132,11 +130,7 @@ def plan_views(workspace: Path, config: DenseConfig) -> tuple[list[ViewJob], int
         if not nbrs:
             continue
         view = views[name]
-        key = hashlib.sha256(
-            json.dumps(
-                {"stereo": to_dict(config.stereo), "view": name, "neighbours": nbrs}, sort_keys=True
-            ).encode()
-        ).hexdigest()
+        key = content_key({"stereo": to_dict(config.stereo), "view": name, "neighbours": nbrs})
         jobs.append(
             ViewJob(
                 str(workspace),

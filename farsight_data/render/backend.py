@@ -92,22 +92,63 @@ def make_offscreen(width: int, height: int, backend: BackendName):
     from OpenGL import GL
 
     class LinearDepthShaders(pyrender.shader_program.ShaderProgramCache):
-        """Answers every program request with the linear-depth shaders (keeping pyrender's defines)."""
+        """Answers every program request with the linear-depth vertex shader and `fragment` (keeping
+        pyrender's defines)."""
+
+        def __init__(self, shader_dir: str, fragment: str) -> None:
+            super().__init__(shader_dir=shader_dir)
+            self.fragment = fragment
 
         def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
-            return super().get_program("linear_depth.vert", "linear_depth.frag", None, defines)
+            return super().get_program("linear_depth.vert", self.fragment, None, defines)
 
     class SingleSampleRenderer(pyrender.Renderer):
         """pyrender's renderer with single-sampled framebuffers, no back-face culling in any pass,
-        a fixed draw order, and a precise linear-depth pass (`render_eye_depth`)."""
+        a fixed draw order, a precise linear-depth pass (`render_eye_depth`) and the same pass
+        writing the class id beside the depth into a float target (`render_labelled_depth`)."""
 
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
-            self._depth_shaders = LinearDepthShaders(shader_dir=str(SHADER_DIR))
+            self._depth_shaders = LinearDepthShaders(str(SHADER_DIR), "linear_depth.frag")
+            self._labelled_shaders = LinearDepthShaders(str(SHADER_DIR), "labelled_depth.frag")
             self._depth_pass_view = None  # (4, 4) float64 world-to-camera while the depth pass runs
+            self._float_target = False  # the depth pass draws into _float_fb (depth, class id)
+            self._float_fb = None  # (framebuffer, colour renderbuffer, depth renderbuffer)
             self.skip_depth_readback = False  # set by Offscreen.render_color
 
+        def _configure_forward_pass_viewport(self, flags):
+            if not self._float_target:
+                return super()._configure_forward_pass_viewport(flags)
+            w, h = self.viewport_width, self.viewport_height
+            if self._float_fb is None:
+                colour, depth = GL.glGenRenderbuffers(2)
+                GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, colour)
+                GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_RGBA32F, w, h)
+                GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, depth)
+                # the depth test's own buffer as pyrender's: the same surface wins every pixel
+                GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_DEPTH_COMPONENT24, w, h)
+                fb = GL.glGenFramebuffers(1)
+                GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fb)
+                GL.glFramebufferRenderbuffer(
+                    GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER, colour
+                )
+                GL.glFramebufferRenderbuffer(
+                    GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_RENDERBUFFER, depth
+                )
+                self._float_fb = (fb, colour, depth)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._float_fb[0])
+            GL.glViewport(0, 0, w, h)
+            GL.glEnable(GL.GL_DEPTH_TEST)
+            GL.glDepthMask(GL.GL_TRUE)
+            GL.glDepthFunc(GL.GL_LESS)
+            GL.glDepthRange(0.0, 1.0)
+
         def _read_main_framebuffer(self, scene, flags):
+            if self._float_target:
+                w, h = self.viewport_width, self.viewport_height
+                GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._float_fb[0])
+                data = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_FLOAT)
+                return np.flip(np.frombuffer(data, dtype=np.float32).reshape(h, w, 4), axis=0), None
             if not self.skip_depth_readback:
                 return super()._read_main_framebuffer(scene, flags)
             # colour only: pyrender would also read back and linearise the 24-bit depth buffer
@@ -129,7 +170,8 @@ def make_offscreen(width: int, height: int, backend: BackendName):
         def _get_primitive_program(self, primitive, flags, program_flags):
             if self._depth_pass_view is None:
                 return super()._get_primitive_program(primitive, flags, program_flags)
-            pyrender_shaders, self._program_cache = self._program_cache, self._depth_shaders
+            ours = self._labelled_shaders if self._float_target else self._depth_shaders
+            pyrender_shaders, self._program_cache = self._program_cache, ours
             try:
                 return super()._get_primitive_program(primitive, flags, program_flags)
             finally:
@@ -137,6 +179,12 @@ def make_offscreen(width: int, height: int, backend: BackendName):
 
         def delete(self):
             self._depth_shaders.clear()
+            self._labelled_shaders.clear()
+            if self._float_fb is not None:
+                fb, colour, depth = self._float_fb
+                GL.glDeleteFramebuffers(1, [fb])
+                GL.glDeleteRenderbuffers(2, [colour, depth])
+                self._float_fb = None
             super().delete()
 
         def _configure_main_framebuffer(self):
@@ -232,6 +280,31 @@ def make_offscreen(width: int, height: int, backend: BackendName):
                 scene.bg_color = background
                 self._platform.make_uncurrent()
             return np.ascontiguousarray(rgba).view("<f4")[..., 0].copy()
+
+        @property
+        def labels_with_depth(self) -> bool:
+            """Whether `render_labelled_depth` works here: it needs framebuffer objects (EGL), which
+            OSMesa's own buffer is not."""
+            return bool(self._platform.supports_framebuffers())
+
+        def render_labelled_depth(self, scene, camera_pose_gl: np.ndarray, seg_node_map) -> tuple:
+            """(depth, labels) in one pass: the (H, W) float32 eye-space z-depth of
+            `render_eye_depth` (the same vertex shader, coverage and depth test, so the same bits)
+            and the (H, W) uint8 class id of each pixel's surface from `seg_node_map` (0 where
+            nothing was drawn), written side by side into a float32 target. EGL only."""
+            renderer = self._renderer
+            renderer._depth_pass_view = np.linalg.inv(np.asarray(camera_pose_gl, dtype=np.float64))
+            renderer._float_target = True
+            flags = pyrender.RenderFlags.SEG | pyrender.RenderFlags.RGBA | pyrender.RenderFlags.OFFSCREEN
+            self._platform.make_current()
+            try:
+                rg, _ = renderer.render(scene, flags, seg_node_map=seg_node_map)
+            finally:
+                renderer._float_target = False
+                renderer._depth_pass_view = None
+                self._platform.make_uncurrent()
+            labels = np.rint(rg[..., 1] * 255.0).astype(np.uint8)
+            return np.ascontiguousarray(rg[..., 0]), labels
 
     try:
         return Offscreen(width, height), platform

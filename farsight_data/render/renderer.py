@@ -246,6 +246,8 @@ class CityRenderer:
         self.tiles = len(self._tile_meshes)
         """tiles the mesh was cut into (0: not tiled)"""
         self._pyrender = pyrender
+        self.one_pass_labels = self._offscreen.labels_with_depth
+        """labels drawn with the precise depth in one pass (EGL); else a label pass of their own"""
         self.gl_info = self._query_gl()
 
     def _query_gl(self) -> dict[str, str]:
@@ -277,18 +279,21 @@ class CityRenderer:
                 pm.is_visible = bool(shown)
             self.tiles_drawn.append(int(visible.sum()))
         colour_flags = flags.FLAT if self.city.shading == "unlit" else flags.NONE
+        off, seg = self._offscreen, None
         if self.config.depth == "precise":
-            rgb = self._offscreen.render_color(self.scene, flags=colour_flags)
-            depth = self._offscreen.render_eye_depth(self.scene, pose_gl)
+            rgb = off.render_color(self.scene, flags=colour_flags)
+            if self.one_pass_labels:
+                depth, seg = off.render_labelled_depth(self.scene, pose_gl, self.seg_node_map)
+            else:
+                depth = off.render_eye_depth(self.scene, pose_gl)
         else:
-            rgb, depth = self._offscreen.render(self.scene, flags=colour_flags)
-        seg = self._offscreen.render_color(self.scene, flags=flags.SEG, seg_node_map=self.seg_node_map)
+            rgb, depth = off.render(self.scene, flags=colour_flags)
+        if seg is None:
+            seg = off.render_color(self.scene, flags=flags.SEG, seg_node_map=self.seg_node_map)[..., 0]
         depth = np.ascontiguousarray(depth, dtype=np.float32)
         # 0 = no surface in [near, far]: the cut is made on the depth we report
         depth[(depth < self.config.near_m) | (depth > self.config.far_m)] = 0.0
-        return Frame(
-            rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg[..., 0])
-        )
+        return Frame(rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg))
 
     # the bare references the benchmarks time render() against: pyrender's own passes, this scene
     def set_camera(self, cam_to_world: np.ndarray) -> np.ndarray:
