@@ -33,7 +33,7 @@ $(STAMP): pyproject.toml requirements.lock requirements-dev.lock requirements-bu
 	$(PY) -c "import farsight_data, pyrender, OpenEXR, torch, trimesh, pyproj, webdataset"
 	touch $(STAMP)
 
-demo: setup  ## the demo recipe: four varied procedural cities rendered, cnn/cgan/mae-full trained on the CPU, evaluated (7 min)
+demo: setup  ## the demo recipe: four varied procedural cities rendered, cnn/cgan/mae-full trained on the CPU, evaluated (6.5 min)
 	$(VENV)/bin/farsight run pipelines/demo.toml
 	$(VENV)/bin/farsight inspect $(DEMO_DIR)/datasets/highrise --out $(DEMO_DIR)/contact_sheet.png
 	@echo "demo: report $(DEMO_DIR)/reports/summary/report.md, contact sheet $(DEMO_DIR)/contact_sheet.png"
