@@ -119,8 +119,8 @@ def _case_look(name: str, work: Path) -> dict:
 
 
 def _case_bare_renderer(name: str, work: Path) -> dict:
-    """The bare render loop: our renderer's three passes (RGB, labels, precise depth) over the same
-    poses, nothing else (no encoding, no files). Setup (mesh load and upload) is timed apart."""
+    """The bare render loop: our renderer's passes (RGB; precise depth with the labels in one pass on
+    EGL, or precise depth and labels apart on OSMesa) over the same poses, nothing else (no encoding, no files). Setup (mesh load and upload) is timed apart."""
     from .city import load_city
     from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
     from .render.trajectory import GroundProbe, trajectory_poses
@@ -778,11 +778,12 @@ def _render_rows(work: Path) -> list[dict]:
                 "what": f"render-trajectory on one core, {name} city "
                 f"({bare['triangles']} triangles, {bare['frames']} frames, --workers 1)",
                 "figure": f"{pipe['fps']:.2f} frames/s, peak RSS {pipe['peak_rss_mb']:.0f} MB",
-                "reference": f"bare render loop (the same three passes, no encoding or files) "
+                "reference": f"bare render loop (the same passes, no encoding or files) "
                 f"{loop['fps']:.2f} frames/s "
                 f"({loop['fps_with_setup']:.2f} with {loop['setup_seconds']:.1f} s mesh load+upload); "
                 f"pyrender's two plain passes {bare['fps']:.2f} frames/s "
-                f"(pipeline / that = {pipe['fps'] / bare['fps']:.2f})",
+                f"(pipeline / that = {pipe['fps'] / bare['fps']:.2f}, "
+                f"bare loop / that = {loop['fps'] / bare['fps']:.2f})",
                 "ratio": pipe["fps"] / loop["fps"],
                 "ratio_with_setup": pipe["fps"] / loop["fps_with_setup"],
                 "target": ">= 0.8",
@@ -1075,9 +1076,9 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "",
         "- *render-trajectory on one core*: the process pinned to one core (sched_setaffinity) and",
         "  llvmpipe to one raster thread (LP_NUM_THREADS=1). Figure: `render_trajectories` end to end",
-        "  (city load, scene upload, ground ray casts, three render passes, PNG/EXR encoding on a worker",
+        "  (city load, scene upload, ground ray casts, two render passes, PNG/EXR encoding on a worker",
         "  thread, tar writing, sha256, progress records). Reference: the bare render loop, our",
-        "  renderer's three passes (RGB, labels, precise depth) over the same poses and nothing else;",
+        "  renderer's passes (RGB; precise depth with the labels, one pass on EGL) over the same poses;",
         "  ratio = pipeline frames/s / loop frames/s (1.0 = no overhead). pyrender's two plain passes",
         "  (RGB+24-bit depth, labels) are shown too: against them the precise depth pass is overhead.",
         "- *scaling curve*: `--workers N` processes, unpinned, on the full city; ratio = speed-up at the",

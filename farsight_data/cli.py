@@ -764,7 +764,7 @@ def eval_cmd(
     run_dir, predictions, data_dirs, split, baselines, compare_reports, out_dir, seed, inputs
 ) -> None:
     """Score depth against the ground truth out to 1000 m; write metrics.json, plots and report.md."""
-    from .learn.evaluate import compare, evaluate
+    from .learn.evaluate import EvalConfig, compare, evaluate
 
     if compare_reports:
         compare(list(compare_reports), out_dir)
@@ -773,20 +773,9 @@ def eval_cmd(
     if not data_dirs:
         raise FarsightError("give --data")
     names = tuple(b for b in baselines.split(",") if b)
-    metrics = evaluate(list(data_dirs), out_dir, run_dir, predictions, split, names, seed=seed, inputs=inputs)
-    for name, r in metrics["methods"].items():
-        m = r.get("images", {})
-        if "semantics" in r:
-            click.echo(
-                f"{name:32s} pixel accuracy {r['semantics']['pixel_accuracy']:.3f}  "
-                f"mIoU {r['semantics']['miou']:.3f}"
-            )
-        if m:
-            click.echo(
-                f"{name:32s} abs_rel {m['abs_rel']:.4f}  rmse {m['rmse']:8.2f} m  "
-                f"si_log_rmse {m['si_log_rmse']:.4f}  delta1 {m['delta1']:.3f}"
-            )
-    click.echo(f"report: {out_dir / 'report.md'}")
+    config = EvalConfig(run_dir, predictions, split, names, seed=seed, inputs=inputs)
+    for line in evaluate(list(data_dirs), out_dir, config).lines():
+        click.echo(line)
 
 
 @main.command("run")

@@ -232,7 +232,7 @@ class Step:
 
 
 def plan(recipe: Recipe, workdir: Path) -> list[Step]:
-    from .learn.evaluate import evaluate
+    from .learn.evaluate import EvalConfig, evaluate
     from .learn.train import TrainConfig, train
     from .render.procedural import generate_city
     from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
@@ -310,7 +310,7 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
                     ek,
                     workdir / "reports" / report / "metrics.json",
                     lambda r=run_dir, o=workdir / "reports" / report, i=inputs: evaluate(
-                        datasets, o, run=r, baselines=recipe.eval.baselines, inputs=i
+                        datasets, o, EvalConfig(run=r, baselines=recipe.eval.baselines, inputs=i)
                     ),
                 )
             )

@@ -249,7 +249,7 @@ def test_a_short_training_beats_both_baselines_that_never_look_at_the_image(
     rmse are printed: at this length every model is still smoother than the template, which has more
     pixels within 25% (delta1 0.40 against 0.26-0.37) and, against rgb2d, a lower rmse (62 m against
     67 m). On the demo, trained longer, every model beats both on abs_rel and rmse (docs/results.md)."""
-    from farsight_data.learn.evaluate import evaluate
+    from farsight_data.learn.evaluate import EvalConfig, evaluate
 
     assert "depth" in models.build(name, _quick(name), (60, 18) if name in MAE else (64, 48)).predicts
     steps = LEARN_STEPS[name]
@@ -264,7 +264,9 @@ def test_a_short_training_beats_both_baselines_that_never_look_at_the_image(
     )
     train(learning_datasets, tmp_path / "run", config, progress=False)
     evaluate(
-        learning_datasets, tmp_path / "report", run=tmp_path / "run", baselines=("median", "pixel-median")
+        learning_datasets,
+        tmp_path / "report",
+        EvalConfig(run=tmp_path / "run", baselines=("median", "pixel-median")),
     )
     methods = json.loads((tmp_path / "report" / "metrics.json").read_text())["methods"]
     ours = methods[f"{name} (run)"]["images"]

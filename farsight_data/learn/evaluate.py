@@ -13,6 +13,7 @@ import shlex
 import sys
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -112,25 +113,70 @@ def _baselines(train_frames, names) -> dict[str, Callable]:
     return out
 
 
-def evaluate(
-    data_dirs: list[Path],
-    out_dir: Path,
-    run: Path | None = None,
-    predictions: Path | None = None,
-    split: str | None = None,
-    baselines: tuple[str, ...] = BASELINES,
-    n_examples: int = 4,
-    seed: int = 0,
-    inputs: str | None = None,
-) -> dict:
-    """Score a run (`inputs`: the inputs given to an mae-* run) or prediction files; see the module doc."""
+@dataclass(frozen=True)
+class EvalConfig:
+    """What an evaluation scores and against what; an invalid one cannot be made."""
+
+    run: Path | None = None
+    """a training run directory (give this or `predictions`)"""
+    predictions: Path | None = None
+    """a directory of <key>.npy depth predictions (give this or `run`)"""
+    split: str | None = None
+    """test split (default: the run's own; random:0.6 for predictions)"""
+    baselines: tuple[str, ...] = BASELINES
+    n_examples: int = 4
+    """test frames drawn in examples.png"""
+    seed: int = 0
+    """seed of a random split"""
+    inputs: str | None = None
+    """mae-* runs: the inputs given at test time (default: the run's own)"""
+
+    def __post_init__(self) -> None:
+        if (self.run is None) == (self.predictions is None):
+            raise FarsightError("give one of --run and --predictions")
+        unknown = [b for b in self.baselines if b not in BASELINES]
+        if unknown:
+            raise FarsightError(
+                f"unknown baseline(s) {', '.join(unknown)}; choose from {', '.join(BASELINES)}"
+            )
+        if self.n_examples < 0:
+            raise FarsightError(f"n_examples must be >= 0, got {self.n_examples}")
+
+
+@dataclass
+class EvalSummary:
+    out_dir: Path
+    metrics: dict
+    """what metrics.json holds"""
+
+    def lines(self) -> list[str]:
+        """One line per method (and its semantic scores), then where the report is."""
+        out = []
+        for name, r in self.metrics["methods"].items():
+            if "semantics" in r:
+                sem = r["semantics"]
+                out.append(f"{name:32s} pixel accuracy {sem['pixel_accuracy']:.3f}  mIoU {sem['miou']:.3f}")
+            m = r.get("images", {})
+            if m:
+                out.append(
+                    f"{name:32s} abs_rel {m['abs_rel']:.4f}  rmse {m['rmse']:8.2f} m  "
+                    f"si_log_rmse {m['si_log_rmse']:.4f}  delta1 {m['delta1']:.3f}"
+                )
+        return [*out, f"report: {self.out_dir / 'report.md'}"]
+
+
+def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSummary:
+    """Score a run or prediction files on `data_dirs` into `out_dir`; see the module doc."""
     from .data import DepthFrames, keys_by_city, parse_split
 
-    if (run is None) == (predictions is None):
-        raise FarsightError("give one of --run and --predictions")
-    unknown = [b for b in baselines if b not in BASELINES]
-    if unknown:
-        raise FarsightError(f"unknown baseline(s) {', '.join(unknown)}; choose from {', '.join(BASELINES)}")
+    run, predictions, split, seed, inputs = (
+        config.run,
+        config.predictions,
+        config.split,
+        config.seed,
+        config.inputs,
+    )
+    baselines, n_examples = config.baselines, config.n_examples
     out_dir = Path(out_dir)
     methods: dict[str, Callable] = {}
     described = {}
@@ -210,7 +256,7 @@ def evaluate(
     if first is not None:
         plot_examples(test.items[:n_examples], examples[first], first, out_dir / "examples.png")
     write_report(metrics, out_dir / "report.md")
-    return metrics
+    return EvalSummary(out_dir, metrics)
 
 
 def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
