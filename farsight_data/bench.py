@@ -120,7 +120,8 @@ def _case_look(name: str, work: Path) -> dict:
 
 def _case_bare_renderer(name: str, work: Path) -> dict:
     """The bare render loop: our renderer's passes (RGB; precise depth with the labels in one pass on
-    EGL, or precise depth and labels apart on OSMesa) over the same poses, nothing else (no encoding, no files). Setup (mesh load and upload) is timed apart."""
+    EGL, or precise depth and labels apart on OSMesa) over the same poses, nothing else (no encoding,
+    no files). Setup (mesh load and upload) is timed apart."""
     from .city import load_city
     from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
     from .render.trajectory import GroundProbe, trajectory_poses
