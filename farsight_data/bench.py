@@ -302,7 +302,7 @@ def _case_build(name: str, work: Path) -> dict:
     """build-city on the 60-frame video (frames, SfM, align, mesh, city), per stage."""
     import shutil
 
-    from .reconstruct.build_city import BuildCityConfig, build_city
+    from .reconstruct.build_city import BuildCityConfig, BuildSources, build_city
     from .reconstruct.frames import FramesConfig
     from .reconstruct.sfm import SfmConfig
 
@@ -313,7 +313,7 @@ def _case_build(name: str, work: Path) -> dict:
         frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), export_undistorted=False
     )
     t0 = time.perf_counter()
-    summary = build_city(out, seeds, video=video, config=config)
+    summary = build_city(out, BuildSources(seeds, video=video), config)
     seconds = time.perf_counter() - t0
     sfm = json.loads((out / "sfm" / "manifest.json").read_text())
     return {
@@ -368,7 +368,7 @@ def _case_dense(name: str, work: Path) -> dict:
     import numpy as np
 
     from .city import load_city
-    from .reconstruct.build_city import BuildCityConfig, BuildExecution, build_city
+    from .reconstruct.build_city import BuildCityConfig, BuildExecution, BuildSources, build_city
     from .reconstruct.frames import FramesConfig, encode_video
     from .reconstruct.quality import depth_agreement, source_frame_psnr
     from .reconstruct.sfm import SfmConfig
@@ -389,7 +389,7 @@ def _case_dense(name: str, work: Path) -> dict:
     config = BuildCityConfig(frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), up="cameras")
     t0 = time.perf_counter()
     summary = build_city(
-        root / "city", seeds, video=video, config=config, execution=BuildExecution(workers=1)
+        root / "city", BuildSources(seeds, video=video), config, execution=BuildExecution(workers=1)
     )
     seconds = time.perf_counter() - t0
     city = load_city(root / "city")
@@ -633,7 +633,7 @@ def _earth_studio_footage(work: Path) -> tuple[Path, Path]:
 def _case_earth_studio(name: str, work: Path) -> dict:
     """build-city --images --earth-studio --dense sparse: frames, features, matches, fixed-pose
     triangulation, city."""
-    from .reconstruct.build_city import BuildCityConfig, build_city
+    from .reconstruct.build_city import BuildCityConfig, BuildSources, build_city
     from .reconstruct.dense import DenseConfig
 
     images, export = _earth_studio_footage(work)
@@ -642,10 +642,8 @@ def _case_earth_studio(name: str, work: Path) -> dict:
     t0 = time.perf_counter()
     summary = build_city(
         out,
-        None,
-        images=images,
-        config=BuildCityConfig(dense=DenseConfig(method="sparse")),
-        earth_studio=export,
+        BuildSources(images=images, earth_studio=export),
+        BuildCityConfig(dense=DenseConfig(method="sparse")),
     )
     seconds = time.perf_counter() - t0
     sfm = json.loads((out / "sfm" / "manifest.json").read_text())

@@ -463,7 +463,7 @@ def build_city(
     """Build a metric city directory: from a video or image folder and seeds (or an Earth Studio
     camera export), from a mesh and seeds, or from a 3D Tiles tileset."""
     from .geo.align import AlignConfig
-    from .reconstruct.build_city import BuildCityConfig, BuildExecution
+    from .reconstruct.build_city import BuildCityConfig, BuildExecution, BuildSources
     from .reconstruct.build_city import build_city as run
     from .reconstruct.dense import DenseConfig
     from .reconstruct.frames import FramesConfig
@@ -519,19 +519,8 @@ def build_city(
         texture=TextureConfig(method=texture_method),
     )
     execution = BuildExecution(backend=backend, workers=workers, ray_address=ray_address)
-    summary = run(
-        out_dir,
-        seeds_path,
-        video,
-        images,
-        mesh,
-        gps_csv,
-        config,
-        overwrite=not resume,
-        execution=execution,
-        earth_studio=earth_studio,
-        origin=origin,
-    )
+    sources = BuildSources(seeds_path, video, images, mesh, gps_csv, earth_studio, origin)
+    summary = run(out_dir, sources, config, overwrite=not resume, execution=execution)
     for line in summary.lines:
         click.echo(line)
     click.echo(f"city {summary.city.name} -> {out_dir}")

@@ -359,15 +359,14 @@ def _build_inputs_key(c: CityStep) -> list[str]:
 
 def _builder(c: CityStep, city_dir: Path):
     def build():
-        from .reconstruct.build_city import build_city
+        from .reconstruct.build_city import BuildSources, build_city
 
-        return build_city(
-            city_dir,
-            Path(c.seeds),
+        sources = BuildSources(
+            seeds=Path(c.seeds),
             video=Path(c.video) if c.video else None,
             images=Path(c.images) if c.images else None,
-            overwrite=True,
         )
+        return build_city(city_dir, sources, overwrite=True)
 
     return build
 

@@ -105,33 +105,51 @@ def _stage_done(manifest: Path, key: str) -> bool:
         return False
 
 
+@dataclass(frozen=True)
+class BuildSources:
+    """What a city is built from: footage (a video or an image folder) and/or a mesh, the seeds that
+    fix its scale, and optionally GPS for the video, an Earth Studio camera export of the footage
+    (its poses and intrinsics become the reconstruction's, so seeds are optional: given, they are
+    checks) and the origin of a local export. An invalid combination cannot be made."""
+
+    seeds: Path | None = None
+    video: Path | None = None
+    images: Path | None = None
+    mesh: Path | None = None
+    gps_csv: Path | None = None
+    earth_studio: Path | None = None
+    origin: GeoPoint | None = None
+
+    def __post_init__(self) -> None:
+        footage = self.video is not None or self.images is not None
+        if self.video is not None and self.images is not None:
+            raise FarsightError("give one of --video and --images")
+        if not footage and self.mesh is None:
+            raise FarsightError("give --video, --images or --mesh")
+        if self.earth_studio is not None and (self.mesh is not None or not footage):
+            raise FarsightError(
+                "--earth-studio gives the cameras of --video or --images footage (not --mesh)"
+            )
+        if self.seeds is None and self.earth_studio is None:
+            raise FarsightError(
+                "--seeds is needed to fix the scale (an --earth-studio export makes it optional)"
+            )
+
+
 def build_city(
     out_dir: Path,
-    seeds_path: Path | None,
-    video: Path | None = None,
-    images: Path | None = None,
-    mesh: Path | None = None,
-    gps_csv: Path | None = None,
+    sources: BuildSources,
     config: BuildCityConfig = BuildCityConfig(),
     overwrite: bool = False,
     execution: BuildExecution = BuildExecution(),
-    earth_studio: Path | None = None,
-    origin: GeoPoint | None = None,
 ) -> BuildSummary:
-    """`earth_studio`: an Earth Studio camera export of the footage (earth_studio.py); its poses and
-    intrinsics become the reconstruction's, so seeds are optional (given, they are checks);
-    `origin`: the origin of a local export."""
+    """Build the city directory `out_dir` from `sources` (stages reused while their inputs and
+    settings are unchanged, unless `overwrite`)."""
     from .earth_studio import load_export
 
     out_dir = Path(out_dir)
-    if sum(x is not None for x in (video, images)) > 1:
-        raise FarsightError("give one of --video and --images")
-    if video is None and images is None and mesh is None:
-        raise FarsightError("give --video, --images or --mesh")
-    if earth_studio is not None and (mesh is not None or (video is None and images is None)):
-        raise FarsightError("--earth-studio gives the cameras of --video or --images footage (not --mesh)")
-    if seeds_path is None and earth_studio is None:
-        raise FarsightError("--seeds is needed to fix the scale (an --earth-studio export makes it optional)")
+    seeds_path, video, images, mesh = sources.seeds, sources.video, sources.images, sources.mesh
+    gps_csv, earth_studio, origin = sources.gps_csv, sources.earth_studio, sources.origin
     export = load_export(earth_studio, origin) if earth_studio is not None else None
     world_origin = export.enu_origin() if export is not None else None
     seeds = load_seeds(seeds_path) if seeds_path is not None else None
