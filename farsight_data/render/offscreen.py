@@ -1,0 +1,233 @@
+"""The off-screen pyrender classes (see backend.py's docstring for why they exist).
+
+Importing this module imports pyrender and PyOpenGL, which fix the OpenGL platform of the process:
+import it only after `backend.select_platform` (as `backend.make_offscreen` does).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from OpenGL import GL
+
+from .backend import SHADER_DIR, import_pyrender
+
+pyrender = import_pyrender()
+module = pyrender.renderer  # its GL entry points are patched around single calls below
+
+
+class LinearDepthShaders(pyrender.shader_program.ShaderProgramCache):
+    """Answers every program request with the linear-depth vertex shader and `fragment` (keeping
+    pyrender's defines)."""
+
+    def __init__(self, shader_dir: str, fragment: str) -> None:
+        super().__init__(shader_dir=shader_dir)
+        self.fragment = fragment
+
+    def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        return super().get_program("linear_depth.vert", self.fragment, None, defines)
+
+
+class SingleSampleRenderer(pyrender.Renderer):
+    """pyrender's renderer with single-sampled framebuffers, no back-face culling in any pass,
+    a fixed draw order, a precise linear-depth pass (`render_eye_depth`) and the same pass
+    writing the class id beside the depth into a float target (`render_labelled_depth`)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._depth_shaders = LinearDepthShaders(str(SHADER_DIR), "linear_depth.frag")
+        self._labelled_shaders = LinearDepthShaders(str(SHADER_DIR), "labelled_depth.frag")
+        self._depth_pass_view = None  # (4, 4) float64 world-to-camera while the depth pass runs
+        self._float_target = False  # the depth pass draws into _float_fb (depth, class id)
+        self._float_fb = None  # (framebuffer, colour renderbuffer, depth renderbuffer)
+        self.skip_depth_readback = False  # set by Offscreen.render_color
+
+    def _configure_forward_pass_viewport(self, flags):
+        if not self._float_target:
+            return super()._configure_forward_pass_viewport(flags)
+        w, h = self.viewport_width, self.viewport_height
+        if self._float_fb is None:
+            colour, depth = GL.glGenRenderbuffers(2)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, colour)
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_RGBA32F, w, h)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, depth)
+            # the depth test's own buffer as pyrender's: the same surface wins every pixel
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_DEPTH_COMPONENT24, w, h)
+            fb = GL.glGenFramebuffers(1)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fb)
+            GL.glFramebufferRenderbuffer(
+                GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER, colour
+            )
+            GL.glFramebufferRenderbuffer(
+                GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_RENDERBUFFER, depth
+            )
+            self._float_fb = (fb, colour, depth)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._float_fb[0])
+        GL.glViewport(0, 0, w, h)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDepthRange(0.0, 1.0)
+
+    def _read_main_framebuffer(self, scene, flags):
+        if self._float_target:
+            w, h = self.viewport_width, self.viewport_height
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._float_fb[0])
+            data = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_FLOAT)
+            return np.flip(np.frombuffer(data, dtype=np.float32).reshape(h, w, 4), axis=0), None
+        if not self.skip_depth_readback:
+            return super()._read_main_framebuffer(scene, flags)
+        # colour only: pyrender would also read back and linearise the 24-bit depth buffer
+        # (a few ms per pass) that the precise pass makes redundant
+        w, h = self._main_fb_dims
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
+        GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
+        fmt, channels = (GL.GL_RGBA, 4) if flags & pyrender.RenderFlags.RGBA else (GL.GL_RGB, 3)
+        data = GL.glReadPixels(0, 0, w, h, fmt, GL.GL_UNSIGNED_BYTE)
+        color = np.flip(np.frombuffer(data, dtype=np.uint8).reshape(h, w, channels), axis=0)
+        return color, None
+
+    def read_depth_buf(self):
+        # OSMesa path of OffscreenRenderer.render
+        return None if self.skip_depth_readback else super().read_depth_buf()
+
+    def _get_primitive_program(self, primitive, flags, program_flags):
+        if self._depth_pass_view is None:
+            return super()._get_primitive_program(primitive, flags, program_flags)
+        ours = self._labelled_shaders if self._float_target else self._depth_shaders
+        pyrender_shaders, self._program_cache = self._program_cache, ours
+        try:
+            return super()._get_primitive_program(primitive, flags, program_flags)
+        finally:
+            self._program_cache = pyrender_shaders
+
+    def delete(self):
+        self._depth_shaders.clear()
+        self._labelled_shaders.clear()
+        if self._float_fb is not None:
+            fb, colour, depth = self._float_fb
+            GL.glDeleteFramebuffers(1, [fb])
+            GL.glDeleteRenderbuffers(2, [colour, depth])
+            self._float_fb = None
+        super().delete()
+
+    def _configure_main_framebuffer(self):
+        # pyrender hard-codes 4 samples; 0 makes the "multisample" buffers ordinary ones, so
+        # the blit in _read_main_framebuffer copies exact per-pixel-centre values.
+        original = module.glRenderbufferStorageMultisample
+
+        def single(target, _samples, fmt, w, h):
+            return original(target, 0, fmt, w, h)
+
+        module.glRenderbufferStorageMultisample = single
+        try:
+            super()._configure_main_framebuffer()
+        finally:
+            module.glRenderbufferStorageMultisample = original
+
+    def _sorted_mesh_nodes(self, scene):
+        # pyrender draws the nodes of a set, in an order that changes between runs; where two
+        # surfaces tie in depth the first drawn wins, so a fixed order (by name) keeps the
+        # pixels the same from run to run.
+        nodes = sorted(scene.mesh_nodes, key=lambda n: (n.mesh.is_transparent, n.name or ""))
+        return nodes
+
+    def _bind_and_draw_primitive(self, primitive, pose, program, flags):
+        # Ground truth sees a surface from both sides (reconstructed meshes have no consistent
+        # winding). pyrender always culls back faces in its SEG and DEPTH_ONLY passes, so the
+        # colour, depth and label passes would disagree; keep culling off in all of them.
+        # In the depth pass, blending is off too (materials with alphaMode BLEND would mix the
+        # depth bits with the cleared background).
+        original = module.glEnable
+        depth_pass = self._depth_pass_view is not None
+        blocked = (GL.GL_CULL_FACE, GL.GL_BLEND) if depth_pass else (GL.GL_CULL_FACE,)
+
+        def enable_except_blocked(cap):
+            if cap not in blocked:
+                original(cap)
+
+        module.glEnable = enable_except_blocked
+        try:
+            for cap in blocked:
+                GL.glDisable(cap)
+            if depth_pass:
+                # model-to-camera composed in float64 and handed over as a float32 pair (hi + lo
+                # carries ~48 bits); PyOpenGL finds no glUniformMatrix4dv under OSMesa.
+                mv = self._depth_pass_view @ pose
+                hi = mv.astype(np.float32)
+                lo = (mv - hi).astype(np.float32)
+                for name, m in (("model_to_camera_hi", hi), ("model_to_camera_lo", lo)):
+                    loc = GL.glGetUniformLocation(program._program_id, name)
+                    GL.glUniformMatrix4fv(loc, 1, GL.GL_TRUE, np.ascontiguousarray(m))
+            super()._bind_and_draw_primitive(primitive, pose, program, flags)
+        finally:
+            module.glEnable = original
+
+
+class Offscreen(pyrender.OffscreenRenderer):
+    def _create(self):
+        super()._create()
+        self._renderer = SingleSampleRenderer(self.viewport_width, self.viewport_height)
+
+    def render_color(self, scene, flags=pyrender.RenderFlags.NONE, seg_node_map=None) -> np.ndarray:
+        """`render` without reading back the 24-bit depth buffer; returns the colour image only."""
+        self._renderer.skip_depth_readback = True
+        try:
+            color, _ = self.render(scene, flags=flags, seg_node_map=seg_node_map)
+        finally:
+            self._renderer.skip_depth_readback = False
+        return color
+
+    def render_eye_depth(self, scene, camera_pose_gl: np.ndarray) -> np.ndarray:
+        """(H, W) float32 eye-space z-depth (metres when the scene is), 0 where nothing was drawn.
+
+        Runs pyrender's FLAT pass with the linear-depth shaders: same geometry, same coverage
+        and same depth test as the colour pass, but the value written is the float32 depth.
+        """
+        renderer = self._renderer
+        background = scene.bg_color.copy()
+        scene.bg_color = np.zeros(4)  # cleared pixels decode to 0.0 (no surface)
+        renderer._depth_pass_view = np.linalg.inv(np.asarray(camera_pose_gl, dtype=np.float64))
+        flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA
+        self._platform.make_current()
+        renderer.skip_depth_readback = True
+        try:
+            if self._platform.supports_framebuffers():  # EGL
+                rgba, _ = renderer.render(scene, flags | pyrender.RenderFlags.OFFSCREEN)
+            else:  # OSMesa renders into its own buffer; pyrender would read it back as RGB only
+                renderer.render(scene, flags)
+                w, h = self.viewport_width, self.viewport_height
+                data = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
+                rgba = np.flip(np.frombuffer(data, dtype=np.uint8).reshape(h, w, 4), axis=0)
+        finally:
+            renderer.skip_depth_readback = False
+            renderer._depth_pass_view = None
+            scene.bg_color = background
+            self._platform.make_uncurrent()
+        return np.ascontiguousarray(rgba).view("<f4")[..., 0].copy()
+
+    @property
+    def labels_with_depth(self) -> bool:
+        """Whether `render_labelled_depth` works here: it needs framebuffer objects (EGL), which
+        OSMesa's own buffer is not."""
+        return bool(self._platform.supports_framebuffers())
+
+    def render_labelled_depth(self, scene, camera_pose_gl: np.ndarray, seg_node_map) -> tuple:
+        """(depth, labels) in one pass: the (H, W) float32 eye-space z-depth of
+        `render_eye_depth` (the same vertex shader, coverage and depth test, so the same bits)
+        and the (H, W) uint8 class id of each pixel's surface from `seg_node_map` (0 where
+        nothing was drawn), written side by side into a float32 target. EGL only."""
+        renderer = self._renderer
+        renderer._depth_pass_view = np.linalg.inv(np.asarray(camera_pose_gl, dtype=np.float64))
+        renderer._float_target = True
+        flags = pyrender.RenderFlags.SEG | pyrender.RenderFlags.RGBA | pyrender.RenderFlags.OFFSCREEN
+        self._platform.make_current()
+        try:
+            rg, _ = renderer.render(scene, flags, seg_node_map=seg_node_map)
+        finally:
+            renderer._float_target = False
+            renderer._depth_pass_view = None
+            self._platform.make_uncurrent()
+        labels = np.rint(rg[..., 1] * 255.0).astype(np.uint8)
+        return np.ascontiguousarray(rg[..., 0]), labels
