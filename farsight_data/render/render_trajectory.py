@@ -331,11 +331,8 @@ def render_trajectories(
     source: PoseSource | None = None,
 ) -> RenderSummary:
     """Render `trajectories` (default: all of the city's), or the cameras of `source`, of the city at
-    `city_dir` into `out_dir`."""
-    from tqdm import tqdm
-
-    from .pose_sources import check_inside, poses_file_set, source_frame_set
-
+    `city_dir` into `out_dir`. Plan (what to render, the shards, the identity), then execute (the
+    shards not already finished), then assemble (dataset.json, by the last part to finish)."""
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     city = load_city(city_dir)
@@ -344,21 +341,7 @@ def render_trajectories(
     config.render.validate()
     execution.validate()
     check_key_part(city.name, "city name")
-    pose_set = None
-    if source is not None and (source.source_frames or source.poses_file is not None):
-        if source.source_frames and source.poses_file is not None:
-            raise FarsightError("give one of --source-frames and --poses")
-        if trajectories:
-            raise FarsightError("--source-frames and --poses render their own cameras, not trajectories")
-        trajectories = ()
-        if source.source_frames:
-            pose_set = source_frame_set(city)
-        else:
-            pose_set = poses_file_set(source.poses_file, config.render.intrinsics)
-    trajectories = trajectories if trajectories is not None else city.trajectories
-    for t in trajectories:
-        for seed in t.seeds:
-            check_key_part(seed, "seed name")
+    trajectories, pose_set = _what_to_render(city, trajectories, config, source)
     units = (
         [_Unit(t.name, t.steps) for t in trajectories]
         if pose_set is None
@@ -383,80 +366,22 @@ def render_trajectories(
 
     # everything that can fail on bad input happens before the output directory is touched
     meshes = load_city_meshes(city)
-    if pose_set is None:
-        probe = GroundProbe(city, meshes)
-        specs = {t.name: t for t in trajectories}
-        sets = {
-            u.name: trajectory_set(
-                u.name, trajectory_poses(city, specs[u.name], probe, config.seed, config.jitter), {}
-            )
-            for u in mine
-        }
-        del probe
-    else:
-        if source.poses_file is not None:
-            bounds = world_mesh(city, meshes).bounds
-            check_inside(pose_set, (bounds[0][:2], bounds[1][:2]), source.poses_file)
-        sets = {pose_set.name: pose_set}
+    sets = _pose_sets(city, meshes, trajectories, mine, pose_set, config, source)
     recorded, complete = _prepare_out_dir(out_dir, identity, overwrite, execution)
     if complete:
         return already_complete()
 
-    finished: dict[str, dict[str, Any]] = {}
-    todo: list[ShardJob] = []
-    for spec, index, steps in jobs:
-        name = shard_name(city.name, spec.name, index)
-        rec = recorded.get(name)
-        path = out_dir / "shards" / name
-        if rec and path.exists() and rec["samples"] == len(steps) and sha256_file(path) == rec["sha256"]:
-            finished[name] = rec
-        else:
-            ps = sets[spec.name]
-            look_rng = np.random.default_rng(trajectory_seed(config.seed, city.name, spec.name).spawn(1)[0])
-            todo.append(
-                ShardJob(
-                    name,
-                    spec.name,
-                    tuple(steps),
-                    tuple(ps.poses[s] for s in steps),
-                    tuple(ps.labels[s] for s in steps),
-                    tuple(ps.cameras[s] for s in steps),
-                    tuple(ps.photos[s] for s in steps),
-                    draw_look(config.look, look_rng),
-                )
-            )
+    finished, todo = _shard_jobs(city, out_dir, jobs, recorded, sets, config)
     reused = len(finished)
-    rendered = 0
-    pids: set[int] = set()
+    rendered, pids = 0, set()
     progress_path = _progress_path(out_dir, execution)
     if todo:
-        bar = tqdm(
-            total=total,
-            initial=total - sum(len(j.steps) for j in todo),
-            unit="frame",
-            desc=f"render {city.name}" + (f" {part}" if part else ""),
-            disable=progress is False if progress is not None else None,
-        )
+        bar = _progress_bar(todo, total, f"render {city.name}" + (f" {part}" if part else ""), progress)
         results, per_frame = _executor(city, Path(city_dir), meshes, config, execution, todo, bar)
         del meshes  # worker processes load their own copy
-        spec_of = {j.name: j.trajectory for j in todo}
-        for result in results:
-            final = out_dir / "shards" / result.name
-            with atomic_path(final) as tmp:
-                _write_shard_file(tmp, result.data)
-            finished[result.name] = {
-                "file": f"shards/{result.name}",
-                "trajectory": spec_of[result.name],
-                "samples": result.samples,
-                "sha256": hashlib.sha256(result.data).hexdigest(),
-                "opengl": result.gl_info,
-            }
-            rendered += result.samples
-            pids.add(result.pid)
-            if not per_frame:
-                bar.update(result.samples)
-            write_json_atomic(progress_path, {"identity": identity, "shards": finished})
-        bar.close()
+        rendered, pids = _record_shards(
+            results, per_frame, todo, out_dir, progress_path, identity, finished, bar
+        )
 
     if execution.partitioned:
         write_json_atomic(
@@ -478,6 +403,135 @@ def render_trajectories(
                 render_pids=tuple(sorted(pids)),
             )
         finished = _recorded_shards(out_dir, identity)
+    _write_dataset(
+        out_dir, city, Path(city_dir), config, trajectories, pose_set, identity, all_jobs, finished
+    )
+    return RenderSummary(
+        out_dir,
+        rendered,
+        total,
+        len(jobs),
+        reused,
+        time.perf_counter() - t0,
+        part=part,
+        render_pids=tuple(sorted(pids)),
+    )
+
+
+def _what_to_render(city: City, trajectories, config: RenderTrajectoryConfig, source: PoseSource | None):
+    """Plan: (trajectories, pose set) to render. A pose source (the city's source frames or a poses
+    file) renders its own cameras and no trajectories; otherwise the trajectories given, or the city's."""
+    from .pose_sources import poses_file_set, source_frame_set
+
+    pose_set = None
+    if source is not None and (source.source_frames or source.poses_file is not None):
+        if source.source_frames and source.poses_file is not None:
+            raise FarsightError("give one of --source-frames and --poses")
+        if trajectories:
+            raise FarsightError("--source-frames and --poses render their own cameras, not trajectories")
+        trajectories = ()
+        if source.source_frames:
+            pose_set = source_frame_set(city)
+        else:
+            pose_set = poses_file_set(source.poses_file, config.render.intrinsics)
+    trajectories = trajectories if trajectories is not None else city.trajectories
+    for t in trajectories:
+        for seed in t.seeds:
+            check_key_part(seed, "seed name")
+    return trajectories, pose_set
+
+
+def _pose_sets(city: City, meshes, trajectories, mine, pose_set, config, source) -> dict[str, Any]:
+    """The cameras of each unit this part renders: trajectory poses on the city's ground, or the
+    pose source's (a poses file checked to lie over the mesh)."""
+    from .pose_sources import check_inside
+
+    if pose_set is not None:
+        if source.poses_file is not None:
+            bounds = world_mesh(city, meshes).bounds
+            check_inside(pose_set, (bounds[0][:2], bounds[1][:2]), source.poses_file)
+        return {pose_set.name: pose_set}
+    probe = GroundProbe(city, meshes)
+    specs = {t.name: t for t in trajectories}
+    return {
+        u.name: trajectory_set(
+            u.name, trajectory_poses(city, specs[u.name], probe, config.seed, config.jitter), {}
+        )
+        for u in mine
+    }
+
+
+def _shard_jobs(city: City, out_dir: Path, jobs, recorded, sets, config) -> tuple[dict, list[ShardJob]]:
+    """(records of shards already finished and intact, the jobs still to render)."""
+    finished: dict[str, dict[str, Any]] = {}
+    todo: list[ShardJob] = []
+    for spec, index, steps in jobs:
+        name = shard_name(city.name, spec.name, index)
+        rec = recorded.get(name)
+        path = out_dir / "shards" / name
+        if rec and path.exists() and rec["samples"] == len(steps) and sha256_file(path) == rec["sha256"]:
+            finished[name] = rec
+            continue
+        ps = sets[spec.name]
+        look_rng = np.random.default_rng(trajectory_seed(config.seed, city.name, spec.name).spawn(1)[0])
+        todo.append(
+            ShardJob(
+                name,
+                spec.name,
+                tuple(steps),
+                tuple(ps.poses[s] for s in steps),
+                tuple(ps.labels[s] for s in steps),
+                tuple(ps.cameras[s] for s in steps),
+                tuple(ps.photos[s] for s in steps),
+                draw_look(config.look, look_rng),
+            )
+        )
+    return finished, todo
+
+
+def _progress_bar(todo: list[ShardJob], total: int, desc: str, progress: bool | None):
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        initial=total - sum(len(j.steps) for j in todo),
+        unit="frame",
+        desc=desc,
+        disable=progress is False if progress is not None else None,
+    )
+
+
+def _record_shards(results, per_frame: bool, todo, out_dir: Path, progress_path, identity, finished, bar):
+    """Execute: write each shard as it arrives (under a temporary name, then renamed) and record it
+    in `finished` and the progress file at once, so an interruption loses only the shards in
+    flight. Returns (frames rendered, the processes that rendered them)."""
+    spec_of = {j.name: j.trajectory for j in todo}
+    rendered, pids = 0, set()
+    for result in results:
+        final = out_dir / "shards" / result.name
+        with atomic_path(final) as tmp:
+            _write_shard_file(tmp, result.data)
+        finished[result.name] = {
+            "file": f"shards/{result.name}",
+            "trajectory": spec_of[result.name],
+            "samples": result.samples,
+            "sha256": hashlib.sha256(result.data).hexdigest(),
+            "opengl": result.gl_info,
+        }
+        rendered += result.samples
+        pids.add(result.pid)
+        if not per_frame:
+            bar.update(result.samples)
+        write_json_atomic(progress_path, {"identity": identity, "shards": finished})
+    bar.close()
+    return rendered, pids
+
+
+def _write_dataset(
+    out_dir: Path, city: City, city_dir: Path, config, trajectories, pose_set, identity, all_jobs, finished
+) -> None:
+    """Assemble: dataset.json once every shard (of every part) is recorded, in plan order; then the
+    progress and part records go."""
     missing = [n for n in (shard_name(city.name, s.name, i) for s, i, _ in all_jobs) if n not in finished]
     if missing:
         raise FarsightError(
@@ -494,7 +548,7 @@ def render_trajectories(
         "poses": None if pose_set is None else pose_set.identity,
         "identity": identity,
         "provenance": {
-            "city_dir": str(Path(city_dir).resolve()),
+            "city_dir": str(city_dir.resolve()),
             "city_provenance": city.provenance,
             "seed": config.seed,
             "versions": package_versions(),
@@ -503,16 +557,6 @@ def render_trajectories(
     write_json_atomic(out_dir / DATASET_JSON, dataset)
     (out_dir / PROGRESS).unlink(missing_ok=True)
     shutil.rmtree(out_dir / PARTS, ignore_errors=True)
-    return RenderSummary(
-        out_dir,
-        rendered,
-        total,
-        len(jobs),
-        reused,
-        time.perf_counter() - t0,
-        part=part,
-        render_pids=tuple(sorted(pids)),
-    )
 
 
 def _executor(city: City, city_dir: Path, meshes, config, execution: Execution, todo, bar):
