@@ -374,6 +374,22 @@ def render_trajectories(
     finished, todo = _shard_jobs(city, out_dir, jobs, recorded, sets, config)
     reused = len(finished)
     rendered, pids = 0, set()
+
+    def summary(parts_waiting: int = 0) -> RenderSummary:
+        seconds = time.perf_counter() - t0
+        pid_list = tuple(sorted(pids))
+        return RenderSummary(
+            out_dir,
+            rendered,
+            total,
+            len(jobs),
+            reused,
+            seconds,
+            part=part,
+            parts_waiting=parts_waiting,
+            render_pids=pid_list,
+        )
+
     progress_path = _progress_path(out_dir, execution)
     if todo:
         bar = _progress_bar(todo, total, f"render {city.name}" + (f" {part}" if part else ""), progress)
@@ -390,32 +406,13 @@ def render_trajectories(
         progress_path.unlink(missing_ok=True)
         count = execution.parts
         waiting = [k for k in range(count) if not _done_part_path(out_dir, part_name(k, count)).exists()]
-        if waiting:
-            return RenderSummary(
-                out_dir,
-                rendered,
-                total,
-                len(jobs),
-                reused,
-                time.perf_counter() - t0,
-                part=part,
-                parts_waiting=len(waiting),
-                render_pids=tuple(sorted(pids)),
-            )
+        if waiting:  # the last part to finish writes dataset.json
+            return summary(parts_waiting=len(waiting))
         finished = _recorded_shards(out_dir, identity)
     _write_dataset(
         out_dir, city, Path(city_dir), config, trajectories, pose_set, identity, all_jobs, finished
     )
-    return RenderSummary(
-        out_dir,
-        rendered,
-        total,
-        len(jobs),
-        reused,
-        time.perf_counter() - t0,
-        part=part,
-        render_pids=tuple(sorted(pids)),
-    )
+    return summary()
 
 
 def _what_to_render(city: City, trajectories, config: RenderTrajectoryConfig, source: PoseSource | None):
