@@ -716,11 +716,11 @@ class _Layout:
         corners = np.concatenate([quads, np.full(quads.shape[:2] + (1,), self.AVENUE_LIFT_M)], axis=2)
         self.builder.add_quads("ground_road", corners, quads / 16.0)
 
-    def _clear(self, points: np.ndarray, margin: float) -> bool:
-        """No point of (N, 2) `points` within `margin` of the river or the diagonal avenue (for a
-        convex footprint: the footprint does not reach them)."""
+    def _clear(self, points: np.ndarray, margin: float, river: bool = True) -> bool:
+        """No point of (N, 2) `points` within `margin` of the river (unless `river` is False) or the
+        diagonal avenue (for a convex footprint: the footprint does not reach them)."""
         points = np.atleast_2d(points)
-        river = self.plan.river
+        river = self.plan.river if river else None
         if river is not None:
             v = points[:, river[0]]
             if v.max() > river[1] - margin and v.min() < river[2] + margin:
@@ -897,9 +897,8 @@ class _Layout:
         if self.varied:
             river = self.plan.river
             on_bridge = river is not None and river[1] < (x, y)[river[0]] < river[2]
-            if (what == "tree" and on_bridge) or not self._clear_of_avenue(
-                x, y, 3.0 if what == "car" else 1.0
-            ):
+            margin = 3.0 if what == "car" else 1.0
+            if (what == "tree" and on_bridge) or not self._clear(np.array([x, y]), margin, river=False):
                 return
         if what == "tree":
             self.tree(x, y)
@@ -934,12 +933,6 @@ class _Layout:
             cabin = _oriented_rect(x, y, 2.3, 1.6, heading)
             b.add_prism("object_car", "object_car", body, 0.15, 0.95, (1.0, 1.0), solid_u=u)
             b.add_prism("object_car", "object_car", cabin, 0.95, 1.5, (1.0, 1.0), solid_u=u)
-
-    def _clear_of_avenue(self, x: float, y: float, margin: float) -> bool:
-        if self.plan.avenue is None:
-            return True
-        heading, width = self.plan.avenue
-        return abs(np.dot([x, y], [-np.sin(heading), np.cos(heading)])) > width / 2 + margin
 
 
 def seed_layout(style: CityStyle, size_m: float) -> dict[str, tuple[float, float]]:
