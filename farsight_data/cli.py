@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import importlib
 import logging
 import sys
 from pathlib import Path
@@ -26,6 +27,40 @@ def _user_errors(fn):
     return wrapper
 
 
+class _ConfigDefault(click.Option):
+    """An option whose default is a stage config's field default (config.field_default), so the
+    config is the one place it is written. It is looked up only when click needs it (--help, or the
+    command runs), so the CLI still imports no stage at start-up."""
+
+    def __init__(self, *args, default_of: str, **kwargs) -> None:
+        self.default_of = default_of
+        kwargs.setdefault("show_default", True)
+        super().__init__(*args, **kwargs)
+
+    def get_default(self, ctx, call: bool = True):
+        from .config import field_default
+
+        where, _, name = self.default_of.rpartition(".")
+        module, _, cls = where.rpartition(".")
+        return field_default(getattr(importlib.import_module(f"farsight_data.{module}"), cls), name)
+
+
+def _default(of: str) -> dict:
+    """click.option keywords for the default of a config field, named from the package down:
+    "render.procedural.ProceduralCityConfig.seed"."""
+    return {"cls": _ConfigDefault, "default_of": of}
+
+
+_CITY = "render.procedural.ProceduralCityConfig."
+_RENDER = "render.renderer.RenderConfig."
+_DATASET = "render.render_trajectory.RenderTrajectoryConfig."
+_RUN = "render.render_trajectory.Execution."
+_JITTER = "render.trajectory.JitterConfig."
+_TRAIN = "learn.train.TrainConfig."
+_SFM = "reconstruct.sfm.SfmConfig."
+_BUILD = "reconstruct.build_city.BuildCityConfig."
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="farsight-data")
 @click.option("-v", "--verbose", is_flag=True, help="Log progress details.")
@@ -40,31 +75,32 @@ def main(verbose: bool) -> None:
 @click.option(
     "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="City directory to write."
 )
-@click.option("--seed", default=0, show_default=True, help="Seed of the layout and textures.")
+@click.option("--seed", type=int, help="Seed of the layout and textures.", **_default(_CITY + "seed"))
 @click.option(
     "--style",
-    default="highrise",
-    show_default=True,
     type=click.Choice(["highrise", "sprawl", "garden", "oldtown"]),
     help="Look and structure of the city.",
+    **_default(_CITY + "style"),
 )
 @click.option(
-    "--size-m", default=2400.0, show_default=True, help="Side of the square city in metres (300: tiny)."
+    "--size-m",
+    type=float,
+    help="Side of the square city in metres (300: tiny).",
+    **_default(_CITY + "size_m"),
 )
 @click.option(
     "--steps", default=100, show_default=True, help="Steps of each trajectory recorded in city.json."
 )
 @click.option(
     "--terrain-m",
-    default=0.0,
-    show_default=True,
+    type=float,
     help="Relief of rolling hills under the city, metres (0: flat); streets follow them.",
+    **_default(_CITY + "terrain_m"),
 )
 @click.option(
     "--layout",
-    default="grid",
-    show_default=True,
     type=click.Choice(["grid", "varied"]),
+    **_default(_CITY + "layout"),
     help="grid: one regular street grid (the paper's setup). varied: irregular blocks, wide and "
     "diagonal avenues, a river with bridges, plazas, gable roofs, towers to 300 m, and trajectories "
     "that turn a corner at the centre.",
@@ -112,10 +148,9 @@ def procedural_city(
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Dataset directory.")
 @click.option(
     "--gl",
-    default="auto",
-    show_default=True,
     type=click.Choice(["auto", "egl", "osmesa"]),
     help="Headless OpenGL platform (auto: EGL if it works, else OSMesa).",
+    **_default(_RENDER + "gl"),
 )
 @click.option(
     "--workers",
@@ -125,11 +160,10 @@ def procedural_city(
 )
 @click.option(
     "--backend",
-    default="local",
-    show_default=True,
     type=click.Choice(["local", "ray"]),
     help="Where to render: processes on this machine, or actors on a Ray cluster "
     "(pip install 'farsight-data[ray]').",
+    **_default(_RUN + "backend"),
 )
 @click.option("--ray-address", help="Ray cluster to join (default: $RAY_ADDRESS, else a new local one).")
 @click.option(
@@ -144,10 +178,17 @@ def procedural_city(
 @click.option("--shard-index", "old_part", type=int, hidden=True, help="Deprecated: --part.")
 @click.option("--num-shards", "old_parts", type=int, hidden=True, help="Deprecated: --parts.")
 @click.option(
-    "--seed", default=0, show_default=True, help="Seed of the pose jitter, camera heights and looks."
+    "--seed",
+    type=int,
+    help="Seed of the pose jitter, camera heights and looks.",
+    **_default(_DATASET + "seed"),
 )
-@click.option("--yaw-jitter-deg", default=0.0, show_default=True, help="Std. dev. of heading jitter.")
-@click.option("--pitch-jitter-deg", default=0.0, show_default=True, help="Std. dev. of pitch jitter.")
+@click.option(
+    "--yaw-jitter-deg", type=float, help="Std. dev. of heading jitter.", **_default(_JITTER + "yaw_deg")
+)
+@click.option(
+    "--pitch-jitter-deg", type=float, help="Std. dev. of pitch jitter.", **_default(_JITTER + "pitch_deg")
+)
 @click.option(
     "--height-range-m",
     type=(float, float),
@@ -169,14 +210,20 @@ def procedural_city(
 @click.option(
     "--haze-per-km",
     type=(float, float),
-    default=(0.0, 0.0),
-    show_default=True,
+    **_default("render.look.LookConfig.haze_per_km"),
     help="Aerial perspective: extinction coefficient (1/km) drawn per trajectory in LOW HIGH; "
     "visibility is about 3.9 / beta. RGB only: depth and labels are unchanged.",
 )
-@click.option("--near-m", default=0.1, show_default=True)
-@click.option("--far-m", default=1000.0, show_default=True)
-@click.option("--samples-per-shard", default=100, show_default=True)
+@click.option("--near-m", type=float, help="Near clipping plane, metres.", **_default(_RENDER + "near_m"))
+@click.option(
+    "--far-m",
+    type=float,
+    help="Far clipping plane, metres: nothing beyond has depth.",
+    **_default(_RENDER + "far_m"),
+)
+@click.option(
+    "--samples-per-shard", type=int, help="Samples per tar shard.", **_default(_DATASET + "samples_per_shard")
+)
 @click.option(
     "--tile-m",
     type=float,
@@ -356,21 +403,31 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option(
     "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="City directory to write."
 )
-@click.option("--fps", default=2.0, show_default=True, help="Frames per second taken from the video.")
+@click.option(
+    "--fps",
+    type=float,
+    help="Frames per second taken from the video.",
+    **_default("reconstruct.frames.FramesConfig.fps"),
+)
 @click.option("--max-frames", type=int, help="Stop after this many frames.")
 @click.option(
     "--gps", "gps_csv", type=click.Path(path_type=Path), help="CSV of time_s,lat,lon,alt for the video."
 )
 @click.option(
     "--matcher",
-    default="auto",
-    show_default=True,
     type=click.Choice(["auto", "sequential", "exhaustive", "spatial"]),
+    help="Which frame pairs SIFT features are matched between (auto: from the frame names and GPS).",
+    **_default(_SFM + "matcher"),
 )
 @click.option(
-    "--mapper", default="auto", show_default=True, type=click.Choice(["auto", "global", "incremental"])
+    "--mapper",
+    type=click.Choice(["auto", "global", "incremental"]),
+    help="pycolmap's mapper.",
+    **_default(_SFM + "mapper"),
 )
-@click.option("--max-image-size", default=1024, show_default=True, help="Longest image side for SIFT.")
+@click.option(
+    "--max-image-size", type=int, help="Longest image side for SIFT.", **_default(_SFM + "max_image_size")
+)
 @click.option(
     "--reproducible/--no-reproducible",
     default=True,
@@ -382,10 +439,9 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option("--focal-px", type=float, help="Known focal length in pixels (fixed); default: estimated.")
 @click.option(
     "--up",
-    default="auto",
-    show_default=True,
     type=click.Choice(["auto", "image-axes", "cameras", "ground"]),
     help="How the reconstruction's up direction is found.",
+    **_default(_BUILD + "up"),
 )
 @click.option(
     "--labels",
@@ -397,8 +453,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option(
     "--dense",
     "dense_method",
-    default="auto",
-    show_default=True,
+    **_default("reconstruct.dense.DenseConfig.method"),
     type=click.Choice(["auto", "sgbm", "patchmatch", "sparse"]),
     help="Mesh from dense stereo (auto: PatchMatch with CUDA, else SGBM on the CPU) or from the "
     "sparse points only.",
@@ -406,21 +461,19 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option(
     "--texture",
     "texture_method",
-    default="atlas",
-    show_default=True,
+    **_default("reconstruct.texture.TextureConfig.method"),
     type=click.Choice(["atlas", "vertex"]),
     help="Dense meshes: texture atlas from the frames, or the fused points' colours.",
 )
 @click.option("--workers", type=int, help="Processes for per-view depth maps (default: all cores).")
 @click.option(
     "--backend",
-    default="local",
-    show_default=True,
     type=click.Choice(["local", "ray"]),
+    **_default("reconstruct.build_city.BuildExecution.backend"),
     help="Run per-view depth maps here or as Ray tasks (the city folder on a shared path).",
 )
 @click.option("--ray-address", help="Ray cluster for --backend ray (default: $RAY_ADDRESS or local).")
-@click.option("--seed", default=0, show_default=True, help="Seed of pycolmap and RANSAC.")
+@click.option("--seed", type=int, help="Seed of pycolmap and RANSAC.", **_default(_SFM + "seed"))
 @click.option(
     "--resume/--overwrite",
     default=True,
@@ -576,19 +629,24 @@ def _without_option(argv: list[str], name: str) -> list[str]:
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), help="Run directory.")
 @click.option("--list", "list_models", is_flag=True, help="List the registered models and their settings.")
 @click.option(
-    "--split", default="random:0.6", show_default=True, help="random:F, city:NAME, keys:FILE or all."
+    "--split", type=str, help="random:F, city:NAME, keys:FILE or all.", **_default(_TRAIN + "split")
 )
 @click.option(
     "--width", type=int, help="Training width (with --height; default: the model's native size, --list)."
 )
 @click.option("--height", type=int, help="Training height (with --width).")
-@click.option("--batch-size", default=4, show_default=True)
+@click.option("--batch-size", type=int, help="Samples per optimiser step.", **_default(_TRAIN + "batch_size"))
 @click.option("--max-steps", type=int, help="Stop after this many steps (default: --epochs).")
-@click.option("--epochs", default=1, show_default=True)
+@click.option("--epochs", type=int, help="Passes over the training split.", **_default(_TRAIN + "epochs"))
 @click.option("--lr", type=float, help="Learning rate (default: the model's).")
-@click.option("--seed", default=0, show_default=True)
-@click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
-@click.option("--checkpoint-every", default=100, show_default=True)
+@click.option("--seed", type=int, help="Seed of the weights, batches and flips.", **_default(_TRAIN + "seed"))
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), **_default(_TRAIN + "device"))
+@click.option(
+    "--checkpoint-every",
+    type=int,
+    help="Optimiser steps between checkpoints.",
+    **_default(_TRAIN + "checkpoint_every"),
+)
 @click.option(
     "--set", "overrides", multiple=True, help='Model setting KEY=VALUE (JSON value), e.g. --set bins="log".'
 )
@@ -729,9 +787,8 @@ def train_cmd(
 @click.option("--split", help="Test split (default: the run's own; random:0.6 for --predictions).")
 @click.option(
     "--baselines",
-    default=",".join(("median", "pixel-median", "ground-plane")),
-    show_default=True,
-    help="Comma-separated baselines to score alongside ('' for none).",
+    help="Comma-separated baselines to score alongside ('' for none) [default: median, pixel-median, "
+    "ground-plane: EvalConfig's].",
 )
 @click.option(
     "--compare",
@@ -741,7 +798,9 @@ def train_cmd(
     help="Reports to put on one figure and table (repeat), instead of scoring.",
 )
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Report directory.")
-@click.option("--seed", default=0, show_default=True, help="Seed of a random split.")
+@click.option(
+    "--seed", type=int, help="Seed of a random split.", **_default("learn.evaluate.EvalConfig.seed")
+)
 @click.option(
     "--inputs",
     help="mae-* runs: inputs given at test time: rgb, rgb,sem, rgb,sparse-depth, rgb,sem,sparse-depth, "
@@ -761,15 +820,15 @@ def eval_cmd(
         return
     if not data_dirs:
         raise FarsightError("give --data")
-    names = tuple(b for b in baselines.split(",") if b)
-    config = EvalConfig(run_dir, predictions, split, names, seed=seed, inputs=inputs)
+    names = {} if baselines is None else {"baselines": tuple(b for b in baselines.split(",") if b)}
+    config = EvalConfig(run_dir, predictions, split, seed=seed, inputs=inputs, **names)
     for line in evaluate(list(data_dirs), out_dir, config).lines():
         click.echo(line)
 
 
 @main.command("run")
 @click.argument("recipe", type=click.Path(path_type=Path))
-@click.option("--dry-run", is_flag=True, help="Print the plan (run / skip per step) and do nothing.")
+@click.option("--dry-run", is_flag=True, help="Print the plan (run / skip per task) and do nothing.")
 @_user_errors
 def run_cmd(recipe: Path, dry_run: bool) -> None:
     """Run a pipeline recipe (pipelines/NAME.toml): cities, renders, training, evaluation; resumes."""

@@ -18,31 +18,70 @@ from .errors import FarsightError
 T = TypeVar("T")
 
 
+INLINE = {"inline": True}
+"""Field metadata: a nested config whose keys sit in its parent's table, not a sub-table of its own
+(a recipe's [render] holds the render stage's config and its execution settings side by side)."""
+
+
 def from_mapping(cls: type[T], data: Mapping[str, Any], where: str) -> T:
     """Build dataclass `cls` from `data`, rejecting unknown keys and checking simple types.
 
-    `where` names the source (a file, a table) for the error message.
+    `where` names the source (a file, a table) for the error message. A field with INLINE metadata
+    takes its own keys from `data`, beside `cls`'s other fields.
     """
     if not isinstance(data, Mapping):
         raise FarsightError(f"{where}: expected a table, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
+    owner = _table_keys(cls)
+    unknown = sorted(set(data) - set(owner))
     if unknown:
         raise FarsightError(
-            f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(fields))}"
+            f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(owner))}"
         )
     hints = typing.get_type_hints(cls)
     kwargs = {}
-    for name, value in data.items():
-        kwargs[name] = _check_type(value, hints[name], f"{where}: field '{name}'")
+    for f in dataclasses.fields(cls):
+        if f.metadata.get("inline"):
+            part = {k: v for k, v in data.items() if owner[k] == f.name}
+            kwargs[f.name] = from_mapping(hints[f.name], part, where)
+        elif f.name in data:
+            kwargs[f.name] = _check_type(data[f.name], hints[f.name], f"{where}: field '{f.name}'")
     missing = [
-        n
-        for n, f in fields.items()
-        if n not in kwargs and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.name not in kwargs
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
     ]
     if missing:
         raise FarsightError(f"{where}: missing required field(s) {', '.join(missing)}")
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except FarsightError as exc:  # a config checks itself when made: say where it came from
+        raise FarsightError(f"{where}: {exc}") from None
+
+
+def _table_keys(cls: type) -> dict[str, str]:
+    """Every key `cls`'s table may hold -> the field of `cls` it belongs to (itself, or the INLINE
+    field whose config takes it)."""
+    keys: dict[str, str] = {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        names = _table_keys(hints[f.name]) if f.metadata.get("inline") else {f.name: f.name}
+        for name in names:
+            if name in keys:
+                raise TypeError(f"{cls.__name__}: key {name!r} belongs to two fields")
+            keys[name] = f.name
+    return keys
+
+
+def field_default(cls: type, name: str) -> Any:
+    """The default of field `name` of dataclass `cls` (click options and recipes take theirs from it)."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    if f.default is dataclasses.MISSING:
+        raise TypeError(f"{cls.__name__}.{name} has no default")
+    return f.default
 
 
 def to_dict(config: Any) -> dict[str, Any]:

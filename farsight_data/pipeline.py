@@ -1,9 +1,9 @@
 """`farsight run pipelines/NAME.toml`: a recipe names cities, render settings, models and evaluation;
 the runner chains the stages and resumes.
 
-Every step has a key: the sha256 of its own settings and of the keys of the steps it reads. The
-runner keeps the key of each finished step in <workdir>/pipeline.json; a rerun skips a step whose key
-is unchanged and whose output exists, and a changed setting changes the keys of that step and of
+Every task has a key: the sha256 of its own settings and of the keys of the tasks it reads. The
+runner keeps the key of each finished task in <workdir>/pipeline.json; a rerun skips a task whose key
+is unchanged and whose output exists, and a changed setting changes the keys of that task and of
 everything downstream of it, so only those run again. Recipes are validated like every config
 (unknown keys rejected, with the file and table in the message).
 """
@@ -13,18 +13,24 @@ from __future__ import annotations
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from .config import from_mapping, to_dict
+from .config import INLINE, field_default, from_mapping, to_dict
 from .errors import FarsightError
 from .fileio import content_key, read_json, read_toml, write_json_atomic
-from .render.look import LookConfig
-from .render.trajectory import JitterConfig
+from .learn.train import TrainConfig
+from .render.render_trajectory import Execution, RenderTrajectoryConfig
 from .untrusted import check_plain_name
+
+RENAMED_KEYS = {
+    "render": {"steps": "frames_per_trajectory"},
+    "models": {"name": "model", "settings": "model_config"},
+}
+"""Recipe keys renamed this release: the old name still works, with a warning, until the next"""
 
 
 @dataclass(frozen=True)
-class CityStep:
+class RecipeCity:
     """A city: procedural (style, size_m, seed), an existing city directory (dir), or build-city
     inputs (video or images, with seeds). Paths are relative to the directory `farsight run` runs in."""
 
@@ -38,7 +44,8 @@ class CityStep:
     """procedural: 'grid' (one regular grid) or 'varied' (irregular blocks, avenues, river, plazas,
     gable roofs, corner trajectories)"""
     frames: int | None = None
-    """frames rendered in this city, spread evenly over its trajectories (default: render.steps each)"""
+    """frames rendered in this city, spread evenly over its trajectories (default:
+    [render] frames_per_trajectory each)"""
     dir: str | None = None
     """an existing city directory (e.g. made by farsight build-city)"""
     video: str | None = None
@@ -54,67 +61,69 @@ class CityStep:
 
 
 @dataclass(frozen=True)
-class RenderStep:
-    steps: int = 8
-    """frames per trajectory"""
-    samples_per_shard: int = 100
-    seed: int = 0
-    jitter: JitterConfig = field(default_factory=JitterConfig)
-    """camera variety: yaw and pitch jitter, camera heights ([render.jitter] height_m = [1.5, 150.0])"""
-    look: LookConfig = field(default_factory=LookConfig)
-    """sun, sky and haze per trajectory ([render.look] vary_light = true, haze_per_km = [0.0, 2.0])"""
-    backend: Literal["local", "ray"] = "local"
-    """where to render: local processes or a Ray cluster (how, not what: not part of the step's key)"""
-    workers: int | None = None
-    """render processes or Ray actors (default: all cores / all cluster CPUs; not part of the key)"""
+class RecipeRender:
+    """[render]: the frames per trajectory, the render stage's own config (RenderTrajectoryConfig:
+    seed, samples_per_shard, write_range; the renderer's tile_m, depth, near_m, far_m, gl and
+    [render.intrinsics]; [render.jitter]; [render.look]) and how it runs (Execution: backend,
+    workers, ray_address), side by side in one table: whatever render-trajectory takes."""
+
+    frames_per_trajectory: int = 8
+    dataset: RenderTrajectoryConfig = field(default_factory=RenderTrajectoryConfig, metadata=INLINE)
+    execution: Execution = field(default_factory=Execution, metadata=INLINE)
+    """how, not what: not part of the task's key"""
+
+    def __post_init__(self) -> None:
+        if self.frames_per_trajectory < 1:
+            raise FarsightError(f"frames_per_trajectory must be >= 1, got {self.frames_per_trajectory}")
+        if self.execution.partitioned:
+            raise FarsightError(
+                "part and parts split farsight render-trajectory into array jobs; a recipe renders all"
+            )
 
     def key_settings(self) -> dict[str, Any]:
         """The settings the rendered bytes depend on."""
-        return {k: v for k, v in to_dict(self).items() if k not in ("backend", "workers")}
+        return {"frames_per_trajectory": self.frames_per_trajectory, "dataset": to_dict(self.dataset)}
 
 
 @dataclass(frozen=True)
-class ModelStep:
-    name: str
-    """registered model"""
+class RecipeModel:
+    """[[models]]: a training run (TrainConfig's keys: model, model_config, width, height, max_steps,
+    ...; split and seed default to the recipe's) and how it is evaluated."""
+
+    train: TrainConfig = field(metadata=INLINE)
     run: str | None = None
     """name of the run (runs/<run>, reports/<run>); default: the model's name. Two runs of one model
     (say seg with and without the consistency loss) need two names."""
-    width: int | None = None
-    height: int | None = None
-    """None (both): the model's native size"""
-    batch_size: int = 4
-    max_steps: int | None = None
-    """None: train for `epochs`"""
-    epochs: int = 1
-    lr: float | None = None
-    settings: dict[str, Any] = field(default_factory=dict)
-    """the model's own config"""
-    stages: tuple[str, ...] = ()
-    """stage-wise models (mae-full, rgb2sd): the stages in order, each for max_steps (or epochs)"""
     eval_inputs: tuple[str, ...] = ()
     """mae-* runs: input sets to evaluate with (rgb, rgb,sem, rgb,sparse-depth, ...), one report each;
     empty: one evaluation with the model's default inputs"""
 
     @property
     def run_name(self) -> str:
-        return self.run or self.name
+        return self.run or self.train.model
+
+    def key_settings(self) -> dict[str, Any]:
+        """What the weights depend on: not the run's name, the input sets it is evaluated with or how
+        often it is checkpointed."""
+        return {k: v for k, v in to_dict(self.train).items() if k != "checkpoint_every"}
 
 
 @dataclass(frozen=True)
-class EvalStep:
+class RecipeEval:
     baselines: tuple[str, ...] = ("median", "pixel-median", "ground-plane")
 
 
 @dataclass(frozen=True)
 class Recipe:
     name: str
-    cities: tuple[CityStep, ...]
-    models: tuple[ModelStep, ...]
-    render: RenderStep = field(default_factory=RenderStep)
+    cities: tuple[RecipeCity, ...]
+    models: tuple[RecipeModel, ...]
+    render: RecipeRender = field(default_factory=RecipeRender)
     split: str = "random:0.6"
+    """every model's split unless it names its own"""
     seed: int = 0
-    eval: EvalStep = field(default_factory=EvalStep)
+    """every model's training seed unless it names its own"""
+    eval: RecipeEval = field(default_factory=RecipeEval)
     workdir: str | None = None
     """default: out/<name>"""
 
@@ -124,8 +133,13 @@ def load_recipe(path: Path) -> Recipe:
     data = read_toml(path, "recipe")
     for key in ("cities", "models"):
         items = data.get(key)
-        if not isinstance(items, list) or not items:
+        if not isinstance(items, list) or not items or not all(isinstance(i, dict) for i in items):
             raise FarsightError(f"{path}: needs at least one [[{key}]]")
+    _rename_old_keys(data, path)
+    for m in data["models"]:  # the recipe's split and seed are every model's unless it names its own
+        m.setdefault("split", data.get("split", field_default(Recipe, "split")))
+        m.setdefault("seed", data.get("seed", field_default(Recipe, "seed")))
+        m.setdefault("checkpoint_every", m.get("max_steps") or 1000)  # once, at the end
     recipe = from_mapping(Recipe, data, str(path))
     # names become folders under the workdir (cities/<name>, runs/<run>, reports/<run>): one plain
     # component each, so a recipe from elsewhere writes nowhere else
@@ -140,9 +154,6 @@ def load_recipe(path: Path) -> Recipe:
     runs = [m.run_name for m in recipe.models]
     if len(set(runs)) != len(runs):
         raise FarsightError(f"{path}: run names must be unique (give two runs of one model a run = name)")
-    r = recipe.render
-    if r.steps < 1 or r.samples_per_shard < 1 or (r.workers is not None and r.workers < 1):
-        raise FarsightError(f"{path}: [render] steps, samples_per_shard and workers must be >= 1")
     for c in recipe.cities:
         where = f"{path}: city {c.name}"
         if c.dir is not None and (c.video or c.images or c.seeds):
@@ -159,15 +170,30 @@ def load_recipe(path: Path) -> Recipe:
             except FarsightError as exc:
                 raise FarsightError(f"{where}: {exc}") from None
     for m in recipe.models:
-        if m.max_steps is not None and m.max_steps < 1 or m.epochs < 1:
-            raise FarsightError(f"{path}: model {m.run_name}: max_steps and epochs must be >= 1")
-        if m.batch_size < 1 or (m.lr is not None and not m.lr > 0):
-            raise FarsightError(f"{path}: model {m.run_name}: batch_size must be >= 1 and lr > 0")
         _check_model(m, path)
     return recipe
 
 
-def _procedural_config(c: CityStep, render: RenderStep):
+def _rename_old_keys(data: dict[str, Any], path: Path) -> None:
+    """Old key names (RENAMED_KEYS) -> the new ones, with a warning on stderr; both is an error."""
+    import warnings
+
+    tables = [("render", data["render"])] if isinstance(data.get("render"), dict) else []
+    tables += [("models", m) for m in data["models"]]
+    used = {}
+    for name, table in tables:
+        for old, new in RENAMED_KEYS[name].items():
+            if old in table:
+                if new in table:
+                    raise FarsightError(f"{path}: [{name}] give {new} only ({old} is its old name)")
+                table[new] = table.pop(old)
+                used[name, old] = new
+    for (name, old), new in used.items():
+        message = f"{path}: [{name}] {old} is deprecated and goes in the next release; use {new}"
+        warnings.warn(message, FutureWarning, stacklevel=3)
+
+
+def _procedural_config(c: RecipeCity, render: RecipeRender):
     """The generator's config of a procedural recipe city (checked when it is made)."""
     from .render.procedural import ProceduralCityConfig
 
@@ -175,22 +201,23 @@ def _procedural_config(c: CityStep, render: RenderStep):
         style=c.style,
         size_m=c.size_m,
         seed=c.seed,
-        steps=render.steps,
+        steps=render.frames_per_trajectory,
         terrain_m=c.terrain_m,
         layout=c.layout,
         name=c.name,
     )
 
 
-def _check_model(m: ModelStep, path: Path) -> None:
+def _check_model(m: RecipeModel, path: Path) -> None:
     """A misspelt model, setting or stage, or a size the model cannot take, fails here, not after
     the cities are rendered: the model is built once from the recipe's entry."""
     from . import models
 
+    t = m.train
     try:
-        size = models.resolve_size(m.name, m.width, m.height)
-        model = models.build(m.name, dict(m.settings), size, m.lr)
-        for stage in m.stages:
+        size = models.resolve_size(t.model, t.width, t.height)
+        model = models.build(t.model, dict(t.model_config), size, t.lr)
+        for stage in t.stages:
             model.set_stage(stage)
     except FarsightError as exc:
         raise FarsightError(f"{path}: model {m.run_name}: {exc}") from None
@@ -223,7 +250,9 @@ def _key(*parts: Any) -> str:
 
 
 @dataclass
-class Step:
+class Task:
+    """One unit of a recipe's work: make or build a city, render it, train, evaluate, summarise."""
+
     name: str
     key: str
     output: Path
@@ -231,13 +260,13 @@ class Step:
     """callable doing the work"""
 
 
-def plan(recipe: Recipe, workdir: Path) -> list[Step]:
+def plan(recipe: Recipe, workdir: Path) -> list[Task]:
     from .learn.evaluate import EvalConfig, evaluate
-    from .learn.train import TrainConfig, train
+    from .learn.train import train
     from .render.procedural import generate_city
-    from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
+    from .render.render_trajectory import render_trajectories
 
-    steps: list[Step] = []
+    tasks: list[Task] = []
     datasets, data_keys = [], []
     for c in recipe.cities:
         city_dir, ds_dir = workdir / "cities" / c.name, workdir / "datasets" / c.name
@@ -248,12 +277,12 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
             )
         elif c.source == "build":
             ck = _key("build", _build_inputs_key(c))
-            steps.append(Step(f"build {c.name}", ck, city_dir / "city.json", _builder(c, city_dir)))
+            tasks.append(Task(f"build {c.name}", ck, city_dir / "city.json", _builder(c, city_dir)))
         else:
             ck = _key("city", to_dict(c))
             cfg = _procedural_config(c, recipe.render)
-            steps.append(
-                Step(
+            tasks.append(
+                Task(
                     f"city {c.name}",
                     ck,
                     city_dir / "city.json",
@@ -261,51 +290,31 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
                 )
             )
         rk = _key("render", ck, recipe.render.key_settings(), c.frames)
-        r = recipe.render
-        rcfg = RenderTrajectoryConfig(
-            jitter=r.jitter, look=r.look, seed=r.seed, samples_per_shard=r.samples_per_shard
-        )
 
-        execution = Execution(backend=recipe.render.backend, workers=recipe.render.workers)
+        def do_render(d=city_dir, o=ds_dir, frames=c.frames, r=recipe.render):
+            specs = _trajectories(d, r.frames_per_trajectory, frames)
+            return render_trajectories(
+                d, o, specs, r.dataset, overwrite=True, progress=False, execution=r.execution
+            )
 
-        def do_render(d=city_dir, o=ds_dir, r=rcfg, frames=c.frames, x=execution):
-            specs = _trajectories(d, recipe.render.steps, frames)
-            return render_trajectories(d, o, specs, r, overwrite=True, progress=False, execution=x)
-
-        steps.append(Step(f"render {c.name}", rk, ds_dir / "dataset.json", do_render))
+        tasks.append(Task(f"render {c.name}", rk, ds_dir / "dataset.json", do_render))
         datasets.append(ds_dir)
         data_keys.append(rk)
     eval_keys = []
     for m in recipe.models:
         run_dir = workdir / "runs" / m.run_name
-        tcfg = TrainConfig(
-            model=m.name,
-            model_config=dict(m.settings),
-            split=recipe.split,
-            width=m.width,
-            height=m.height,
-            batch_size=m.batch_size,
-            max_steps=m.max_steps,
-            epochs=m.epochs,
-            stages=tuple(m.stages),
-            lr=m.lr,
-            seed=recipe.seed,
-            checkpoint_every=m.max_steps or 1000,
-        )
-        # what the weights depend on: the data and the training config, not the run's name or the
-        # input sets it is evaluated with
-        tk = _key("train", data_keys, to_dict(tcfg))
+        tk = _key("train", data_keys, m.key_settings())
 
-        def do_train(r=run_dir, t=tcfg):
+        def do_train(r=run_dir, t=m.train):
             shutil.rmtree(r, ignore_errors=True)
             return train(datasets, r, t, progress=False)
 
-        steps.append(Step(f"train {m.run_name}", tk, run_dir / "checkpoint.pt", do_train))
+        tasks.append(Task(f"train {m.run_name}", tk, run_dir / "checkpoint.pt", do_train))
         for inputs in m.eval_inputs or (None,):
             report = _report_name(m, inputs)
             ek = _key("eval", tk, to_dict(recipe.eval), inputs)
-            steps.append(
-                Step(
+            tasks.append(
+                Task(
                     f"eval {report}",
                     ek,
                     workdir / "reports" / report / "metrics.json",
@@ -321,23 +330,23 @@ def plan(recipe: Recipe, workdir: Path) -> list[Step]:
         workdir / "reports" / _report_name(m, i) for m in recipe.models for i in m.eval_inputs or (None,)
     ]
     summary = workdir / "reports" / "summary"
-    steps.append(
-        Step(
+    tasks.append(
+        Task(
             "report summary",
             _key("summary", eval_keys),
             summary / "report.md",
             lambda: compare(reports, summary),
         )
     )
-    return steps
+    return tasks
 
 
-def _report_name(m: ModelStep, inputs: str | None) -> str:
+def _report_name(m: RecipeModel, inputs: str | None) -> str:
     return m.run_name if inputs is None else f"{m.run_name}@{inputs.replace(',', '+')}"
 
 
-def _trajectories(city_dir: Path, steps: int, frames: int | None):
-    """The city's trajectories with `steps` frames each, or `frames` in all spread over them."""
+def _trajectories(city_dir: Path, per_trajectory: int, frames: int | None):
+    """The city's trajectories with `per_trajectory` frames each, or `frames` in all spread over them."""
     from dataclasses import replace
 
     from .city import load_city
@@ -345,11 +354,13 @@ def _trajectories(city_dir: Path, steps: int, frames: int | None):
     city = load_city(city_dir)
     if not city.trajectories:
         raise FarsightError(f"city {city_dir} lists no trajectories to render")
-    counts = spread_frames(frames, len(city.trajectories)) if frames else [steps] * len(city.trajectories)
+    counts = (
+        spread_frames(frames, len(city.trajectories)) if frames else [per_trajectory] * len(city.trajectories)
+    )
     return tuple(replace(t, steps=n) for t, n in zip(city.trajectories, counts, strict=True))
 
 
-def _build_inputs_key(c: CityStep) -> list[str]:
+def _build_inputs_key(c: RecipeCity) -> list[str]:
     source = Path(c.video or c.images)
     return [
         _file_key(source, f"city {c.name}: video/images"),
@@ -357,7 +368,7 @@ def _build_inputs_key(c: CityStep) -> list[str]:
     ]
 
 
-def _builder(c: CityStep, city_dir: Path):
+def _builder(c: RecipeCity, city_dir: Path):
     def build():
         from .reconstruct.build_city import BuildSources, build_city
 
@@ -374,26 +385,27 @@ def _builder(c: CityStep, city_dir: Path):
 def run_recipe(path: Path, dry_run: bool = False, echo=print) -> dict[str, int]:
     recipe = load_recipe(path)
     workdir = Path(recipe.workdir or f"out/{recipe.name}")
-    steps = plan(recipe, workdir)
+    tasks = plan(recipe, workdir)
     state_path = workdir / "pipeline.json"
-    state = read_json(state_path, "pipeline state") if state_path.exists() else {"steps": {}}
+    state = read_json(state_path, "pipeline state") if state_path.exists() else {}
+    finished = state.get("tasks", state.get("steps", {}))  # "steps": a pipeline.json of the last release
     done = ran = 0
-    for step in steps:
-        fresh = state["steps"].get(step.name) == step.key and step.output.exists()
+    for task in tasks:
+        fresh = finished.get(task.name) == task.key and task.output.exists()
         if dry_run:
-            echo(f"{'skip' if fresh else 'run '}  {step.name}")
+            echo(f"{'skip' if fresh else 'run '}  {task.name}")
             continue
         if fresh:
-            echo(f"skip  {step.name} (unchanged)")
+            echo(f"skip  {task.name} (unchanged)")
             done += 1
             continue
-        echo(f"run   {step.name}")
-        step.run()
-        state["steps"][step.name] = step.key
+        echo(f"run   {task.name}")
+        task.run()
+        finished[task.name] = task.key
         workdir.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(state_path, state)
+        write_json_atomic(state_path, {"tasks": finished})
         ran += 1
     if not dry_run:
         report = workdir / "reports" / "summary" / "report.md"
-        echo(f"{recipe.name}: {ran} steps run, {done} unchanged; report: {report}")
+        echo(f"{recipe.name}: {ran} tasks run, {done} unchanged; report: {report}")
     return {"ran": ran, "skipped": done}

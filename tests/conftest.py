@@ -118,6 +118,7 @@ def learning_datasets(tmp_path_factory) -> list[Path]:
     and a sun, sky and haze per trajectory: enough variety that one depth template does not explain
     the frames (test_look checks the figure), so a model has to look at the image to beat the
     per-pixel median of the training depth."""
+    from farsight_data.render.camera import Intrinsics
     from farsight_data.render.look import LookConfig
     from farsight_data.render.procedural import ProceduralCityConfig, generate_city
     from farsight_data.render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
@@ -125,7 +126,7 @@ def learning_datasets(tmp_path_factory) -> list[Path]:
     from farsight_data.render.trajectory import JitterConfig
 
     root = tmp_path_factory.mktemp("learning")
-    small = RenderConfig(width=160, height=120, fx=105.0, fy=105.0, cx=80.0, cy=60.0)
+    small = RenderConfig(Intrinsics(160, 120, 105.0, 105.0, 80.0, 60.0))
     out = []
     for style, seed in (("highrise", 3), ("garden", 4)):
         generate_city(ProceduralCityConfig(style=style, size_m=800.0, seed=seed, steps=8), root / style)

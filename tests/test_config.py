@@ -1,9 +1,9 @@
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import pytest
 
-from farsight_data.config import from_mapping
+from farsight_data.config import INLINE, from_mapping
 from farsight_data.errors import FarsightError
 from farsight_data.render.render_trajectory import RenderTrajectoryConfig
 
@@ -35,5 +35,26 @@ def test_from_mapping_rejects_bad_input(data, message):
 
 
 def test_nested_config_rejects_unknown_nested_key():
-    with pytest.raises(FarsightError, match="field 'render': unknown key"):
-        from_mapping(RenderTrajectoryConfig, {"render": {"widht": 3}}, "x")
+    with pytest.raises(FarsightError, match="field 'intrinsics': unknown key.*widht"):
+        from_mapping(RenderTrajectoryConfig, {"intrinsics": {"widht": 3}}, "x")
+
+
+@dataclass(frozen=True)
+class Outer:
+    small: Small = field(metadata=INLINE)
+    name: str = "o"
+
+
+def test_an_inline_config_takes_its_keys_from_its_parents_table():
+    assert from_mapping(Outer, {"steps": 2, "name": "p"}, "t") == Outer(Small(steps=2), "p")
+    with pytest.raises(FarsightError, match=r"unknown key\(s\) stpes; allowed: height_m, mode, name, steps"):
+        from_mapping(Outer, {"stpes": 2}, "t")
+    with pytest.raises(FarsightError, match=r"missing required field\(s\) steps"):
+        from_mapping(Outer, {"name": "p"}, "t")
+
+
+def test_a_config_that_checks_itself_names_where_it_came_from():
+    with pytest.raises(FarsightError, match="r.toml: samples per shard must be >= 1"):
+        from_mapping(RenderTrajectoryConfig, {"samples_per_shard": 0}, "r.toml")
+    with pytest.raises(FarsightError, match="r.toml: image size must be positive, got 0x480"):
+        from_mapping(RenderTrajectoryConfig, {"intrinsics": {"width": 0}}, "r.toml")

@@ -115,3 +115,31 @@ def test_the_variety_figure_by_hand():
     # a: |2-1|/1, 0, |2-3|/3, 0 -> 1/3; b: 1/3, 0, 1 (three valid pixels) -> 4/9
     assert np.isclose(template_abs_rel([a, b]), (1 / 3 + 4 / 9) / 2)
     assert template_abs_rel([a, a]) == 0.0 and template_abs_rel([a, np.zeros((3, 3))]) is None
+
+
+def test_every_config_default_on_the_command_line_is_the_configs_own(monkeypatch):
+    """Options with _ConfigDefault read their default from the stage's config, and --help shows it."""
+    import click
+
+    from farsight_data.cli import _ConfigDefault
+    from farsight_data.learn.train import TrainConfig
+
+    checked = 0
+    for name, command in main.commands.items():
+        for param in command.params:
+            if isinstance(param, _ConfigDefault):
+                ctx = click.Context(command)
+                value = param.get_default(ctx)
+                assert param.type_cast_value(ctx, value) == value, (name, param.name)
+                checked += 1
+    assert checked >= 25
+
+    def help_text() -> str:  # one line, as click wraps it to the terminal
+        return " ".join(CliRunner().invoke(main, ["train", "--help"]).output.split())
+
+    assert "[default: random:0.6]" in help_text()
+    # the config is the one place a default is written: change it there and the CLI follows
+    monkeypatch.setattr(TrainConfig.__dataclass_fields__["batch_size"], "default", 7)
+    batch = next(p for p in main.commands["train"].params if p.name == "batch_size")
+    assert batch.get_default(click.Context(main.commands["train"])) == 7
+    assert "Samples per optimiser step. [default: 7]" in help_text()

@@ -33,7 +33,7 @@ def test_ci_tiny_runs_then_resumes_then_reruns_only_what_changed(tmp_path):
     recipe = _copy(tmp_path)
     code, lines = _run(["run", str(recipe)])
     assert code == 0, lines
-    assert lines[-1].startswith("ci_tiny: 20 steps run, 0 unchanged")
+    assert lines[-1].startswith("ci_tiny: 20 tasks run, 0 unchanged")
     reports = tmp_path / "w" / "reports"
     for run in ("cnn", "cgan", "seg-ce", "seg-lh", "mae-flat", "mae-full@rgb", "mae-full@rgb+sem", "rgb2sd"):
         assert (reports / run / "report.md").exists(), run
@@ -42,10 +42,10 @@ def test_ci_tiny_runs_then_resumes_then_reruns_only_what_changed(tmp_path):
     assert seg[0] != seg[1]  # two runs of one model, each with its own report
     code, lines = _run(["run", str(recipe)])
     assert code == 0 and lines[-1].startswith(
-        "ci_tiny: 0 steps run, 20 unchanged"
+        "ci_tiny: 0 tasks run, 20 unchanged"
     )  # nothing to do, and it says so
     changed = _copy(
-        tmp_path, RECIPE.read_text().replace('name = "cgan"\nmax_steps = 3', 'name = "cgan"\nmax_steps = 4')
+        tmp_path, RECIPE.read_text().replace('model = "cgan"\nmax_steps = 3', 'model = "cgan"\nmax_steps = 4')
     )
     code, lines = _run(["run", str(changed), "--dry-run"])
     planned = [ln.split(None, 1) for ln in lines]
@@ -53,7 +53,7 @@ def test_ci_tiny_runs_then_resumes_then_reruns_only_what_changed(tmp_path):
     assert [name for verb, name in planned if verb == "run"] == ["train cgan", "eval cgan", "report summary"]
     code, lines = _run(["run", str(changed)])
     assert code == 0 and "run   train cgan" in lines and "run   eval cgan" in lines
-    assert lines[-1].startswith("ci_tiny: 3 steps run, 17 unchanged")  # cgan's train and eval, the summary
+    assert lines[-1].startswith("ci_tiny: 3 tasks run, 17 unchanged")  # cgan's train and eval, the summary
     assert (tmp_path / "w" / "reports" / "summary" / "report.md").exists()
 
 
@@ -74,11 +74,11 @@ def test_every_shipped_recipe_loads_and_plans(recipe, tmp_path):
     from farsight_data.pipeline import plan
 
     r = load_recipe(recipe)
-    steps = plan(r, tmp_path)
-    assert [s.name for s in steps][-1] == "report summary"
-    made = sum(c.source != "dir" for c in r.cities)  # procedural or built cities have a step of their own
+    tasks = plan(r, tmp_path)
+    assert [t.name for t in tasks][-1] == "report summary"
+    made = sum(c.source != "dir" for c in r.cities)  # procedural or built cities have a task of their own
     evals = sum(max(1, len(m.eval_inputs)) for m in r.models)
-    assert len(steps) == made + len(r.cities) + len(r.models) + evals + 1
+    assert len(tasks) == made + len(r.cities) + len(r.models) + evals + 1
 
 
 def test_a_city_directory_with_frames_spread_over_its_trajectories(tiny_city, tmp_path):
@@ -96,7 +96,7 @@ name = "mine"
 dir = "{tiny_city}"
 frames = 7
 [[models]]
-name = "cnn"
+model = "cnn"
 max_steps = 1
 [eval]
 baselines = ["median"]
@@ -120,19 +120,21 @@ baselines = ["median"]
 )
 def test_bad_city_sources_are_refused(tmp_path, city, message):
     bad = tmp_path / "bad.toml"
-    bad.write_text(f'name = "b"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nname = "cnn"\n')
+    bad.write_text(f'name = "b"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nmodel = "cnn"\n')
     with pytest.raises(FarsightError, match=message):
         load_recipe(bad)
 
 
 def test_two_runs_of_one_model_need_two_names(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text('name = "b"\n[[cities]]\nname = "c"\n[[models]]\nname = "seg"\n[[models]]\nname = "seg"\n')
+    bad.write_text(
+        'name = "b"\n[[cities]]\nname = "c"\n[[models]]\nmodel = "seg"\n[[models]]\nmodel = "seg"\n'
+    )
     with pytest.raises(FarsightError, match="run names must be unique"):
         load_recipe(bad)
 
 
-def test_build_city_inputs_plan_a_build_step_keyed_by_their_bytes(tmp_path):
+def test_build_city_inputs_plan_a_build_task_keyed_by_their_bytes(tmp_path):
     from farsight_data.pipeline import plan
 
     video, seeds = tmp_path / "fly.mp4", tmp_path / "seeds.toml"
@@ -141,7 +143,7 @@ def test_build_city_inputs_plan_a_build_step_keyed_by_their_bytes(tmp_path):
     recipe = tmp_path / "build.toml"
     recipe.write_text(
         f'name = "b"\n[[cities]]\nname = "c"\nvideo = "{video}"\nseeds = "{seeds}"\n'
-        '[[models]]\nname = "cnn"\nmax_steps = 1\n'
+        '[[models]]\nmodel = "cnn"\nmax_steps = 1\n'
     )
     first = plan(load_recipe(recipe), tmp_path / "w")
     assert [s.name for s in first][:2] == ["build c", "render c"]
@@ -158,8 +160,8 @@ def test_build_city_inputs_plan_a_build_step_keyed_by_their_bytes(tmp_path):
 def test_a_stage_the_model_lacks_is_refused_when_the_recipe_loads(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(
-        'name = "b"\n[[cities]]\nname = "c"\n[[models]]\nname = "rgb2sd"\nwidth = 60\nheight = 18\n'
-        'stages = ["channels", "semantic"]\nsettings = { hidden = 32, semantic_code = 8 }\n'
+        'name = "b"\n[[cities]]\nname = "c"\n[[models]]\nmodel = "rgb2sd"\nwidth = 60\nheight = 18\n'
+        'stages = ["channels", "semantic"]\nmodel_config = { hidden = 32, semantic_code = 8 }\n'
     )
     with pytest.raises(FarsightError, match="model rgb2sd: .*no stage 'semantic'"):
         load_recipe(bad)
@@ -174,8 +176,8 @@ def test_how_a_render_runs_is_not_part_of_its_key(tmp_path):
         path.write_text(
             RECIPE.read_text().replace("samples_per_shard = 8\n", "samples_per_shard = 8\n" + extra)
         )
-        steps = plan(load_recipe(path), tmp_path / "w")
-        keys.append(next(s.key for s in steps if s.name == "render tiny"))
+        tasks = plan(load_recipe(path), tmp_path / "w")
+        keys.append(next(t.key for t in tasks if t.name == "render tiny"))
     assert keys[0] == keys[1] == keys[2]
     path.write_text(RECIPE.read_text().replace("samples_per_shard = 8", "samples_per_shard = 4"))
     assert next(s.key for s in plan(load_recipe(path), tmp_path / "w") if s.name == "render tiny") != keys[0]
@@ -190,7 +192,7 @@ def test_the_train_key_is_what_the_weights_depend_on(tmp_path):
         path.write_text('name = "k"\n[[cities]]\nname = "c"\n' + models_toml)
         return {s.name: s.key for s in plan(load_recipe(path), tmp_path / "w")}
 
-    base = '[[models]]\nname = "mae-full"\nwidth = 60\nheight = 18\nmax_steps = 2\n'
+    base = '[[models]]\nmodel = "mae-full"\nwidth = 60\nheight = 18\nmax_steps = 2\n'
     one = keys(base + 'eval_inputs = ["rgb"]\n')
     two = keys(base + 'eval_inputs = ["rgb", "rgb,sem"]\n')
     assert one["train mae-full"] == two["train mae-full"]
@@ -201,9 +203,13 @@ def test_the_train_key_is_what_the_weights_depend_on(tmp_path):
 @pytest.mark.parametrize(
     "change, message",
     [
-        (('name = "cnn"', 'name = "cnnn"'), "unknown model 'cnnn'"),
-        (('name = "cnn"', 'name = "cnn"\nsettings = { binz = 2 }'), "binz"),
-        (("steps = 4\nsamples_per_shard = 8", "steps = 0\nsamples_per_shard = 8"), r"\[render\] steps"),
+        (('model = "cnn"', 'model = "cnnn"'), "unknown model 'cnnn'"),
+        (('model = "cnn"', 'model = "cnn"\nmodel_config = { binz = 2 }'), "binz"),
+        (('model = "cnn"', 'model = "cnn"\nbatch_size = 0'), "batch_size, max_steps and epochs must be >= 1"),
+        (("frames_per_trajectory = 4", "frames_per_trajectory = 0"), "frames_per_trajectory must be >= 1"),
+        (("samples_per_shard = 8", "samples_per_shard = 0"), "samples per shard must be >= 1"),
+        (("samples_per_shard = 8", "samples_per_shard = 8\ntile_m = -1.0"), "tile size must be >= 0"),
+        (("samples_per_shard = 8", "samples_per_shard = 8\nparts = 2"), "a recipe renders all"),
         (('style = "highrise"', 'style = "highrise"\nlayout = "radial"'), "city .*unknown layout 'radial'"),
         (('style = "highrise"', 'style = "highrize"'), "city .*unknown style 'highrize'"),
         (("size_m = 300.0", "size_m = 150.0"), "city .*too small"),
@@ -226,8 +232,58 @@ def test_a_city_directory_is_keyed_by_its_mesh_too(tiny_city, tmp_path):
     city = tmp_path / "city"
     shutil.copytree(tiny_city, city)
     recipe = tmp_path / "dir.toml"
-    recipe.write_text(f'name = "d"\n[[cities]]\nname = "mine"\ndir = "{city}"\n[[models]]\nname = "cnn"\n')
+    recipe.write_text(f'name = "d"\n[[cities]]\nname = "mine"\ndir = "{city}"\n[[models]]\nmodel = "cnn"\n')
     before = {s.name: s.key for s in plan(load_recipe(recipe), tmp_path / "w")}
     (city / "mesh.glb").write_bytes((city / "mesh.glb").read_bytes() + b"\0\0\0\0")
     after = {s.name: s.key for s in plan(load_recipe(recipe), tmp_path / "w")}
     assert after["render mine"] != before["render mine"]
+
+
+def test_a_recipe_sets_what_render_trajectory_and_train_take(tmp_path):
+    """[render] holds the render stage's whole config and its execution settings; [[models]] a whole
+    TrainConfig; each setting reaches the stage, and changes the keys it should."""
+    from farsight_data.pipeline import plan
+    from farsight_data.render.camera import Intrinsics
+
+    extra = (
+        'samples_per_shard = 8\ntile_m = 0.0\nwrite_range = true\nworkers = 1\ndepth = "zbuffer"\n'
+        "[render.intrinsics]\nwidth = 320\nheight = 240\nfx = 210.0\nfy = 210.0\ncx = 160.0\ncy = 120.0\n"
+        "[render.jitter]\nclimb = true\nheight_m = [2.0, 40.0]\n"
+    )
+    path = _copy(tmp_path, RECIPE.read_text().replace("samples_per_shard = 8\n", extra))
+    recipe = load_recipe(path)
+    r = recipe.render
+    assert r.dataset.render.tile_m == 0.0 and r.dataset.render.depth == "zbuffer" and r.dataset.write_range
+    assert r.dataset.render.intrinsics == Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)
+    assert r.dataset.jitter.climb and r.execution.workers == 1
+    changed = {t.name: t.key for t in plan(recipe, tmp_path / "w")}
+    base = {t.name: t.key for t in plan(load_recipe(_copy(tmp_path)), tmp_path / "w")}
+    assert changed["render tiny"] != base["render tiny"] and changed["city tiny"] == base["city tiny"]
+    m = load_recipe(
+        _copy(tmp_path, RECIPE.read_text().replace('model = "cnn"', 'model = "cnn"\naugment = false'))
+    )
+    cnn = next(x for x in m.models if x.run_name == "cnn").train
+    assert not cnn.augment and cnn.split == "random:0.5" and cnn.checkpoint_every == 3  # the recipe's split
+    keyed = {t.name: t.key for t in plan(m, tmp_path / "w")}
+    assert keyed["train cnn"] != base["train cnn"] and keyed["train cgan"] == base["train cgan"]
+
+
+def test_the_old_recipe_key_names_still_load_with_a_warning(tmp_path):
+    old = (
+        RECIPE.read_text()
+        .replace("frames_per_trajectory = ", "steps = ")
+        .replace("model = ", "name = ")
+        .replace("model_config = ", "settings = ")
+    )
+    with pytest.warns(FutureWarning) as warned:
+        renamed = load_recipe(_copy(tmp_path, old))
+    said = sorted(str(w.message).split(": ", 1)[1] for w in warned)
+    assert said == [
+        "[models] name is deprecated and goes in the next release; use model",
+        "[models] settings is deprecated and goes in the next release; use model_config",
+        "[render] steps is deprecated and goes in the next release; use frames_per_trajectory",
+    ]
+    assert renamed == load_recipe(_copy(tmp_path))
+    both = RECIPE.read_text().replace("frames_per_trajectory = 4", "frames_per_trajectory = 4\nsteps = 4")
+    with pytest.raises(FarsightError, match=r"\[render\] give frames_per_trajectory only"):
+        load_recipe(_copy(tmp_path, both))

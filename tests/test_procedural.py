@@ -249,6 +249,7 @@ def test_varied_cities_give_every_trajectory_an_open_view(tmp_path):
     cities (seed 0): 1.5-10% per trajectory varied, against 0.2-11% for the grid (whose canyons
     leave garden and highrise trajectories under 1%). Oldtown, the densest, is tested here."""
     from farsight_data.dataset.shards import DatasetReader
+    from farsight_data.render.camera import Intrinsics
     from farsight_data.render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
     from farsight_data.render.renderer import RenderConfig
     from farsight_data.render.trajectory import JitterConfig
@@ -256,7 +257,7 @@ def test_varied_cities_give_every_trajectory_an_open_view(tmp_path):
     config = ProceduralCityConfig(style="oldtown", size_m=2400.0, seed=0, steps=10, layout="varied")
     generate_city(config, tmp_path / "city")
     render = RenderTrajectoryConfig(
-        render=RenderConfig(width=160, height=120, fx=105.0, fy=105.0, cx=80.0, cy=60.0),
+        render=RenderConfig(Intrinsics(160, 120, 105.0, 105.0, 80.0, 60.0)),
         jitter=JitterConfig(yaw_deg=5.0, pitch_deg=4.0, height_m=(1.5, 150.0), climb=True),
     )
     render_trajectories(tmp_path / "city", tmp_path / "ds", None, render, execution=Execution(workers=1))

@@ -12,6 +12,7 @@ import pytest
 from conftest import grid_quad, make_city_dir
 
 from farsight_data.dataset.shards import DatasetReader
+from farsight_data.render.camera import Intrinsics
 from farsight_data.render.render_trajectory import RenderTrajectoryConfig, render_trajectories
 from farsight_data.render.renderer import RenderConfig
 
@@ -225,7 +226,7 @@ def test_labels_drawn_with_the_depth_in_one_pass_are_the_label_pass_s(tiny_city)
     probe = GroundProbe(city, meshes)
     jitter = JitterConfig(yaw_deg=20.0, pitch_deg=8.0, height_m=(1.5, 150.0))
     poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 5, jitter)[:4]]
-    with CityRenderer(city, RenderConfig(width=320, height=240, fx=210, fy=210, cx=160, cy=120), meshes) as r:
+    with CityRenderer(city, RenderConfig(Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)), meshes) as r:
         if not r.one_pass_labels:
             pytest.skip(f"no framebuffer objects on {r.platform}: labels take their own pass there")
         one = [r.render(p) for p in poses]

@@ -103,18 +103,17 @@ def test_ray_local_cluster_matches_the_serial_run(tiny_city, tiny_dataset, tmp_p
 
 
 @pytest.mark.parametrize(
-    "execution, message",
+    "settings, message",
     [
-        (Execution(workers=0), "--workers must be >= 1"),
-        (Execution(part=3, parts=3), "--part must be in 0..2"),
-        (Execution(parts=0), "--parts must be >= 1"),
-        (Execution(backend="spark"), "unknown execution backend"),
+        ({"workers": 0}, "--workers must be >= 1"),
+        ({"part": 3, "parts": 3}, "--part must be in 0..2"),
+        ({"parts": 0}, "--parts must be >= 1"),
+        ({"backend": "spark"}, "unknown execution backend"),
     ],
 )
-def test_bad_execution_settings_are_refused_before_any_output(tiny_city, tmp_path, execution, message):
+def test_bad_execution_settings_cannot_be_made(settings, message):
     with pytest.raises(FarsightError, match=message):
-        render_trajectories(tiny_city, tmp_path / "x", None, CONFIG, progress=False, execution=execution)
-    assert not (tmp_path / "x").exists()
+        Execution(**settings)
 
 
 def test_overwrite_is_refused_for_one_part(tiny_city, tiny_dataset, tmp_path):

@@ -54,6 +54,17 @@ class TrainConfig:
     """models trained stage-wise (mae-full, rgb2sd): the stages in order, each for max_steps (or
     epochs); each stage's weights are kept in stages/<stage>.pt. Empty: one stage."""
 
+    def __post_init__(self) -> None:
+        if self.batch_size < 1 or (self.max_steps is not None and self.max_steps < 1) or self.epochs < 1:
+            raise FarsightError(
+                f"batch_size, max_steps and epochs must be >= 1, got {self.batch_size}, "
+                f"{self.max_steps} and {self.epochs}"
+            )
+        if self.lr is not None and not self.lr > 0:
+            raise FarsightError(f"lr must be > 0, got {self.lr}")
+        if self.checkpoint_every < 1:
+            raise FarsightError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+
 
 def _device(name: str):
     import torch
@@ -85,8 +96,6 @@ def train(
     from .data import DepthFrames, keys_by_city, parse_split
 
     out_dir = Path(out_dir)
-    if config.batch_size < 1 or (config.max_steps is not None and config.max_steps < 1) or config.epochs < 1:
-        raise FarsightError("batch size, steps and epochs must be >= 1")
     size = models.resolve_size(config.model, config.width, config.height)  # unknown model fails here
     ckpt_path = out_dir / "checkpoint.pt"
     if resume:

@@ -178,12 +178,4 @@ def camera_config(render, camera: Intrinsics | None):
     """The render config for one sample's camera."""
     if camera is None:
         return render
-    return replace(
-        render,
-        width=camera.width,
-        height=camera.height,
-        fx=camera.fx,
-        fy=camera.fy,
-        cx=camera.cx,
-        cy=camera.cy,
-    )
+    return replace(render, intrinsics=camera)

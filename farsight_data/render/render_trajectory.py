@@ -26,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ..city import City, TrajectorySpec, load_city
-from ..config import to_dict
+from ..config import INLINE, to_dict
 from ..dataset.exr import DEPTH_CHANNEL
 from ..dataset.shards import DATASET_FORMAT, check_key_part, shard_name
 from ..errors import FarsightError
@@ -62,7 +62,8 @@ PARTS = "parts"
 class RenderTrajectoryConfig:
     """What the dataset's bytes depend on (besides the city)."""
 
-    render: RenderConfig = field(default_factory=RenderConfig)
+    render: RenderConfig = field(default_factory=RenderConfig, metadata=INLINE)
+    """in a recipe, its keys (tile_m, depth, near_m, far_m, gl, [render.intrinsics]) sit in [render]"""
     jitter: JitterConfig = field(default_factory=JitterConfig)
     look: LookConfig = field(default_factory=LookConfig)
     """sun, sky and haze per trajectory (default: the one clear-day look)"""
@@ -72,6 +73,10 @@ class RenderTrajectoryConfig:
     """samples per tar shard (a shard never spans two trajectories)"""
     write_range: bool = False
     """also write `<key>.range.exr`: distance from the camera centre along each pixel's ray"""
+
+    def __post_init__(self) -> None:
+        if self.samples_per_shard < 1:
+            raise FarsightError(f"samples per shard must be >= 1, got {self.samples_per_shard}")
 
 
 @dataclass(frozen=True)
@@ -87,7 +92,7 @@ class Execution:
     parts: int = 1
     """render only trajectories i with i % parts == part (an array job's task)"""
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:
         if self.backend not in ("local", "ray"):
             raise FarsightError(f"unknown execution backend {self.backend!r}; use local or ray")
         if self.workers is not None and self.workers < 1:
@@ -336,10 +341,6 @@ def render_trajectories(
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     city = load_city(city_dir)
-    if config.samples_per_shard < 1:
-        raise FarsightError(f"samples per shard must be >= 1, got {config.samples_per_shard}")
-    config.render.validate()
-    execution.validate()
     check_key_part(city.name, "city name")
     trajectories, pose_set = _what_to_render(city, trajectories, config, source)
     units = (

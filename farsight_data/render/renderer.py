@@ -30,12 +30,8 @@ TILE_AUTO_M = 500.0
 
 @dataclass(frozen=True)
 class RenderConfig:
-    width: int = 640
-    height: int = 480
-    fx: float = 420.0
-    fy: float = 420.0
-    cx: float = 320.0
-    cy: float = 240.0
+    intrinsics: Intrinsics = Intrinsics()
+    """the pinhole camera: image size and focal lengths in pixels ([render.intrinsics] in recipes)"""
     near_m: float = 0.1
     """near clipping plane, metres"""
     far_m: float = 1000.0
@@ -50,13 +46,12 @@ class RenderConfig:
     frustum reaches within the far plane; 0: never; None: 500 m tiles for meshes of more than
     TILE_AUTO_TRIANGLES triangles"""
 
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return Intrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
-
-    def validate(self) -> None:
-        if self.width < 1 or self.height < 1:
-            raise FarsightError(f"image size must be positive, got {self.width}x{self.height}")
+    def __post_init__(self) -> None:
+        i = self.intrinsics
+        if i.width < 1 or i.height < 1:
+            raise FarsightError(f"image size must be positive, got {i.width}x{i.height}")
+        if not (i.fx > 0 and i.fy > 0):
+            raise FarsightError(f"focal lengths must be > 0 pixels, got fx={i.fx} fy={i.fy}")
         if not 0 < self.near_m < self.far_m:
             raise FarsightError(f"need 0 < near < far, got near={self.near_m} far={self.far_m}")
         if self.tile_m is not None and self.tile_m < 0:
@@ -204,9 +199,9 @@ class CityRenderer:
     """Holds one city's scene on the GPU (or llvmpipe) and renders frames from OpenCV poses."""
 
     def __init__(self, city: City, config: RenderConfig, meshes: list[LabelledMesh] | None = None) -> None:
-        config.validate()
         self.city, self.config = city, config
-        self._offscreen, self.platform = make_offscreen(config.width, config.height, config.gl)
+        size = config.intrinsics
+        self._offscreen, self.platform = make_offscreen(size.width, size.height, config.gl)
         import pyrender
 
         meshes = meshes if meshes is not None else load_city_meshes(city)
@@ -238,7 +233,8 @@ class CityRenderer:
         self.scene.add(fill, pose=_light_pose(azimuth_deg=-45.0, elevation_deg=30.0))
         c = config
         zfar = c.far_m * RASTER_FAR_MARGIN if c.depth == "precise" else c.far_m
-        camera = pyrender.IntrinsicsCamera(c.fx, c.fy, c.cx, c.cy, znear=c.near_m, zfar=zfar)
+        k = c.intrinsics
+        camera = pyrender.IntrinsicsCamera(k.fx, k.fy, k.cx, k.cy, znear=c.near_m, zfar=zfar)
         self._camera_node = self.scene.add(camera, pose=np.eye(4))
         self._culler = TileCuller(np.array(boxes), c.intrinsics, zfar) if boxes else None
         self.tiles_drawn: list[int] = []

@@ -80,8 +80,8 @@ def sample_meta(city: City, trajectory: str, step: int, pose: np.ndarray, rc: Re
     return {
         "K": rc.intrinsics.K.tolist(),
         "cam_to_world": np.asarray(pose).tolist(),
-        "width": rc.width,
-        "height": rc.height,
+        "width": rc.intrinsics.width,
+        "height": rc.intrinsics.height,
         "near": rc.near_m,
         "far": rc.far_m,
         "city": city.name,
@@ -197,9 +197,10 @@ def _read_photo(path: str, rc: RenderConfig) -> np.ndarray:
 
     with open_image(path, str(path)) as im:
         rgb = np.asarray(im.convert("RGB"))
-    if rgb.shape[:2] != (rc.height, rc.width):
+    size = rc.intrinsics
+    if rgb.shape[:2] != (size.height, size.width):
         raise FarsightError(
-            f"{path}: frame is {rgb.shape[1]}x{rgb.shape[0]}, its camera {rc.width}x{rc.height}"
+            f"{path}: frame is {rgb.shape[1]}x{rgb.shape[0]}, its camera {size.width}x{size.height}"
         )
     return rgb
 
