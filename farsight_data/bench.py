@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 CASES = {
-    # name: (style, size_m, steps per trajectory)
+    # name: (style, size_m, frames per trajectory)
     "tiny": ("highrise", 300.0, 10),
     "full": ("highrise", 2400.0, 10),
     # the scaling curve: the full city's mesh, 4 trajectories x 30 frames (worker start-up amortised)
@@ -29,7 +29,7 @@ CASES = {
 }
 RENDER_CASES = ("tiny", "full")
 STYLES = ("highrise", "sprawl", "garden", "oldtown")
-"""the variety group: every style's full city (2.4 km, 10 steps per trajectory)"""
+"""the variety group: every style's full city (2.4 km, 10 frames per trajectory)"""
 
 
 def _peak_rss_mb() -> float:
@@ -39,10 +39,10 @@ def _peak_rss_mb() -> float:
 def _city(name: str, work: Path) -> Path:
     from .render.procedural import ProceduralCityConfig, generate_city
 
-    style, size, steps = CASES[name]
+    style, size, frames = CASES[name]
     city_dir = work / f"city-{name}"
     if not (city_dir / "city.json").exists():
-        generate_city(ProceduralCityConfig(style=style, size_m=size, seed=0, steps=steps), city_dir)
+        generate_city(ProceduralCityConfig(style=style, size_m=size, seed=0, frames=frames), city_dir)
     return city_dir
 
 
@@ -85,7 +85,7 @@ def _case_look(name: str, work: Path) -> dict:
     style, _, kind = name.partition(":")
     city_dir = work / f"city-style-{style}"
     if not (city_dir / "city.json").exists():
-        generate_city(ProceduralCityConfig(style=style, size_m=2400.0, seed=0, steps=10), city_dir)
+        generate_city(ProceduralCityConfig(style=style, size_m=2400.0, seed=0, frames=10), city_dir)
     heights = JitterConfig(height_m=(1.5, 150.0))
     config = {
         "plain": RenderTrajectoryConfig(),
@@ -379,7 +379,7 @@ def _case_dense(name: str, work: Path) -> dict:
     root = work / "dense"
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
-    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, steps=4), root / "truth")
+    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, frames=4), root / "truth")
     truth = load_city(root / "truth")
     poses = orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0)
     with CityRenderer(truth, RenderConfig()) as r:
@@ -462,7 +462,7 @@ def _orbit_seeds(path: Path, poses, picks) -> Path:
         "[[trajectories]]",
         f'from = "f{picks[1]}"',
         f'to = "f{picks[2]}"',
-        "steps = 4",
+        "frames = 4",
         "height_m = 110.0",
     ]
     path.write_text("\n".join(lines) + "\n")

@@ -36,12 +36,12 @@ class Seed:
 
 @dataclass(frozen=True)
 class TrajectorySpec:
-    """A camera path from one seed to another in a fixed number of steps, straight, or through the
-    `via` seeds in order (turning at each: the steps spread over the path's length)."""
+    """A camera path from one seed to another in a fixed number of frames, straight, or through the
+    `via` seeds in order (turning at each: the frames spread over the path's length)."""
 
     start: str
     end: str
-    steps: int = 100
+    frames: int = 100
     height_m: float = 1.7
     via: tuple[str, ...] = ()
 
@@ -54,7 +54,7 @@ class TrajectorySpec:
         return "-".join(self.seeds)
 
     def to_json(self) -> dict[str, Any]:
-        out = {"from": self.start, "to": self.end, "steps": self.steps, "height_m": self.height_m}
+        out = {"from": self.start, "to": self.end, "frames": self.frames, "height_m": self.height_m}
         return out | ({"via": list(self.via)} if self.via else {})
 
 
@@ -134,10 +134,9 @@ def load_city(directory: Path) -> City:
         via = t.get("via", [])
         if not isinstance(via, list) or any(v not in seeds for v in via):
             raise FarsightError(f"{where}: trajectory {i} field 'via' must list known seeds, got {via!r}")
+        frames = int(t.get("frames", t.get("steps", 100)))  # "steps": a city.json of the last release
         trajectories.append(
-            TrajectorySpec(
-                t["from"], t["to"], int(t.get("steps", 100)), float(t.get("height_m", 1.7)), tuple(via)
-            )
+            TrajectorySpec(t["from"], t["to"], frames, float(t.get("height_m", 1.7)), tuple(via))
         )
     return City(
         directory=directory,

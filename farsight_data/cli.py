@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
 from .errors import FarsightError
 
@@ -89,8 +90,12 @@ def main(verbose: bool) -> None:
     **_default(_CITY + "size_m"),
 )
 @click.option(
-    "--steps", default=100, show_default=True, help="Steps of each trajectory recorded in city.json."
+    "--frames",
+    type=int,
+    help="Frames of each trajectory recorded in city.json.",
+    **_default(_CITY + "frames"),
 )
+@click.option("--steps", "old_frames", type=int, hidden=True, help="Deprecated: --frames.")
 @click.option(
     "--terrain-m",
     type=float,
@@ -112,7 +117,8 @@ def procedural_city(
     seed: int,
     style: str,
     size_m: float,
-    steps: int,
+    frames: int,
+    old_frames: int | None,
     terrain_m: float,
     layout: str,
     overwrite: bool,
@@ -120,9 +126,11 @@ def procedural_city(
     """Build a textured, labelled procedural city directory (mesh.glb + city.json)."""
     from .render.procedural import ProceduralCityConfig, generate_city
 
+    given = click.get_current_context().get_parameter_source("frames") is not ParameterSource.DEFAULT
+    frames = _renamed(frames if given else None, old_frames, "--steps", "--frames", frames)
     city = generate_city(
         ProceduralCityConfig(
-            style=style, size_m=size_m, seed=seed, steps=steps, terrain_m=terrain_m, layout=layout
+            style=style, size_m=size_m, seed=seed, frames=frames, terrain_m=terrain_m, layout=layout
         ),
         out_dir,
         overwrite,
@@ -143,7 +151,8 @@ def procedural_city(
     help="Seed the trajectory passes through on the way, turning there (repeat, in order).",
 )
 @click.option("--all", "all_", is_flag=True, help="Render every trajectory listed in city.json.")
-@click.option("--steps", type=int, help="Frames per trajectory (default: the city's, or 100).")
+@click.option("--frames", type=int, help="Frames per trajectory (default: the city's, or 100).")
+@click.option("--steps", "old_frames", type=int, hidden=True, help="Deprecated: --frames.")
 @click.option("--height-m", type=float, help="Camera height above the ground (default: the city's, or 1.7).")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Dataset directory.")
 @click.option(
@@ -257,7 +266,8 @@ def render_trajectory(
     end,
     via,
     all_,
-    steps,
+    frames,
+    old_frames,
     height_m,
     out_dir,
     gl,
@@ -302,13 +312,14 @@ def render_trajectory(
     from .render.trajectory import JitterConfig
 
     city = load_city(city_dir)
+    frames = _renamed(frames, old_frames, "--steps", "--frames", None)
     source = None
     if source_frames or poses_file is not None:
-        if all_ or start or end or steps is not None or height_m is not None:
-            raise FarsightError("--source-frames and --poses take no --all/--from/--to/--steps/--height-m")
+        if all_ or start or end or frames is not None or height_m is not None:
+            raise FarsightError("--source-frames and --poses take no --all/--from/--to/--frames/--height-m")
         source, specs = PoseSource(source_frames, poses_file), ()
     else:
-        specs = resolve_trajectories(city, start, end, steps, height_m, all_, tuple(via))
+        specs = resolve_trajectories(city, start, end, frames, height_m, all_, tuple(via))
     config = RenderTrajectoryConfig(
         render=RenderConfig(near_m=near_m, far_m=far_m, gl=gl, tile_m=tile_m),
         jitter=JitterConfig(
@@ -864,7 +875,7 @@ def check_seeds(seeds_file: Path) -> None:
             d = f"{geodesic_distance_m(GeoPoint(a.lat, a.lon), GeoPoint(b.lat, b.lon)):.1f} m geodesic"
         else:
             d = f"{float(np.linalg.norm(seeds.world(t.end) - seeds.world(t.start))):.1f} m"
-        click.echo(f"  trajectory {t.name}: {t.steps} steps at {t.height_m:g} m, {d}")
+        click.echo(f"  trajectory {t.name}: {t.frames} frames at {t.height_m:g} m, {d}")
 
 
 @main.command("verify-depth")

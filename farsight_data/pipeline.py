@@ -201,7 +201,7 @@ def _procedural_config(c: RecipeCity, render: RecipeRender):
         style=c.style,
         size_m=c.size_m,
         seed=c.seed,
-        steps=render.frames_per_trajectory,
+        frames=render.frames_per_trajectory,
         terrain_m=c.terrain_m,
         layout=c.layout,
         name=c.name,
@@ -357,7 +357,7 @@ def _trajectories(city_dir: Path, per_trajectory: int, frames: int | None):
     counts = (
         spread_frames(frames, len(city.trajectories)) if frames else [per_trajectory] * len(city.trajectories)
     )
-    return tuple(replace(t, steps=n) for t, n in zip(city.trajectories, counts, strict=True))
+    return tuple(replace(t, frames=n) for t, n in zip(city.trajectories, counts, strict=True))
 
 
 def _build_inputs_key(c: RecipeCity) -> list[str]:

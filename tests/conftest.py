@@ -91,7 +91,7 @@ def tiny_city(tmp_path_factory) -> Path:
     from farsight_data.render.procedural import ProceduralCityConfig, generate_city
 
     out = tmp_path_factory.mktemp("cities") / "tiny"
-    generate_city(ProceduralCityConfig(style="highrise", size_m=300.0, seed=3, steps=6), out)
+    generate_city(ProceduralCityConfig(style="highrise", size_m=300.0, seed=3, frames=6), out)
     return out
 
 
@@ -129,7 +129,7 @@ def learning_datasets(tmp_path_factory) -> list[Path]:
     small = RenderConfig(Intrinsics(160, 120, 105.0, 105.0, 80.0, 60.0))
     out = []
     for style, seed in (("highrise", 3), ("garden", 4)):
-        generate_city(ProceduralCityConfig(style=style, size_m=800.0, seed=seed, steps=8), root / style)
+        generate_city(ProceduralCityConfig(style=style, size_m=800.0, seed=seed, frames=8), root / style)
         render_trajectories(
             root / style,
             root / f"{style}-frames",

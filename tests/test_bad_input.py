@@ -63,9 +63,9 @@ def test_unknown_seed_names(small_city, tmp_path):
 def test_steps_below_one(small_city, tmp_path):
     out = tmp_path / "ds"
     code, lines = _run(
-        ["render-trajectory", "--city", str(small_city), "--all", "--steps", "0", "--out", str(out)]
+        ["render-trajectory", "--city", str(small_city), "--all", "--frames", "0", "--out", str(out)]
     )
-    _assert_failed(code, lines, "--steps must be >= 1", out=out)
+    _assert_failed(code, lines, "--frames must be >= 1", out=out)
 
 
 def test_seed_outside_the_mesh(small_city, tmp_path):
@@ -105,7 +105,7 @@ def test_finished_dataset_with_other_settings_is_not_touched(small_city, tmp_pat
     assert code == 0
     before = (out / "dataset.json").read_bytes()
     code, lines = _run(
-        ["render-trajectory", "--city", str(small_city), "--all", "--steps", "3", "--out", str(out)]
+        ["render-trajectory", "--city", str(small_city), "--all", "--frames", "3", "--out", str(out)]
     )
     _assert_failed(code, lines, "other settings", "--overwrite")
     assert (out / "dataset.json").read_bytes() == before

@@ -37,7 +37,7 @@ def _seeds_toml(
         if with_alt:
             lines.append(f"alt = {alt!r}")
         lines.append(f'frame = "{frame}"' if frame else f"model = [{', '.join(repr(float(v)) for v in enu)}]")
-    lines += ["[[trajectories]]", f'from = "{trajectory[0]}"', f'to = "{trajectory[1]}"', "steps = 3"]
+    lines += ["[[trajectories]]", f'from = "{trajectory[0]}"', f'to = "{trajectory[1]}"', "frames = 3"]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -236,7 +236,7 @@ def test_imported_mesh_in_arbitrary_units(tiny_city, tmp_path):
             f"lon = {lon!r}",
             f"model = [{', '.join(repr(float(v)) for v in model)}]",
         ]
-    lines += ["[[trajectories]]", 'from = "west"', 'to = "center"', "steps = 2"]
+    lines += ["[[trajectories]]", 'from = "west"', 'to = "center"', "frames = 2"]
     path.write_text("\n".join(lines) + "\n")
     code, out = _run(
         [
@@ -461,7 +461,7 @@ def test_seeds_and_cameras_stand_on_the_same_ground(tmp_path):
         lines += ["[[seeds]]", f'name = "{name}"', f"lat = {lat!r}", f"lon = {lon!r}"]
         if xyz[2] is not None:
             lines.append(f"model = [{xyz[0]}, {xyz[1]}, {xyz[2]}]")
-    lines += ["[[trajectories]]", 'from = "a"', 'to = "c"', "steps = 2"]
+    lines += ["[[trajectories]]", 'from = "a"', 'to = "c"', "frames = 2"]
     (tmp_path / "seeds.toml").write_text("\n".join(lines) + "\n")
     out = tmp_path / "city"
     code, printed = _run(

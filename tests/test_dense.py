@@ -46,7 +46,7 @@ def seeds_file(path: Path, poses: np.ndarray, picks) -> Path:
     for name, xy in GROUND_SEEDS.items():
         lat, lon, _ = (float(v) for v in enu_to_geodetic(np.array([[*xy, 0.0]]), ORIGIN)[0])
         lines += ["[[seeds]]", f'name = "{name}"', f"lat = {lat!r}", f"lon = {lon!r}"]
-    lines += ["[[trajectories]]", 'from = "east"', 'to = "west"', "steps = 6", "height_m = 60.0"]
+    lines += ["[[trajectories]]", 'from = "east"', 'to = "west"', "frames = 6", "height_m = 60.0"]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -59,7 +59,7 @@ def aerial(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("aerial")
     truth = root / "truth"
-    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, steps=4), truth)
+    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, frames=4), truth)
     poses = orbit_poses(N_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=100.0)
     with CityRenderer(load_city(truth), RenderConfig()) as r:
         frames = [r.render(p) for p in poses]

@@ -209,7 +209,7 @@ def test_seeds_on_a_smooth_path_align_by_the_image_axes(tmp_path):
     from farsight_data.render.renderer import CityRenderer, RenderConfig
 
     truth = tmp_path / "garden"
-    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, steps=4), truth)
+    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, frames=4), truth)
     poses = []
     for x in np.linspace(-200.0, 200.0, 48):
         centre = np.array([x, -220.0 + 0.0004 * x * x, 130.0])

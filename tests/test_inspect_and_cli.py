@@ -56,7 +56,7 @@ def test_osmesa_backend_renders_the_same_geometry(tiny_city, tmp_path):
             "south",
             "--to",
             "center",
-            "--steps",
+            "--frames",
             "1",
             "--gl",
             backend,
@@ -95,7 +95,7 @@ def test_auto_backend_falls_back_to_osmesa_when_egl_fails(tiny_city, tmp_path):
         "south",
         "--to",
         "center",
-        "--steps",
+        "--frames",
         "1",
         "--out",
         str(tmp_path / "auto"),
@@ -143,3 +143,28 @@ def test_every_config_default_on_the_command_line_is_the_configs_own(monkeypatch
     batch = next(p for p in main.commands["train"].params if p.name == "batch_size")
     assert batch.get_default(click.Context(main.commands["train"])) == 7
     assert "Samples per optimiser step. [default: 7]" in help_text()
+
+
+def test_the_old_steps_flags_still_work_with_a_deprecation_message(tmp_path):
+    import json
+
+    city = tmp_path / "city"
+    old = CliRunner().invoke(main, ["procedural-city", "--out", str(city), "--size-m", "300", "--steps", "3"])
+    assert old.exit_code == 0 and "--steps is deprecated" in old.output and "use --frames" in old.output
+    assert {t["frames"] for t in json.loads((city / "city.json").read_text())["trajectories"]} == {3}
+    both = ["procedural-city", "--out", str(tmp_path / "b"), "--steps", "3", "--frames", "3"]
+    assert "give --frames only" in CliRunner().invoke(main, both).output
+    args = [
+        "render-trajectory",
+        "--city",
+        str(city),
+        "--from",
+        "west",
+        "--to",
+        "east",
+        "--out",
+        str(tmp_path / "d"),
+    ]
+    result = CliRunner().invoke(main, [*args, "--steps", "2", "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    assert "--steps is deprecated" in result.output and "2 frames" in result.output

@@ -160,7 +160,7 @@ def test_a_trajectory_through_a_via_seed_turns_there(tiny_city, tmp_path):
     xy = poses[:, :2, 3]
     forward = poses[:, :3, 2]  # OpenCV: the camera looks along +z
     first, second = np.linalg.norm(c - w), np.linalg.norm(n - c)
-    on_first = int(np.ceil(12 * first / (first + second)))  # steps spread by length
+    on_first = int(np.ceil(12 * first / (first + second)))  # frames spread by length
     assert np.allclose(xy[0], w)
     for i in range(12):
         a, b = (w, c) if i < on_first else (c, n)
@@ -179,7 +179,7 @@ def test_a_trajectory_through_a_via_seed_turns_there(tiny_city, tmp_path):
         args = ["render-trajectory", "--city", str(tiny_city), "--from", "west", "--to", "north"]
         return args + [a for v in via for a in ("--via", v)]
 
-    result = CliRunner().invoke(main, [*path("center"), "--steps", "4", "--out", str(out), "--workers", "1"])
+    result = CliRunner().invoke(main, [*path("center"), "--frames", "4", "--out", str(out), "--workers", "1"])
     assert result.exit_code == 0, result.output
     keys = DatasetReader(out).keys()
     assert len(keys) == 4 and all("-west-center-north-" in k for k in keys)

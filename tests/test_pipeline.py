@@ -106,7 +106,7 @@ baselines = ["median"]
     assert code == 0, lines
     assert not any(ln.startswith("run   city") for ln in lines)  # the directory is used as it is
     data = DatasetReader(tmp_path / "w" / "datasets" / "mine")
-    assert len(data) == 7 and [t["steps"] for t in data.info["trajectories"]] == [2, 2, 2, 1]
+    assert len(data) == 7 and [t["frames"] for t in data.info["trajectories"]] == [2, 2, 2, 1]
 
 
 @pytest.mark.parametrize(

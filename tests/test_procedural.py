@@ -88,7 +88,7 @@ def test_terrain_hills_under_a_city_and_cameras_on_them(tmp_path):
     from farsight_data.render.procedural import StreetPlan, Terrain, _Layout
     from farsight_data.render.trajectory import GroundProbe, JitterConfig, trajectory_poses
 
-    config = ProceduralCityConfig(style="garden", size_m=600.0, seed=2, steps=6, terrain_m=30.0)
+    config = ProceduralCityConfig(style="garden", size_m=600.0, seed=2, frames=6, terrain_m=30.0)
     city = load_city(generate_city(config, tmp_path / "hills").directory)
     # the terrain the generator drew, from its own seed stream
     plan = StreetPlan.grid(STYLES["garden"], 600.0)
@@ -202,7 +202,7 @@ def test_varied_city_river_avenue_plazas_gable_roofs_and_corner_trajectories(tmp
     # the first seed whose plan has a river and a diagonal avenue
     seed = next(s for s in range(40) if (p := _varied_plan("oldtown", 1200.0, s)).river and p.avenue)
     plan = _varied_plan("oldtown", 1200.0, seed)
-    config = ProceduralCityConfig(style="oldtown", size_m=1200.0, seed=seed, steps=4, layout="varied")
+    config = ProceduralCityConfig(style="oldtown", size_m=1200.0, seed=seed, frames=4, layout="varied")
     city = load_city(generate_city(config, tmp_path / "a").directory)
     generate_city(config, tmp_path / "b")
     assert (tmp_path / "a" / "mesh.glb").read_bytes() == (tmp_path / "b" / "mesh.glb").read_bytes()
@@ -254,7 +254,7 @@ def test_varied_cities_give_every_trajectory_an_open_view(tmp_path):
     from farsight_data.render.renderer import RenderConfig
     from farsight_data.render.trajectory import JitterConfig
 
-    config = ProceduralCityConfig(style="oldtown", size_m=2400.0, seed=0, steps=10, layout="varied")
+    config = ProceduralCityConfig(style="oldtown", size_m=2400.0, seed=0, frames=10, layout="varied")
     generate_city(config, tmp_path / "city")
     render = RenderTrajectoryConfig(
         render=RenderConfig(Intrinsics(160, 120, 105.0, 105.0, 80.0, 60.0)),

@@ -36,14 +36,14 @@ def test_dataset_contract(tiny_dataset):
         "far",
         "city",
         "trajectory",
-        "step",
+        "frame_index",
         "depth_type",
         "semantics_classes",
         "scale_m_per_unit",
         "alignment_residual_m",
     ):
         assert field in s.meta, field
-    assert s.meta["trajectory"] == "west-center" and s.meta["step"] == 3 and s.meta["far"] == 1000.0
+    assert s.meta["trajectory"] == "west-center" and s.meta["frame_index"] == 3 and s.meta["far"] == 1000.0
 
 
 def test_frames_look_like_a_city(tiny_dataset):

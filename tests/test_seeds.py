@@ -32,7 +32,7 @@ frame = "frame_000003.jpg"
 [[trajectories]]
 from = "a"
 to = "b"
-steps = 10
+frames = 10
 """
 
 
@@ -46,9 +46,34 @@ def test_a_good_file_loads(tmp_path):
     s = load_seeds(_write(tmp_path, GOOD))
     assert s.city == "t" and list(s.seeds) == ["a", "b"]
     assert s.seeds["a"].location == "model" and s.seeds["b"].location == "frame"
-    assert s.trajectories[0].steps == 10 and s.trajectories[0].height_m == 1.7
+    assert s.trajectories[0].frames == 10 and s.trajectories[0].height_m == 1.7
     assert s.trajectories[0].via == () and s.trajectories[0].name == "a-b"
     assert np.isclose(s.world("b")[1], 111.0, atol=0.5)  # 0.001 degree of latitude ~ 111 m north
+
+
+def test_the_old_name_of_frames_still_loads_with_a_warning(tmp_path):
+    with pytest.warns(FutureWarning, match="trajectory 0: steps is deprecated .* use frames"):
+        s = load_seeds(_write(tmp_path, GOOD.replace("frames = 10", "steps = 10")))
+    assert s.trajectories[0].frames == 10
+    with pytest.raises(FarsightError, match="give frames only"):
+        load_seeds(_write(tmp_path, GOOD.replace("frames = 10", "frames = 10\nsteps = 10")))
+
+
+def test_a_city_json_of_the_last_release_keeps_its_frame_counts(tiny_city, tmp_path):
+    import json
+    import shutil
+
+    from farsight_data.city import load_city
+
+    city = tmp_path / "old"
+    shutil.copytree(tiny_city, city)
+    doc = json.loads((city / "city.json").read_text())
+    for t in doc["trajectories"]:
+        t["steps"] = t.pop("frames") + 1
+    (city / "city.json").write_text(json.dumps(doc))
+    assert [t.frames for t in load_city(city).trajectories] == [
+        t.frames + 1 for t in load_city(tiny_city).trajectories
+    ]
 
 
 @pytest.mark.parametrize(
@@ -75,7 +100,7 @@ def test_a_good_file_loads(tmp_path):
         (('to = "b"', 'to = "c"'), "trajectory 0: field 'to' names unknown seed 'c'"),
         (('to = "b"', 'to = "b"\nvia = ["c"]'), "trajectory 0: field 'via' must be a list of known seeds"),
         (('to = "b"', 'to = "b"\nvia = ["b"]'), "two consecutive seeds of the path are the same seed"),
-        (("steps = 10", "steps = 0"), "trajectory 0: field 'steps' must be an integer >= 1"),
+        (("frames = 10", "frames = 0"), "trajectory 0: field 'frames' must be an integer >= 1"),
         (("lat = 41.001\n", ""), "seed 'b': field 'lat' is missing"),
         (('name = "a"\nlat', 'name = "a"\nlatt = 1.0\nlat'), "seed 'a': unknown field(s) latt"),
         (("lat = 41.0\n", "lat = 'north'\n"), "seed 'a': field 'lat' must be a number"),
@@ -191,7 +216,7 @@ def test_check_seeds_command(tmp_path):
     ok = CliRunner().invoke(main, ["check-seeds", str(ROOT / "city_seeds" / "highrise.toml")])
     assert ok.exit_code == 0 and "west" in ok.output
     line = next(ln for ln in ok.output.splitlines() if "trajectory west-center" in ln)
-    assert "100 steps at 1.7 m" in line
+    assert "100 frames at 1.7 m" in line
     # west and center are 770 m apart on the ground (ENU); the geodesic at 150 m altitude is 2e-5 shorter
     assert abs(float(line.split(",")[-1].split()[0]) - 770.0) < 0.1
     bad = _write(tmp_path, GOOD.replace("lat = 41.001", "lat = 95.0"))

@@ -1,6 +1,6 @@
 """WebDataset shards: sample encoding, deterministic tar writing and a plain-numpy reader.
 
-A sample keyed `<city>-<from>-<to>-<step:05d>` has members `<key>.rgb.png` (uint8 RGB),
+A sample keyed `<city>-<from>-<to>-<frame:05d>` has members `<key>.rgb.png` (uint8 RGB),
 `<key>.depth.exr` (float32 channel `Y`, metres, ZIP; see exr.py), `<key>.sem.png` (uint8 class ids),
 optionally `<key>.range.exr`, and `<key>.json` (camera and provenance, and `depth_channel`). Tars are
 written with a fixed mtime and owner so the same frames give the same bytes.
@@ -41,8 +41,8 @@ def check_key_part(value: str, what: str) -> None:
         raise FarsightError(f"{what} {value!r} cannot be used in sample keys (no dots, slashes or spaces)")
 
 
-def sample_key(city: str, trajectory: str, step: int) -> str:
-    return f"{city}-{trajectory}-{step:05d}"
+def sample_key(city: str, trajectory: str, frame: int) -> str:
+    return f"{city}-{trajectory}-{frame:05d}"
 
 
 def shard_name(city: str, trajectory: str, index: int) -> str:

@@ -18,7 +18,7 @@ Format (see docs/architecture.md):
     [[trajectories]]
     from = "point2"
     to = "point3"
-    steps = 100
+    frames = 100
     height_m = 1.7
 
 A seed with latitude/longitude and no location in the model is allowed: it can be placed only when
@@ -27,6 +27,7 @@ per-frame GPS georeferences the reconstruction (build-city checks that).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,8 @@ from ..untrusted import check_relative_name
 from .geodesy import GeoPoint, geodetic_to_enu
 
 SEED_KEYS = {"name", "lat", "lon", "alt", "enu", "model", "frame", "pixels"}
-TRAJECTORY_KEYS = {"from", "to", "via", "steps", "height_m"}
+TRAJECTORY_KEYS = {"from", "to", "via", "frames", "steps", "height_m"}
+"""steps: the old name of frames, read with a FutureWarning until the next release"""
 TOP_KEYS = {"city", "origin", "seeds", "trajectories"}
 
 
@@ -210,13 +212,21 @@ def _trajectory(c: _Checker, raw: Any, index: int, names: set[str]) -> Trajector
     path = [raw["from"], *via, raw["to"]]
     if any(a == b for a, b in zip(path, path[1:], strict=False)):
         c.fail(what, "two consecutive seeds of the path are the same seed")
-    steps = raw.get("steps", 100)
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        c.fail(what, f"field 'steps' must be an integer >= 1, got {steps!r}")
+    if "steps" in raw:
+        if "frames" in raw:
+            c.fail(what, "give frames only (steps is its old name)")
+        warnings.warn(
+            f"{c.path}: {what}: steps is deprecated and goes in the next release; use frames",
+            FutureWarning,
+            stacklevel=2,
+        )
+    frames = raw.get("frames", raw.get("steps", 100))
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        c.fail(what, f"field 'frames' must be an integer >= 1, got {frames!r}")
     height = c.number(raw.get("height_m", 1.7), what, "height_m")
     if height <= 0:
         c.fail(what, f"field 'height_m' must be positive, got {height}")
-    return TrajectorySpec(raw["from"], raw["to"], steps, height, tuple(via))
+    return TrajectorySpec(raw["from"], raw["to"], frames, height, tuple(via))
 
 
 def load_seeds(path: Path) -> SeedsFile:

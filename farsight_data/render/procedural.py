@@ -204,8 +204,8 @@ class ProceduralCityConfig:
     """side of the square city, metres; 2 km or more gives depth to 1000 m, ~300 m is the tiny test city"""
     seed: int = 0
     """seed of every random choice (layout and textures)"""
-    steps: int = 100
-    """steps of each trajectory written into city.json"""
+    frames: int = 100
+    """frames of each trajectory written into city.json"""
     height_m: float = 1.7
     """camera height above the ground for the trajectories in city.json"""
     terrain_m: float = 0.0
@@ -225,8 +225,8 @@ class ProceduralCityConfig:
             raise FarsightError(f"unknown layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
         if self.size_m < 100:
             raise FarsightError(f"size_m must be at least 100 m, got {self.size_m}")
-        if self.steps < 1:
-            raise FarsightError(f"steps must be >= 1, got {self.steps}")
+        if self.frames < 1:
+            raise FarsightError(f"frames must be >= 1, got {self.frames}")
         if self.terrain_m < 0:
             raise FarsightError(f"terrain_m must be >= 0, got {self.terrain_m}")
         seed_layout(STYLES[self.style], self.size_m)  # too small a city for its blocks fails here
@@ -960,7 +960,7 @@ def _corner_trajectories(
     for start in ARMS:
         others = [a for a in ARMS if a != start]
         end = others[int(rng.integers(len(others)))]
-        out.append(TrajectorySpec(start, end, config.steps, config.height_m, via=("center",)))
+        out.append(TrajectorySpec(start, end, config.frames, config.height_m, via=("center",)))
     return tuple(out)
 
 
@@ -1030,7 +1030,9 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
     if layout.varied:
         trajectories = _corner_trajectories(config, plan_rng)
     else:
-        trajectories = tuple(TrajectorySpec(a, b, config.steps, config.height_m) for a, b in TRAJECTORY_PAIRS)
+        trajectories = tuple(
+            TrajectorySpec(a, b, config.frames, config.height_m) for a, b in TRAJECTORY_PAIRS
+        )
 
     with atomic_dir(out_dir, overwrite=True) as tmp:
         mesh_path = tmp / "mesh.glb"
@@ -1065,7 +1067,7 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
     return dataclasses.replace(city, directory=out_dir, mesh_path=out_dir / "mesh.glb")
 
 
-def seeds_toml(style_name: str, size_m: float = 2400.0, steps: int = 100, height_m: float = 1.7) -> str:
+def seeds_toml(style_name: str, size_m: float = 2400.0, frames: int = 100, height_m: float = 1.7) -> str:
     """The city_seeds/<style>.toml text of a procedural city: exact by construction (model = world)."""
     style = STYLES[style_name]
     origin = GeoPoint(*style.geo_origin)
@@ -1099,7 +1101,7 @@ def seeds_toml(style_name: str, size_m: float = 2400.0, steps: int = 100, height
             "[[trajectories]]",
             f'from = "{a}"',
             f'to = "{b}"',
-            f"steps = {steps}",
+            f"frames = {frames}",
             f"height_m = {height_m!r}",
         ]
     return "\n".join(lines) + "\n"

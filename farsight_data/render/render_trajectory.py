@@ -1,6 +1,6 @@
 """`farsight render-trajectory`: a city and its trajectories -> a dataset directory of WebDataset shards.
 
-Work is cut into shards (a trajectory's steps, `samples_per_shard` at a time), rendered by an
+Work is cut into shards (a trajectory's frames, `samples_per_shard` at a time), rendered by an
 executor (this process, `--workers N` processes, or Ray actors: see `workers.py`). This process
 writes each shard under a temporary name, renames it when complete and records it with its sha256 in
 `progress.json`. A rerun with the same settings keeps every recorded shard whose bytes still match
@@ -166,7 +166,7 @@ def resolve_trajectories(
     city: City,
     start: str | None,
     end: str | None,
-    steps: int | None,
+    frames: int | None,
     height_m: float | None,
     all_: bool,
     via: tuple[str, ...] = (),
@@ -177,8 +177,8 @@ def resolve_trajectories(
         raise FarsightError("give either --from and --to, or --all")
     if all_ and via:
         raise FarsightError("--via goes with --from and --to, not --all")
-    if steps is not None and steps < 1:
-        raise FarsightError(f"--steps must be >= 1, got {steps}")
+    if frames is not None and frames < 1:
+        raise FarsightError(f"--frames must be >= 1, got {frames}")
     if all_:
         specs = list(city.trajectories)
         if not specs:
@@ -201,7 +201,7 @@ def resolve_trajectories(
         out.append(
             replace(
                 t,
-                steps=steps if steps is not None else t.steps,
+                frames=frames if frames is not None else t.frames,
                 height_m=height_m if height_m is not None else t.height_m,
             )
         )
@@ -344,7 +344,7 @@ def render_trajectories(
     check_key_part(city.name, "city name")
     trajectories, pose_set = _what_to_render(city, trajectories, config, source)
     units = (
-        [_Unit(t.name, t.steps) for t in trajectories]
+        [_Unit(t.name, t.frames) for t in trajectories]
         if pose_set is None
         else [_Unit(pose_set.name, len(pose_set))]
     )
@@ -463,11 +463,11 @@ def _shard_jobs(city: City, out_dir: Path, jobs, recorded, sets, config) -> tupl
     """(records of shards already finished and intact, the jobs still to render)."""
     finished: dict[str, dict[str, Any]] = {}
     todo: list[ShardJob] = []
-    for spec, index, steps in jobs:
+    for spec, index, frames in jobs:
         name = shard_name(city.name, spec.name, index)
         rec = recorded.get(name)
         path = out_dir / "shards" / name
-        if rec and path.exists() and rec["samples"] == len(steps) and sha256_file(path) == rec["sha256"]:
+        if rec and path.exists() and rec["samples"] == len(frames) and sha256_file(path) == rec["sha256"]:
             finished[name] = rec
             continue
         ps = sets[spec.name]
@@ -476,11 +476,11 @@ def _shard_jobs(city: City, out_dir: Path, jobs, recorded, sets, config) -> tupl
             ShardJob(
                 name,
                 spec.name,
-                tuple(steps),
-                tuple(ps.poses[s] for s in steps),
-                tuple(ps.labels[s] for s in steps),
-                tuple(ps.cameras[s] for s in steps),
-                tuple(ps.photos[s] for s in steps),
+                tuple(frames),
+                tuple(ps.poses[f] for f in frames),
+                tuple(ps.labels[f] for f in frames),
+                tuple(ps.cameras[f] for f in frames),
+                tuple(ps.photos[f] for f in frames),
                 draw_look(config.look, look_rng),
             )
         )
@@ -492,7 +492,7 @@ def _progress_bar(todo: list[ShardJob], total: int, desc: str, progress: bool | 
 
     return tqdm(
         total=total,
-        initial=total - sum(len(j.steps) for j in todo),
+        initial=total - sum(len(j.frames) for j in todo),
         unit="frame",
         desc=desc,
         disable=progress is False if progress is not None else None,

@@ -1,4 +1,4 @@
-"""Camera paths between seeds: fixed steps from A towards B at a height above the ground.
+"""Camera paths between seeds: a fixed number of frames from A towards B at a height above the ground.
 
 Step i of N sits at A + (i / N) (B - A), for i = 0 .. N-1: B itself is not included, so the paths
 A->B and B->C chain without a duplicate frame. The camera's height is `height_m` above the ground
@@ -48,9 +48,9 @@ class JitterConfig:
         if self.climb and self.height_m is None:
             raise FarsightError("jitter climb needs height_m, the range it climbs through")
 
-    def heights(self, steps: int, rng: np.random.Generator) -> float | np.ndarray | None:
+    def heights(self, frames: int, rng: np.random.Generator) -> float | np.ndarray | None:
         """The camera height above the ground: None (the trajectory's own), one height for the
-        whole trajectory, or (steps,) heights when it climbs."""
+        whole trajectory, or (frames,) heights when it climbs."""
         if self.height_m is None:
             return None
         lo, hi = np.log(self.height_m[0]), np.log(self.height_m[1])
@@ -59,7 +59,7 @@ class JitterConfig:
         third = (hi - lo) / 3
         low, high = rng.uniform(lo, lo + third), rng.uniform(hi - third, hi)
         start, end = (high, low) if rng.random() < 0.5 else (low, high)
-        return np.exp(np.linspace(start, end, steps))
+        return np.exp(np.linspace(start, end, frames))
 
 
 class GroundProbe:
@@ -158,9 +158,9 @@ def trajectory_seed(seed: int, city_name: str, trajectory: str) -> np.random.See
 def trajectory_poses(
     city: City, spec: TrajectorySpec, probe: GroundProbe, seed: int, jitter: JitterConfig = JitterConfig()
 ) -> np.ndarray:
-    """(steps, 4, 4) OpenCV cam_to_world poses in world metres."""
-    if spec.steps < 1:
-        raise FarsightError(f"trajectory {spec.name}: steps must be >= 1, got {spec.steps}")
+    """(frames, 4, 4) OpenCV cam_to_world poses in world metres."""
+    if spec.frames < 1:
+        raise FarsightError(f"trajectory {spec.name}: frames must be >= 1, got {spec.frames}")
     for name in spec.seeds:
         if name not in city.seeds:
             raise FarsightError(
@@ -175,36 +175,36 @@ def trajectory_poses(
             raise FarsightError(
                 f"seed {name!r} is outside the mesh: no ground under ({p[0]:.1f}, {p[1]:.1f})"
             )
-    xy, heading = _path(points, spec.steps)
+    xy, heading = _path(points, spec.frames)
     ground = probe.heights(xy)
     missing = np.flatnonzero(np.isnan(ground))
     if len(missing):
         raise FarsightError(
-            f"trajectory {spec.name}: no ground under step {missing[0]} at ({xy[missing[0], 0]:.1f}, "
+            f"trajectory {spec.name}: no ground under frame {missing[0]} at ({xy[missing[0], 0]:.1f}, "
             f"{xy[missing[0], 1]:.1f}); the path leaves the mesh"
         )
     rng = np.random.default_rng(trajectory_seed(seed, city.name, spec.name))
-    yaw = heading + np.radians(jitter.yaw_deg) * rng.standard_normal(spec.steps)
-    pitch = np.radians(jitter.pitch_deg) * rng.standard_normal(spec.steps)
-    drawn = jitter.heights(spec.steps, rng)  # after the angles: their draws stay what they were
+    yaw = heading + np.radians(jitter.yaw_deg) * rng.standard_normal(spec.frames)
+    pitch = np.radians(jitter.pitch_deg) * rng.standard_normal(spec.frames)
+    drawn = jitter.heights(spec.frames, rng)  # after the angles: their draws stay what they were
     height = spec.height_m if drawn is None else drawn
     positions = np.column_stack([xy, ground + height])
     return np.stack([look_pose(p, y, q) for p, y, q in zip(positions, yaw, pitch, strict=True)])
 
 
-def _path(points: list[np.ndarray], steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """(steps, 2) positions and (steps,) headings along the polyline through `points`: steps spread
-    evenly over its length from the first point (the last not included), each step heading along
+def _path(points: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 2) positions and (n,) headings of n frames along the polyline through `points`: spread
+    evenly over its length from the first point (the last not included), each frame heading along
     its own segment (so the camera turns at a via seed)."""
     a, b = points[0], points[-1]
     if len(points) == 2:  # one straight segment, computed exactly as it always was
-        t = np.arange(steps) / steps
-        return a[:2] + t[:, None] * (b - a)[:2], np.full(steps, np.arctan2(*(b - a)[1::-1]))
+        t = np.arange(n) / n
+        return a[:2] + t[:, None] * (b - a)[:2], np.full(n, np.arctan2(*(b - a)[1::-1]))
     legs = np.array([np.linalg.norm((q - p)[:2]) for p, q in zip(points, points[1:], strict=False)])
     starts = np.concatenate([[0.0], np.cumsum(legs)[:-1]])
-    s = np.arange(steps) / steps * legs.sum()
+    s = np.arange(n) / n * legs.sum()
     leg = np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(legs) - 1)
-    xy, heading = np.empty((steps, 2)), np.empty(steps)
+    xy, heading = np.empty((n, 2)), np.empty(n)
     for i, k in enumerate(leg):
         p, q = points[k], points[k + 1]
         xy[i] = p[:2] + (s[i] - starts[k]) / legs[k] * (q - p)[:2]

@@ -52,11 +52,12 @@ class ShardJob:
     """shard file name (`<city>-<set>-<index>.tar`)"""
     trajectory: str
     """the pose set's name (the sample keys' middle part)"""
-    steps: tuple[int, ...]
+    frames: tuple[int, ...]
+    """each sample's index in its trajectory or pose set"""
     poses: tuple[np.ndarray, ...]
-    """OpenCV cam_to_world (4, 4) in world metres, one per step"""
+    """OpenCV cam_to_world (4, 4) in world metres, one per frame"""
     labels: tuple[str, ...] = ()
-    """each sample key's last part (default: the step, 5 digits)"""
+    """each sample key's last part (default: the frame index, 5 digits)"""
     cameras: tuple[Intrinsics | None, ...] = ()
     """per sample: its own intrinsics (None or empty: the render config's)"""
     photos: tuple[str | None, ...] = ()
@@ -76,7 +77,9 @@ class ShardResult:
     """the process that rendered it"""
 
 
-def sample_meta(city: City, trajectory: str, step: int, pose: np.ndarray, rc: RenderConfig) -> dict[str, Any]:
+def sample_meta(
+    city: City, trajectory: str, frame: int, pose: np.ndarray, rc: RenderConfig
+) -> dict[str, Any]:
     return {
         "K": rc.intrinsics.K.tolist(),
         "cam_to_world": np.asarray(pose).tolist(),
@@ -86,7 +89,7 @@ def sample_meta(city: City, trajectory: str, step: int, pose: np.ndarray, rc: Re
         "far": rc.far_m,
         "city": city.name,
         "trajectory": trajectory,
-        "step": step,
+        "frame_index": frame,
         "depth_type": "z",
         "depth_units": "m",
         "camera_convention": "opencv",
@@ -140,8 +143,8 @@ class ShardRenderer:
         return now, rc
 
     def render(self, job: ShardJob, on_frame=None) -> ShardResult:
-        n = len(job.steps)
-        labels = job.labels or tuple(f"{s:05d}" for s in job.steps)
+        n = len(job.frames)
+        labels = job.labels or tuple(f"{f:05d}" for f in job.frames)
         cameras = job.cameras or (None,) * n
         photos = job.photos or (None,) * n
         # samples grouped by camera (one scene upload per camera), written in their own order
@@ -149,7 +152,7 @@ class ShardRenderer:
         futures: dict[int, Any] = {}
         gl_info: dict[str, str] = {}
         for i in order:
-            step, pose, photo = job.steps[i], job.poses[i], photos[i]
+            index, pose, photo = job.frames[i], job.poses[i], photos[i]
             renderer, rc = self._renderer(cameras[i])
             gl_info = renderer.gl_info
             look = job.look
@@ -158,7 +161,7 @@ class ShardRenderer:
             else:
                 renderer.set_sun(look.sun_azimuth_deg, look.sun_elevation_deg, look.sun_rgb)
             frame = renderer.render(pose)
-            meta = sample_meta(self.city, job.trajectory, step, pose, rc)
+            meta = sample_meta(self.city, job.trajectory, index, pose, rc)
             rgb, depth, sem = frame.rgb, frame.depth_m, frame.semantics
             if photo is None:
                 meta["rgb_source"] = "render"
