@@ -321,7 +321,7 @@ def _case_build(name: str, work: Path) -> dict:
         "sfm_seconds": sfm["seconds"],
         "registered": sfm["registered"],
         "frames": BUILD_FRAMES,
-        "lines": summary.lines,
+        "lines": summary.notes,
         "peak_rss_mb": _peak_rss_mb(),
     }
 
@@ -397,11 +397,11 @@ def _case_dense(name: str, work: Path) -> dict:
         built = [r.render(poses[k]).depth_m for k in range(0, DENSE_FRAMES, 3)]
     agreement = depth_agreement([frames[k].depth_m for k in range(0, DENSE_FRAMES, 3)], built)
     psnr = source_frame_psnr(city, every=3)
-    dense_line = next((line for line in summary.lines if line.startswith("dense:")), "")
+    dense_line = next((line for line in summary.notes if line.startswith("dense:")), "")
     return {
         "seconds": seconds,
         "frames": DENSE_FRAMES,
-        "lines": summary.lines,
+        "lines": summary.notes,
         "dense": dense_line,
         "coverage": float(agreement.coverage.mean()),
         "coverage_min": float(agreement.coverage.min()),
@@ -558,7 +558,7 @@ def _case_tiles(name: str, work: Path) -> dict:
     )
     seconds = time.perf_counter() - t0
     tiles = summary.city.provenance["tileset"]["contents"]
-    triangles = int(summary.lines[0].split(" tiles visited, ")[1].split(" triangles")[0])
+    triangles = int(summary.notes[0].split(" tiles visited, ")[1].split(" triangles")[0])
     from .reconstruct.tiles import load_tiles
 
     t0 = time.perf_counter()
@@ -647,7 +647,7 @@ def _case_earth_studio(name: str, work: Path) -> dict:
     )
     seconds = time.perf_counter() - t0
     sfm = json.loads((out / "sfm" / "manifest.json").read_text())
-    return {"seconds": seconds, "sfm": sfm, "lines": summary.lines, "peak_rss_mb": _peak_rss_mb()}
+    return {"seconds": seconds, "sfm": sfm, "lines": summary.notes, "peak_rss_mb": _peak_rss_mb()}
 
 
 def _case_bare_earth_studio(name: str, work: Path) -> dict:

@@ -60,6 +60,13 @@ _JITTER = "render.trajectory.JitterConfig."
 _TRAIN = "learn.train.TrainConfig."
 _SFM = "reconstruct.sfm.SfmConfig."
 _BUILD = "reconstruct.build_city.BuildCityConfig."
+_VERIFY = "render.verify_depth.VerifyDepthConfig."
+
+
+def _echo(summary) -> None:
+    """A stage's summary, one line at a time (every stage returns one with .lines())."""
+    for line in summary.lines():
+        click.echo(line)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -128,17 +135,10 @@ def procedural_city(
 
     given = click.get_current_context().get_parameter_source("frames") is not ParameterSource.DEFAULT
     frames = _renamed(frames if given else None, old_frames, "--steps", "--frames", frames)
-    city = generate_city(
-        ProceduralCityConfig(
-            style=style, size_m=size_m, seed=seed, frames=frames, terrain_m=terrain_m, layout=layout
-        ),
-        out_dir,
-        overwrite,
+    config = ProceduralCityConfig(
+        style=style, size_m=size_m, seed=seed, frames=frames, terrain_m=terrain_m, layout=layout
     )
-    click.echo(
-        f"city {city.name}: {city.provenance['triangles']} triangles, seeds {', '.join(city.seeds)}, "
-        f"{len(city.trajectories)} trajectories -> {out_dir}"
-    )
+    _echo(generate_city(config, out_dir, overwrite))
 
 
 @main.command("render-trajectory")
@@ -336,7 +336,7 @@ def render_trajectory(
     summary = render_trajectories(
         city_dir, out_dir, specs, config, overwrite=overwrite, execution=execution, source=source
     )
-    click.echo(summary.line())
+    _echo(summary)
 
 
 def _renamed(new, old, old_flag: str, new_flag: str, default):
@@ -584,10 +584,7 @@ def build_city(
     )
     execution = BuildExecution(backend=backend, workers=workers, ray_address=ray_address)
     sources = BuildSources(seeds_path, video, images, mesh, gps_csv, earth_studio, origin)
-    summary = run(out_dir, sources, config, overwrite=not resume, execution=execution)
-    for line in summary.lines:
-        click.echo(line)
-    click.echo(f"city {summary.city.name} -> {out_dir}")
+    _echo(run(out_dir, sources, config, overwrite=not resume, execution=execution))
 
 
 def _build_city_from_tiles(
@@ -613,10 +610,7 @@ def _build_city_from_tiles(
         previous.exists()
         and "--tiles" in str(read_json(previous, "city").get("provenance", {}).get("generator"))
     )
-    summary = build_city_from_tiles(out_dir, tiles, config, seeds_path, labels, overwrite=rebuild)
-    for line in summary.lines:
-        click.echo(line)
-    click.echo(f"city {summary.city.name} -> {out_dir}")
+    _echo(build_city_from_tiles(out_dir, tiles, config, seeds_path, labels, overwrite=rebuild))
 
 
 def _without_option(argv: list[str], name: str) -> list[str]:
@@ -777,12 +771,8 @@ def train_cmd(
         stages=tuple(s for s in stages.split(",") if s),
     )
     summary = train(list(data_dirs), out_dir, config, resume=resume)
-    if summary["rank"] != 0:
-        return
-    click.echo(
-        f"trained {model_name}: step {summary['steps']} ({summary['trained_steps']} now, "
-        f"{summary['seconds']:.1f} s) on {summary['train_frames']} frames -> {out_dir}"
-    )
+    if summary.rank == 0:  # one line from a data-parallel run, not one per process
+        _echo(summary)
 
 
 @main.command("eval")
@@ -833,8 +823,7 @@ def eval_cmd(
         raise FarsightError("give --data")
     names = {} if baselines is None else {"baselines": tuple(b for b in baselines.split(",") if b)}
     config = EvalConfig(run_dir, predictions, split, seed=seed, inputs=inputs, **names)
-    for line in evaluate(list(data_dirs), out_dir, config).lines():
-        click.echo(line)
+    _echo(evaluate(list(data_dirs), out_dir, config))
 
 
 @main.command("run")
@@ -883,25 +872,27 @@ def check_seeds(seeds_file: Path) -> None:
 @click.option(
     "--city", "city_dir", required=True, type=click.Path(path_type=Path), help="The dataset's city."
 )
-@click.option("--frames", default=5, show_default=True, help="Random frames to check.")
-@click.option("--seed", default=0, show_default=True, help="Seed of the frame choice.")
-@click.option("--rel-tol", default=3e-5, show_default=True, help="Largest relative error on interior pixels.")
+@click.option("--frames", type=int, help="Random frames to check.", **_default(_VERIFY + "frames"))
+@click.option("--seed", type=int, help="Seed of the frame choice.", **_default(_VERIFY + "seed"))
+@click.option(
+    "--rel-tol",
+    type=float,
+    help="Largest relative error on interior pixels.",
+    **_default(_VERIFY + "rel_tol"),
+)
 @_user_errors
 def verify_depth(dataset: Path, city_dir: Path, frames: int, seed: int, rel_tol: float) -> None:
     """Re-compute depth of random frames by ray casting and compare; exit 1 if a frame disagrees."""
-    from .render.verify_depth import VerifyDepthConfig, report
+    from .render.verify_depth import VerifyDepthConfig
     from .render.verify_depth import verify_depth as run
 
-    config = VerifyDepthConfig(frames=frames, seed=seed, rel_tol=rel_tol)
-    checks = run(dataset, city_dir, config)
-    click.echo(report(checks, rel_tol))
-    bad = [c.key for c in checks if not c.ok(rel_tol)]
-    if bad:
-        click.echo(
-            f"error: {len(bad)} of {len(checks)} frames disagree with ray casting: {', '.join(bad)}", err=True
-        )
+    summary = run(dataset, city_dir, VerifyDepthConfig(frames=frames, seed=seed, rel_tol=rel_tol))
+    *table, verdict = summary.lines()
+    click.echo("\n".join(table))
+    if summary.disagreeing:
+        click.echo(f"error: {verdict}", err=True)
         sys.exit(1)
-    click.echo(f"all {len(checks)} frames agree with ray casting")
+    click.echo(verdict)
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ def test_styles_differ_in_structure(tmp_path):
     stats = {}
     for style in STYLES:
         size = 2 * (STYLES[style].block_m + STYLES[style].street_m) + 100
-        city = generate_city(ProceduralCityConfig(style=style, size_m=size, seed=1), tmp_path / style)
+        city = generate_city(ProceduralCityConfig(style=style, size_m=size, seed=1), tmp_path / style).city
         meshes = load_city_meshes(city)
         heights = [m.mesh.vertices[:, 2].max() for m in meshes if m.class_id == BUILDING]
         names = {m.name for m in meshes}
@@ -89,7 +89,7 @@ def test_terrain_hills_under_a_city_and_cameras_on_them(tmp_path):
     from farsight_data.render.trajectory import GroundProbe, JitterConfig, trajectory_poses
 
     config = ProceduralCityConfig(style="garden", size_m=600.0, seed=2, frames=6, terrain_m=30.0)
-    city = load_city(generate_city(config, tmp_path / "hills").directory)
+    city = load_city(generate_city(config, tmp_path / "hills").city.directory)
     # the terrain the generator drew, from its own seed stream
     plan = StreetPlan.grid(STYLES["garden"], 600.0)
     cuts = _Layout(STYLES["garden"], 600.0, np.random.default_rng(0), plan).grid_lines()
@@ -203,7 +203,7 @@ def test_varied_city_river_avenue_plazas_gable_roofs_and_corner_trajectories(tmp
     seed = next(s for s in range(40) if (p := _varied_plan("oldtown", 1200.0, s)).river and p.avenue)
     plan = _varied_plan("oldtown", 1200.0, seed)
     config = ProceduralCityConfig(style="oldtown", size_m=1200.0, seed=seed, frames=4, layout="varied")
-    city = load_city(generate_city(config, tmp_path / "a").directory)
+    city = load_city(generate_city(config, tmp_path / "a").city.directory)
     generate_city(config, tmp_path / "b")
     assert (tmp_path / "a" / "mesh.glb").read_bytes() == (tmp_path / "b" / "mesh.glb").read_bytes()
     meshes = {m.name: m for m in load_city_meshes(city)}
@@ -236,7 +236,7 @@ def test_varied_city_river_avenue_plazas_gable_roofs_and_corner_trajectories(tmp
 def test_varied_towers_stop_at_300_m(tmp_path):
     city = generate_city(
         ProceduralCityConfig(style="highrise", size_m=1200.0, seed=3, layout="varied"), tmp_path / "h"
-    )
+    ).city
     top = max(m.mesh.vertices[:, 2].max() for m in load_city_meshes(city) if m.class_id == BUILDING)
     assert 150.0 < top <= 300.0 + 1e-6
     with pytest.raises(FarsightError, match="unknown layout"):

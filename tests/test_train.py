@@ -46,7 +46,10 @@ def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, 
         model=name, split="random:0.5", batch_size=2, max_steps=2, checkpoint_every=1, **_size(name)
     )
     summary = train([tiny_dataset], tmp_path / "run", config, progress=False)
-    assert summary["steps"] == 2 and summary["train_frames"] == 12 and summary["test_frames"] == 12
+    assert summary.steps == 2 and summary.train_frames == 12 and summary.test_frames == 12
+    assert summary.lines() == [
+        f"trained {name}: step 2 (2 now, {summary.seconds:.1f} s) on 12 frames -> {tmp_path / 'run'}"
+    ]
     logs = read_log(tmp_path / "run")
     assert [r["step"] for r in logs] == [1, 2] and all(
         np.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in logs

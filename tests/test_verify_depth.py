@@ -11,8 +11,10 @@ from farsight_data.render.verify_depth import VerifyDepthConfig, verify_depth
 
 
 def test_procedural_city_depth_agrees_with_ray_casting(tiny_city, tiny_dataset):
-    checks = verify_depth(tiny_dataset, tiny_city, VerifyDepthConfig(frames=3, seed=2))
-    assert len(checks) == 3
+    summary = verify_depth(tiny_dataset, tiny_city, VerifyDepthConfig(frames=3, seed=2))
+    checks = summary.checks
+    assert len(checks) == 3 and summary.disagreeing == []
+    assert summary.lines()[-1] == "all 3 frames agree with ray casting"
     for c in checks:
         assert c.interior_pixels > 200_000 and c.presence_mismatch == 0
         assert c.max_rel_error < 3e-5, (c.key, c.max_rel_error)

@@ -66,6 +66,31 @@ class TrainConfig:
             raise FarsightError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
 
 
+@dataclass(frozen=True)
+class TrainSummary:
+    """What a training run did."""
+
+    model: str
+    out_dir: Path
+    steps: int
+    """optimiser steps the run holds now"""
+    trained_steps: int
+    """of those, the ones this call took (a resumed run took the rest before)"""
+    seconds: float
+    train_frames: int
+    test_frames: int
+    processes: int = 1
+    rank: int = 0
+    """this process's rank in a data-parallel run (0: the one that reports)"""
+
+    def lines(self) -> list[str]:
+        on = f" in {self.processes} processes" if self.processes > 1 else ""
+        return [
+            f"trained {self.model}: step {self.steps} ({self.trained_steps} now, {self.seconds:.1f} s{on}) "
+            f"on {self.train_frames} frames -> {self.out_dir}"
+        ]
+
+
 def _device(name: str):
     import torch
 
@@ -87,8 +112,8 @@ def train(
     config: TrainConfig,
     resume: bool = False,
     progress: bool | None = None,
-) -> dict[str, Any]:
-    """Train `config.model` on the training split of `data_dirs`; returns a summary."""
+) -> TrainSummary:
+    """Train `config.model` on the training split of `data_dirs`."""
     import torch
 
     from .. import models
@@ -172,14 +197,15 @@ def train(
         progress,
     )
     distributed.barrier_and_leave(ctx)
-    return {
+    return TrainSummary(
+        config.model,
+        out_dir,
         **summary,
-        "train_frames": len(split.train),
-        "test_frames": len(split.test),
-        "processes": ctx.world_size,
-        "rank": ctx.rank,
-        "out": str(out_dir),
-    }
+        train_frames=len(split.train),
+        test_frames=len(split.test),
+        processes=ctx.world_size,
+        rank=ctx.rank,
+    )
 
 
 def _write_run_files(out_dir, config, data_dirs, split, size, device, ctx) -> None:

@@ -92,8 +92,13 @@ class BuildExecution:
 
 @dataclass
 class BuildSummary:
+    """What build-city made: the city and what each stage reported on the way."""
+
     city: City
-    lines: list[str]
+    notes: list[str]
+
+    def lines(self) -> list[str]:
+        return [*self.notes, f"city {self.city.name} -> {self.city.directory}"]
 
 
 def _stage_done(manifest: Path, key: str) -> bool:

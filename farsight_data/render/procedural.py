@@ -982,7 +982,21 @@ def _plazas(layout: _Layout, rng: np.random.Generator) -> set[tuple[int, int]]:
     return out
 
 
-def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool = False) -> City:
+@dataclass(frozen=True)
+class CitySummary:
+    """What generate_city made: the city (as written at its directory)."""
+
+    city: City
+
+    def lines(self) -> list[str]:
+        c = self.city
+        return [
+            f"city {c.name}: {c.provenance['triangles']} triangles, seeds {', '.join(c.seeds)}, "
+            f"{len(c.trajectories)} trajectories -> {c.directory}"
+        ]
+
+
+def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool = False) -> CitySummary:
     """Build a procedural city directory at `out_dir` (written to a temporary directory, then renamed)."""
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
@@ -1064,7 +1078,7 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
             },
         )
         write_city(city)
-    return dataclasses.replace(city, directory=out_dir, mesh_path=out_dir / "mesh.glb")
+    return CitySummary(dataclasses.replace(city, directory=out_dir, mesh_path=out_dir / "mesh.glb"))
 
 
 def seeds_toml(style_name: str, size_m: float = 2400.0, frames: int = 100, height_m: float = 1.7) -> str:

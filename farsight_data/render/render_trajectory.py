@@ -138,11 +138,11 @@ class RenderSummary:
     render_pids: tuple[int, ...] = ()
     """the processes that rendered this run's shards"""
 
-    def line(self) -> str:
+    def lines(self) -> list[str]:
         if self.already_complete:
-            return (
+            return [
                 f"{self.out_dir}: already complete ({self.frames_total} frames in {self.shards_total} shards)"
-            )
+            ]
         fps = self.frames_rendered / self.seconds if self.seconds > 0 else float("nan")
         text = (
             f"{self.out_dir}{' ' + self.part if self.part else ''}: "
@@ -159,7 +159,7 @@ class RenderSummary:
                 if self.parts_waiting
                 else "; all parts done, dataset.json written"
             )
-        return text
+        return [text]
 
 
 def resolve_trajectories(

@@ -38,6 +38,10 @@ class VerifyDepthConfig:
     jump: float = 0.02
     """relative depth change between neighbours that marks a silhouette"""
 
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise FarsightError(f"--frames must be >= 1, got {self.frames}")
+
 
 @dataclass
 class FrameCheck:
@@ -131,10 +135,31 @@ def check_frame(sample: Sample, caster: RayCaster, config: VerifyDepthConfig) ->
     return check
 
 
-def verify_depth(dataset_dir: Path, city_dir: Path, config: VerifyDepthConfig = VerifyDepthConfig()):
+@dataclass(frozen=True)
+class DepthCheckSummary:
+    """The frames verify-depth checked, against the tolerance it checked them with."""
+
+    checks: list[FrameCheck]
+    rel_tol: float
+
+    @property
+    def disagreeing(self) -> list[str]:
+        return [c.key for c in self.checks if not c.ok(self.rel_tol)]
+
+    def lines(self) -> list[str]:
+        bad = self.disagreeing
+        verdict = (
+            f"{len(bad)} of {len(self.checks)} frames disagree with ray casting: {', '.join(bad)}"
+            if bad
+            else f"all {len(self.checks)} frames agree with ray casting"
+        )
+        return [*report(self.checks, self.rel_tol).splitlines(), verdict]
+
+
+def verify_depth(
+    dataset_dir: Path, city_dir: Path, config: VerifyDepthConfig = VerifyDepthConfig()
+) -> DepthCheckSummary:
     """Check `config.frames` random frames of a dataset against ray casting on its city."""
-    if config.frames < 1:
-        raise FarsightError(f"--frames must be >= 1, got {config.frames}")
     reader = DatasetReader(dataset_dir)
     city = load_city(city_dir)
     recorded = reader.info.get("identity", {}).get("city", {}).get("mesh_sha256")
@@ -146,7 +171,9 @@ def verify_depth(dataset_dir: Path, city_dir: Path, config: VerifyDepthConfig = 
     rng = np.random.default_rng(config.seed)
     chosen = sorted(rng.choice(len(keys), size=min(config.frames, len(keys)), replace=False))
     caster = RayCaster(city)
-    return [check_frame(reader.get(keys[i]), caster, config) for i in chosen]
+    return DepthCheckSummary(
+        [check_frame(reader.get(keys[i]), caster, config) for i in chosen], config.rel_tol
+    )
 
 
 def report(checks: list[FrameCheck], rel_tol: float) -> str:
