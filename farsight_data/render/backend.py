@@ -27,8 +27,13 @@ SHADER_DIR = Path(__file__).parent / "shaders"
 
 
 _PROBE_EGL = """
-import os
+import importlib.util, os, sys, types
 os.environ["PYOPENGL_PLATFORM"] = "egl"
+# pyrender's own EGL platform code, without the package's __init__ (which imports trimesh, scipy and
+# the viewer: 2.4 s of a 2.6 s probe on the 2-core VM; this way 0.2 s)
+package = types.ModuleType("pyrender")
+package.__path__ = list(importlib.util.find_spec("pyrender").submodule_search_locations)
+sys.modules["pyrender"] = package
 from pyrender.platforms import egl
 p = egl.EGLPlatform(8, 8, device=egl.get_device_by_index(int(os.environ.get("EGL_DEVICE_ID", "0"))))
 p.init_context()
@@ -44,6 +49,8 @@ def _egl_works() -> bool:
         done = subprocess.run([sys.executable, "-c", _PROBE_EGL], capture_output=True, timeout=60)
     except (OSError, subprocess.TimeoutExpired):
         return False
+    if done.returncode != 0:
+        log.info("EGL probe failed: %s", done.stderr.decode(errors="replace").strip().splitlines()[-1:])
     return done.returncode == 0
 
 
