@@ -28,39 +28,62 @@ def _user_errors(fn):
     return wrapper
 
 
+_CONFIG_MODULES = {
+    "ProceduralCityConfig": "render.procedural",
+    "RenderConfig": "render.renderer",
+    "RenderTrajectoryConfig": "render.render_trajectory",
+    "Execution": "render.render_trajectory",
+    "JitterConfig": "render.trajectory",
+    "LookConfig": "render.look",
+    "VerifyDepthConfig": "render.verify_depth",
+    "FramesConfig": "reconstruct.frames",
+    "SfmConfig": "reconstruct.sfm",
+    "BuildCityConfig": "reconstruct.build_city",
+    "BuildExecution": "reconstruct.build_city",
+    "DenseConfig": "reconstruct.dense",
+    "TextureConfig": "reconstruct.texture",
+    "TrainConfig": "learn.train",
+    "EvalConfig": "learn.evaluate",
+}
+"""the stage configs options take defaults from, and their modules (a fixed table: nothing from an
+input is ever imported)"""
+
+
 class _ConfigDefault(click.Option):
     """An option whose default is a stage config's field default (config.field_default), so the
     config is the one place it is written. It is looked up only when click needs it (--help, or the
     command runs), so the CLI still imports no stage at start-up."""
 
     def __init__(self, *args, default_of: str, **kwargs) -> None:
-        self.default_of = default_of
+        cls, _, name = default_of.partition(".")
+        if cls not in _CONFIG_MODULES or not name:
+            raise TypeError(f"default_of {default_of!r}: give CONFIG.FIELD of a config in _CONFIG_MODULES")
+        self.default_of = (cls, name)
         kwargs.setdefault("show_default", True)
         super().__init__(*args, **kwargs)
 
     def get_default(self, ctx, call: bool = True):
         from .config import field_default
 
-        where, _, name = self.default_of.rpartition(".")
-        module, _, cls = where.rpartition(".")
-        return field_default(getattr(importlib.import_module(f"farsight_data.{module}"), cls), name)
+        cls, name = self.default_of
+        module = importlib.import_module(f"farsight_data.{_CONFIG_MODULES[cls]}")
+        return field_default(getattr(module, cls), name)
 
 
 def _default(of: str) -> dict:
-    """click.option keywords for the default of a config field, named from the package down:
-    "render.procedural.ProceduralCityConfig.seed"."""
+    """click.option keywords for the default of a config field, "TrainConfig.batch_size"."""
     return {"cls": _ConfigDefault, "default_of": of}
 
 
-_CITY = "render.procedural.ProceduralCityConfig."
-_RENDER = "render.renderer.RenderConfig."
-_DATASET = "render.render_trajectory.RenderTrajectoryConfig."
-_RUN = "render.render_trajectory.Execution."
-_JITTER = "render.trajectory.JitterConfig."
-_TRAIN = "learn.train.TrainConfig."
-_SFM = "reconstruct.sfm.SfmConfig."
-_BUILD = "reconstruct.build_city.BuildCityConfig."
-_VERIFY = "render.verify_depth.VerifyDepthConfig."
+_CITY = "ProceduralCityConfig."
+_RENDER = "RenderConfig."
+_DATASET = "RenderTrajectoryConfig."
+_RUN = "Execution."
+_JITTER = "JitterConfig."
+_TRAIN = "TrainConfig."
+_SFM = "SfmConfig."
+_BUILD = "BuildCityConfig."
+_VERIFY = "VerifyDepthConfig."
 
 
 def _echo(summary) -> None:
@@ -219,7 +242,7 @@ def procedural_city(
 @click.option(
     "--haze-per-km",
     type=(float, float),
-    **_default("render.look.LookConfig.haze_per_km"),
+    **_default("LookConfig.haze_per_km"),
     help="Aerial perspective: extinction coefficient (1/km) drawn per trajectory in LOW HIGH; "
     "visibility is about 3.9 / beta. RGB only: depth and labels are unchanged.",
 )
@@ -418,7 +441,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "--fps",
     type=float,
     help="Frames per second taken from the video.",
-    **_default("reconstruct.frames.FramesConfig.fps"),
+    **_default("FramesConfig.fps"),
 )
 @click.option("--max-frames", type=int, help="Stop after this many frames.")
 @click.option(
@@ -464,7 +487,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option(
     "--dense",
     "dense_method",
-    **_default("reconstruct.dense.DenseConfig.method"),
+    **_default("DenseConfig.method"),
     type=click.Choice(["auto", "sgbm", "patchmatch", "sparse"]),
     help="Mesh from dense stereo (auto: PatchMatch with CUDA, else SGBM on the CPU) or from the "
     "sparse points only.",
@@ -472,7 +495,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option(
     "--texture",
     "texture_method",
-    **_default("reconstruct.texture.TextureConfig.method"),
+    **_default("TextureConfig.method"),
     type=click.Choice(["atlas", "vertex"]),
     help="Dense meshes: texture atlas from the frames, or the fused points' colours.",
 )
@@ -480,7 +503,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option(
     "--backend",
     type=click.Choice(["local", "ray"]),
-    **_default("reconstruct.build_city.BuildExecution.backend"),
+    **_default("BuildExecution.backend"),
     help="Run per-view depth maps here or as Ray tasks (the city folder on a shared path).",
 )
 @click.option("--ray-address", help="Ray cluster for --backend ray (default: $RAY_ADDRESS or local).")
@@ -799,9 +822,7 @@ def train_cmd(
     help="Reports to put on one figure and table (repeat), instead of scoring.",
 )
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Report directory.")
-@click.option(
-    "--seed", type=int, help="Seed of a random split.", **_default("learn.evaluate.EvalConfig.seed")
-)
+@click.option("--seed", type=int, help="Seed of a random split.", **_default("EvalConfig.seed"))
 @click.option(
     "--inputs",
     help="mae-* runs: inputs given at test time: rgb, rgb,sem, rgb,sparse-depth, rgb,sem,sparse-depth, "

@@ -263,15 +263,15 @@ def test_recipe_names_stay_under_the_workdir(tmp_path, field, value):
     name = value if field == "name" else "r"
     path = tmp_path / "r.toml"
     path.write_text(
-        f'name = "{name}"\n[[cities]]\nname = "{city}"\nstyle = "highrise"\n[[models]]\nname = "cnn"\n{run}'
+        f'name = "{name}"\n[[cities]]\nname = "{city}"\nstyle = "highrise"\n[[models]]\nmodel = "cnn"\n{run}'
     )
     with pytest.raises(FarsightError, match="a plain name"):
         load_recipe(path)
 
 
 def test_no_input_field_is_run_as_code():
-    """No eval, exec or import of a string from an input: the only dynamic import is the model
-    registry's own fixed list of modules."""
+    """No eval, exec or import of a string from an input: the only dynamic imports are the model
+    registry's own fixed list of modules and the CLI's fixed table of config modules."""
     import ast
 
     root = Path(__file__).resolve().parents[1] / "farsight_data"
@@ -287,6 +287,10 @@ def test_no_input_field_is_run_as_code():
             if bare or module:
                 name = f.id if isinstance(f, ast.Name) else f.attr
                 calls.append((path.relative_to(root).as_posix(), name, ast.unparse(node.args[0])))
-    assert calls == [("models/__init__.py", "import_module", "f'{__name__}.{m}'")], calls
+    assert calls == [
+        ("cli.py", "import_module", "f'farsight_data.{_CONFIG_MODULES[cls]}'"),
+        ("models/__init__.py", "import_module", "f'{__name__}.{m}'"),
+    ], calls
     source = (root / "models" / "__init__.py").read_text()
     assert "_MODULES = (" in source  # the names imported are a literal tuple in the code
+    assert "_CONFIG_MODULES = {" in (root / "cli.py").read_text()  # and a literal table there
