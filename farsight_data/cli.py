@@ -464,11 +464,10 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option(
     "--reproducible/--no-reproducible",
-    default=True,
-    show_default=True,
-    help="The same frames give the same city: SfM's random draws seeded from --seed, its matcher, "
-    "mapper and the Poisson meshing on one thread (about 7% slower SfM on 2 cores); "
-    "--no-reproducible: all cores, results vary slightly from run to run.",
+    help="The same frames give the same bytes: SfM's mapper and the Poisson meshing on one thread "
+    "too (about 20% slower SfM on 2 cores, more on more cores). Without it every random draw is "
+    "still seeded from --seed and two runs differ only by float noise in the multi-threaded solves.",
+    **_default(_SFM + "reproducible"),
 )
 @click.option("--focal-px", type=float, help="Known focal length in pixels (fixed); default: estimated.")
 @click.option(

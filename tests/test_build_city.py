@@ -96,6 +96,7 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
     assert code == 0, lines
     city = load_city(out)
     assert city.reconstruction["registered"] == FLY_FRAMES
+    assert city.provenance["config"]["sfm"]["reproducible"] is False  # the default: all cores
     # walking forward (26 degrees off the view direction): no stereo pair, so the sparse route,
     # with a warning that says why
     assert any("no dense reconstruction" in line and "too few or too close" in line for line in lines), lines
@@ -145,11 +146,13 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
 @pytest.mark.slow
 def test_the_same_video_builds_the_same_city(fly_through, tmp_path):
     # pycolmap numbered the images in the order their features finished and seeded its RANSAC and
-    # mappers from the clock: two builds of one video differed. Now every byte of the city is the same.
+    # mappers from the clock: two builds of one video differed. With --reproducible every byte of
+    # the city is the same.
     root, video, seeds, _ = fly_through
     built = []
     for name in ("a", "b"):
         args = ["build-city", "--video", str(video), "--fps", str(FLY_FPS), "--focal-px", str(FOCAL_PX)]
+        args.append("--reproducible")
         code, lines = _run([*args, "--seeds", str(seeds), "--out", str(tmp_path / name)])
         assert code == 0, lines
         built.append(tmp_path / name)

@@ -47,16 +47,20 @@ class SfmConfig:
     mapper_tries: int = 3
     """the mapper is rerun with the next seeds while fewer than 90% of the frames register"""
     seed: int = 0
-    reproducible: bool = True
-    """the same frames give the same city: images numbered in name order (not in the order their
-    features finish), every RANSAC and mapper draws from `seed` (pycolmap's default, -1, seeds from
-    the clock), and the matcher, the mapper and build-city's Poisson meshing run on one thread
-    (with more, their results vary from run to run). Costs about 7% of the SfM time on 2 cores (a
-    40-frame video: 14.4 s against 13.5 s). False: all cores, not reproducible"""
+    reproducible: bool = False
+    """True: the same frames give the same bytes (frames, sparse model, mesh, city): the mapper and
+    build-city's Poisson meshing also run on one thread, since their multi-threaded solves differ
+    in the last bits from run to run. Costs about 20% of the SfM time on 2 cores (a 60-frame video:
+    mapping 39-41 s against 28-30 s) and more with more cores. False (default): the mapper and the
+    meshing use every core. Either way the images are numbered in name order (not in the order
+    their features finish), every RANSAC and mapper draws from `seed` (pycolmap's default, -1,
+    seeds from the clock) and the matcher runs on one thread (on several its RANSAC draws land on
+    other pairs from run to run; about 5% of the SfM time), so two runs differ only by that float
+    noise in the solves"""
 
 
 MAPPER_THREADS = 1
-"""reproducible runs: pycolmap's multi-threaded bundle adjustment differs in the last bits from run
+"""--reproducible runs: pycolmap's multi-threaded bundle adjustment differs in the last bits from run
 to run (4e-12 in the poses of a 40-frame video); one thread gives the same bytes"""
 SEQUENCE_MIN_IMAGES = 40
 """below this, exhaustive matching of an image folder is cheap enough (780 pairs) to always use"""
@@ -212,9 +216,9 @@ def _features_and_matches(pycolmap, db, image_dir, image_names, matcher, reader,
     seconds["extract"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     verification, matching = pycolmap.TwoViewGeometryOptions(), pycolmap.FeatureMatchingOptions()
-    if config.reproducible:
-        # the CPU matcher on several threads returns slightly different matches from run to run
-        verification.ransac.random_seed, matching.num_threads = config.seed, 1
+    # the CPU matcher on several threads returns different matches from run to run: its
+    # verification's RANSAC draws depend on which thread takes which pair
+    verification.ransac.random_seed, matching.num_threads = config.seed, 1
     if matcher == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = config.overlap
@@ -347,15 +351,17 @@ def _natural_key(name: str):
 def _map(pycolmap, mapper: str, db: Path, image_dir: Path, models: Path, config: SfmConfig, seed: int):
     if mapper == "global":
         options = pycolmap.GlobalPipelineOptions()
+        options.random_seed = seed
         if config.reproducible:
-            options.random_seed, options.num_threads = seed, MAPPER_THREADS
+            options.num_threads = MAPPER_THREADS
         if config.focal_px is not None:
             ba = options.mapper.bundle_adjustment
             ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
         return pycolmap.global_mapping(db, image_dir, models, options)
     options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = seed
     if config.reproducible:
-        options.random_seed, options.num_threads = seed, MAPPER_THREADS
+        options.num_threads = MAPPER_THREADS
     if config.focal_px is not None:
         options.ba_refine_focal_length = options.ba_refine_principal_point = (
             options.ba_refine_extra_params
