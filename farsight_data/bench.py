@@ -68,6 +68,8 @@ def _case_pipeline(name: str, work: Path) -> dict:
         "frames": summary.frames_rendered,
         "seconds": seconds,
         "fps": summary.frames_rendered / seconds,
+        "frames_seconds": summary.frames_seconds,
+        "frames_fps": summary.frames_rendered / summary.frames_seconds,
         "workers": int(workers or 1),
         "peak_rss_mb": _peak_rss_mb(),
     }
@@ -781,7 +783,9 @@ def _render_rows(work: Path) -> list[dict]:
                 f"{loop['fps']:.2f} frames/s "
                 f"({loop['fps_with_setup']:.2f} with {loop['setup_seconds']:.1f} s mesh load+upload); "
                 f"pyrender's two plain passes {bare['fps']:.2f} frames/s "
-                f"(pipeline / that = {pipe['fps'] / bare['fps']:.2f}, "
+                f"(pipeline / that = {pipe['fps'] / bare['fps']:.2f}; its frames' part, "
+                f"{pipe['frames_fps']:.2f} frames/s after {pipe['seconds'] - pipe['frames_seconds']:.1f} s "
+                f"of set-up, / that = {pipe['frames_fps'] / bare['fps']:.2f}; "
                 f"bare loop / that = {loop['fps'] / bare['fps']:.2f})",
                 "ratio": pipe["fps"] / loop["fps"],
                 "ratio_with_setup": pipe["fps"] / loop["fps_with_setup"],
@@ -1080,6 +1084,9 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "  renderer's passes (RGB; precise depth with the labels, one pass on EGL) over the same poses;",
         "  ratio = pipeline frames/s / loop frames/s (1.0 = no overhead). pyrender's two plain passes",
         "  (RGB+24-bit depth, labels) are shown too: against them the precise depth pass is overhead.",
+        "  The pipeline's frames' part (RenderSummary.frames_seconds: renderer start and scene upload,",
+        "  frames, encoding, shards written; the set-up before it, mostly importing trimesh and",
+        "  loading the mesh, apart) is its per-frame rate, the figure a long run tends to.",
         "- *scaling curve*: `--workers N` processes, unpinned, on the full city; ratio = speed-up at the",
         "  machine's core count.",
         "- *precise depth*: (RGB pass + precise depth pass) time / plain RGB+depth pass time, interleaved",

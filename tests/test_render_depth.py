@@ -216,7 +216,8 @@ def test_zbuffer_mode_is_what_a_24_bit_buffer_allows(tmp_path):
 def test_labels_drawn_with_the_depth_in_one_pass_are_the_label_pass_s(tiny_city):
     """On EGL the class id is written beside the precise depth in one pass (a float target); on
     OSMesa, and as the reference here, a label pass of its own. Every byte of RGB, depth and labels
-    is the same either way, over varied poses of the tiny city (street level to 150 m, yaw, pitch)."""
+    is the same either way, over varied poses of the tiny city (street level to 150 m, yaw, pitch),
+    and the RGB is the same with the colour drawn in one plain pass (no depth pre-pass)."""
     from farsight_data.city import load_city
     from farsight_data.render.renderer import CityRenderer, load_city_meshes
     from farsight_data.render.trajectory import GroundProbe, JitterConfig, trajectory_poses
@@ -232,9 +233,60 @@ def test_labels_drawn_with_the_depth_in_one_pass_are_the_label_pass_s(tiny_city)
         one = [r.render(p) for p in poses]
         r.one_pass_labels = False
         separate = [r.render(p) for p in poses]
-    for a, b in zip(one, separate, strict=True):
+        r._offscreen.depth_prepass = False  # and the colour in one plain pass, without the pre-pass
+        plain_colour = [r.render(p).rgb for p in poses]
+    for a, b, rgb in zip(one, separate, plain_colour, strict=True):
         assert np.array_equal(a.rgb, b.rgb)
+        assert np.array_equal(a.rgb, rgb)
         assert np.array_equal(a.depth_m.view(np.uint32), b.depth_m.view(np.uint32))
         assert np.array_equal(a.semantics, b.semantics)
     classes = np.unique(np.concatenate([f.semantics.ravel() for f in one]))
     assert {0, 1, 2}.issubset(set(classes.tolist()))  # sky, ground and buildings were all drawn
+
+
+def _coloured(mesh, rgba):
+    import trimesh
+
+    m = mesh.copy()
+    m.visual = trimesh.visual.ColorVisuals(m, face_colors=np.tile(rgba, (len(m.faces), 1)))
+    return m
+
+
+@pytest.mark.parametrize("front_alpha", [255, 128])
+def test_the_depth_prepass_shades_the_pixels_one_pass_would(tmp_path, front_alpha):
+    """The colour pass draws depth first and then shades each pixel's nearest surface once; every
+    RGB byte must be what one plain pass gives. The scene has the cases that could differ: a red
+    and a blue copy of one wall (a tie in depth, which the first drawn wins in one pass), a
+    nearer wall covering part of them, and that front wall half transparent (blending: the scene
+    is then drawn in one pass, else the pre-pass would hide what shows through)."""
+    from farsight_data.render.renderer import CityRenderer, LabelledMesh
+
+    wall = grid_quad([-20.0, 20.0, -5.0], [40.0, 0.0, 0.0], [0.0, 0.0, 30.0])
+    front = grid_quad([-20.0, 10.0, -5.0], [15.0, 0.0, 0.0], [0.0, 0.0, 30.0])
+    ground = grid_quad([-200.0, -200.0, 0.0], [400.0, 0.0, 0.0], [0.0, 400.0, 0.0])
+    geometries = {"ground": (ground, 1), "wall": (wall, 2), "front": (front, 2)}
+    city = make_city_dir(tmp_path / "city", geometries, {"a": (0, 0, 0), "b": (0, 1, 0)}, [("a", "b", 2)])
+    meshes = [
+        LabelledMesh("a-ground", _coloured(ground, [90, 110, 80, 255]), 1),
+        LabelledMesh("b-wall-red", _coloured(wall, [220, 30, 30, 255]), 2),
+        LabelledMesh("c-wall-blue", _coloured(wall, [30, 30, 220, 255]), 2),
+        LabelledMesh("d-front", _coloured(front, [30, 200, 30, front_alpha]), 2),
+    ]
+    pose = np.eye(4)
+    pose[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # OpenCV axes: looking along +y, image down -z
+    pose[:3, 3] = [0.0, 0.0, 1.7]
+    with CityRenderer(city, RenderConfig(Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)), meshes) as r:
+        if not r._offscreen.labels_with_depth:
+            pytest.skip(f"no framebuffer objects on {r.platform}: the pre-pass needs them")
+        prepassed = r.render(pose).rgb
+        r._offscreen.depth_prepass = False
+        one_pass = r.render(pose).rgb
+    assert np.array_equal(prepassed, one_pass)
+    # the tie went to the first drawn (red) wall, right of the front wall
+    wall_px = prepassed[60, 300].astype(int)
+    assert wall_px[0] > 2 * wall_px[2], wall_px
+    front_px = prepassed[60, 40].astype(int)
+    if front_alpha == 255:
+        assert front_px[1] > 2 * max(front_px[0], front_px[2]), front_px  # green
+    else:
+        assert front_px[0] > front_px[2] and front_px[1] > front_px[2], front_px  # green over red

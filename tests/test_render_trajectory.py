@@ -163,3 +163,9 @@ def test_overwrite_replaces_a_finished_dataset(tiny_city, tiny_dataset, tmp_path
         progress=False,
     )
     assert summary.shards_total == 4 and len(list((out / "shards").iterdir())) == 4
+    # the summary splits the time: the frames' part (renderers started, frames drawn, shards
+    # written) and the set-up around it
+    assert 0 < summary.frames_seconds < summary.seconds
+    (line,) = summary.lines()
+    setup = summary.seconds - summary.frames_seconds
+    assert f"{24 / summary.frames_seconds:.2f} frames/s after {setup:.1f} s of set-up" in line, line

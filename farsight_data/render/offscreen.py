@@ -13,6 +13,7 @@ from .backend import SHADER_DIR, import_pyrender
 
 pyrender = import_pyrender()
 module = pyrender.renderer  # its GL entry points are patched around single calls below
+shader_module = pyrender.shader_program
 
 
 class LinearDepthShaders(pyrender.shader_program.ShaderProgramCache):
@@ -29,8 +30,19 @@ class LinearDepthShaders(pyrender.shader_program.ShaderProgramCache):
 
 class SingleSampleRenderer(pyrender.Renderer):
     """pyrender's renderer with single-sampled framebuffers, no back-face culling in any pass,
-    a fixed draw order, a precise linear-depth pass (`render_eye_depth`) and the same pass
-    writing the class id beside the depth into a float target (`render_labelled_depth`)."""
+    a fixed draw order, a colour pass that shades each pixel once (`depth_prepass`), a precise
+    linear-depth pass (`render_eye_depth`) and the same pass writing the class id beside the depth
+    into a float target (`render_labelled_depth`).
+
+    The depth pre-pass: with `depth_prepass` set, a colour pass runs pyrender's forward pass twice
+    with the same programs and uniforms. The first writes depth only (colour writes masked, so
+    llvmpipe runs no fragment shading); the second shades with the depth test EQUAL and depth
+    writes off, so only each pixel's nearest surface is shaded: lit shading is most of a colour
+    pass's cost, and a street view draws several surfaces over most pixels. The same pixels win as
+    in one pass with LESS: GL's invariance rules keep a program's fragment depths the same when
+    only masks and tests change, and where surfaces tie in depth the stencil lets the first drawn
+    fragment through, as LESS does. Blended (transparent) surfaces would be hidden by the pre-pass,
+    so a scene with any is drawn in one pass."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -40,10 +52,60 @@ class SingleSampleRenderer(pyrender.Renderer):
         self._float_target = False  # the depth pass draws into _float_fb (depth, class id)
         self._float_fb = None  # (framebuffer, colour renderbuffer, depth renderbuffer)
         self.skip_depth_readback = False  # set by Offscreen.render_color
+        self.depth_prepass = False  # set by Offscreen.render_color
+        self._prepass_stage: str | None = None  # "depth" or "shade" while a pre-passed pass runs
+        self._uniform_locations: dict[tuple[int, str], int] = {}
+
+    def _uniform_location(self, program_id: int, name: str) -> int:
+        key = (program_id, name)
+        loc = self._uniform_locations.get(key)
+        if loc is None:
+            loc = self._uniform_locations[key] = int(GL.glGetUniformLocation(program_id, name))
+        return loc
+
+    def render(self, scene, flags, seg_node_map=None):
+        # pyrender asks the driver for a uniform's location on every set (about 200 times a pass);
+        # a linked program's locations never change, and this renderer's programs live as long as
+        # it does (its program caches are cleared only in delete), so each is asked once
+        original = shader_module.glGetUniformLocation
+        shader_module.glGetUniformLocation = self._uniform_location
+        try:
+            return super().render(scene, flags, seg_node_map)
+        finally:
+            shader_module.glGetUniformLocation = original
+
+    def _forward_pass(self, scene, flags, seg_node_map=None):
+        if not self.depth_prepass:
+            return super()._forward_pass(scene, flags, seg_node_map)
+        try:
+            self._prepass_stage = "depth"
+            super()._forward_pass(scene, flags, seg_node_map)
+            self._prepass_stage = "shade"
+            return super()._forward_pass(scene, flags, seg_node_map)
+        finally:
+            self._prepass_stage = None
+            GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)
+            GL.glDepthMask(GL.GL_TRUE)
+            GL.glDepthFunc(GL.GL_LESS)
+            GL.glDisable(GL.GL_STENCIL_TEST)
 
     def _configure_forward_pass_viewport(self, flags):
         if not self._float_target:
-            return super()._configure_forward_pass_viewport(flags)
+            super()._configure_forward_pass_viewport(flags)
+            if self._prepass_stage == "depth":  # pyrender's clear then clears the depth only
+                GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
+            elif self._prepass_stage == "shade":  # ... and the colour only
+                GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)
+                GL.glDepthMask(GL.GL_FALSE)
+                GL.glDepthFunc(GL.GL_EQUAL)
+                GL.glClearStencil(0)
+                GL.glStencilMask(0xFF)
+                GL.glClear(GL.GL_STENCIL_BUFFER_BIT)
+                GL.glEnable(GL.GL_STENCIL_TEST)
+                # the first fragment at the nearest depth wins a pixel, later ties fail
+                GL.glStencilFunc(GL.GL_EQUAL, 0, 0xFF)
+                GL.glStencilOp(GL.GL_KEEP, GL.GL_KEEP, GL.GL_INCR)
+            return
         w, h = self.viewport_width, self.viewport_height
         if self._float_fb is None:
             colour, depth = GL.glGenRenderbuffers(2)
@@ -69,6 +131,8 @@ class SingleSampleRenderer(pyrender.Renderer):
         GL.glDepthRange(0.0, 1.0)
 
     def _read_main_framebuffer(self, scene, flags):
+        if self._prepass_stage == "depth":
+            return None, None
         if self._float_target:
             w, h = self.viewport_width, self.viewport_height
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._float_fb[0])
@@ -103,6 +167,7 @@ class SingleSampleRenderer(pyrender.Renderer):
             self._program_cache = pyrender_shaders
 
     def delete(self):
+        self._uniform_locations.clear()
         self._depth_shaders.clear()
         self._labelled_shaders.clear()
         if self._float_fb is not None:
@@ -115,16 +180,30 @@ class SingleSampleRenderer(pyrender.Renderer):
     def _configure_main_framebuffer(self):
         # pyrender hard-codes 4 samples; 0 makes the "multisample" buffers ordinary ones, so
         # the blit in _read_main_framebuffer copies exact per-pixel-centre values.
-        original = module.glRenderbufferStorageMultisample
+        # Its depth buffers get a stencil (the depth pre-pass's tie rule); same 24 depth bits.
+        storage, storage_ms = module.glRenderbufferStorage, module.glRenderbufferStorageMultisample
+        attach = module.glFramebufferRenderbuffer
+
+        def with_stencil(fmt):
+            return GL.GL_DEPTH24_STENCIL8 if fmt == GL.GL_DEPTH_COMPONENT24 else fmt
 
         def single(target, _samples, fmt, w, h):
-            return original(target, 0, fmt, w, h)
+            return storage_ms(target, 0, with_stencil(fmt), w, h)
 
-        module.glRenderbufferStorageMultisample = single
+        def plain(target, fmt, w, h):
+            return storage(target, with_stencil(fmt), w, h)
+
+        def attach_stencil_too(target, point, kind, buffer):
+            point = GL.GL_DEPTH_STENCIL_ATTACHMENT if point == GL.GL_DEPTH_ATTACHMENT else point
+            return attach(target, point, kind, buffer)
+
+        module.glRenderbufferStorageMultisample, module.glRenderbufferStorage = single, plain
+        module.glFramebufferRenderbuffer = attach_stencil_too
         try:
             super()._configure_main_framebuffer()
         finally:
-            module.glRenderbufferStorageMultisample = original
+            module.glRenderbufferStorageMultisample, module.glRenderbufferStorage = storage_ms, storage
+            module.glFramebufferRenderbuffer = attach
 
     def _sorted_mesh_nodes(self, scene):
         # pyrender draws the nodes of a set, in an order that changes between runs; where two
@@ -158,7 +237,7 @@ class SingleSampleRenderer(pyrender.Renderer):
                 hi = mv.astype(np.float32)
                 lo = (mv - hi).astype(np.float32)
                 for name, m in (("model_to_camera_hi", hi), ("model_to_camera_lo", lo)):
-                    loc = GL.glGetUniformLocation(program._program_id, name)
+                    loc = self._uniform_location(program._program_id, name)
                     GL.glUniformMatrix4fv(loc, 1, GL.GL_TRUE, np.ascontiguousarray(m))
             super()._bind_and_draw_primitive(primitive, pose, program, flags)
         finally:
@@ -166,17 +245,29 @@ class SingleSampleRenderer(pyrender.Renderer):
 
 
 class Offscreen(pyrender.OffscreenRenderer):
+    depth_prepass = True
+    """`render_color` shades each pixel once (see SingleSampleRenderer); False: one plain pass"""
+
     def _create(self):
         super()._create()
         self._renderer = SingleSampleRenderer(self.viewport_width, self.viewport_height)
 
     def render_color(self, scene, flags=pyrender.RenderFlags.NONE, seg_node_map=None) -> np.ndarray:
         """`render` without reading back the 24-bit depth buffer; returns the colour image only."""
-        self._renderer.skip_depth_readback = True
+        renderer = self._renderer
+        renderer.skip_depth_readback = True
+        # lit shading only (flat and label colours cost little per pixel), opaque scenes only
+        renderer.depth_prepass = (
+            self.depth_prepass
+            and self._platform.supports_framebuffers()
+            and not flags & (pyrender.RenderFlags.FLAT | pyrender.RenderFlags.SEG)
+            and not any(n.mesh.is_transparent for n in scene.mesh_nodes if n.mesh.is_visible)
+        )
         try:
             color, _ = self.render(scene, flags=flags, seg_node_map=seg_node_map)
         finally:
-            self._renderer.skip_depth_readback = False
+            renderer.skip_depth_readback = False
+            renderer.depth_prepass = False
         return color
 
     def render_eye_depth(self, scene, camera_pose_gl: np.ndarray) -> np.ndarray:

@@ -137,6 +137,10 @@ class RenderSummary:
     """parts not finished yet (dataset.json is written by the last one)"""
     render_pids: tuple[int, ...] = ()
     """the processes that rendered this run's shards"""
+    frames_seconds: float = 0.0
+    """of `seconds`, the frames' part: from starting the renderers (scene upload included) to the
+    last shard recorded; the rest is set-up (city and mesh load, ground probe, planning) and
+    writing dataset.json"""
 
     def lines(self) -> list[str]:
         if self.already_complete:
@@ -153,6 +157,11 @@ class RenderSummary:
         )
         if len(self.render_pids) > 1:
             text += f" in {len(self.render_pids)} processes"
+        if self.frames_rendered and self.frames_seconds > 0:
+            text += (
+                f" ({self.frames_rendered / self.frames_seconds:.2f} frames/s after "
+                f"{self.seconds - self.frames_seconds:.1f} s of set-up)"
+            )
         if self.part:
             text += (
                 f"; waiting for {self.parts_waiting} other part(s) to finish"
@@ -374,7 +383,7 @@ def render_trajectories(
 
     finished, todo = _shard_jobs(city, out_dir, jobs, recorded, sets, config)
     reused = len(finished)
-    rendered, pids = 0, set()
+    rendered, pids, frames_seconds = 0, set(), 0.0
 
     def summary(parts_waiting: int = 0) -> RenderSummary:
         seconds = time.perf_counter() - t0
@@ -389,16 +398,19 @@ def render_trajectories(
             part=part,
             parts_waiting=parts_waiting,
             render_pids=pid_list,
+            frames_seconds=frames_seconds,
         )
 
     progress_path = _progress_path(out_dir, execution)
     if todo:
         bar = _progress_bar(todo, total, f"render {city.name}" + (f" {part}" if part else ""), progress)
+        t_frames = time.perf_counter()
         results, per_frame = _executor(city, Path(city_dir), meshes, config, execution, todo, bar)
         del meshes  # worker processes load their own copy
         rendered, pids = _record_shards(
             results, per_frame, todo, out_dir, progress_path, identity, finished, bar
         )
+        frames_seconds = time.perf_counter() - t_frames
 
     if execution.partitioned:
         write_json_atomic(
