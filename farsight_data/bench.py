@@ -225,6 +225,50 @@ def _case_bare(name: str, work: Path) -> dict:
     }
 
 
+def _case_frame_cost(name: str, work: Path) -> dict:
+    """A frame's cost in render-trajectory's steady state against pyrender's two plain passes,
+    interleaved frame by frame over the same poses so that both see the same machine load. Ours:
+    what a shard renderer does per frame (workers.ShardRenderer.render: the sun set, RGB with its
+    depth pre-pass, precise depth and labels in one pass, the sample's PNG/EXR encoding) plus the
+    frame's share of a shard (its tar entry and sha256). Set-up (imports, mesh load, upload) is
+    left out of both: it is paid once per run (the pipeline rows show it)."""
+    import hashlib
+
+    from .city import load_city
+    from .dataset.shards import encode_sample, shard_bytes
+    from .render.look import DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB
+    from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
+    from .render.trajectory import GroundProbe, trajectory_poses
+
+    city = load_city(_city(name, work))
+    meshes = load_city_meshes(city)
+    renderer = CityRenderer(city, RenderConfig(), meshes)
+    probe = GroundProbe(city, meshes)
+    poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
+    renderer.render(poses[0])  # upload
+    ours = bare = 0.0
+    for _ in range(2):
+        for pose in poses:
+            t0 = time.perf_counter()
+            renderer.set_sun(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB)
+            frame = renderer.render(pose)
+            members = encode_sample(frame.rgb, frame.depth_m, frame.semantics, {"frame_index": 0})
+            hashlib.sha256(shard_bytes([("k", members)])).hexdigest()
+            t1 = time.perf_counter()
+            renderer.set_camera(pose)
+            renderer.plain_pass(labels=True)
+            t2 = time.perf_counter()
+            ours += t1 - t0
+            bare += t2 - t1
+    n = 2 * len(poses)
+    return {
+        "frames": n,
+        "ours_ms": 1000 * ours / n,
+        "bare_ms": 1000 * bare / n,
+        "triangles": renderer.triangles,
+    }
+
+
 def _case_depth_cost(name: str, work: Path) -> dict:
     """Cost of the precise depth: RGB pass + precise depth pass vs. pyrender's plain RGB+depth pass,
     per frame, interleaved over the same poses so that both see the same machine load."""
@@ -765,15 +809,27 @@ def run_all(work: Path, only: str | None = None) -> list[dict]:
     return [{**r, **stamp} for r in rows]
 
 
+RENDER_ROUNDS = 3
+
+
+def _median_run(runs: list[dict]) -> dict:
+    """The run with the median frames/s (all its figures from that one run)."""
+    return sorted(runs, key=lambda r: r["fps"])[len(runs) // 2]
+
+
 def _render_rows(work: Path) -> list[dict]:
     rows = []
     for name in RENDER_CASES:
         # on one core (pinned, llvmpipe on one thread): the pipeline against the bare render loop;
-        # pipeline first also builds the city; bare loops then pipeline again, so all run warm
+        # pipeline first also builds the city; then RENDER_ROUNDS rounds of the bare loops and the
+        # pipeline, each figure the median run of its rounds (one run apart from the others swung
+        # by 30% on this shared machine)
         _run_one("pipeline", name, work, cores=1)
-        loop = _run_one("bare-renderer", name, work, cores=1)
-        bare = _run_one("bare", name, work, cores=1)
-        pipe = _run_one("pipeline", name, work, cores=1)
+        runs: dict[str, list[dict]] = {"bare-renderer": [], "bare": [], "pipeline": []}
+        for _ in range(RENDER_ROUNDS):
+            for kind, got in runs.items():
+                got.append(_run_one(kind, name, work, cores=1))
+        loop, bare, pipe = (_median_run(runs[k]) for k in ("bare-renderer", "bare", "pipeline"))
         rows.append(
             {
                 "what": f"render-trajectory on one core, {name} city "
@@ -792,6 +848,22 @@ def _render_rows(work: Path) -> list[dict]:
                 "target": ">= 0.8",
                 "pipeline": pipe,
                 "bare": {**bare, "renderer_loop": loop},
+            }
+        )
+    for name in RENDER_CASES:
+        f = _run_one("frame-cost", name, work, cores=1)
+        rows.append(
+            {
+                "what": f"a frame of render-trajectory on one core, {name} city ({f['triangles']} triangles, "
+                f"{f['frames']} frames): RGB (depth pre-pass), precise depth + labels, PNG/EXR "
+                "encoding, tar entry, sha256",
+                "figure": f"{f['ours_ms']:.1f} ms/frame",
+                "reference": "pyrender's two plain passes (RGB+24-bit depth, labels) "
+                f"{f['bare_ms']:.1f} ms/frame, interleaved frame by frame",
+                "ratio": f["bare_ms"] / f["ours_ms"],
+                "target": ">= 0.9 (per-core throughput against pyrender's plain passes)",
+                "pipeline": f,
+                "bare": {},
             }
         )
     cores = len(os.sched_getaffinity(0))
@@ -1082,7 +1154,8 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "  (city load, scene upload, ground ray casts, two render passes, PNG/EXR encoding on a worker",
         "  thread, tar writing, sha256, progress records). Reference: the bare render loop, our",
         "  renderer's passes (RGB; precise depth with the labels, one pass on EGL) over the same poses;",
-        "  ratio = pipeline frames/s / loop frames/s (1.0 = no overhead). pyrender's two plain passes",
+        "  ratio = pipeline frames/s / loop frames/s (1.0 = no overhead), each the median of 3 rounds",
+        "  of the three run in turn. pyrender's two plain passes",
         "  (RGB+24-bit depth, labels) are shown too: against them the precise depth pass is overhead.",
         "  The pipeline's frames' part (RenderSummary.frames_seconds: renderer start and scene upload,",
         "  frames, encoding, shards written; the set-up before it, mostly importing trimesh and",
@@ -1134,6 +1207,7 @@ def main(argv: list[str] | None = None) -> None:
             "tiling": _case_tiling,
             "bare": _case_bare,
             "depth-cost": _case_depth_cost,
+            "frame-cost": _case_frame_cost,
             "build": _case_build,
             "bare-sfm": _case_bare_sfm,
             "dense": _case_dense,
