@@ -225,80 +225,74 @@ def _case_bare(name: str, work: Path) -> dict:
     }
 
 
-def _case_frame_cost(name: str, work: Path) -> dict:
-    """A frame's cost in render-trajectory's steady state against pyrender's two plain passes,
-    interleaved frame by frame over the same poses so that both see the same machine load. Ours:
-    what a shard renderer does per frame (workers.ShardRenderer.render: the sun set, RGB with its
-    depth pre-pass, precise depth and labels in one pass, the sample's PNG/EXR encoding) plus the
-    frame's share of a shard (its tar entry and sha256). Set-up (imports, mesh load, upload) is
-    left out of both: it is paid once per run (the pipeline rows show it)."""
-    import hashlib
-
+def _interleaved(city_dir: Path, first, second) -> tuple[float, float, int, int]:
+    """(ms of first, ms of second, frames, triangles): first(renderer, pose) and second(renderer,
+    pose) timed in turn at every pose of the city's trajectories, twice over, so that both see the
+    same machine load. The scene is uploaded before the clock starts."""
     from .city import load_city
-    from .dataset.shards import encode_sample, shard_bytes
-    from .render.look import DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB
     from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
     from .render.trajectory import GroundProbe, trajectory_poses
 
-    city = load_city(_city(name, work))
+    city = load_city(city_dir)
     meshes = load_city_meshes(city)
     renderer = CityRenderer(city, RenderConfig(), meshes)
     probe = GroundProbe(city, meshes)
     poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
-    renderer.render(poses[0])  # upload
-    ours = bare = 0.0
+    renderer.render(poses[0])
+    spent = [0.0, 0.0]
     for _ in range(2):
         for pose in poses:
-            t0 = time.perf_counter()
-            renderer.set_sun(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB)
-            frame = renderer.render(pose)
-            members = encode_sample(frame.rgb, frame.depth_m, frame.semantics, {"frame_index": 0})
-            hashlib.sha256(shard_bytes([("k", members)])).hexdigest()
-            t1 = time.perf_counter()
-            renderer.set_camera(pose)
-            renderer.plain_pass(labels=True)
-            t2 = time.perf_counter()
-            ours += t1 - t0
-            bare += t2 - t1
+            for k, step in enumerate((first, second)):
+                t0 = time.perf_counter()
+                step(renderer, pose)
+                spent[k] += time.perf_counter() - t0
     n = 2 * len(poses)
-    return {
-        "frames": n,
-        "ours_ms": 1000 * ours / n,
-        "bare_ms": 1000 * bare / n,
-        "triangles": renderer.triangles,
-    }
+    return 1000 * spent[0] / n, 1000 * spent[1] / n, n, renderer.triangles
+
+
+def _case_frame_cost(name: str, work: Path) -> dict:
+    """A frame's cost in render-trajectory's steady state against pyrender's two plain passes,
+    interleaved. Ours: what a shard renderer does per frame (workers.ShardRenderer.render: the sun
+    set, RGB with its depth pre-pass, precise depth and labels in one pass, the sample's PNG/EXR
+    encoding) plus the frame's share of a shard (its tar entry and sha256). Set-up (imports, mesh
+    load, upload) is left out of both: it is paid once per run (the pipeline rows show it)."""
+    import hashlib
+
+    from .dataset.shards import encode_sample, shard_bytes
+    from .render.look import DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB
+
+    def ours(renderer, pose):
+        renderer.set_sun(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB)
+        frame = renderer.render(pose)
+        members = encode_sample(frame.rgb, frame.depth_m, frame.semantics, {"frame_index": 0})
+        hashlib.sha256(shard_bytes([("k", members)])).hexdigest()
+
+    def bare(renderer, pose):
+        renderer.set_camera(pose)
+        renderer.plain_pass(labels=True)
+
+    ours_ms, bare_ms, n, triangles = _interleaved(_city(name, work), ours, bare)
+    return {"frames": n, "ours_ms": ours_ms, "bare_ms": bare_ms, "triangles": triangles}
 
 
 def _case_depth_cost(name: str, work: Path) -> dict:
     """Cost of the precise depth: RGB pass + precise depth pass vs. pyrender's plain RGB+depth pass,
-    per frame, interleaved over the same poses so that both see the same machine load."""
-    from .city import load_city
-    from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
-    from .render.trajectory import GroundProbe, trajectory_poses
+    per frame, interleaved (each moves the camera itself: microseconds)."""
 
-    city = load_city(work / f"city-{name}")
-    meshes = load_city_meshes(city)
-    renderer = CityRenderer(city, RenderConfig(), meshes)
-    probe = GroundProbe(city, meshes)
-    poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
-    plain = precise = 0.0
-    for _ in range(2):
-        for pose in poses:
-            gl = renderer.set_camera(pose)
-            t0 = time.perf_counter()
-            renderer.plain_pass()
-            t1 = time.perf_counter()
-            renderer.eye_depth_pass(gl)
-            t2 = time.perf_counter()
-            plain += t1 - t0
-            precise += t2 - t1
-    n = 2 * len(poses)
+    def plain(renderer, pose):
+        renderer.set_camera(pose)
+        renderer.plain_pass()
+
+    def precise(renderer, pose):
+        renderer.eye_depth_pass(renderer.set_camera(pose))
+
+    plain_ms, depth_ms, n, triangles = _interleaved(work / f"city-{name}", plain, precise)
     return {
         "frames": n,
-        "plain_ms": 1000 * plain / n,
-        "depth_pass_ms": 1000 * precise / n,
-        "added": precise / plain,
-        "triangles": renderer.triangles,
+        "plain_ms": plain_ms,
+        "depth_pass_ms": depth_ms,
+        "added": depth_ms / plain_ms,
+        "triangles": triangles,
     }
 
 
@@ -1162,6 +1156,10 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "  loading the mesh, apart) is its per-frame rate, the figure a long run tends to.",
         "- *scaling curve*: `--workers N` processes, unpinned, on the full city; ratio = speed-up at the",
         "  machine's core count.",
+        "- *a frame of render-trajectory*: a shard renderer's work per frame (RGB with the depth",
+        "  pre-pass, precise depth + labels, encoding, tar entry, sha256) against pyrender's two plain",
+        "  passes, interleaved frame by frame in one pinned process: the per-core rate at steady",
+        "  state, which this machine's load cannot tilt; ratio = pyrender's ms / ours.",
         "- *precise depth*: (RGB pass + precise depth pass) time / plain RGB+depth pass time, interleaved",
         "  per frame.",
         "- *huge mesh*: the full city with every triangle subdivided (textures kept), rendered from",
