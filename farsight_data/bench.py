@@ -250,6 +250,65 @@ def _interleaved(city_dir: Path, first, second) -> tuple[float, float, int, int]
     return 1000 * spent[0] / n, 1000 * spent[1] / n, n, renderer.triangles
 
 
+def _case_look_cost(name: str, work: Path) -> dict:
+    """A frame with a look (sun moved and coloured, sky, haze 1/km) against the same frame without,
+    interleaved at every pose of one style's city with camera heights 1.5-150 m; each frame encoded
+    as a sample is. name: STYLE (its city built by the look case)."""
+    import numpy as np
+
+    from .city import load_city
+    from .dataset.shards import encode_sample
+    from .render.look import (
+        DEFAULT_SUN_AZIMUTH_DEG,
+        DEFAULT_SUN_ELEVATION_DEG,
+        DEFAULT_SUN_RGB,
+        LookConfig,
+        apply_look,
+        draw_look,
+        ray_geometry,
+    )
+    from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
+    from .render.trajectory import GroundProbe, JitterConfig, trajectory_poses
+    from .semantics import SKY
+
+    city = load_city(work / f"city-style-{name}")
+    meshes = load_city_meshes(city)
+    config = RenderConfig()
+    renderer = CityRenderer(city, config, meshes)
+    probe = GroundProbe(city, meshes)
+    heights = JitterConfig(height_m=(1.5, 150.0))
+    looks = LookConfig(vary_light=True, haze_per_km=(1.0, 1.0))
+    rng = np.random.default_rng(0)
+    jobs = [
+        (pose, draw_look(looks, rng))
+        for t in city.trajectories
+        for pose in trajectory_poses(city, t, probe, 0, heights)
+    ]
+    rays = ray_geometry(config.intrinsics.pixel_rays())
+    renderer.render(jobs[0][0])
+    spent = {"plain": 0.0, "look": 0.0}
+    for _ in range(2):
+        for pose, look in jobs:
+            t0 = time.perf_counter()
+            renderer.set_sun(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB)
+            f = renderer.render(pose)
+            encode_sample(f.rgb, f.depth_m, f.semantics, {})
+            t1 = time.perf_counter()
+            renderer.set_sun(look.sun_azimuth_deg, look.sun_elevation_deg, look.sun_rgb)
+            f = renderer.render(pose)
+            rgb = apply_look(f.rgb, f.depth_m, f.semantics == SKY, rays, pose, look, config.far_m)
+            encode_sample(rgb, f.depth_m, f.semantics, {})
+            spent["plain"] += t1 - t0
+            spent["look"] += time.perf_counter() - t1
+    n = 2 * len(jobs)
+    return {
+        "frames": n,
+        "plain_ms": 1000 * spent["plain"] / n,
+        "look_ms": 1000 * spent["look"] / n,
+        "triangles": renderer.triangles,
+    }
+
+
 def _case_frame_cost(name: str, work: Path) -> dict:
     """A frame's cost in render-trajectory's steady state against pyrender's two plain passes,
     interleaved. Ours: what a shard renderer does per frame (workers.ShardRenderer.render: the sun
@@ -890,21 +949,21 @@ TILING_SUBDIVISIONS = (1, 2, 3)  # 4x triangles each: ~1.3M, 5.1M, 20.5M from th
 def _variety_rows(work: Path) -> list[dict]:
     rows = []
     for style in STYLES:
-        _run_one("look", f"{style}:plain", work, cores=1)  # builds the city; then all run warm
-        plain = _run_one("look", f"{style}:plain", work, cores=1)
-        heights = _run_one("look", f"{style}:heights", work, cores=1)
+        _run_one("look", f"{style}:varied", work, cores=1)  # builds the city; then it runs warm
         varied = _run_one("look", f"{style}:varied", work, cores=1)
+        cost = _run_one("look-cost", style, work, cores=1)
         rows.append(
             {
-                "what": f"render-trajectory on one core, {style} (2.4 km, {plain['triangles']} triangles, "
-                f"{plain['frames']} frames), camera heights 1.5-150 m, with a look (sun, sky, haze 1/km)",
-                "figure": f"{varied['fps']:.2f} frames/s",
-                "reference": f"the same poses without the look {heights['fps']:.2f} frames/s; "
-                f"street level, no look {plain['fps']:.2f} frames/s",
-                "ratio": varied["fps"] / heights["fps"],
+                "what": f"a frame with a look on one core, {style} (2.4 km, {cost['triangles']} triangles, "
+                f"{cost['frames']} frames, camera heights 1.5-150 m): sun, sky, haze 1/km",
+                "figure": f"{cost['look_ms']:.1f} ms/frame (render-trajectory end to end: "
+                f"{varied['fps']:.2f} frames/s)",
+                "reference": f"the same frames without the look {cost['plain_ms']:.1f} ms/frame, "
+                "interleaved frame by frame",
+                "ratio": cost["plain_ms"] / cost["look_ms"],
                 "target": ">= 0.9 (the look, on the RGB array, costs little next to rendering)",
-                "pipeline": varied,
-                "bare": {"heights": heights, "plain": plain},
+                "pipeline": {**cost, "render_trajectory": varied},
+                "bare": {},
             }
         )
     return rows
@@ -1160,6 +1219,8 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "  pre-pass, precise depth + labels, encoding, tar entry, sha256) against pyrender's two plain",
         "  passes, interleaved frame by frame in one pinned process: the per-core rate at steady",
         "  state, which this machine's load cannot tilt; ratio = pyrender's ms / ours.",
+        "- *a frame with a look*: render, look and encoding against render and encoding at the same",
+        "  pose (each with its own sun), interleaved frame by frame; ratio = without / with.",
         "- *precise depth*: (RGB pass + precise depth pass) time / plain RGB+depth pass time, interleaved",
         "  per frame.",
         "- *huge mesh*: the full city with every triangle subdivided (textures kept), rendered from",
@@ -1206,6 +1267,7 @@ def main(argv: list[str] | None = None) -> None:
             "bare": _case_bare,
             "depth-cost": _case_depth_cost,
             "frame-cost": _case_frame_cost,
+            "look-cost": _case_look_cost,
             "build": _case_build,
             "bare-sfm": _case_bare_sfm,
             "dense": _case_dense,

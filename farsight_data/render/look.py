@@ -129,11 +129,20 @@ def apply_look(
     unit, lengths = rays
     out = rgb.astype(np.float32)
     if look.haze_per_km > 0:
-        range_m = np.where(depth_m > 0, depth_m, np.float32(far_m)) * lengths
-        keep = np.exp(np.float32(-look.haze_per_km / 1000.0) * range_m)[..., None]
+        # in place (a frame's arrays are 1-4 MB each): the same float32 operations, the same bytes
+        keep = np.where(depth_m > 0, depth_m, np.float32(far_m))
+        keep *= lengths  # the range, metres
+        keep *= np.float32(-look.haze_per_km / 1000.0)
+        np.exp(keep, out=keep)
         horizon = (np.asarray(look.sky_horizon_rgb) * 255.0).astype(np.float32)
-        out = horizon + (out - horizon) * keep
-    if sky.any():
-        up = unit[sky] @ np.asarray(cam_to_world, dtype=np.float32)[2, :3]  # world z of each sky ray
-        out[sky] = sky_colours(look, up) * 255.0
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        out -= horizon
+        out *= keep[..., None]
+        out += horizon
+    sky_px = np.flatnonzero(sky)  # gathering by index is 2-4x faster than by the boolean mask
+    if len(sky_px):
+        # world z of each sky ray
+        up = np.take(unit.reshape(-1, 3), sky_px, axis=0) @ np.asarray(cam_to_world, dtype=np.float32)[2, :3]
+        out.reshape(-1, 3)[sky_px] = sky_colours(look, up) * 255.0
+    np.rint(out, out=out)
+    np.clip(out, 0, 255, out=out)
+    return out.astype(np.uint8)
