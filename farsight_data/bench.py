@@ -76,30 +76,25 @@ def _case_pipeline(name: str, work: Path) -> dict:
 
 
 def _case_look(name: str, work: Path) -> dict:
-    """render-trajectory of one style's full city, name STYLE:KIND: plain (street level), heights
-    (camera heights 1.5-150 m per trajectory) or varied (those heights, and a sun, sky and haze at
-    1/km per trajectory: the look's cost is varied against heights, at the same poses)."""
+    """render-trajectory end to end of one style's 2.4 km city (built on first use), name STYLE:
+    camera heights 1.5-150 m per trajectory and a sun, sky and haze at 1/km per trajectory."""
     from .render.look import LookConfig
     from .render.procedural import ProceduralCityConfig, generate_city
     from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
     from .render.trajectory import JitterConfig
 
-    style, _, kind = name.partition(":")
+    style = name
     city_dir = work / f"city-style-{style}"
     if not (city_dir / "city.json").exists():
         generate_city(ProceduralCityConfig(style=style, size_m=2400.0, seed=0, frames=10), city_dir)
-    heights = JitterConfig(height_m=(1.5, 150.0))
-    config = {
-        "plain": RenderTrajectoryConfig(),
-        "heights": RenderTrajectoryConfig(jitter=heights),
-        "varied": RenderTrajectoryConfig(
-            jitter=heights, look=LookConfig(vary_light=True, haze_per_km=(1.0, 1.0))
-        ),
-    }[kind]
+    config = RenderTrajectoryConfig(
+        jitter=JitterConfig(height_m=(1.5, 150.0)),
+        look=LookConfig(vary_light=True, haze_per_km=(1.0, 1.0)),
+    )
     t0 = time.perf_counter()
     summary = render_trajectories(
         city_dir,
-        work / f"ds-style-{style}-{kind}",
+        work / f"ds-style-{style}",
         None,
         config,
         overwrite=True,
@@ -225,26 +220,28 @@ def _case_bare(name: str, work: Path) -> dict:
     }
 
 
-def _interleaved(city_dir: Path, first, second) -> tuple[float, float, int, int]:
-    """(ms of first, ms of second, frames, triangles): first(renderer, pose) and second(renderer,
-    pose) timed in turn at every pose of the city's trajectories, twice over, so that both see the
-    same machine load. The scene is uploaded before the clock starts."""
+def _interleaved(city_dir: Path, first, second, jitter=None) -> tuple[float, float, int, int]:
+    """(ms of first, ms of second, frames, triangles): first(renderer, pose, i) and
+    second(renderer, pose, i) timed in turn at every pose i of the city's trajectories (with
+    `jitter`, a trajectory.JitterConfig, if given), twice over, so that both see the same machine
+    load. The scene is uploaded before the clock starts."""
     from .city import load_city
     from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
-    from .render.trajectory import GroundProbe, trajectory_poses
+    from .render.trajectory import GroundProbe, JitterConfig, trajectory_poses
 
     city = load_city(city_dir)
     meshes = load_city_meshes(city)
     renderer = CityRenderer(city, RenderConfig(), meshes)
     probe = GroundProbe(city, meshes)
-    poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0)]
+    jitter = jitter or JitterConfig()
+    poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 0, jitter)]
     renderer.render(poses[0])
     spent = [0.0, 0.0]
     for _ in range(2):
-        for pose in poses:
+        for i, pose in enumerate(poses):
             for k, step in enumerate((first, second)):
                 t0 = time.perf_counter()
-                step(renderer, pose)
+                step(renderer, pose, i)
                 spent[k] += time.perf_counter() - t0
     n = 2 * len(poses)
     return 1000 * spent[0] / n, 1000 * spent[1] / n, n, renderer.triangles
@@ -256,7 +253,6 @@ def _case_look_cost(name: str, work: Path) -> dict:
     as a sample is. name: STYLE (its city built by the look case)."""
     import numpy as np
 
-    from .city import load_city
     from .dataset.shards import encode_sample
     from .render.look import (
         DEFAULT_SUN_AZIMUTH_DEG,
@@ -267,46 +263,33 @@ def _case_look_cost(name: str, work: Path) -> dict:
         draw_look,
         ray_geometry,
     )
-    from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
-    from .render.trajectory import GroundProbe, JitterConfig, trajectory_poses
+    from .render.renderer import RenderConfig
+    from .render.trajectory import JitterConfig
     from .semantics import SKY
 
-    city = load_city(work / f"city-style-{name}")
-    meshes = load_city_meshes(city)
     config = RenderConfig()
-    renderer = CityRenderer(city, config, meshes)
-    probe = GroundProbe(city, meshes)
-    heights = JitterConfig(height_m=(1.5, 150.0))
-    looks = LookConfig(vary_light=True, haze_per_km=(1.0, 1.0))
-    rng = np.random.default_rng(0)
-    jobs = [
-        (pose, draw_look(looks, rng))
-        for t in city.trajectories
-        for pose in trajectory_poses(city, t, probe, 0, heights)
-    ]
     rays = ray_geometry(config.intrinsics.pixel_rays())
-    renderer.render(jobs[0][0])
-    spent = {"plain": 0.0, "look": 0.0}
-    for _ in range(2):
-        for pose, look in jobs:
-            t0 = time.perf_counter()
-            renderer.set_sun(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB)
-            f = renderer.render(pose)
-            encode_sample(f.rgb, f.depth_m, f.semantics, {})
-            t1 = time.perf_counter()
-            renderer.set_sun(look.sun_azimuth_deg, look.sun_elevation_deg, look.sun_rgb)
-            f = renderer.render(pose)
-            rgb = apply_look(f.rgb, f.depth_m, f.semantics == SKY, rays, pose, look, config.far_m)
-            encode_sample(rgb, f.depth_m, f.semantics, {})
-            spent["plain"] += t1 - t0
-            spent["look"] += time.perf_counter() - t1
-    n = 2 * len(jobs)
-    return {
-        "frames": n,
-        "plain_ms": 1000 * spent["plain"] / n,
-        "look_ms": 1000 * spent["look"] / n,
-        "triangles": renderer.triangles,
-    }
+    looks_config, rng = LookConfig(vary_light=True, haze_per_km=(1.0, 1.0)), np.random.default_rng(0)
+    looks: dict[int, object] = {}  # one per pose, drawn at its first visit (microseconds)
+
+    def plain(renderer, pose, i):
+        renderer.set_sun(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB)
+        f = renderer.render(pose)
+        encode_sample(f.rgb, f.depth_m, f.semantics, {})
+        if i not in looks:
+            looks[i] = draw_look(looks_config, rng)
+
+    def with_look(renderer, pose, i):
+        look = looks[i]
+        renderer.set_sun(look.sun_azimuth_deg, look.sun_elevation_deg, look.sun_rgb)
+        f = renderer.render(pose)
+        rgb = apply_look(f.rgb, f.depth_m, f.semantics == SKY, rays, pose, look, config.far_m)
+        encode_sample(rgb, f.depth_m, f.semantics, {})
+
+    city_dir = work / f"city-style-{name}"
+    heights = JitterConfig(height_m=(1.5, 150.0))
+    plain_ms, look_ms, n, triangles = _interleaved(city_dir, plain, with_look, heights)
+    return {"frames": n, "plain_ms": plain_ms, "look_ms": look_ms, "triangles": triangles}
 
 
 def _case_frame_cost(name: str, work: Path) -> dict:
@@ -320,13 +303,13 @@ def _case_frame_cost(name: str, work: Path) -> dict:
     from .dataset.shards import encode_sample, shard_bytes
     from .render.look import DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB
 
-    def ours(renderer, pose):
+    def ours(renderer, pose, _i):
         renderer.set_sun(DEFAULT_SUN_AZIMUTH_DEG, DEFAULT_SUN_ELEVATION_DEG, DEFAULT_SUN_RGB)
         frame = renderer.render(pose)
         members = encode_sample(frame.rgb, frame.depth_m, frame.semantics, {"frame_index": 0})
         hashlib.sha256(shard_bytes([("k", members)])).hexdigest()
 
-    def bare(renderer, pose):
+    def bare(renderer, pose, _i):
         renderer.set_camera(pose)
         renderer.plain_pass(labels=True)
 
@@ -338,11 +321,11 @@ def _case_depth_cost(name: str, work: Path) -> dict:
     """Cost of the precise depth: RGB pass + precise depth pass vs. pyrender's plain RGB+depth pass,
     per frame, interleaved (each moves the camera itself: microseconds)."""
 
-    def plain(renderer, pose):
+    def plain(renderer, pose, _i):
         renderer.set_camera(pose)
         renderer.plain_pass()
 
-    def precise(renderer, pose):
+    def precise(renderer, pose, _i):
         renderer.eye_depth_pass(renderer.set_camera(pose))
 
     plain_ms, depth_ms, n, triangles = _interleaved(work / f"city-{name}", plain, precise)
@@ -949,8 +932,8 @@ TILING_SUBDIVISIONS = (1, 2, 3)  # 4x triangles each: ~1.3M, 5.1M, 20.5M from th
 def _variety_rows(work: Path) -> list[dict]:
     rows = []
     for style in STYLES:
-        _run_one("look", f"{style}:varied", work, cores=1)  # builds the city; then it runs warm
-        varied = _run_one("look", f"{style}:varied", work, cores=1)
+        _run_one("look", style, work, cores=1)  # builds the city; then it runs warm
+        varied = _run_one("look", style, work, cores=1)
         cost = _run_one("look-cost", style, work, cores=1)
         rows.append(
             {
