@@ -487,8 +487,9 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "--dense",
     "dense_method",
     **_default("DenseConfig.method"),
-    type=click.Choice(["auto", "sgbm", "patchmatch", "sparse"]),
-    help="Mesh from dense stereo (auto: PatchMatch with CUDA, else SGBM on the CPU) or from the "
+    type=click.Choice(["auto", "sweep", "sgbm", "patchmatch", "sparse"]),
+    help="Mesh from dense stereo (auto: PatchMatch with CUDA, else the plane sweep on the CPU, "
+    "which takes any camera motion; sgbm: rectified pairs, sideways motion only) or from the "
     "sparse points only.",
 )
 @click.option(

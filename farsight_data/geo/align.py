@@ -313,6 +313,47 @@ def up_from_image_axes(world_to_cam_rotations: np.ndarray) -> tuple[np.ndarray, 
     return (up if up @ mean_up >= 0 else -up), spread
 
 
+def up_from_line_and_axes(
+    model: np.ndarray,
+    world: np.ndarray,
+    x_axis: np.ndarray,
+    mean_up: np.ndarray,
+    min_angle_deg: float = 20.0,
+) -> np.ndarray | None:
+    """Up in the model frame of a straight path whose cameras all face one way (their image x-axes
+    parallel: `x_axis`, model frame), from points along that path with known heights: (N, 3)
+    `model` and `world` positions of the same points (seeds at camera centres, say).
+
+    The x-axes of upright footage are level, so up is perpendicular to `x_axis`; the points' line
+    has direction d in the model and direction e (unit) in the world, whose height component e_z
+    is the line's slope, so up . d = e_z. Together these fix up up to the side of the line, taken
+    as the one nearer the cameras' mean up. The cameras' mean up is never used on its own: a drone
+    pitched 35 degrees down tilts it by 35 degrees. None when the points do not span a line, or
+    the line runs within `min_angle_deg` of the x axis (both constraints then say the same)."""
+    m = np.asarray(model, np.float64)
+    w = np.asarray(world, np.float64)
+    if len(m) < 2:
+        return None
+    dm = np.linalg.svd(m - m.mean(0), full_matrices=False)[2][0]
+    dw = np.linalg.svd(w - w.mean(0), full_matrices=False)[2][0]
+    # the same orientation along the points: their orders along both lines agree
+    if np.dot((m - m.mean(0)) @ dm, (w - w.mean(0)) @ dw) < 0:
+        dw = -dw
+    x = np.asarray(x_axis, np.float64) / np.linalg.norm(x_axis)
+    across = dm - (dm @ x) * x  # the line's part perpendicular to the x axis
+    c = float(np.linalg.norm(across))
+    if c < np.sin(np.radians(min_angle_deg)):
+        return None
+    across /= c
+    other = np.cross(x, across)
+    alpha = float(np.clip(dw[2] / c, -1.0, 1.0))  # up . dm = alpha * c = e_z
+    beta = float(np.sqrt(max(0.0, 1.0 - alpha * alpha)))
+    up = alpha * across + beta * other
+    if up @ mean_up < 0:  # the other root, on the cameras' side of the line
+        up = alpha * across - beta * other
+    return up / np.linalg.norm(up)
+
+
 def roll_deg(world_to_cam_rotations: np.ndarray, up: np.ndarray) -> float:
     """Median absolute roll of the cameras about their optical axes, degrees, given `up`: the angle
     of each image x axis out of the horizontal plane."""

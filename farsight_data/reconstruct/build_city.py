@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -37,12 +37,14 @@ from ..geo.align import (
     IMAGE_AXES_MIN_SPREAD,
     AlignConfig,
     align,
+    collinearity,
     find_ground,
     plane_support,
     roll_deg,
     up_from_cameras,
     up_from_ground,
     up_from_image_axes,
+    up_from_line_and_axes,
 )
 from ..geo.geodesy import GeoPoint, ecef_to_enu, enu_to_geodetic, geodetic_to_enu
 from ..geo.locate import locate_seed
@@ -290,8 +292,10 @@ def build_city(
         inputs["mesh"] = sha256_file(mesh)
         mesh_source = f"imported {Path(mesh).name}"
     elif rec is not None:
+        # the reconstruction's up, from the alignment: the sweep's ground and side plane families
+        up_model = np.linalg.inv(similarity.matrix[:3, :3]) @ np.array([0.0, 0.0, 1.0])
         model_mesh, mesh_source, shading = _reconstructed_mesh(
-            out_dir, rec, sfm_key, config, execution, lines
+            out_dir, rec, sfm_key, config, execution, lines, up_model / np.linalg.norm(up_model)
         )
     else:
         raise FarsightError("no mesh: give --mesh, or --video/--images to reconstruct one")
@@ -433,7 +437,7 @@ def _earth_studio_seeds(export, seeds: SeedsFile | None, located, probe, origin:
     return out, trajectories
 
 
-def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
+def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_model):
     """(mesh in the model frame, description, shading) from the reconstruction: dense and textured
     when the frames allow stereo, else the sparse Poisson mesh. Reused when its key is unchanged."""
     import trimesh
@@ -446,12 +450,13 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
     workspace = out_dir / "sfm" / "undistorted"
     method = config.dense.method
     if method == "auto":
-        method = "patchmatch" if _has_cuda() else "sgbm"
+        method = "patchmatch" if _has_cuda() else "sweep"
     elif method == "patchmatch" and not _has_cuda():
-        raise FarsightError("--dense patchmatch needs pycolmap built with CUDA (this one has none); use sgbm")
-    key = content_key(
-        {"sfm": sfm_key, "dense": to_dict(config.dense), "texture": to_dict(config.texture), "method": method}
-    )
+        raise FarsightError("dense method patchmatch needs pycolmap built with CUDA (this one has none); use sweep")
+    identity = {"sfm": sfm_key, "dense": to_dict(config.dense), "texture": to_dict(config.texture), "method": method}
+    if method == "sweep" and set(config.dense.sweep.families) != {"fronto"}:
+        identity["up"] = [round(float(x), 9) for x in up_model]
+    key = content_key(identity)
     cached = work / "reconstructed.glb"
     if _stage_done(work / "stage.json", key) and cached.exists():
         meta = read_json(work / "stage.json", "mesh stage")
@@ -460,17 +465,18 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
         return loaded, meta["source"], meta["shading"]
     (work / "stage.json").unlink(missing_ok=True)
     dense_model = None
-    if method == "sgbm":
+    if method in ("sweep", "sgbm"):
         try:
             dense_model, report = dense_mesh_cpu(
                 workspace,
                 work,
-                config.dense,
+                replace(config.dense, method=method),
                 execution.backend,
                 execution.workers,
                 execution.ray_address,
                 execution.progress,
                 config.sfm.reproducible,
+                up_model,
             )
             s = report.seconds
             lines.append(
@@ -479,7 +485,16 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines):
                 f"{report.faces} faces (depth {s['depth']:.1f} s, fusion {s['fusion']:.1f} s, "
                 f"mesh {s['mesh']:.1f} s)"
             )
-            source = "dense: SGBM depth maps (CPU) + COLMAP fusion + Poisson, cleaned"
+            if report.without_partner:
+                shown = ", ".join(report.without_partner[:8])
+                more = len(report.without_partner) - 8
+                lines.append(
+                    f"  note: no depth map for {len(report.without_partner)} views without a stereo partner: "
+                    + shown
+                    + (f" and {more} more" if more > 0 else "")
+                )
+            what = "plane-sweep MVS" if method == "sweep" else "SGBM"
+            source = f"dense: {what} depth maps (CPU) + COLMAP fusion + Poisson, cleaned"
         except TooLittleStereo as exc:
             lines.append(f"  warning: no dense reconstruction ({exc}); using the sparse route")
             log.warning("no dense reconstruction: %s", exc)
@@ -596,6 +611,10 @@ def _align(seeds: SeedsFile, located_seeds, views, rec, frame_set, config: Build
     up_method, roll = "mesh's dominant plane", None
     if views is not None:
         up, up_method = _up(rec, views, config.up)
+        if config.up in ("auto", "image-axes") and seeds is not None:
+            on_line = _up_from_seed_line(seeds, located_seeds, views, config)
+            if on_line is not None:
+                up, up_method = on_line, "image x-axes and the seeds' line with its heights (a straight path)"
         roll = roll_deg(np.array([v.world_to_cam[:, :3] for v in views.values()]), up)
     elif mesh is not None:
         up = _mesh_up(mesh)
@@ -604,6 +623,23 @@ def _align(seeds: SeedsFile, located_seeds, views, rec, frame_set, config: Build
     sim, report = _fit(seeds, located_seeds, views, frame_set, config, up)
     report.up_method, report.up_roll_deg = up_method, roll
     return sim, report, up
+
+
+def _up_from_seed_line(seeds: SeedsFile, located_seeds, views, config: BuildCityConfig):
+    """Up of a straight path (cameras facing one way: their x-axes fix only the roll) from seeds
+    with heights that lie on a line, which the alignment would otherwise level with a tilted up
+    (align.up_from_line_and_axes); None where it does not apply."""
+    rotations = np.array([v.world_to_cam[:, :3] for v in views.values()])
+    _, spread = up_from_image_axes(rotations)
+    names = [n for n in located_seeds if seeds.has_height(n)]
+    if spread >= IMAGE_AXES_MIN_SPREAD or len(names) < 2:
+        return None
+    world = np.array([seeds.world(n) for n in names])
+    if len(names) > 2 and collinearity(world) >= config.align.collinear_below:
+        return None  # seeds off the line fix the whole rotation in the fit itself
+    model = np.array([located_seeds[n].model for n in names])
+    x_axis = np.linalg.svd(rotations[:, 0, :], full_matrices=False)[2][0]
+    return up_from_line_and_axes(model, world, x_axis, up_from_cameras(rotations))
 
 
 def _fit(seeds: SeedsFile, located_seeds, views, frame_set, config: BuildCityConfig, up: np.ndarray):

@@ -3,11 +3,14 @@
 Works in COLMAP's dense workspace `sfm/undistorted` (images/, sparse/ with a PINHOLE camera), so
 every intermediate is readable by COLMAP and pycolmap:
 
-1. per-view depth (`stereo.py`: SGBM on pose-rectified pairs with two neighbours, kept where they
-   agree), with normals from the depth, written as `stereo/depth_maps/<image>.geometric.bin` and
-   `stereo/normal_maps/<image>.geometric.bin`. Views are independent jobs run by `executors.map_jobs`
-   (this process, `workers` processes or Ray tasks); a rerun recomputes no finished view
-   (`stereo/dense.json` keeps each view's key: its neighbours and the stereo settings).
+1. per-view depth, with normals from the depth, written as `stereo/depth_maps/<image>.geometric.bin`
+   and `stereo/normal_maps/<image>.geometric.bin`: `sweep.py` (the default: plane-sweep multi-view
+   stereo over a few source views, any camera motion) or `stereo.py` (SGBM on pose-rectified pairs,
+   sideways baselines only). Every view with usable partners gets a map; views without any are
+   named in the report, and only a reconstruction where fewer than two views have partners falls
+   back to the sparse route. Views are independent jobs run by `executors.map_jobs` (this process,
+   `workers` processes or Ray tasks); a rerun recomputes no finished view (`stereo/dense.json` keeps
+   each view's key: its partners and the settings).
 2. fusion: pycolmap's `stereo_fusion` on those maps (a point needs `fusion_min_pixels` views that
    agree on it: the cross-view consistency filter), `stereo/fused.ply` with normals and colours.
 3. meshing: pycolmap's Poisson reconstruction (an adaptive octree: fine where points are dense
@@ -32,6 +35,7 @@ from ..errors import FarsightError
 from ..fileio import content_key, read_json, write_json_atomic
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
 from .stereo import StereoConfig, ViewGeometry, choose_neighbours, depth_normals, view_depth
+from .sweep import SweepConfig, choose_sources, sweep_depth
 
 log = logging.getLogger(__name__)
 
@@ -41,12 +45,13 @@ FUSED = "stereo/fused.ply"
 
 @dataclass(frozen=True)
 class DenseConfig:
-    method: Literal["auto", "sgbm", "patchmatch", "sparse"] = "auto"
-    """auto: PatchMatch where pycolmap has CUDA, else SGBM; sparse: skip dense (Poisson of the SfM
-    points, coarse)"""
+    method: Literal["auto", "sweep", "sgbm", "patchmatch", "sparse"] = "auto"
+    """auto: PatchMatch where pycolmap has CUDA, else the plane sweep; sweep: plane-sweep
+    multi-view stereo on the CPU (any camera motion); sgbm: semi-global matching on rectified pairs
+    (sideways baselines only: orbits); sparse: skip dense (Poisson of the SfM points, coarse)"""
+    sweep: SweepConfig = field(default_factory=SweepConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
-    min_stereo_views: float = 0.5
-    """fraction of the views that must have a usable stereo partner, else the sparse route"""
+    """the sgbm method's settings"""
     fusion_max_depth_error: float = 0.02
     """relative depth difference under which fusion merges pixels of different views"""
     fusion_min_pixels: int = 3
@@ -70,6 +75,8 @@ class DenseReport:
     fused_points: int
     faces: int
     seconds: dict[str, float]
+    without_partner: list[str] = field(default_factory=list)
+    """views that got no depth map (no source view at a usable angle and distance)"""
 
 
 class TooLittleStereo(FarsightError):
@@ -82,8 +89,12 @@ class ViewJob:
     view: ViewGeometry
     neighbours: tuple[ViewGeometry, ...]
     depth_range: tuple[float, float]
-    config: StereoConfig
+    config: StereoConfig | SweepConfig
     key: str
+    points: np.ndarray | None = None
+    """(P, 3) the sparse points the view sees (sweep: where its plane families lie)"""
+    up: tuple[float, float, float] | None = None
+    """the reconstruction's up in the model frame (sweep's ground and side planes)"""
 
 
 def load_workspace(workspace: Path):
@@ -120,28 +131,43 @@ def _depth_range(view: ViewGeometry, points: np.ndarray, seen: np.ndarray) -> tu
     return float(np.percentile(z, 1)) * 0.5, float(np.percentile(z, 99)) * 2.0
 
 
-def plan_views(workspace: Path, config: DenseConfig) -> tuple[list[ViewJob], int]:
-    """The per-view jobs (views with a usable partner) and the number of views in the workspace."""
+def plan_views(
+    workspace: Path, config: DenseConfig, up: np.ndarray | None = None
+) -> tuple[list[ViewJob], list[str]]:
+    """The per-view jobs (views with a usable partner) and the names of the views without one.
+    config.method: "sweep" or "sgbm"; up: the reconstruction's up (model frame), if known."""
     views, points, visible = load_workspace(workspace)
-    partners = choose_neighbours(views, points, visible, config.stereo)
-    jobs = []
+    method = "sgbm" if config.method == "sgbm" else "sweep"
+    if method == "sgbm":
+        settings = config.stereo
+        partners = choose_neighbours(views, points, visible, settings)
+    else:
+        settings = config.sweep
+        partners = choose_sources(views, points, visible, settings)
+    up_t = None if up is None else tuple(float(x) for x in np.asarray(up) / np.linalg.norm(up))
+    jobs, alone = [], []
     for name in sorted(views):
         nbrs = partners.get(name, [])
         if not nbrs:
+            alone.append(name)
             continue
         view = views[name]
-        key = content_key({"stereo": to_dict(config.stereo), "view": name, "neighbours": nbrs})
+        identity = {method: to_dict(settings), "view": name, "neighbours": nbrs}
+        if method == "sweep" and set(settings.families) != {"fronto"}:
+            identity["up"] = up_t
         jobs.append(
             ViewJob(
                 str(workspace),
                 view,
                 tuple(views[n] for n in nbrs),
                 _depth_range(view, points, visible[name]),
-                config.stereo,
-                key,
+                settings,
+                content_key(identity),
+                points[visible[name]] if method == "sweep" else None,
+                up_t,
             )
         )
-    return jobs, len(views)
+    return jobs, alone
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -156,8 +182,16 @@ def compute_view(job: ViewJob) -> tuple[str, np.ndarray, np.ndarray]:
     images = Path(job.workspace) / "images"
     ref_image = _read_rgb(images / job.view.name)
     neighbours = [(v, _read_rgb(images / v.name)) for v in job.neighbours]
-    depth = view_depth(job.view, ref_image, neighbours, job.depth_range, job.config)
-    return job.view.name, depth, depth_normals(depth, job.view.K)
+    if isinstance(job.config, SweepConfig):
+        depth, _ = sweep_depth(
+            job.view, ref_image, neighbours, job.depth_range, job.config, job.points, job.up
+        )
+    else:
+        depth = view_depth(job.view, ref_image, neighbours, job.depth_range, job.config)
+    # a map at a working size smaller than the frame: K scaled to it (as COLMAP's fusion does)
+    h, w = depth.shape
+    K = np.diag([w / job.view.width, h / job.view.height, 1.0]) @ job.view.K
+    return job.view.name, depth, depth_normals(depth, K)
 
 
 def depth_maps(
@@ -167,21 +201,33 @@ def depth_maps(
     workers: int | None = None,
     ray_address: str | None = None,
     progress: bool | None = None,
-) -> tuple[list[str], int, int, int]:
-    """Write every view's depth and normal map; returns (views with maps, total views, computed,
-    reused). Raises TooLittleStereo when too few views have a stereo partner."""
+    up: np.ndarray | None = None,
+) -> tuple[list[str], list[str], int, int]:
+    """Write the depth and normal map of every view that has a stereo partner; returns (views with
+    maps, views without a partner, computed, reused). Raises TooLittleStereo when fewer than two
+    views have one (no parallax: a camera that only turns, or frames too close together)."""
     from tqdm import tqdm
 
     from ..executors import map_jobs
 
     workspace = Path(workspace)
-    jobs, total = plan_views(workspace, config)
-    if len(jobs) < max(2, config.min_stereo_views * total):
+    jobs, alone = plan_views(workspace, config, up)
+    if len(jobs) < 2:
+        total = len(jobs) + len(alone)
+        if config.method == "sgbm":
+            rule = (
+                f"baseline between {config.stereo.min_baseline_ratio:g} and "
+                f"{config.stereo.max_baseline_ratio:g} of the scene depth, at least "
+                f"{config.stereo.min_side_angle_deg:g} degrees off the view direction"
+            )
+        else:
+            rule = (
+                f"triangulation angle {config.sweep.min_triangulation_deg:g}-"
+                f"{config.sweep.max_triangulation_deg:g} degrees over shared points"
+            )
         raise TooLittleStereo(
-            f"only {len(jobs)} of {total} views have a partner for stereo (baseline between "
-            f"{config.stereo.min_baseline_ratio:g} and {config.stereo.max_baseline_ratio:g} of the scene "
-            f"depth, at least {config.stereo.min_side_angle_deg:g} degrees off the view direction): "
-            "the frames are too few or too close together"
+            f"only {len(jobs)} of {total} views have a partner for stereo ({rule}): the frames have "
+            "too little parallax (a camera that only turns, or frames too close together)"
         )
     manifest_path = workspace / MANIFEST
     done: dict[str, str] = {}
@@ -217,7 +263,7 @@ def depth_maps(
     bar.close()
     names = sorted(kept)
     write_fusion_cfg(workspace, names)
-    return names, total, len(todo), len(jobs) - len(todo)
+    return names, alone, len(todo), len(jobs) - len(todo)
 
 
 def fuse(workspace: Path, config: DenseConfig) -> Path:
@@ -299,11 +345,15 @@ def dense_mesh_cpu(
     ray_address: str | None = None,
     progress: bool | None = None,
     reproducible: bool = True,
+    up: np.ndarray | None = None,
 ):
-    """Steps 1-3 of the module docstring -> (trimesh.Trimesh in the model frame, DenseReport)."""
+    """Steps 1-3 of the module docstring -> (trimesh.Trimesh in the model frame, DenseReport).
+    up: the reconstruction's up in the model frame (the sweep's ground and side planes), if known."""
     seconds = {}
     t0 = time.perf_counter()
-    names, total, computed, reused = depth_maps(workspace, config, backend, workers, ray_address, progress)
+    names, alone, computed, reused = depth_maps(
+        workspace, config, backend, workers, ray_address, progress, up
+    )
     seconds["depth"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     fused = fuse(workspace, config)
@@ -320,5 +370,6 @@ def dense_mesh_cpu(
     seconds["mesh"] = time.perf_counter() - t0
     if len(mesh.faces) == 0:
         raise TooLittleStereo("the dense mesh is empty after removing floaters")
-    report = DenseReport(total, computed, reused, len(names), len(xyz), len(mesh.faces), seconds)
+    total = len(names) + len(alone)
+    report = DenseReport(total, computed, reused, len(names), len(xyz), len(mesh.faces), seconds, alone)
     return mesh, report

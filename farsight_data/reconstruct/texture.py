@@ -146,9 +146,11 @@ def face_visibility(
         area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
         if depth_maps is not None and depth_maps[vi] is not None:
             # COLMAP's map grid: map[r, c] is the depth at the image point (c, r) (colmap_io)
+            # (a map at a working size smaller than the frame: K scaled to it, as COLMAP's fusion does)
             dm = depth_maps[vi]
-            mr = np.clip(np.rint(uvf[idx, 1]).astype(np.int64), 0, dm.shape[0] - 1)
-            mc = np.clip(np.rint(uvf[idx, 0]).astype(np.int64), 0, dm.shape[1] - 1)
+            sy, sx = dm.shape[0] / view.height, dm.shape[1] / view.width
+            mr = np.clip(np.rint(uvf[idx, 1] * sy).astype(np.int64), 0, dm.shape[0] - 1)
+            mc = np.clip(np.rint(uvf[idx, 0] * sx).astype(np.int64), 0, dm.shape[1] - 1)
             own = dm[mr, mc]
             confirmed = (own > 0) & (np.abs(own - z[idx]) <= 0.05 * z[idx])
             area = np.where(confirmed, area, 0.01 * area)

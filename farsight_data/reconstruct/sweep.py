@@ -1,0 +1,440 @@
+"""Per-view depth for any camera motion: plane-sweep multi-view stereo on the CPU (numpy + OpenCV).
+
+Forward flight, driving and Earth Studio approaches put the epipole inside the image, where pair
+rectification to rows (stereo.py's SGBM route) degenerates. A plane sweep needs no rectification:
+for a plane of the reference camera, every source image maps into the reference view by one
+homography, whatever the relative motion.
+
+For a reference view and its source views (`choose_sources`):
+
+1. coarse sweep at `coarse_scale` of the working size: fronto-parallel planes z = d of the reference
+   camera, evenly spaced in inverse depth between the near and far depth of its sparse points, so
+   that no source moves a pixel by more than `plane_step_px` from one plane to the next. Each source
+   is warped by H = K_s (R + t n^T / d) K_r^-1 and compared with the reference by windowed ZNCC; a
+   pixel's score at a plane is the mean of its best `best_of` sources (a surface occluded in one
+   source still matches in the others), box-filtered over `aggregate` pixels. The best plane wins.
+2. refinement at the working size: per pixel, `refine_samples` inverse depths spanning one coarse
+   plane step either side of the coarse answer (per-pixel hypotheses: each source is sampled by
+   `cv2.remap` at the pixel's own projection), scored the same way; a parabola through the best
+   score and its neighbours places the depth between samples.
+3. kept where the best score is at least `min_score`, the texture is not flat (`min_texture`) and the
+   answer is not at an end of the range (no minimum inside it).
+
+Depth is z along the optical axis in the model's units, on COLMAP's map grid (colmap_io): map[row,
+col] holds the depth of the ray through the point (col, row) of K, so the reference image is sampled
+half a pixel off its pixel centres. Frames larger than `max_size` are matched at that working size
+and the map is written at the working size (COLMAP's fusion scales K to each map's size).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .stereo import ViewGeometry, texture
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    sources: int = 4
+    """source views per reference view"""
+    best_of: int = 2
+    """a pixel's score at a depth: the mean of its best this-many source ZNCC scores"""
+    min_triangulation_deg: float = 1.0
+    """a source's median triangulation angle with the reference over their shared sparse points
+    must be at least this (below: too little parallax)"""
+    good_triangulation_deg: float = 2.0
+    """the triangulation angle preferred: a source's score (its shared points) falls in proportion
+    below and above it"""
+    max_triangulation_deg: float = 30.0
+    """and at most this (above: the views differ too much to match)"""
+    max_scale_change: float = 1.3
+    """a source's median distance to the shared points at most this many times the reference's,
+    and at least its inverse (forward motion: a frame far behind sees the surface much smaller)"""
+    max_view_angle_deg: float = 60.0
+    """a source's optical axis at most this far from the reference's"""
+    coarse_scale: float = 0.5
+    """the coarse sweep's image scale, relative to the working size"""
+    plane_step_px: float = 1.0
+    """largest image motion of a source from one coarse plane to the next, coarse pixels"""
+    min_planes: int = 32
+    max_planes: int = 192
+    window: int = 5
+    """ZNCC window, pixels (odd), at each scale"""
+    aggregate: int = 5
+    """box filter over the score at each depth, pixels (odd; 1 = none)"""
+    refine_samples: int = 7
+    """per-pixel depth samples of the refinement (odd), over one coarse plane step either side"""
+    min_score: float = 0.3
+    """a pixel's best (aggregated) score must be at least this"""
+    min_texture: float = 1.0
+    """pixels whose mean gradient magnitude over 9x9 is below this (grey levels per pixel) get none"""
+    max_size: int = 1024
+    """working size: frames whose longer side exceeds this are matched (and mapped) at this size"""
+    families: tuple[str, ...] = ("fronto",)
+    """plane families swept (fronto-parallel always; ground and side need the reconstruction's up)"""
+
+    def __post_init__(self):
+        from ..errors import FarsightError
+
+        for name in ("window", "aggregate", "refine_samples"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1 and v % 2 == 1):
+                raise FarsightError(f"sweep {name} must be an odd positive integer (got {v!r})")
+        if not (1 <= self.best_of <= self.sources):
+            raise FarsightError(f"sweep best_of must be between 1 and sources (got {self.best_of})")
+        if not (0.1 <= self.coarse_scale <= 1.0):
+            raise FarsightError(f"sweep coarse_scale must be in [0.1, 1] (got {self.coarse_scale})")
+        if not (2 <= self.min_planes <= self.max_planes):
+            raise FarsightError("sweep planes: need 2 <= min_planes <= max_planes")
+        if not (self.plane_step_px > 0 and np.isfinite(self.plane_step_px)):
+            raise FarsightError(f"sweep plane_step_px must be positive (got {self.plane_step_px})")
+        if not (-1.0 <= self.min_score <= 1.0):
+            raise FarsightError(f"sweep min_score must be in [-1, 1] (got {self.min_score})")
+        if not (isinstance(self.max_size, int) and self.max_size >= 64):
+            raise FarsightError(f"sweep max_size must be an integer of at least 64 (got {self.max_size!r})")
+        if not (0 <= self.min_triangulation_deg < self.max_triangulation_deg <= 90):
+            raise FarsightError("sweep triangulation angles: need 0 <= min < max <= 90 degrees")
+
+
+def working_scale(view: ViewGeometry, max_size: int) -> float:
+    """The factor from a view's frame size to its working size (1 when it fits)."""
+    return min(1.0, max_size / max(view.width, view.height))
+
+
+def working_size(view: ViewGeometry, max_size: int) -> tuple[int, int]:
+    """(width, height) of the view's working size and so of its depth map."""
+    s = working_scale(view, max_size)
+    return max(1, int(round(view.width * s))), max(1, int(round(view.height * s)))
+
+
+def choose_sources(
+    views: dict[str, ViewGeometry],
+    points: np.ndarray,
+    visible: dict[str, np.ndarray],
+    config: SweepConfig,
+) -> dict[str, list[str]]:
+    """For every view, up to `config.sources` source views, any direction of motion: the views
+    sharing the most sparse points at a useful triangulation angle (median over the shared points
+    in [min, max]_triangulation_deg, the score highest at good_triangulation_deg), at a similar distance
+    from them (max_scale_change) and facing roughly the same way. A view with none gets an empty list.
+
+    points: (P, 3) sparse points (model frame); visible: view name -> indices of the points it sees."""
+    out: dict[str, list[str]] = {}
+    names = sorted(views)
+    sets = {n: np.asarray(visible.get(n, np.zeros(0, np.int64)), np.int64) for n in names}
+    cos_view = np.cos(np.radians(config.max_view_angle_deg))
+    for name in names:
+        view = views[name]
+        seen = sets[name]
+        ranked: list[tuple[float, str]] = []
+        for other in names:
+            if other == name:
+                continue
+            ov = views[other]
+            if float(view.axis @ ov.axis) < cos_view:
+                continue
+            shared = np.intersect1d(seen, sets[other], assume_unique=True)
+            if len(shared) < 10:
+                continue
+            a = points[shared] - view.centre
+            b = points[shared] - ov.centre
+            cos = np.einsum("ij,ij->i", a, b) / np.maximum(
+                np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12
+            )
+            angle = float(np.degrees(np.arccos(np.clip(np.median(cos), -1.0, 1.0))))
+            if not config.min_triangulation_deg <= angle <= config.max_triangulation_deg:
+                continue
+            # a source much nearer or farther sees the surface at another scale (forward motion)
+            scale = float(np.median(np.linalg.norm(b, axis=1) / np.maximum(np.linalg.norm(a, axis=1), 1e-12)))
+            if not 1.0 / config.max_scale_change <= scale <= config.max_scale_change:
+                continue
+            good = config.good_triangulation_deg
+            ranked.append((len(shared) * min(angle / good, good / angle), other))
+        ranked.sort(key=lambda t: (-t[0], t[1]))
+        out[name] = [o for _, o in ranked[: config.sources]]
+    return out
+
+
+def _grey(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """float32 grey image resized (area averaging) to size (W, H)."""
+    import cv2
+
+    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    if (g.shape[1], g.shape[0]) != size:
+        g = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
+    return g.astype(np.float32)
+
+
+def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K of an image resized by (sx, sy): continuous coordinates scale exactly (pixel centres at +0.5)."""
+    return np.diag([sx, sy, 1.0]) @ K
+
+
+# array index -> continuous point is +0.5; the map grid point (col, row) is the continuous point
+# (col, row) (COLMAP's convention), so an image is sampled at index (col - 0.5, row - 0.5)
+_HALF = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+
+
+class _Zncc:
+    """Windowed ZNCC of a reference image against images sampled on its grid. Samples from outside
+    the source are -1 in the image (OpenCV's box filter runs sums along rows, so one NaN would spoil
+    the rest of the row): a pixel whose own sample is outside scores -1."""
+
+    def __init__(self, ref: np.ndarray, window: int):
+        import cv2
+
+        self.cv2 = cv2
+        self.k = (window, window)
+        self.ref = ref
+        self.mean = cv2.blur(ref, self.k)
+        var = cv2.blur(ref * ref, self.k) - self.mean * self.mean
+        self.std = np.sqrt(np.maximum(var, 1e-6)).astype(np.float32)
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        blur = self.cv2.blur
+        outside = img < 0
+        img = np.maximum(img, 0.0)
+        m = blur(img, self.k)
+        var = blur(img * img, self.k)
+        var -= m * m
+        cov = blur(img * self.ref, self.k)
+        cov -= m * self.mean
+        np.maximum(var, 1e-6, out=var)
+        np.sqrt(var, out=var)
+        var *= self.std
+        cov /= var
+        cov[outside] = -1.0
+        return cov
+
+
+def _best_of(scores: list[np.ndarray], k: int) -> np.ndarray:
+    """Per pixel, the mean of the k largest of the arrays (a running top-k by min/max: a sort or
+    np.partition of the stack costs more than the matching)."""
+    top = [np.full_like(scores[0], -np.inf) for _ in range(k)]
+    for s in scores:
+        for i in range(k):
+            hi = np.maximum(top[i], s)
+            s = np.minimum(top[i], s)
+            top[i] = hi
+    out = top[0]
+    for t in top[1:]:
+        out = out + t
+    return out / np.float32(k) if k > 1 else out
+
+
+def _relative(ref: ViewGeometry, src: ViewGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t): x_src = R x_ref + t for camera-frame points."""
+    R = src.R @ ref.R.T
+    t = src.R @ (ref.centre - src.centre)
+    return R, t
+
+
+def _plane_families(
+    ref: ViewGeometry, points_cam: np.ndarray, up: np.ndarray | None, depth_range, config: SweepConfig
+) -> list[tuple[str, np.ndarray, float, float]]:
+    """(name, unit normal n in the reference camera frame, sigma_lo, sigma_hi) of each plane family
+    to sweep: planes n.X = 1 / sigma (X in the camera frame), so a pixel with ray r (z = 1) has
+    inverse depth rho = sigma (n . r) on the plane sigma. fronto: n = the optical axis, sigma the
+    inverse depth itself; ground: n = down (the reconstruction's up, turned into the camera),
+    sigma = 1 / height of the plane under the camera; side: n = the camera's x axis made level
+    (facades along a street seen from it), sigma of either sign (both sides of the street)."""
+    near, far = depth_range
+    out = [("fronto", np.array([0.0, 0.0, 1.0]), 1.0 / far, 1.0 / near)]
+    if up is None or len(points_cam) < 10:
+        return out
+    up_cam = ref.R @ (np.asarray(up, np.float64) / np.linalg.norm(up))
+    if "ground" in config.families:
+        n = -up_cam
+        delta = points_cam @ n
+        below = delta[delta > 0]
+        if len(below) >= 10:
+            lo, hi = np.percentile(below, [1, 99])
+            out.append(("ground", n, 1.0 / (hi * 1.5), 1.0 / max(lo * 0.5, 1e-9)))
+    if "side" in config.families:
+        x = ref.R[0] - (ref.R[0] @ up) * np.asarray(up) / (np.linalg.norm(up) ** 2)
+        if np.linalg.norm(x) > 0.5:
+            n = ref.R @ (x / np.linalg.norm(x))
+            delta = points_cam @ n
+            reach = []
+            for side in (delta[delta > 0], -delta[delta < 0]):
+                reach.append(1.0 / max(np.percentile(side, 5) * 0.5, 1e-9) if len(side) >= 10 else 0.0)
+            if max(reach) > 0:
+                out.append(("side", n, -reach[1], reach[0]))
+    return [f for f in out if f[0] == "fronto" or f[0] in config.families]
+
+
+def _sigmas(
+    n: np.ndarray,
+    lo: float,
+    hi: float,
+    rel: list[tuple[np.ndarray, np.ndarray]],
+    Kr: np.ndarray,
+    Ks: list[np.ndarray],
+    size: tuple[int, int],
+    near: float,
+    config: SweepConfig,
+) -> np.ndarray:
+    """The family's planes, evenly spaced in sigma from lo to hi so that no source pixel moves by
+    more than plane_step_px from one plane to the next (checked on a 5x5 grid of pixels)."""
+    w, h = size
+    gu, gv = np.meshgrid(np.linspace(0, w, 5), np.linspace(0, h, 5))
+    rays = np.column_stack([gu.ravel(), gv.ravel(), np.ones(gu.size)]) @ np.linalg.inv(Kr).T
+    nr = rays @ n
+    motion = 0.0
+    for (R, t), Ks_ in zip(rel, Ks, strict=True):
+        a = rays @ R.T @ Ks_.T
+        b = Ks_ @ t
+        for sigma in (lo, hi):
+            rho = sigma * nr
+            p = a + rho[:, None] * b
+            z = p[:, 2:3]
+            ok = (z[:, 0] > 1e-9) & (rho > 0) & (rho <= 1.0 / near)
+            if not ok.any():
+                continue
+            # source pixel motion per unit rho: d(p_xy / z)/d rho = (b_xy z - p_xy b_z) / z^2
+            d = (b[:2] * z - p[:, :2] * b[2]) / (z * z)
+            motion = max(motion, float((np.linalg.norm(d, axis=1) * np.abs(nr))[ok].max()))
+    count = int(np.ceil(motion * (hi - lo) / config.plane_step_px)) + 1
+    return np.linspace(lo, hi, int(np.clip(count, config.min_planes, config.max_planes)))
+
+
+def sweep_depth(
+    ref: ViewGeometry,
+    ref_image: np.ndarray,
+    sources: list[tuple[ViewGeometry, np.ndarray]],
+    depth_range: tuple[float, float],
+    config: SweepConfig,
+    points: np.ndarray | None = None,
+    up: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(depth (h, w) float32 at the working size, model units, 0 = none; score (h, w) float32).
+
+    depth_range: (near, far) scene depth of `ref` (its sparse points'); images (H, W[, 3]) uint8;
+    points: (P, 3) the sparse points `ref` sees (model frame) and up: (3,) the reconstruction's up
+    (model frame), which place the ground and side plane families (fronto only without them)."""
+    import cv2
+
+    W, H = working_size(ref, config.max_size)
+    if not sources:
+        return np.zeros((H, W), np.float32), np.zeros((H, W), np.float32)
+    best_of = min(config.best_of, len(sources))
+    near, far = depth_range
+    cw, ch = max(8, int(round(W * config.coarse_scale))), max(8, int(round(H * config.coarse_scale)))
+    rel = [_relative(ref, v) for v, _ in sources]
+    agg = (config.aggregate, config.aggregate)
+
+    def level(width: int, height: int):
+        """K of the reference and of each source, the sources' grey images and the reference's
+        sampled on the map grid, at a scale of the reference's width."""
+        s = width / ref.width
+        Ks, imgs = [], []
+        for v, im in sources:
+            sw, sh = max(1, int(round(v.width * s))), max(1, int(round(v.height * s)))
+            Ks.append(_scaled_K(v.K, sw / v.width, sh / v.height))
+            imgs.append(_grey(im, (sw, sh)))
+        on_grid = cv2.warpAffine(
+            _grey(ref_image, (width, height)),
+            _HALF[:2],
+            (width, height),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        return _scaled_K(ref.K, width / ref.width, height / ref.height), Ks, imgs, on_grid
+
+    def score(warped: list[np.ndarray], zncc: _Zncc) -> np.ndarray:
+        s = _best_of([zncc(w) for w in warped], best_of)
+        return cv2.blur(s, agg) if config.aggregate > 1 else s
+
+    # 1. coarse sweeps, one per plane family; per pixel the best plane of the best family
+    Kr, Ks, imgs, ref_grid = level(cw, ch)
+    zncc = _Zncc(ref_grid, config.window)
+    Kr_inv = np.linalg.inv(Kr)
+    u, v = np.meshgrid(np.arange(cw, dtype=np.float64), np.arange(ch, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ Kr_inv.T
+    points_cam = np.zeros((0, 3)) if points is None else (points - ref.centre) @ ref.R.T
+    best = np.full((ch, cw), -np.inf, np.float32)
+    rho0 = np.zeros((ch, cw), np.float32)
+    drho0 = np.zeros((ch, cw), np.float32)
+    for _name, n, lo, hi in _plane_families(ref, points_cam, up, depth_range, config):
+        sigmas = _sigmas(n, lo, hi, rel, Kr, Ks, (cw, ch), near, config)
+        fam_best = np.full((ch, cw), -np.inf, np.float32)
+        fam_k = np.zeros((ch, cw), np.int32)
+        for k, sigma in enumerate(sigmas):
+            warped = [
+                cv2.warpPerspective(
+                    img,
+                    _HALF @ Ks_ @ (R + sigma * np.outer(t, n)) @ Kr_inv,
+                    (cw, ch),
+                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                    borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=-1.0,
+                )
+                for (R, t), Ks_, img in zip(rel, Ks, imgs, strict=True)
+            ]
+            s = score(warped, zncc)
+            better = s > fam_best
+            fam_best[better] = s[better]
+            fam_k[better] = k
+        nr = (rays @ n).astype(np.float32)
+        fam_rho = sigmas[fam_k].astype(np.float32) * nr
+        # a best plane at either end of the family's range is no minimum inside it
+        inside = (fam_k > 0) & (fam_k < len(sigmas) - 1) & (fam_rho >= 1.0 / far) & (fam_rho <= 1.0 / near)
+        take = inside & (fam_best > best)
+        best[take] = fam_best[take]
+        rho0[take] = fam_rho[take]
+        drho0[take] = (abs(sigmas[1] - sigmas[0]) * np.abs(nr))[take]
+    # up to the working size (nearest: no value between two surfaces)
+    ok0 = cv2.resize((drho0 > 0).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+    rho0 = cv2.resize(rho0, (W, H), interpolation=cv2.INTER_NEAREST)
+    drho0 = cv2.resize(drho0, (W, H), interpolation=cv2.INTER_NEAREST)
+
+    # 2. refinement at the working size: per-pixel hypotheses around the coarse answer
+    Kr, Ks, imgs, ref_grid = level(W, H)
+    zncc = _Zncc(ref_grid, config.window)
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(Kr).T
+    proj = []
+    for (R, t), Ks_ in zip(rel, Ks, strict=True):
+        a = (rays @ (Ks_ @ R).T).astype(np.float32)
+        b = (Ks_ @ t).astype(np.float32)
+        proj.append((np.ascontiguousarray(a[..., 0]), np.ascontiguousarray(a[..., 1]), a[..., 2].copy(), b))
+    offsets = np.linspace(-1.0, 1.0, config.refine_samples).astype(np.float32)
+    m = len(offsets)
+    samples = np.empty((m, H, W), np.float32)
+    for j, off in enumerate(offsets):
+        rho = rho0 + off * drho0
+        warped = []
+        for (ax, ay, az, b), img in zip(proj, imgs, strict=True):
+            z = az + rho * b[2]
+            behind = z <= 1e-6
+            mx = (ax + rho * b[0]) / z - 0.5
+            mx[behind] = -1e4  # behind the source camera: outside
+            warped.append(
+                cv2.remap(
+                    img,
+                    mx,
+                    (ay + rho * b[1]) / z - 0.5,
+                    interpolation=cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=-1.0,
+                )
+            )
+        samples[j] = score(warped, zncc)
+    j = np.argmax(samples, axis=0)
+    jj = np.clip(j, 1, m - 2)
+    rows, cols = np.indices((H, W))
+    s0, s1, s2 = samples[jj - 1, rows, cols], samples[jj, rows, cols], samples[jj + 1, rows, cols]
+    denom = s0 - 2 * s1 + s2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(denom < 0, 0.5 * (s0 - s2) / denom, 0.0)
+    pos = jj + np.clip(delta, -0.5, 0.5)
+    rho = rho0 + (pos / (m - 1) * 2.0 - 1.0).astype(np.float32) * drho0
+    best_score = samples[j, rows, cols]
+    image = ref_image if (W, H) == (ref.width, ref.height) else cv2.resize(ref_image, (W, H), interpolation=cv2.INTER_AREA)
+    keep = ok0 & (best_score >= config.min_score) & (rho > 0) & (texture(image) >= config.min_texture)
+    with np.errstate(divide="ignore"):
+        depth = np.where(keep, 1.0 / rho, 0.0).astype(np.float32)
+    depth[(depth < near) | (depth > far)] = 0.0
+    return depth, best_score.astype(np.float32)
