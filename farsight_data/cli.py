@@ -471,6 +471,13 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option("--focal-px", type=float, help="Known focal length in pixels (fixed); default: estimated.")
 @click.option(
+    "--fov-deg",
+    type=float,
+    help="Known horizontal field of view in degrees, instead of --focal-px (a drone's or phone's "
+    "spec sheet gives it). Straight forward footage leaves the focal length weakly determined: "
+    "give one of the two when you know it.",
+)
+@click.option(
     "--up",
     type=click.Choice(["auto", "image-axes", "cameras", "ground"]),
     help="How the reconstruction's up direction is found.",
@@ -491,6 +498,13 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     help="Mesh from dense stereo (auto: PatchMatch with CUDA, else the plane sweep on the CPU, "
     "which takes any camera motion; sgbm: rectified pairs, sideways motion only) or from the "
     "sparse points only.",
+)
+@click.option(
+    "--stereo-size",
+    type=int,
+    help="Working size of dense stereo, the longer side in pixels (at most the frames'); default: "
+    "the frames' own, capped at 1024 (Earth Studio's 1920x1080 is matched at 1024x576). The "
+    "source-frame samples keep the frames' resolution.",
 )
 @click.option(
     "--texture",
@@ -537,9 +551,11 @@ def build_city(
     max_image_size,
     reproducible,
     focal_px,
+    fov_deg,
     up,
     labels,
     dense_method,
+    stereo_size,
     texture_method,
     workers,
     backend,
@@ -555,6 +571,7 @@ def build_city(
     from .reconstruct.dense import DenseConfig
     from .reconstruct.frames import FramesConfig
     from .reconstruct.sfm import SfmConfig
+    from .reconstruct.sweep import SweepConfig
     from .reconstruct.texture import TextureConfig
 
     if workers is not None and workers < 1:
@@ -595,6 +612,7 @@ def build_city(
             mapper=mapper,
             max_image_size=max_image_size,
             focal_px=focal_px,
+            fov_deg=fov_deg,
             seed=seed,
             reproducible=reproducible,
         ),
@@ -602,7 +620,7 @@ def build_city(
         up=up,
         labels=labels,
         labels_file=labels_file,
-        dense=DenseConfig(method=dense_method),
+        dense=DenseConfig(method=dense_method, sweep=SweepConfig(max_size=stereo_size)),
         texture=TextureConfig(method=texture_method),
     )
     execution = BuildExecution(backend=backend, workers=workers, ray_address=ray_address)

@@ -158,8 +158,8 @@ def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
     target = workspace / DEPTH_DIR / map_name(name)
     by_two = {p.name: p.read_bytes() for p in (workspace / DEPTH_DIR).glob("*.bin")}
     target.unlink()
-    names, total, computed, reused = depth_maps(workspace, DenseConfig(), workers=1, progress=False)
-    assert (computed, reused) == (1, N_FRAMES - 1)  # a rerun recomputes only the missing view
+    maps = depth_maps(workspace, DenseConfig(), workers=1, progress=False)
+    assert (maps.computed, maps.reused) == (1, N_FRAMES - 1)  # a rerun recomputes only the missing view
     # one process gives the bytes that two worker processes gave
     assert target.read_bytes() == by_two[target.name]
     # and so do Ray tasks (a local 2-CPU cluster)
@@ -170,10 +170,10 @@ def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
         path.unlink()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        _, _, computed, _ = depth_maps(workspace, DenseConfig(), backend="ray", progress=False)
+        maps = depth_maps(workspace, DenseConfig(), backend="ray", progress=False)
     finally:
         ray.shutdown()
-    assert computed == 2
+    assert maps.computed == 2
     assert all(p.read_bytes() == by_two[p.name] for p in others)
     # build-city rerun: every stage reused
     seeds = root / "seeds.toml"

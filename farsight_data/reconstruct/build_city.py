@@ -200,6 +200,13 @@ def build_city(
         lines.append(
             f"frames: {len(frame_set.frames)} ({frame_set.source}, {frame_set.size[0]}x{frame_set.size[1]})"
         )
+        requested = config.dense.sweep.max_size
+        if mesh is None and config.dense.method != "sparse" and requested is not None:
+            if requested > max(frame_set.size):
+                raise FarsightError(
+                    f"stereo working size {requested} px is larger than the frames "
+                    f"({frame_set.size[0]}x{frame_set.size[1]}): give at most {max(frame_set.size)}"
+                )
         names = set(frame_set.names)
         for s in seeds.seeds.values() if seeds is not None else ():
             needed = [s.frame] if s.frame else [p.frame for p in s.pixels] if s.pixels else []
@@ -258,6 +265,8 @@ def build_city(
         sfm_report = read_json(sfm_dir / "manifest.json", "sfm manifest")
         sfm_key = key
         views, rec = load_views(sfm_dir / "sparse")
+        if export is None and not config.sfm.known_focal:
+            lines += _focal_warning(rec, views)
         wants_dense = mesh is None and config.dense.method != "sparse"
         if (config.export_undistorted or wants_dense) and not (sfm_dir / "undistorted").exists():
             _export_undistorted(sfm_dir, frame_set.image_dir)
@@ -295,7 +304,14 @@ def build_city(
         # the reconstruction's up, from the alignment: the sweep's ground and side plane families
         up_model = np.linalg.inv(similarity.matrix[:3, :3]) @ np.array([0.0, 0.0, 1.0])
         model_mesh, mesh_source, shading = _reconstructed_mesh(
-            out_dir, rec, sfm_key, config, execution, lines, up_model / np.linalg.norm(up_model)
+            out_dir,
+            rec,
+            sfm_key,
+            config,
+            execution,
+            lines,
+            up_model / np.linalg.norm(up_model),
+            report.scale_m_per_unit,
         )
     else:
         raise FarsightError("no mesh: give --mesh, or --video/--images to reconstruct one")
@@ -437,7 +453,7 @@ def _earth_studio_seeds(export, seeds: SeedsFile | None, located, probe, origin:
     return out, trajectories
 
 
-def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_model):
+def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_model, scale_m_per_unit):
     """(mesh in the model frame, description, shading) from the reconstruction: dense and textured
     when the frames allow stereo, else the sparse Poisson mesh. Reused when its key is unchanged."""
     import trimesh
@@ -452,10 +468,19 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
     if method == "auto":
         method = "patchmatch" if _has_cuda() else "sweep"
     elif method == "patchmatch" and not _has_cuda():
-        raise FarsightError("dense method patchmatch needs pycolmap built with CUDA (this one has none); use sweep")
-    identity = {"sfm": sfm_key, "dense": to_dict(config.dense), "texture": to_dict(config.texture), "method": method}
+        raise FarsightError(
+            "dense method patchmatch needs pycolmap built with CUDA (this one has none); use sweep"
+        )
+    identity = {
+        "sfm": sfm_key,
+        "dense": to_dict(config.dense),
+        "texture": to_dict(config.texture),
+        "method": method,
+    }
     if method == "sweep" and set(config.dense.sweep.families) != {"fronto"}:
         identity["up"] = [round(float(x), 9) for x in up_model]
+    if method in ("sweep", "sgbm"):  # the far cut is in metres
+        identity["scale_m_per_unit"] = round(float(scale_m_per_unit), 9)
     key = content_key(identity)
     cached = work / "reconstructed.glb"
     if _stage_done(work / "stage.json", key) and cached.exists():
@@ -477,6 +502,7 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
                 execution.progress,
                 config.sfm.reproducible,
                 up_model,
+                scale_m_per_unit,
             )
             s = report.seconds
             lines.append(
@@ -485,6 +511,13 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
                 f"{report.faces} faces (depth {s['depth']:.1f} s, fusion {s['fusion']:.1f} s, "
                 f"mesh {s['mesh']:.1f} s)"
             )
+            if report.reach:
+                reach = np.array(list(report.reach.values())) * scale_m_per_unit
+                lines.append(
+                    f"  depth maps good to 5% at one pixel of parallax out to {np.median(reach):.0f} m "
+                    f"(median over views; {reach.min():.0f}-{reach.max():.0f} m); "
+                    f"{report.beyond_range} fused points beyond {config.dense.max_range_m:g} m dropped"
+                )
             if report.without_partner:
                 shown = ", ".join(report.without_partner[:8])
                 more = len(report.without_partner) - 8
@@ -554,6 +587,24 @@ def _export_undistorted(sfm_dir: Path, image_dir: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     pycolmap.undistort_images(tmp, sfm_dir / "sparse", image_dir)
     tmp.rename(sfm_dir / "undistorted")
+
+
+def _focal_warning(rec, views) -> list[str]:
+    """A warning when the cameras all face one way (their x-axes parallel): straight forward
+    motion leaves the focal length weakly determined (a rendered drone flight self-calibrated to
+    696 px for a true 420), so the estimate is named with the options that fix it."""
+    rotations = np.array([v.world_to_cam[:, :3] for v in views.values()])
+    _, spread = up_from_image_axes(rotations)
+    if spread >= IMAGE_AXES_MIN_SPREAD or not rec.cameras:
+        return []
+    cam = next(iter(rec.cameras.values()))
+    focal = float(cam.focal_length) if hasattr(cam, "focal_length") else float(cam.params[0])
+    fov = float(np.degrees(2 * np.arctan(cam.width / 2 / focal)))
+    return [
+        f"  warning: the cameras face one way on a straight path, which leaves the focal length weakly "
+        f"determined: estimated {focal:.1f} px ({fov:.1f} degrees horizontal field of view); give "
+        "--focal-px or --fov-deg if you know it"
+    ]
 
 
 def _up(rec, views, mode: str) -> tuple[np.ndarray, str]:

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..config import to_dict
 from ..errors import FarsightError
-from ..fileio import content_key, read_json, write_json_atomic
+from ..fileio import atomic_path, content_key, read_json, write_json_atomic
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
 from .stereo import StereoConfig, ViewGeometry, choose_neighbours, depth_normals, view_depth
 from .sweep import SweepConfig, choose_sources, sweep_depth
@@ -64,6 +64,10 @@ class DenseConfig:
     """faces farther than this many local point spacings from every fused point are removed"""
     min_component_faces: int = 200
     """connected pieces with fewer faces are removed (floaters)"""
+    max_range_m: float = 1100.0
+    """fused points farther than this from every camera are dropped before meshing: past the
+    1000 m the renders reach, the horizon (Earth Studio frames see 5 km and more) only turns into
+    floaters and walls that Poisson closes around the city"""
 
 
 @dataclass
@@ -77,6 +81,25 @@ class DenseReport:
     seconds: dict[str, float]
     without_partner: list[str] = field(default_factory=list)
     """views that got no depth map (no source view at a usable angle and distance)"""
+    reach: dict[str, float] = field(default_factory=dict)
+    """per view with a map: the depth (model units) at which one pixel of parallax over its widest
+    source baseline is 5% of the depth, 0.05 f b: how far its depth is good to 5% at pixel
+    precision (sub-pixel refinement reaches further, texture permitting)"""
+    beyond_range: int = 0
+    """fused points dropped beyond max_range_m"""
+
+
+@dataclass
+class DepthMaps:
+    """What depth_maps wrote."""
+
+    names: list[str]
+    """views with a depth map"""
+    without_partner: list[str]
+    computed: int
+    reused: int
+    reach: dict[str, float]
+    """per view with a map: DenseReport.reach"""
 
 
 class TooLittleStereo(FarsightError):
@@ -202,10 +225,10 @@ def depth_maps(
     ray_address: str | None = None,
     progress: bool | None = None,
     up: np.ndarray | None = None,
-) -> tuple[list[str], list[str], int, int]:
-    """Write the depth and normal map of every view that has a stereo partner; returns (views with
-    maps, views without a partner, computed, reused). Raises TooLittleStereo when fewer than two
-    views have one (no parallax: a camera that only turns, or frames too close together)."""
+) -> DepthMaps:
+    """Write the depth and normal map of every view that has a stereo partner. Raises
+    TooLittleStereo when fewer than two views have one (no parallax: a camera that only turns, or
+    frames too close together)."""
     from tqdm import tqdm
 
     from ..executors import map_jobs
@@ -263,7 +286,8 @@ def depth_maps(
     bar.close()
     names = sorted(kept)
     write_fusion_cfg(workspace, names)
-    return names, alone, len(todo), len(jobs) - len(todo)
+    reach = {j.view.name: _reach(j.view, list(j.neighbours)) for j in jobs}
+    return DepthMaps(names, alone, len(todo), len(jobs) - len(todo), reach)
 
 
 def fuse(workspace: Path, config: DenseConfig) -> Path:
@@ -284,6 +308,45 @@ def fuse(workspace: Path, config: DenseConfig) -> Path:
         raise FarsightError("stereo fusion wrote no points")
     tmp.replace(out)
     return out
+
+
+def _reach(view: ViewGeometry, sources: list[ViewGeometry]) -> float:
+    """0.05 f b: the depth (model units) where one pixel of parallax over the widest baseline b is
+    5% of the depth."""
+    if not sources:
+        return 0.0
+    b = max(float(np.linalg.norm(s.centre - view.centre)) for s in sources)
+    return 0.05 * float(view.K[0, 0]) * b
+
+
+def drop_far_points(ply: Path, centres: np.ndarray, max_range: float) -> int:
+    """Rewrite a binary PLY point cloud (stereo fusion's) without the points farther than
+    `max_range` (model units) from every camera centre; returns how many were dropped."""
+    from scipy.spatial import cKDTree
+
+    data = Path(ply).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise FarsightError(f"{ply}: not a binary little-endian PLY")
+    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "uint8": "u1", "int": "<i4", "uint": "<u4"}
+    fields, count = [], 0
+    for line in header:
+        words = line.split()
+        if words[:2] == ["element", "vertex"]:
+            count = int(words[2])
+        elif words[:1] == ["property"] and len(words) == 3:
+            fields.append((words[2], types[words[1]]))
+    points = np.frombuffer(data, np.dtype(fields), count=count, offset=end)
+    xyz = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64)
+    near = cKDTree(centres).query(xyz, k=1)[0] <= max_range
+    dropped = int((~near).sum())
+    if dropped:
+        kept = points[near]
+        lines = [f"element vertex {len(kept)}" if ln.startswith("element vertex") else ln for ln in header]
+        with atomic_path(Path(ply)) as tmp:
+            tmp.write_bytes(("\n".join(lines) + "\n").encode("ascii") + kept.tobytes())
+    return dropped
 
 
 def fused_points(path: Path) -> np.ndarray:
@@ -346,17 +409,22 @@ def dense_mesh_cpu(
     progress: bool | None = None,
     reproducible: bool = True,
     up: np.ndarray | None = None,
+    scale_m_per_unit: float | None = None,
 ):
     """Steps 1-3 of the module docstring -> (trimesh.Trimesh in the model frame, DenseReport).
-    up: the reconstruction's up in the model frame (the sweep's ground and side planes), if known."""
+    up: the reconstruction's up in the model frame (the sweep's ground and side planes), if known;
+    scale_m_per_unit: the alignment's scale, for max_range_m (no cut without it)."""
     seconds = {}
     t0 = time.perf_counter()
-    names, alone, computed, reused = depth_maps(
-        workspace, config, backend, workers, ray_address, progress, up
-    )
+    maps = depth_maps(workspace, config, backend, workers, ray_address, progress, up)
     seconds["depth"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     fused = fuse(workspace, config)
+    views = load_workspace(workspace)[0]
+    beyond = 0
+    if scale_m_per_unit is not None:
+        centres = np.array([views[n].centre for n in maps.names])
+        beyond = drop_far_points(fused, centres, config.max_range_m / scale_m_per_unit)
     xyz = fused_points(fused)
     seconds["fusion"] = time.perf_counter() - t0
     if len(xyz) < 100:
@@ -370,6 +438,16 @@ def dense_mesh_cpu(
     seconds["mesh"] = time.perf_counter() - t0
     if len(mesh.faces) == 0:
         raise TooLittleStereo("the dense mesh is empty after removing floaters")
-    total = len(names) + len(alone)
-    report = DenseReport(total, computed, reused, len(names), len(xyz), len(mesh.faces), seconds, alone)
+    report = DenseReport(
+        len(maps.names) + len(maps.without_partner),
+        maps.computed,
+        maps.reused,
+        len(maps.names),
+        len(xyz),
+        len(mesh.faces),
+        seconds,
+        maps.without_partner,
+        maps.reach,
+        beyond,
+    )
     return mesh, report

@@ -44,6 +44,9 @@ class SfmConfig:
     focal_px: float | None = None
     """known focal length in pixels (a rendered or calibrated video): a pinhole camera with this focal
     and the principal point at the image centre, kept fixed; None: estimated (SIMPLE_RADIAL)"""
+    fov_deg: float | None = None
+    """known horizontal field of view in degrees, instead of focal_px: the focal length follows from
+    the frames' width, (width / 2) / tan(fov / 2)"""
     mapper_tries: int = 3
     """the mapper is rerun with the next seeds while fewer than 90% of the frames register"""
     seed: int = 0
@@ -57,6 +60,24 @@ class SfmConfig:
     seeds from the clock) and the matcher runs on one thread (on several its RANSAC draws land on
     other pairs from run to run; about 5% of the SfM time), so two runs differ only by that float
     noise in the solves"""
+
+    def __post_init__(self) -> None:
+        if self.focal_px is not None and self.fov_deg is not None:
+            raise FarsightError("give the focal length (focal_px) or the field of view (fov_deg), not both")
+        if self.focal_px is not None and not (np.isfinite(self.focal_px) and self.focal_px > 0):
+            raise FarsightError(f"focal length must be a positive number of pixels (got {self.focal_px})")
+        if self.fov_deg is not None and not (np.isfinite(self.fov_deg) and 1.0 <= self.fov_deg <= 179.0):
+            raise FarsightError(f"field of view must be between 1 and 179 degrees (got {self.fov_deg})")
+
+    @property
+    def known_focal(self) -> bool:
+        return self.focal_px is not None or self.fov_deg is not None
+
+    def focal(self, width: int) -> float | None:
+        """The known focal length in pixels for frames `width` pixels wide, or None."""
+        if self.fov_deg is not None:
+            return float(width / 2.0 / np.tan(np.radians(self.fov_deg) / 2.0))
+        return self.focal_px
 
 
 MAPPER_THREADS = 1
@@ -136,11 +157,11 @@ def run_sfm(
     seconds: dict[str, float] = {}
     with atomic_dir(Path(out_dir), overwrite=True) as tmp:
         db, extraction, reader = _database(pycolmap, tmp, config)
-        if config.focal_px is not None:
+        if config.known_focal:
             if image_size is None:
                 raise FarsightError("a known focal length needs the image size")
             reader.camera_model = "SIMPLE_PINHOLE"
-            reader.camera_params = f"{config.focal_px},{image_size[0] / 2},{image_size[1] / 2}"
+            reader.camera_params = f"{config.focal(image_size[0])},{image_size[0] / 2},{image_size[1] / 2}"
         _features_and_matches(
             pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds
         )
@@ -354,7 +375,7 @@ def _map(pycolmap, mapper: str, db: Path, image_dir: Path, models: Path, config:
         options.random_seed = seed
         if config.reproducible:
             options.num_threads = MAPPER_THREADS
-        if config.focal_px is not None:
+        if config.known_focal:
             ba = options.mapper.bundle_adjustment
             ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
         return pycolmap.global_mapping(db, image_dir, models, options)
@@ -362,7 +383,7 @@ def _map(pycolmap, mapper: str, db: Path, image_dir: Path, models: Path, config:
     options.random_seed = seed
     if config.reproducible:
         options.num_threads = MAPPER_THREADS
-    if config.focal_px is not None:
+    if config.known_focal:
         options.ba_refine_focal_length = options.ba_refine_principal_point = (
             options.ba_refine_extra_params
         ) = False

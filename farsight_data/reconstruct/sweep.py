@@ -70,8 +70,9 @@ class SweepConfig:
     """a pixel's best (aggregated) score must be at least this"""
     min_texture: float = 1.0
     """pixels whose mean gradient magnitude over 9x9 is below this (grey levels per pixel) get none"""
-    max_size: int = 1024
-    """working size: frames whose longer side exceeds this are matched (and mapped) at this size"""
+    max_size: int | None = None
+    """working size, the longer side in pixels: frames are matched and mapped at this size (it may
+    not exceed the frames'); None: the frames' own size, capped at WORKING_SIZE"""
     families: tuple[str, ...] = ("fronto",)
     """plane families swept (fronto-parallel always; ground and side need the reconstruction's up)"""
 
@@ -92,18 +93,25 @@ class SweepConfig:
             raise FarsightError(f"sweep plane_step_px must be positive (got {self.plane_step_px})")
         if not (-1.0 <= self.min_score <= 1.0):
             raise FarsightError(f"sweep min_score must be in [-1, 1] (got {self.min_score})")
-        if not (isinstance(self.max_size, int) and self.max_size >= 64):
-            raise FarsightError(f"sweep max_size must be an integer of at least 64 (got {self.max_size!r})")
+        if self.max_size is not None and not (isinstance(self.max_size, int) and self.max_size >= 64):
+            raise FarsightError(
+                f"stereo working size must be an integer of at least 64 px (got {self.max_size!r})"
+            )
         if not (0 <= self.min_triangulation_deg < self.max_triangulation_deg <= 90):
             raise FarsightError("sweep triangulation angles: need 0 <= min < max <= 90 degrees")
 
 
-def working_scale(view: ViewGeometry, max_size: int) -> float:
+WORKING_SIZE = 1024
+"""the default working size (longer side, pixels): Earth Studio's 1920x1080 frames are matched at
+1024x576, 4K drone video at 1024x576; 640x480 frames at their own size"""
+
+
+def working_scale(view: ViewGeometry, max_size: int | None) -> float:
     """The factor from a view's frame size to its working size (1 when it fits)."""
-    return min(1.0, max_size / max(view.width, view.height))
+    return min(1.0, (max_size or WORKING_SIZE) / max(view.width, view.height))
 
 
-def working_size(view: ViewGeometry, max_size: int) -> tuple[int, int]:
+def working_size(view: ViewGeometry, max_size: int | None) -> tuple[int, int]:
     """(width, height) of the view's working size and so of its depth map."""
     s = working_scale(view, max_size)
     return max(1, int(round(view.width * s))), max(1, int(round(view.height * s)))
@@ -385,18 +393,43 @@ def sweep_depth(
         best[take] = fam_best[take]
         rho0[take] = fam_rho[take]
         drho0[take] = (abs(sigmas[1] - sigmas[0]) * np.abs(nr))[take]
-    # up to the working size (nearest: no value between two surfaces)
-    ok0 = cv2.resize((drho0 > 0).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
-    rho0 = cv2.resize(rho0, (W, H), interpolation=cv2.INTER_NEAREST)
-    drho0 = cv2.resize(drho0, (W, H), interpolation=cv2.INTER_NEAREST)
+    # 2. refinement up the pyramid (each level twice the last, the working size last): per-pixel
+    # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
+    ok0 = drho0 > 0
+    size = (cw, ch)
+    while size != (W, H):
+        size = (W, H) if size[0] * 2 >= W else (size[0] * 2, int(round(size[1] * 2)))
+        ok0 = cv2.resize(ok0.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+        rho0 = cv2.resize(rho0, size, interpolation=cv2.INTER_NEAREST)
+        drho0 = cv2.resize(drho0, size, interpolation=cv2.INTER_NEAREST)
+        rho0, best_score, drho0 = _refine(level(*size), rel, rho0, drho0, score, config)
+    image = (
+        ref_image
+        if (W, H) == (ref.width, ref.height)
+        else cv2.resize(ref_image, (W, H), interpolation=cv2.INTER_AREA)
+    )
+    keep = ok0 & (best_score >= config.min_score) & (rho0 > 0) & (texture(image) >= config.min_texture)
+    with np.errstate(divide="ignore"):
+        depth = np.where(keep, 1.0 / rho0, 0.0).astype(np.float32)
+    depth[(depth < near) | (depth > far)] = 0.0
+    return depth, best_score.astype(np.float32)
 
-    # 2. refinement at the working size: per-pixel hypotheses around the coarse answer
-    Kr, Ks, imgs, ref_grid = level(W, H)
+
+def _refine(level, rel, rho0, drho0, score, config: SweepConfig):
+    """One refinement level: `refine_samples` inverse depths per pixel over rho0 +- drho0 (each
+    source sampled by cv2.remap at the pixel's own projection), the best by score, a parabola
+    through it and its neighbours. Returns (rho, its score, the next level's half-range: two sample
+    spacings)."""
+    import cv2
+
+    Kr, Ks, imgs, ref_grid = level
+    H, W = rho0.shape
     zncc = _Zncc(ref_grid, config.window)
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(Kr).T
     proj = []
     for (R, t), Ks_ in zip(rel, Ks, strict=True):
+        # source pixel of inverse depth rho: (a_xy + rho b_xy) / (a_z + rho b_z)
         a = (rays @ (Ks_ @ R).T).astype(np.float32)
         b = (Ks_ @ t).astype(np.float32)
         proj.append((np.ascontiguousarray(a[..., 0]), np.ascontiguousarray(a[..., 1]), a[..., 2].copy(), b))
@@ -431,10 +464,4 @@ def sweep_depth(
         delta = np.where(denom < 0, 0.5 * (s0 - s2) / denom, 0.0)
     pos = jj + np.clip(delta, -0.5, 0.5)
     rho = rho0 + (pos / (m - 1) * 2.0 - 1.0).astype(np.float32) * drho0
-    best_score = samples[j, rows, cols]
-    image = ref_image if (W, H) == (ref.width, ref.height) else cv2.resize(ref_image, (W, H), interpolation=cv2.INTER_AREA)
-    keep = ok0 & (best_score >= config.min_score) & (rho > 0) & (texture(image) >= config.min_texture)
-    with np.errstate(divide="ignore"):
-        depth = np.where(keep, 1.0 / rho, 0.0).astype(np.float32)
-    depth[(depth < near) | (depth > far)] = 0.0
-    return depth, best_score.astype(np.float32)
+    return rho, samples[j, rows, cols], drho0 * np.float32(4.0 / (m - 1))

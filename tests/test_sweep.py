@@ -1,0 +1,230 @@
+"""Plane-sweep stereo (reconstruct/sweep.py) on scenes with known depth, for the camera motions
+users film; the straight-path up; the far cut. The closed loops through build-city are in
+test_dense_motion.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from farsight_data.city import load_city
+from farsight_data.render.camera import Intrinsics, look_pose
+from farsight_data.reconstruct.stereo import ViewGeometry
+
+SMALL = Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)
+
+
+def _views(poses, intrinsics=SMALL):
+    out = {}
+    for k, p in enumerate(poses):
+        w2c = np.linalg.inv(p)
+        out[f"v{k:02d}"] = ViewGeometry(
+            f"v{k:02d}", intrinsics.K, w2c[:3, :3], p[:3, 3].copy(), intrinsics.width, intrinsics.height
+        )
+    return out
+
+
+def _sparse(views, depths, step=12):
+    """(P, 3) points sampled from each view's true depth, and per view the points it sees (its own
+    depth agrees within 1%): a stand-in for SfM's tracks."""
+    names = sorted(views)
+    pts = []
+    for name, d in zip(names, depths, strict=True):
+        v = views[name]
+        rows, cols = np.mgrid[step // 2 : v.height : step, step // 2 : v.width : step]
+        z = d[rows, cols]
+        ok = z > 0
+        rays = np.stack([cols[ok] + 0.5, rows[ok] + 0.5, np.ones(ok.sum())], 1) @ np.linalg.inv(v.K).T
+        pts.append((rays * z[ok][:, None]) @ v.R + v.centre)
+    P = np.concatenate(pts)
+    visible = {}
+    for name, d in zip(names, depths, strict=True):
+        v = views[name]
+        x = (P - v.centre) @ v.R.T
+        uv = x @ v.K.T
+        with np.errstate(all="ignore"):
+            u, w = uv[:, 0] / x[:, 2], uv[:, 1] / x[:, 2]
+        inside = np.flatnonzero((x[:, 2] > 0) & (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height))
+        own = d[w[inside].astype(int), u[inside].astype(int)]
+        visible[name] = inside[np.abs(own - x[inside, 2]) < 0.01 * x[inside, 2]]
+    return P, visible
+
+
+def _film(city_dir, poses):
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    with CityRenderer(load_city(city_dir), RenderConfig(SMALL)) as r:
+        frames = [r.render(p) for p in poses]
+    return [f.rgb for f in frames], [f.depth_m for f in frames]
+
+
+def _truth_on_grid(depth):
+    """True depth on COLMAP's map grid (the ray through the corner point (col, row)): where the four
+    pixels around the point agree within 1% (no depth edge), their mean; else 0."""
+    q = np.stack([depth[:-1, :-1], depth[1:, :-1], depth[:-1, 1:], depth[1:, 1:]])
+    ok = (q > 0).all(0) & (q.max(0) <= 1.01 * q.min(0))
+    out = np.zeros_like(depth)
+    out[1:, 1:] = np.where(ok, q.mean(0), 0.0)
+    return out
+
+
+MOTIONS = {
+    # a drone flying straight ahead 60 m up, pitched 35 degrees down, 4 m a frame
+    "forward": [look_pose(np.array([-60.0 + 4.0 * k, 5.0, 60.0]), 0.0, np.radians(-35)) for k in range(7)],
+    # a car driving ahead along the central avenue at 1.7 m, 1.5 m a frame
+    "street": [look_pose(np.array([-100.0 + 1.5 * k, 0.0, 1.7]), 0.0, np.radians(-2)) for k in range(7)],
+}
+
+
+@pytest.mark.parametrize("motion", sorted(MOTIONS))
+def test_sweep_recovers_depth_when_the_camera_moves_forward(tiny_city, motion):
+    """The epipole inside the image (pair rectification degenerates there): the sweep still gets
+    most of the surface. Measured: forward 0.97 complete, median 0.5%, 0.93 within 5%; street 0.82,
+    0.7%, 0.87 (the road at grazing angles)."""
+    from farsight_data.reconstruct.dense import _depth_range
+    from farsight_data.reconstruct.sweep import SweepConfig, choose_sources, sweep_depth
+
+    rgb, depth = _film(tiny_city, MOTIONS[motion])
+    views = _views(MOTIONS[motion])
+    names = sorted(views)
+    P, visible = _sparse(views, depth)
+    config = SweepConfig()
+    sources = choose_sources(views, P, visible, config)
+    ref = names[3]
+    assert sources[ref], "an interior view of a forward sequence has sources"
+    depth_map, score = sweep_depth(
+        views[ref],
+        rgb[3],
+        [(views[n], rgb[names.index(n)]) for n in sources[ref]],
+        _depth_range(views[ref], P, visible[ref]),
+        config,
+    )
+    assert depth_map.shape == (SMALL.height, SMALL.width)
+    truth = _truth_on_grid(depth[3])
+    both = (truth > 0) & (depth_map > 0)
+    rel = np.abs(depth_map[both] - truth[both]) / truth[both]
+    completeness = both.sum() / (truth > 0).sum()
+    print(
+        f"{motion}: completeness {completeness:.3f}, median {np.median(rel):.4f}, within 5% {np.mean(rel < 0.05):.3f}"
+    )
+    assert completeness >= 0.7
+    assert np.median(rel) <= 0.02
+    assert np.mean(rel < 0.05) >= 0.8
+
+
+def test_sweep_maps_large_frames_at_the_working_size(tiny_city):
+    """A frame larger than the working size is matched and mapped at that size; the map's K is the
+    frame's scaled to it, as COLMAP's fusion reads it."""
+    from farsight_data.reconstruct.sweep import SweepConfig, sweep_depth, working_size
+
+    poses = MOTIONS["forward"][2:5]
+    rgb, depth = _film(tiny_city, poses)
+    views = _views(poses)
+    names = sorted(views)
+    # the same frames declared twice as large (the images upsampled): a 640x480 frame at working size 320
+    big = Intrinsics(640, 480, 420.0, 420.0, 320.0, 240.0)
+    big_views = _views(poses, big)
+    up = [np.kron(im, np.ones((2, 2, 1), np.uint8)) for im in rgb]
+    config = SweepConfig(max_size=320)
+    assert working_size(big_views[names[1]], config.max_size) == (320, 240)
+    d_big, _ = sweep_depth(
+        big_views[names[1]],
+        up[1],
+        [(big_views[names[0]], up[0]), (big_views[names[2]], up[2])],
+        (20.0, 600.0),
+        config,
+    )
+    assert d_big.shape == (240, 320)
+    truth = _truth_on_grid(depth[1])
+    both = (truth > 0) & (d_big > 0)
+    assert both.sum() / (truth > 0).sum() >= 0.6
+    assert np.median(np.abs(d_big[both] - truth[both]) / truth[both]) <= 0.03
+
+
+def test_sources_need_parallax():
+    """A camera that only turns has no source at any triangulation angle; every view of a
+    forward sequence gets sources (the rectified-pair rule finds none there)."""
+    from farsight_data.reconstruct.sweep import SweepConfig, choose_sources
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform([-150, 20, 0], [150, 400, 30], (5000, 3))
+
+    def in_view(views):
+        out = {}
+        for n, v in views.items():
+            x = (points - v.centre) @ v.R.T
+            uv = x @ v.K.T
+            with np.errstate(all="ignore"):
+                u, w = uv[:, 0] / x[:, 2], uv[:, 1] / x[:, 2]
+            out[n] = np.flatnonzero((x[:, 2] > 1) & (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height))
+        return out
+
+    turning = _views([look_pose(np.array([0.0, 0.0, 10.0]), np.radians(80 + 2 * k)) for k in range(6)])
+    assert all(v == [] for v in choose_sources(turning, points, in_view(turning), SweepConfig()).values())
+    ahead = _views([look_pose(np.array([0.0, 4.0 * k, 10.0]), np.radians(90)) for k in range(12)])
+    picked = choose_sources(ahead, points, in_view(ahead), SweepConfig())
+    assert all(len(picked[f"v{k:02d}"]) >= 2 for k in range(12))
+    # where the rectified-pair rule finds no partner at all
+    from farsight_data.reconstruct.stereo import StereoConfig, choose_neighbours
+
+    assert all(v == [] for v in choose_neighbours(ahead, points, in_view(ahead), StereoConfig()).values())
+
+
+def test_up_of_a_straight_pitched_flight_comes_from_the_seed_line():
+    """Cameras pitched 35 degrees down on a straight, level or climbing path: their mean up is 35
+    degrees off; the image x-axes and the seeds' line with its heights give the true up."""
+    from farsight_data.geo.align import up_from_cameras, up_from_line_and_axes
+
+    rng = np.random.default_rng(1)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    model_from_world = q * np.sign(np.linalg.det(q))  # a random rotation of the model frame
+    for climb in (0.0, 0.2):
+        centres = np.array([[5.0 * k, 2.0, 60.0 + climb * 5.0 * k] for k in range(10)])
+        poses = [look_pose(c, 0.0, np.radians(-35)) for c in centres]
+        rotations = np.array([np.linalg.inv(p)[:3, :3] @ model_from_world.T for p in poses])
+        model = centres @ model_from_world.T
+        true_up = model_from_world @ [0.0, 0.0, 1.0]
+        mean_up = up_from_cameras(rotations)
+        assert np.degrees(np.arccos(mean_up @ true_up)) > 30  # the trap
+        up = up_from_line_and_axes(model, centres, rotations[0, 0], mean_up)
+        assert np.degrees(np.arccos(np.clip(up @ true_up, -1, 1))) < 0.01
+    # a sideways flight (the path along the x axes): the line adds nothing, so no answer
+    side = np.array([[0.0, 5.0 * k, 60.0] for k in range(10)])
+    rot = np.array([np.linalg.inv(look_pose(c, 0.0, np.radians(-35)))[:3, :3] for c in side])
+    assert up_from_line_and_axes(side, side, rot[0, 0], up_from_cameras(rot)) is None
+
+
+def test_far_points_are_dropped_from_the_fused_cloud(tmp_path):
+    import trimesh
+
+    from farsight_data.reconstruct.dense import drop_far_points
+
+    rng = np.random.default_rng(2)
+    near = rng.uniform(-50, 50, (500, 3))
+    far = rng.uniform(-50, 50, (40, 3)) + [3000.0, 0, 0]
+    xyz = np.concatenate([near, far]).astype(np.float32)
+    dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    dtype += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rec = np.zeros(len(xyz), dtype)
+    rec["x"], rec["y"], rec["z"] = xyz.T
+    rec["nz"] = 1.0
+    rec["red"] = 200
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(rec)}"]
+    header += [f"property {'float' if t == '<f4' else 'uchar'} {n}" for n, t in dtype] + ["end_header"]
+    ply = tmp_path / "fused.ply"
+    ply.write_bytes(("\n".join(header) + "\n").encode() + rec.tobytes())
+    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0) == 40
+    cloud = trimesh.load(ply, process=False)
+    assert len(cloud.vertices) == 500 and np.abs(cloud.vertices).max() <= 50
+    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0) == 0
+
+
+def test_focal_and_field_of_view_are_checked():
+    from farsight_data.errors import FarsightError
+    from farsight_data.reconstruct.sfm import SfmConfig
+
+    assert SfmConfig(fov_deg=90.0).focal(640) == pytest.approx(320.0)
+    assert SfmConfig(focal_px=420.0).focal(640) == 420.0
+    for bad in ({"focal_px": 400.0, "fov_deg": 60.0}, {"fov_deg": float("nan")}, {"fov_deg": 180.0}):
+        with pytest.raises(FarsightError):
+            SfmConfig(**bad)
