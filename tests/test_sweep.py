@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from farsight_data.city import load_city
-from farsight_data.render.camera import Intrinsics, look_pose
 from farsight_data.reconstruct.stereo import ViewGeometry
+from farsight_data.render.camera import Intrinsics, look_pose
 
 SMALL = Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)
 
@@ -79,8 +79,8 @@ MOTIONS = {
 @pytest.mark.parametrize("motion", sorted(MOTIONS))
 def test_sweep_recovers_depth_when_the_camera_moves_forward(tiny_city, motion):
     """The epipole inside the image (pair rectification degenerates there): the sweep still gets
-    most of the surface. Measured: forward 0.97 complete, median 0.5%, 0.93 within 5%; street 0.82,
-    0.7%, 0.87 (the road at grazing angles)."""
+    most of the surface. Measured (one view, 320x240, 4 sources): forward 0.903 complete, median
+    0.82%, 0.896 within 5%; street 0.921, 1.46%, 0.805 (the road at grazing angles)."""
     from farsight_data.reconstruct.dense import _depth_range
     from farsight_data.reconstruct.sweep import SweepConfig, choose_sources, sweep_depth
 
@@ -104,12 +104,11 @@ def test_sweep_recovers_depth_when_the_camera_moves_forward(tiny_city, motion):
     both = (truth > 0) & (depth_map > 0)
     rel = np.abs(depth_map[both] - truth[both]) / truth[both]
     completeness = both.sum() / (truth > 0).sum()
-    print(
-        f"{motion}: completeness {completeness:.3f}, median {np.median(rel):.4f}, within 5% {np.mean(rel < 0.05):.3f}"
-    )
+    within5 = np.mean(rel < 0.05)
+    print(f"{motion}: completeness {completeness:.3f}, median {np.median(rel):.4f}, within 5% {within5:.3f}")
     assert completeness >= 0.7
     assert np.median(rel) <= 0.02
-    assert np.mean(rel < 0.05) >= 0.8
+    assert within5 >= 0.8
 
 
 def test_sweep_maps_large_frames_at_the_working_size(tiny_city):
