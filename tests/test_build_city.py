@@ -87,6 +87,8 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
             str(FLY_FPS),
             "--focal-px",
             str(FOCAL_PX),
+            "--dense",
+            "sparse",
             "--seeds",
             str(seeds),
             "--out",
@@ -97,9 +99,9 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
     city = load_city(out)
     assert city.reconstruction["registered"] == FLY_FRAMES
     assert city.provenance["config"]["sfm"]["reproducible"] is False  # the default: all cores
-    # walking forward (26 degrees off the view direction): no stereo pair, so the sparse route,
-    # with a warning that says why
-    assert any("no dense reconstruction" in line and "too few or too close" in line for line in lines), lines
+    # the sparse route, asked for: this test is about SfM and the alignment (forward footage's
+    # dense route is tests/test_dense_motion.py and test_sweep.py)
+    assert any(line.startswith("mesh: Poisson of the sparse points") for line in lines), lines
     assert city.shading == "lit"
     # the recovered metric frame: camera centres against the truth
     names, est = world_camera_centres(city, out)
@@ -134,6 +136,8 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
             str(FLY_FPS),
             "--focal-px",
             str(FOCAL_PX),
+            "--dense",
+            "sparse",
             "--seeds",
             str(seeds),
             "--out",
@@ -152,7 +156,7 @@ def test_the_same_video_builds_the_same_city(fly_through, tmp_path):
     built = []
     for name in ("a", "b"):
         args = ["build-city", "--video", str(video), "--fps", str(FLY_FPS), "--focal-px", str(FOCAL_PX)]
-        args.append("--reproducible")
+        args += ["--reproducible", "--dense", "sparse"]
         code, lines = _run([*args, "--seeds", str(seeds), "--out", str(tmp_path / name)])
         assert code == 0, lines
         built.append(tmp_path / name)
@@ -188,6 +192,8 @@ def test_real_photographs_of_lund(tmp_path):
             "build-city",
             "--images",
             str(LUND),
+            "--dense",
+            "sparse",
             "--seeds",
             str(root / "city_seeds" / "lund.toml"),
             "--out",
