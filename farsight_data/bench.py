@@ -385,14 +385,20 @@ def _case_build(name: str, work: Path) -> dict:
     import shutil
 
     from .reconstruct.build_city import BuildCityConfig, BuildSources, build_city
+    from .reconstruct.dense import DenseConfig
     from .reconstruct.frames import FramesConfig
     from .reconstruct.sfm import SfmConfig
 
     video, seeds = _fly_video(work)
     out = work / "built"
     shutil.rmtree(out, ignore_errors=True)
+    # the stages up to the sparse mesh, as this row always measured (the walk took the sparse
+    # route by itself before the plane sweep; the dense rows are the dense group's)
     config = BuildCityConfig(
-        frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), export_undistorted=False
+        frames=FramesConfig(fps=10),
+        sfm=SfmConfig(focal_px=420.0),
+        export_undistorted=False,
+        dense=DenseConfig(method="sparse"),
     )
     t0 = time.perf_counter()
     summary = build_city(out, BuildSources(seeds, video=video), config)
@@ -442,9 +448,26 @@ def _case_bare_sfm(name: str, work: Path) -> dict:
 DENSE_FRAMES = 60
 
 
+def _dense_poses(motion: str):
+    """(60, 4, 4) cameras of a dense closed loop and the build's up mode: "aerial" the orbit of
+    tests/test_dense.py over 150 degrees, "forward" a drone flying straight ahead 60 m up, pitched
+    35 degrees down, 5 m a frame (tests/test_dense_motion.py's flight, longer)."""
+    import numpy as np
+
+    from .render.camera import look_pose
+    from .render.trajectory import orbit_poses
+
+    if motion == "forward":
+        flight = [
+            look_pose(np.array([-150.0 + 5.0 * k, 10.0, 60.0]), 0.0, np.radians(-35)) for k in range(60)
+        ]
+        return np.array(flight), "auto"
+    return orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0), "cameras"
+
+
 def _case_dense(name: str, work: Path) -> dict:
-    """build-city, dense route, on a filmed aerial orbit (the scene of tests/test_dense.py with 60
-    frames): stage times, peak memory, and the built city's depth and colour against the truth."""
+    """build-city, dense route, on a filmed closed loop (`name`: aerial orbit or forward flight,
+    _dense_poses): stage times, peak memory, and the built city's depth and colour against the truth."""
     import shutil
 
     import numpy as np
@@ -456,19 +479,18 @@ def _case_dense(name: str, work: Path) -> dict:
     from .reconstruct.sfm import SfmConfig
     from .render.procedural import ProceduralCityConfig, generate_city
     from .render.renderer import CityRenderer, RenderConfig
-    from .render.trajectory import orbit_poses
 
-    root = work / "dense"
+    root = work / ("dense" if name == "aerial" else f"dense-{name}")
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
     generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, frames=4), root / "truth")
     truth = load_city(root / "truth")
-    poses = orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0)
+    poses, up = _dense_poses(name)
     with CityRenderer(truth, RenderConfig()) as r:
         frames = [r.render(p) for p in poses]
     video = encode_video([f.rgb for f in frames], root / "orbit.mp4", 10)
     seeds = _orbit_seeds(root / "seeds.toml", poses, (0, 20, 40, 59))
-    config = BuildCityConfig(frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), up="cameras")
+    config = BuildCityConfig(frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), up=up)
     t0 = time.perf_counter()
     summary = build_city(
         root / "city", BuildSources(seeds, video=video), config, execution=BuildExecution(workers=1)
@@ -1069,13 +1091,47 @@ def _other_rows(work: Path) -> list[dict]:
     return rows
 
 
+def _dense_motion_rows(d: dict, scene: str) -> list[dict]:
+    """The rows of one dense closed loop: depth maps per view against the 3 s target, and the built
+    city against the truth and the frames."""
+    per_view = (
+        float(d["dense"].split("(depth ")[1].split(" s")[0]) / d["frames"] if "(depth " in d["dense"] else 0.0
+    )
+    return [
+        {
+            "what": f"build-city dense, {d['frames']}-frame {scene}: plane-sweep depth maps, one core",
+            "figure": f"{per_view:.2f} s/view, build-city {d['seconds']:.0f} s, "
+            f"peak RSS {d['peak_rss_mb']:.0f} MB",
+            "reference": "the target: 3 s per 640x480 view",
+            "ratio": per_view / 3.0,
+            "target": "<= 1",
+            "pipeline": d,
+            "bare": {},
+        },
+        {
+            "what": f"{scene}: built city at the source cameras vs the true city (every 3rd frame)",
+            "figure": f"coverage {d['coverage']:.3f} (min {d['coverage_min']:.3f}), median rel. error "
+            f"{d['median_rel']:.4f}, within 5% {d['within5']:.3f}, texture {d['psnr_db']:.1f} dB",
+            "reference": "targets: coverage 0.90, median 2%, within 5% 0.90, 24 dB",
+            "ratio": d["within5"] / 0.90,
+            "target": ">= 1 (each figure at its target)",
+            "pipeline": d,
+            "bare": {},
+        },
+    ]
+
+
 def _dense_rows(work: Path) -> list[dict]:
+    forward = _run_one("dense", "forward", work)
+    rows = _dense_motion_rows(
+        forward, "forward drone flight (garden city, 60 m up, 35 deg down, 5 m a frame)"
+    )
     d = _run_one("dense", "aerial", work)
     bare = _run_one("bare-sgbm", "aerial", work)
     per_view = (
         float(d["dense"].split("(depth ")[1].split(" s")[0]) / d["frames"] if "(depth " in d["dense"] else 0.0
     )
-    return [
+    return rows + [
         {
             "what": f"build-city dense, {d['frames']}-frame aerial orbit (garden city, 130 m up, H.264): "
             "depth maps per view",

@@ -227,3 +227,31 @@ def test_focal_and_field_of_view_are_checked():
     for bad in ({"focal_px": 400.0, "fov_deg": 60.0}, {"fov_deg": float("nan")}, {"fov_deg": 180.0}):
         with pytest.raises(FarsightError):
             SfmConfig(**bad)
+
+
+def test_exposure_gains_of_the_views_are_recovered_and_levelled():
+    """Faces seen by several views at different exposures: view_gains recovers each view's gain
+    (up to the common mean) and the levelled colours agree across views."""
+    from farsight_data.reconstruct.texture import view_gains
+
+    rng = np.random.default_rng(3)
+    true_gain = np.array([[1.0, 1.0, 1.0], [1.4, 1.3, 1.2], [0.7, 0.75, 0.8], [1.1, 1.0, 0.9]])
+    F, k = 400, 3
+    albedo = rng.uniform(30, 160, (F, 3))
+    views = np.stack([rng.choice(4, k, replace=False) for _ in range(F)])
+    views[::7, 2] = -1  # some faces seen by two views only
+    colour = albedo[:, None, :] * true_gain[np.maximum(views, 0)] + rng.normal(0, 0.5, (F, k, 3))
+    gains = view_gains(views, colour, 4)
+    ratio = gains / true_gain
+    assert np.allclose(ratio / ratio.mean(0), 1.0, atol=0.01)
+    levelled = colour / gains[np.maximum(views, 0)]
+    ok = views >= 0
+    spread = np.nanmax(np.where(ok[..., None], levelled, np.nan), 1) - np.nanmin(
+        np.where(ok[..., None], levelled, np.nan), 1
+    )
+    raw = np.nanmax(np.where(ok[..., None], colour, np.nan), 1) - np.nanmin(
+        np.where(ok[..., None], colour, np.nan), 1
+    )
+    assert np.median(spread) < 0.1 * np.median(raw)
+    # one view only: nothing to level against
+    assert np.allclose(view_gains(np.zeros((5, 1), int), np.full((5, 1, 3), 90.0), 1), 1.0)

@@ -544,7 +544,8 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
         model_mesh, info = texture_mesh(dense_model, views, workspace / "images", config.texture, depth_dir)
         lines.append(
             f"texture: {info['faces_seen']}/{info['faces']} faces from {info['views']} frames, "
-            f"{info['atlas_px'][0]}x{info['atlas_px'][1]} atlas"
+            f"{info['atlas_px'][0]}x{info['atlas_px'][1]} atlas, exposure levelled across frames "
+            f"(gains spread x{info['exposure_spread']:.2f})"
         )
         source += ", textured from the frames"
         shading = "unlit"

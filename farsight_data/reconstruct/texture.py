@@ -51,6 +51,9 @@ class TextureConfig:
     """a face is visible where the pixel's ray hits within this fraction of the face's depth"""
     max_atlas_px: int = 16384
     """largest atlas side; more faces than fit are an error (raise texels_per_face's cost instead)"""
+    level_exposure: bool = True
+    """divide each view's colours by its exposure gain (view_gains), so faces textured from
+    different frames agree and the render matches every frame, not only the one a face came from"""
 
 
 def _morton(ints: np.ndarray, bits: int) -> np.ndarray:
@@ -214,6 +217,10 @@ def texture_mesh(
             for n in names
         ]
     best_view, best_score, best_colour = face_visibility(mesh, view_list, images, config, depth_maps)
+    gains = np.ones((len(names), 3), np.float32)
+    if config.level_exposure:
+        gains = view_gains(best_view, best_colour, len(names))
+        best_colour = best_colour / gains[np.maximum(best_view, 0)]
     chosen = choose_views(best_view, best_score, best_colour, config.consistency)
     F, s = len(mesh.faces), config.texels_per_face
     # a power-of-two square of cells in Morton order; the first half of the indices fills its top
@@ -257,7 +264,7 @@ def texture_mesh(
             m = fv == vi
             p = pts[m].reshape(-1, 3)
             uv, _ = _project(view_list[vi], p)
-            colours[m] = _bilinear(images[vi], uv[:, 0], uv[:, 1]).reshape(-1, s * s, 3)
+            colours[m] = _bilinear(images[vi], uv[:, 0], uv[:, 1]).reshape(-1, s * s, 3) / gains[vi]
         xs = (fx[sl][:, None] + ta.ravel()[None, :]).ravel()
         ys = (fy[sl][:, None] + tb.ravel()[None, :]).ravel()
         atlas[ys, xs] = np.clip(np.rint(colours.reshape(-1, 3)), 0, 255).astype(np.uint8)
@@ -279,4 +286,42 @@ def texture_mesh(
     )
     seen = int((chosen >= 0).sum())
     log.info("textured %d of %d faces from %d views (%dx%d atlas)", seen, F, len(names), W, H)
-    return out, {"faces": F, "faces_seen": seen, "atlas_px": [W, H], "views": len(names)}
+    spread = float(np.exp(np.ptp(np.log(gains.mean(1))))) if len(names) else 1.0
+    return out, {
+        "faces": F,
+        "faces_seen": seen,
+        "atlas_px": [W, H],
+        "views": len(names),
+        "exposure_spread": spread,
+    }
+
+
+def view_gains(best_view: np.ndarray, best_colour: np.ndarray, n_views: int, iterations: int = 20):
+    """(V, 3) exposure gain of each view and channel, from the faces seen by two or more of their
+    candidate views: least squares in log space, log c_fv = log a_f + log g_v (a_f the face's
+    levelled colour), solved by alternating the two means, with the mean log gain 0 (the footage's
+    average exposure kept). A global levelling per view: Waechter et al. (2014) also level seams
+    locally with per-vertex offsets, which is not done here.
+
+    best_view: (F, k) view index per candidate (-1 none); best_colour: (F, k, 3) the face's colour
+    in that view."""
+    valid = best_view >= 0
+    multi = valid.sum(1) >= 2
+    gains = np.zeros((n_views, 3))
+    if not multi.any():
+        return np.ones((n_views, 3), np.float32)
+    v = best_view[multi]
+    ok = valid[multi]
+    logc = np.log(np.maximum(best_colour[multi], 1.0))  # (F', k, 3); 1 grey level floor
+    vi = np.where(ok, v, 0)
+    w = ok[..., None].astype(np.float64)
+    counts = np.bincount(vi[ok], minlength=n_views).astype(np.float64)
+    for _ in range(iterations):
+        face = (w * (logc - gains[vi])).sum(1) / w.sum(1)  # (F', 3)
+        resid = (logc - face[:, None, :]) * w
+        sums = np.zeros((n_views, 3))
+        for c in range(3):
+            sums[:, c] = np.bincount(vi[ok], weights=resid[..., c][ok], minlength=n_views)
+        gains = np.where(counts[:, None] > 0, sums / np.maximum(counts[:, None], 1), 0.0)
+        gains -= gains[counts > 0].mean(0)
+    return np.exp(gains).astype(np.float32)
