@@ -65,11 +65,13 @@ def test_dense_city_from_a_forward_drone_flight(flight):
 
     root, video, seeds, frames = flight
     out = root / "city"
-    args = ["build-city", "--video", str(video), "--fps", str(FPS), "--focal-px", "210"]
+    # the lens given as a field of view: 2 atan(160 / 210) = 74.6079 degrees
+    args = ["build-city", "--video", str(video), "--fps", str(FPS), "--fov-deg", "74.6079"]
     args += ["--seeds", str(seeds), "--out", str(out), "--workers", "2"]
     code, lines = _run(args)
     assert code == 0, lines
     print("\n".join(lines))
+    assert not any("weakly determined" in line for line in lines)  # the focal was given
     assert any(line.startswith(f"dense: {N_FRAMES}/{N_FRAMES} views with depth maps") for line in lines), (
         lines
     )
@@ -109,7 +111,8 @@ def test_stereo_working_size_larger_than_the_frames_is_refused(flight, tmp_path)
 
 def test_straight_footage_with_an_estimated_focal_is_warned_about(flight, tmp_path):
     """Forward motion leaves the focal length weakly determined: the build says so and names the
-    options that fix it (here with the sparse route, which is all the check needs)."""
+    options that fix it (here with the sparse route, which is all the check needs; with the lens
+    given there is no warning: test_dense_city_from_a_forward_drone_flight)."""
     root, video, seeds, _ = flight
     args = [
         "build-city",
@@ -126,7 +129,3 @@ def test_straight_footage_with_an_estimated_focal_is_warned_about(flight, tmp_pa
     assert code == 0, lines
     warned = [line for line in lines if "leaves the focal length weakly determined" in line]
     assert len(warned) == 1 and "--focal-px or --fov-deg" in warned[0]
-    code, lines = _run(args + ["--fov-deg", "74.6", "--out", str(tmp_path / "d")])
-    assert code == 0, lines
-    assert not any("weakly determined" in line for line in lines)
-    assert load_city(tmp_path / "d").reconstruction["registered"] == N_FRAMES

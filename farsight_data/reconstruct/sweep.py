@@ -7,18 +7,21 @@ homography, whatever the relative motion.
 
 For a reference view and its source views (`choose_sources`):
 
-1. coarse sweep at `coarse_scale` of the working size: fronto-parallel planes z = d of the reference
-   camera, evenly spaced in inverse depth between the near and far depth of its sparse points, so
-   that no source moves a pixel by more than `plane_step_px` from one plane to the next. Each source
-   is warped by H = K_s (R + t n^T / d) K_r^-1 and compared with the reference by windowed ZNCC; a
+1. coarse sweep at `coarse_scale` of the working size, one per plane family (`families`): planes
+   n.X = 1 / sigma of the reference camera, fronto-parallel by default (sigma = inverse depth),
+   evenly spaced in sigma over the range its sparse points give, so that no source moves a pixel
+   by more than `plane_step_px` from one plane to the next. Each source is warped by the plane's
+   homography H = K_s (R + sigma t n^T) K_r^-1 and compared with the reference by windowed ZNCC; a
    pixel's score at a plane is the mean of its best `best_of` sources (a surface occluded in one
-   source still matches in the others), box-filtered over `aggregate` pixels. The best plane wins.
-2. refinement at the working size: per pixel, `refine_samples` inverse depths spanning one coarse
-   plane step either side of the coarse answer (per-pixel hypotheses: each source is sampled by
-   `cv2.remap` at the pixel's own projection), scored the same way; a parabola through the best
-   score and its neighbours places the depth between samples.
+   source still matches in the others), box-filtered over `aggregate` pixels. The best plane of the
+   best family wins.
+2. refinement up a pyramid, each level twice the last and the working size last: per pixel,
+   `refine_samples` inverse depths spanning the level below's uncertainty either side of its answer
+   (per-pixel hypotheses: each source is sampled by `cv2.remap` at the pixel's own projection, so
+   neighbouring pixels follow the coarse surface, slanted or not), scored the same way; a parabola
+   through the best score and its neighbours places the depth between samples.
 3. kept where the best score is at least `min_score`, the texture is not flat (`min_texture`) and the
-   answer is not at an end of the range (no minimum inside it).
+   coarse answer is not at an end of its range (no minimum inside it).
 
 Depth is z along the optical axis in the model's units, on COLMAP's map grid (colmap_io): map[row,
 col] holds the depth of the ray through the point (col, row) of K, so the reference image is sampled
@@ -99,6 +102,10 @@ class SweepConfig:
             )
         if not (0 <= self.min_triangulation_deg < self.max_triangulation_deg <= 90):
             raise FarsightError("sweep triangulation angles: need 0 <= min < max <= 90 degrees")
+        if "fronto" not in self.families or not set(self.families) <= {"fronto", "ground", "side"}:
+            raise FarsightError(
+                f"sweep families: fronto and optionally ground, side (got {', '.join(self.families)})"
+            )
 
 
 WORKING_SIZE = 1024
@@ -270,7 +277,7 @@ def _plane_families(
                 reach.append(1.0 / max(np.percentile(side, 5) * 0.5, 1e-9) if len(side) >= 10 else 0.0)
             if max(reach) > 0:
                 out.append(("side", n, -reach[1], reach[0]))
-    return [f for f in out if f[0] == "fronto" or f[0] in config.families]
+    return out
 
 
 def _sigmas(
