@@ -85,8 +85,8 @@ def test_dense_city_from_a_forward_drone_flight(flight):
         built = [r.render(FLIGHT[k]).depth_m for k in keys]
     agreement = depth_agreement([frames[k].depth_m for k in keys], built)
     print("source cameras:", agreement.line())
-    # measured at 320x240: coverage 0.93 (0.72 at the first frame, the edge of what the flight saw),
-    # median 1.6%, 0.74 within 5% (the target 0.90 is not met: beyond 200 m one pixel of
+    # measured at 320x240: coverage 0.95 (0.74 at the first frame, the edge of what the flight saw),
+    # median 1.6%, 0.75 within 5% (the target 0.90 is not met: beyond 200 m one pixel of
     # parallax over these 5-15 m baselines is 5-10% of the depth; at 640x480 the same flight gives
     # 0.98 / 0.40% / 0.85)
     assert agreement.coverage.mean() >= 0.88
@@ -95,7 +95,7 @@ def test_dense_city_from_a_forward_drone_flight(flight):
     assert agreement.spurious < 0.03
     psnr = source_frame_psnr(city)
     print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
-    assert np.mean(psnr) >= 23.0  # bench target 24
+    assert np.mean(psnr) >= 23.0  # measured 25.2 dB (target 24)
 
 
 def test_stereo_working_size_larger_than_the_frames_is_refused(flight, tmp_path):

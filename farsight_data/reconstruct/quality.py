@@ -46,6 +46,7 @@ def depth_agreement(true_depths, built_depths) -> DepthAgreement:
 def source_frame_psnr(city, every: int = 1, skip: tuple[str, ...] = ()) -> list[float]:
     """PSNR (dB) of the city rendered at its registered cameras against their undistorted frames,
     over the pixels the mesh covers; every `every`-th camera, frames named in `skip` left out."""
+    import itertools
     from pathlib import Path
 
     from PIL import Image
@@ -54,14 +55,21 @@ def source_frame_psnr(city, every: int = 1, skip: tuple[str, ...] = ()) -> list[
     from ..render.renderer import CityRenderer, RenderConfig
 
     frames = source_frame_set(city)
-    pairs = [(p, f) for p, f in zip(frames.poses, frames.photos, strict=True) if Path(f).name not in skip]
+    picked = [
+        (pose, photo, camera)
+        for pose, photo, camera in zip(frames.poses, frames.photos, frames.cameras, strict=True)
+        if Path(photo).name not in skip
+    ][::every]
     out = []
-    with CityRenderer(city, RenderConfig()) as r:
-        for pose, photo in pairs[::every]:
-            built = r.render(pose)
-            with Image.open(photo) as im:
-                real = np.asarray(im.convert("RGB")).astype(np.float64)
-            covered = built.depth_m > 0
-            mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
-            out.append(float(10 * np.log10(255**2 / mse)))
+    # each frame at its own camera (its size and K): one renderer per run of frames sharing one
+    for camera, group in itertools.groupby(picked, key=lambda t: t[2]):
+        config = RenderConfig() if camera is None else RenderConfig(camera)
+        with CityRenderer(city, config) as r:
+            for pose, photo, _ in group:
+                built = r.render(pose)
+                with Image.open(photo) as im:
+                    real = np.asarray(im.convert("RGB")).astype(np.float64)
+                covered = built.depth_m > 0
+                mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
+                out.append(float(10 * np.log10(255**2 / mse)))
     return out
