@@ -296,12 +296,14 @@ def texture_mesh(
     }
 
 
-def view_gains(best_view: np.ndarray, best_colour: np.ndarray, n_views: int, iterations: int = 20):
+def view_gains(best_view: np.ndarray, best_colour: np.ndarray, n_views: int, iterations: int = 10):
     """(V, 3) exposure gain of each view and channel, from the faces seen by two or more of their
-    candidate views: least squares in log space, log c_fv = log a_f + log g_v (a_f the face's
-    levelled colour), solved by alternating the two means, with the mean log gain 0 (the footage's
-    average exposure kept). A global levelling per view: Waechter et al. (2014) also level seams
-    locally with per-vertex offsets, which is not done here.
+    candidate views: log c_fv = log a_f + log g_v (a_f the face's levelled colour), solved in log
+    space by alternating medians (a face's over its views, a view's over its faces: a face placed
+    wrongly, or occluded in one view, differs by far more than an exposure and must not pull the
+    gains; means gave a x1.5 spread on fixed-exposure footage of an approach), with the median log
+    gain 0 (the footage's typical exposure kept). A global levelling per view: Waechter et al.
+    (2014) also level seams locally with per-vertex offsets, which is not done here.
 
     best_view: (F, k) view index per candidate (-1 none); best_colour: (F, k, 3) the face's colour
     in that view."""
@@ -310,18 +312,17 @@ def view_gains(best_view: np.ndarray, best_colour: np.ndarray, n_views: int, ite
     gains = np.zeros((n_views, 3))
     if not multi.any():
         return np.ones((n_views, 3), np.float32)
-    v = best_view[multi]
     ok = valid[multi]
+    vi = np.where(ok, best_view[multi], 0)
     logc = np.log(np.maximum(best_colour[multi], 1.0))  # (F', k, 3); 1 grey level floor
-    vi = np.where(ok, v, 0)
-    w = ok[..., None].astype(np.float64)
-    counts = np.bincount(vi[ok], minlength=n_views).astype(np.float64)
-    for _ in range(iterations):
-        face = (w * (logc - gains[vi])).sum(1) / w.sum(1)  # (F', 3)
-        resid = (logc - face[:, None, :]) * w
-        sums = np.zeros((n_views, 3))
-        for c in range(3):
-            sums[:, c] = np.bincount(vi[ok], weights=resid[..., c][ok], minlength=n_views)
-        gains = np.where(counts[:, None] > 0, sums / np.maximum(counts[:, None], 1), 0.0)
-        gains -= gains[counts > 0].mean(0)
+    seen = [np.flatnonzero((vi == v) & ok) for v in range(n_views)]  # flat (face, slot) indices
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(iterations):
+            face = np.nanmedian(np.where(ok[..., None], logc - gains[vi], np.nan), axis=1)  # (F', 3)
+            resid = (logc - face[:, None, :]).reshape(-1, 3)
+            for v, idx in enumerate(seen):
+                gains[v] = np.median(resid[idx], axis=0) if len(idx) else 0.0
+            used = np.array([len(idx) > 0 for idx in seen])
+            gains[used] -= np.median(gains[used], axis=0)
     return np.exp(gains).astype(np.float32)
