@@ -12,7 +12,8 @@ every intermediate is readable by COLMAP and pycolmap:
    `workers` processes or Ray tasks); a rerun recomputes no finished view (`stereo/dense.json` keeps
    each view's key: its partners and the settings).
 2. fusion: pycolmap's `stereo_fusion` on those maps (a point needs `fusion_min_pixels` views that
-   agree on it: the cross-view consistency filter), `stereo/fused.ply` with normals and colours.
+   agree on it: the cross-view consistency filter), `stereo/fused.ply` with normals and colours;
+   points farther than `max_range_m` from every camera are dropped (the horizon of aerial footage).
 3. meshing: pycolmap's Poisson reconstruction (an adaptive octree: fine where points are dense
    near the cameras, coarse far out, which is how the mesh spans 1000 m), then cleaning: faces far
    from every fused point (relative to the local point spacing) and small components removed.
