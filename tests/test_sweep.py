@@ -134,6 +134,11 @@ def test_sweep_maps_large_frames_at_the_working_size(tiny_city):
         config,
     )
     assert d_big.shape == (240, 320)
+    # a coarse level at the working size itself: no refinement level, the coarse answer kept
+    d_one, _ = sweep_depth(
+        views[names[1]], rgb[1], [(views[names[0]], rgb[0])], (20.0, 600.0), SweepConfig(coarse_scale=1.0)
+    )
+    assert d_one.shape == (240, 320) and (d_one > 0).mean() > 0.3
     truth = _truth_on_grid(depth[1])
     both = (truth > 0) & (d_big > 0)
     assert both.sum() / (truth > 0).sum() >= 0.6

@@ -403,6 +403,7 @@ def sweep_depth(
     # 2. refinement up the pyramid (each level twice the last, the working size last): per-pixel
     # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
     ok0 = drho0 > 0
+    best_score = best  # the coarse score, where the coarse level is the working size itself
     size = (cw, ch)
     while size != (W, H):
         size = (W, H) if size[0] * 2 >= W else (size[0] * 2, int(round(size[1] * 2)))
