@@ -507,6 +507,13 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "source-frame samples keep the frames' resolution.",
 )
 @click.option(
+    "--water-level-m",
+    type=float,
+    help="Height of still water the frames see (sea, river, lake), metres in the seeds' height datum "
+    "(their alt; Earth Studio: ellipsoidal): a plane there fills the water as class ground, where "
+    "moving water gave stereo nothing to match.",
+)
+@click.option(
     "--texture",
     "texture_method",
     **_default("TextureConfig.method"),
@@ -556,6 +563,7 @@ def build_city(
     labels,
     dense_method,
     stereo_size,
+    water_level_m,
     texture_method,
     workers,
     backend,
@@ -579,6 +587,8 @@ def build_city(
     if tiles is not None:
         if video is not None or images is not None or mesh is not None:
             raise FarsightError("--tiles is a city of its own: give it without --video, --images or --mesh")
+        if water_level_m is not None:
+            raise FarsightError("--water-level-m fills the water that footage sees: not with --tiles")
         return _build_city_from_tiles(
             tiles, center, radius_m, max_error_m, crs, classes_from, seeds_path, labels, out_dir, resume
         )
@@ -622,6 +632,7 @@ def build_city(
         labels_file=labels_file,
         dense=DenseConfig(method=dense_method, sweep=SweepConfig(max_size=stereo_size)),
         texture=TextureConfig(method=texture_method),
+        water_level_m=water_level_m,
     )
     execution = BuildExecution(backend=backend, workers=workers, ray_address=ray_address)
     sources = BuildSources(seeds_path, video, images, mesh, gps_csv, earth_studio, origin)

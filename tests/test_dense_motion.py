@@ -98,6 +98,117 @@ def test_dense_city_from_a_forward_drone_flight(flight):
     assert np.mean(psnr) >= 23.0  # measured 25.2 dB (target 24)
 
 
+# A coast: the same city with the sea south of y = -40 at z = 2 m (what the city has there is under
+# it), its texture new in every frame as moving water's is; the drone flies the same line looking
+# 20 degrees south of east, so a third of each frame is sea.
+SEA_Y, SEA_Z = -40.0, 2.0
+COAST = [
+    look_pose(np.array([-120.0 + 5.0 * k, 10.0, 60.0]), np.radians(-20), np.radians(-35))
+    for k in range(N_FRAMES)
+]
+
+
+def _flood(frame, pose, rng):
+    """(rgb, true depth, sea mask) of a frame of the dry city with the sea let in."""
+    import cv2
+
+    from farsight_data.render.camera import pixel_rays
+
+    rays = pixel_rays(SMALL.K, SMALL.width, SMALL.height) @ pose[:3, :3].T
+    c = pose[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(rays[..., 2] < 0, (SEA_Z - c[2]) / rays[..., 2], np.inf)
+    at_sea = c + t[..., None] * rays
+    d = frame.depth_m
+    drowned = (d > 0) & ((c + d[..., None] * rays)[..., 1] < SEA_Y)  # the city's surface in the sea
+    sea = np.isfinite(t) & (t < 1000) & ((d == 0) | (t < d) | drowned) & ((at_sea[..., 1] < SEA_Y) | drowned)
+    waves = cv2.GaussianBlur(rng.normal(0, 1, d.shape).astype(np.float32), (0, 0), 1.5) * 25
+    rgb = frame.rgb.copy()
+    rgb[sea] = np.clip(np.array([40, 80, 120], np.float32) + waves[sea, None], 0, 255).astype(np.uint8)
+    depth = np.where(sea, t, d).astype(np.float32)
+    gone = drowned & ~sea  # drowned, seen above the horizon: sky
+    depth[gone], rgb[gone] = 0.0, (200, 220, 250)
+    return rgb, depth, sea
+
+
+@pytest.fixture(scope="module")
+def coast(flight):
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    root = flight[0]
+    rng = np.random.default_rng(0)
+    with CityRenderer(load_city(root / "truth"), RenderConfig(SMALL)) as r:
+        frames = [_flood(r.render(p), p, rng) for p in COAST]
+    video = encode_video([f[0] for f in frames], root / "coast.mp4", FPS)
+    lines = [
+        'city = "coast"',
+        "[origin]",
+        f"lat = {ORIGIN.lat}",
+        f"lon = {ORIGIN.lon}",
+        f"alt = {ORIGIN.alt}",
+    ]
+    for k in (0, 5, 10, 15):
+        lat, lon, alt = (float(v) for v in enu_to_geodetic(COAST[k][:3, 3][None], ORIGIN)[0])
+        lines += ["[[seeds]]", f'name = "c{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
+        lines.append(f'frame = "frame_{k:06d}.jpg"')
+    seeds = root / "coast.toml"
+    seeds.write_text("\n".join(lines) + "\n")
+    out = root / "coast_city"
+    args = ["build-city", "--video", str(video), "--fps", str(FPS), "--fov-deg", "74.6079"]
+    args += ["--seeds", str(seeds), "--out", str(out), "--workers", "2"]
+    # the water's height in the seeds' datum: the origin's alt + 2 m
+    code, lines = _run(args + ["--water-level-m", str(ORIGIN.alt + SEA_Z)])
+    assert code == 0, lines
+    return root, video, seeds, frames, out, lines
+
+
+@pytest.mark.slow
+def test_a_water_level_fills_the_sea_that_stereo_cannot_match(coast):
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    root, video, seeds, frames, out, lines = coast
+    print("\n".join(lines))
+    assert any(line.startswith("water: ") and "faces on the plane" in line for line in lines), lines
+    city = load_city(out)
+    with CityRenderer(city, RenderConfig(SMALL)) as r:
+        built = [r.render(p) for p in COAST]
+    sea_share = np.mean([f[2].mean() for f in frames])
+    assert sea_share > 0.2  # measured 0.23
+    at_sea = depth_agreement([np.where(f[2], f[1], 0) for f in frames], [b.depth_m for b in built])
+    print("sea:", at_sea.line())
+    # measured: coverage 0.963 (min 0.924), median 0.0, 0.775 within 5% (the rest: floaters over
+    # the sea that three or more views matched by chance); without a water level the sea's
+    # median error was 86% (a Poisson bubble over the unmatched sea), 0.0 within 5%
+    assert at_sea.coverage.mean() >= 0.9
+    assert at_sea.median_rel <= 0.01
+    assert at_sea.within5 >= 0.7
+    ground = np.concatenate([b.semantics[f[2]] == 1 for b, f in zip(built, frames, strict=True)])
+    assert ground.mean() >= 0.68  # measured 0.75 (class ground, as the water plane is)
+    everywhere = depth_agreement([f[1] for f in frames], [b.depth_m for b in built])
+    print("all:", everywhere.line())
+    assert everywhere.coverage.mean() >= 0.93  # measured 0.975
+    assert everywhere.spurious < 0.01
+
+
+def test_a_water_level_above_every_camera_is_refused(coast, tmp_path):
+    """The level is checked against the aligned cameras, after SfM (reused here from the coast's
+    build) and before any mesh is made; nothing looks finished."""
+    import shutil
+
+    root, video, seeds, _, out, _ = coast
+    copy = tmp_path / "c"
+    shutil.copytree(out, copy)
+    args = ["build-city", "--video", str(video), "--fps", str(FPS), "--fov-deg", "74.6079"]
+    args += ["--seeds", str(seeds), "--out", str(copy), "--workers", "2", "--water-level-m", "500"]
+    code, lines = _run(args)
+    assert code == 2, lines
+    errors = [line for line in lines if line.startswith("error:")]
+    assert len(errors) == 1 and "water level 500 m is above every camera" in errors[0], lines
+    assert not (copy / "city.json").exists()
+    code, lines = _run(args[:-2] + ["--water-level-m", "nan"])
+    assert code == 2 and any("water level must be a finite height" in line for line in lines), lines
+
+
 def test_stereo_working_size_larger_than_the_frames_is_refused(flight, tmp_path):
     root, video, seeds, _ = flight
     args = ["build-city", "--video", str(video), "--fps", str(FPS), "--seeds", str(seeds)]

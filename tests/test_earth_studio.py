@@ -198,10 +198,11 @@ def test_timestamps_pick_camera_frames(tmp_path, filmed):
 @pytest.mark.slow
 def test_seeds_on_a_smooth_path_align_by_the_image_axes(tmp_path):
     """Footage without an export: a 400 m fly-by 130 m up, 220 m from the centre of an 800 m city,
-    gently curved, pitched down to keep the centre in view, horizon level; three seeds at camera
-    centres along it are nearly collinear, so the roll about their line comes from the
-    reconstruction's up. From the image x-axes: centres within 0.1% of the range (measured 0.025%,
-    0.05 degrees); the cameras' mean down vector put them 0.85% off (2.3 m) and 24 degrees."""
+    gently curved, pitched down to keep the centre in view, horizon level, 24 frames; three seeds
+    at camera centres along it are nearly collinear, so the roll about their line comes from the
+    reconstruction's up. From the image x-axes: centres within 0.1% of the range (measured 0.043%,
+    0.08 degrees; 0.025% with 48 frames); the cameras' mean down vector put them 0.85% off (2.3 m)
+    and 24 degrees (48 frames)."""
     from farsight_data.geo.geodesy import enu_to_geodetic
     from farsight_data.reconstruct.sfm import load_views
     from farsight_data.render.camera import look_pose
@@ -211,7 +212,7 @@ def test_seeds_on_a_smooth_path_align_by_the_image_axes(tmp_path):
     truth = tmp_path / "garden"
     generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, frames=4), truth)
     poses = []
-    for x in np.linspace(-200.0, 200.0, 48):
+    for x in np.linspace(-200.0, 200.0, 24):
         centre = np.array([x, -220.0 + 0.0004 * x * x, 130.0])
         yaw = math.atan2(-centre[1], -centre[0])
         poses.append(look_pose(centre, yaw, -math.atan2(120.0, np.hypot(centre[0], centre[1]))))
@@ -221,7 +222,7 @@ def test_seeds_on_a_smooth_path_align_by_the_image_axes(tmp_path):
         for k, pose in enumerate(poses):
             Image.fromarray(r.render(pose).rgb).save(images / f"pass_{k:04d}.jpeg", quality=95)
     text = 'city = "pass"\n[origin]\n' + f"lat = {ORIGIN.lat}\nlon = {ORIGIN.lon}\nalt = {ORIGIN.alt}\n"
-    for k in (2, 24, 45):
+    for k in (1, 12, 22):
         lat, lon, alt = (float(v) for v in enu_to_geodetic(poses[k][:3, 3][None], ORIGIN)[0])
         text += f'[[seeds]]\nname = "c{k}"\nlat = {lat!r}\nlon = {lon!r}\nalt = {alt!r}\n'
         text += f'frame = "pass_{k:04d}.jpeg"\n'

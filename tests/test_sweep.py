@@ -217,10 +217,20 @@ def test_far_points_are_dropped_from_the_fused_cloud(tmp_path):
     header += [f"property {'float' if t == '<f4' else 'uchar'} {n}" for n, t in dtype] + ["end_header"]
     ply = tmp_path / "fused.ply"
     ply.write_bytes(("\n".join(header) + "\n").encode() + rec.tobytes())
-    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0) == 40
+    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0) == (40, 0)
     cloud = trimesh.load(ply, process=False)
     assert len(cloud.vertices) == 500 and np.abs(cloud.vertices).max() <= 50
-    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0) == 0
+    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0) == (0, 0)
+    # under a water plane at z = -10 (model frame, up +z): the points below it go too
+    from farsight_data.reconstruct.water import WaterPlane
+
+    under = int((cloud.vertices[:, 2] < -10).sum())
+    assert 0 < under < 500
+    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0, WaterPlane(np.array([0.0, 0, 1]), -10.0)) == (
+        0,
+        under,
+    )
+    assert trimesh.load(ply, process=False).vertices[:, 2].min() >= -10
 
 
 def test_focal_and_field_of_view_are_checked():

@@ -79,6 +79,14 @@ class BuildCityConfig:
     when dense reconstruction runs)"""
     dense: DenseConfig = field(default_factory=DenseConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)
+    water_level_m: float | None = None
+    """height of still water the frames see (a coast, a river, a lake), metres in the seeds' height
+    datum (their `alt`; with an Earth Studio export, its ellipsoidal heights): a plane at that height
+    fills what the frames see of it, as class ground (water.py); None: no water plane"""
+
+    def __post_init__(self) -> None:
+        if self.water_level_m is not None and not np.isfinite(self.water_level_m):
+            raise FarsightError(f"water level must be a finite height in metres, not {self.water_level_m}")
 
 
 @dataclass(frozen=True)
@@ -268,7 +276,9 @@ def build_city(
         if export is None and not config.sfm.known_focal:
             lines += _focal_warning(rec, views)
         wants_dense = mesh is None and config.dense.method != "sparse"
-        if (config.export_undistorted or wants_dense) and not (sfm_dir / "undistorted").exists():
+        wants_water = mesh is None and config.water_level_m is not None
+        undistort = config.export_undistorted or wants_dense or wants_water
+        if undistort and not (sfm_dir / "undistorted").exists():
             _export_undistorted(sfm_dir, frame_set.image_dir)
 
     from .mesh import face_labels, labelled_scene, load_mesh_file
@@ -295,7 +305,12 @@ def build_city(
         lines.append(f"  up: {report.up_method}; median camera roll {report.up_roll_deg:.2f} degrees")
     lines += [f"  warning: {w}" for w in report.warnings]
 
+    origin = world_origin if export is not None else seeds.origin
+    water = None
+    if config.water_level_m is not None:
+        water = _water_plane(config.water_level_m, origin, similarity, views, imported)
     shading = "lit"
+    water_faces = 0
     if imported is not None:
         model_mesh = imported
         inputs["mesh"] = sha256_file(mesh)
@@ -303,7 +318,7 @@ def build_city(
     elif rec is not None:
         # the reconstruction's up, from the alignment: the sweep's ground and side plane families
         up_model = np.linalg.inv(similarity.matrix[:3, :3]) @ np.array([0.0, 0.0, 1.0])
-        model_mesh, mesh_source, shading = _reconstructed_mesh(
+        model_mesh, mesh_source, shading, water_faces = _reconstructed_mesh(
             out_dir,
             rec,
             sfm_key,
@@ -312,12 +327,15 @@ def build_city(
             lines,
             up_model / np.linalg.norm(up_model),
             report.scale_m_per_unit,
+            water,
         )
     else:
         raise FarsightError("no mesh: give --mesh, or --video/--images to reconstruct one")
     world_mesh = model_mesh.copy()
     world_mesh.apply_transform(similarity.matrix)
     labels = face_labels(world_mesh, config.labels, user_labels)
+    if water_faces:
+        labels[len(labels) - water_faces :] = sem.GROUND  # the water plane, appended last
     scene, classes = labelled_scene(model_mesh, labels)
     mesh_path = out_dir / "mesh.glb"
     tmp_mesh = out_dir / ".mesh.glb.tmp"
@@ -328,7 +346,6 @@ def build_city(
         + ", ".join(f"{k} {int((labels == v).sum())}" for k, v in classes.items())
     )
 
-    origin = world_origin if export is not None else seeds.origin
     ground_plane = None
     if rec is not None:
         pts = similarity.apply(np.array([p.xyz for p in rec.points3D.values()]))
@@ -453,9 +470,64 @@ def _earth_studio_seeds(export, seeds: SeedsFile | None, located, probe, origin:
     return out, trajectories
 
 
-def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_model, scale_m_per_unit):
-    """(mesh in the model frame, description, shading) from the reconstruction: dense and textured
-    when the frames allow stereo, else the sparse Poisson mesh. Reused when its key is unchanged."""
+def _water_plane(level_m: float, origin: GeoPoint | None, similarity, views, imported):
+    """The model-frame plane of the water at `level_m` (the seeds' height datum), checked against
+    the cameras: water above every camera is a mistake, not a sea."""
+    from .water import WaterPlane
+
+    if imported is not None or views is None:
+        raise FarsightError("a water level fills the water the frames see: give --video or --images footage")
+    z_world = level_m - (origin.alt if origin is not None else 0.0)
+    cams = similarity.apply(np.array([v.centre for v in views.values()]))
+    if z_world >= cams[:, 2].max():
+        raise FarsightError(
+            f"water level {level_m:g} m is above every camera (the highest is at "
+            f"{cams[:, 2].max() + level_m - z_world:.1f} m in the same datum): give the water's height"
+        )
+    return WaterPlane.of_world_height(similarity.matrix, z_world)
+
+
+def _add_water(model_mesh, water, workspace: Path, max_range: float, lines: list[str], min_views: int):
+    """`model_mesh` with the water plane's faces appended last, and their count."""
+    import trimesh
+    from PIL import Image
+
+    from .colmap_io import map_name, read_map
+    from .dense import load_workspace
+    from .water import water_surface
+
+    views = load_workspace(workspace)[0]
+    names = sorted(views)
+    images = []
+    for n in names:
+        with Image.open(workspace / "images" / n) as im:
+            images.append(np.asarray(im.convert("RGB")))
+    maps = None
+    if min_views:  # the dense route: faces over water need as many views as a fused point
+        depth_dir = workspace / "stereo" / "depth_maps"
+        maps = [
+            read_map(depth_dir / map_name(n)) if (depth_dir / map_name(n)).exists() else None for n in names
+        ]
+    model_mesh, surface, report = water_surface(
+        model_mesh, [views[n] for n in names], images, water, max_range, maps, min_views
+    )
+    if surface is None:
+        lines.append("  warning: a water level was given, but no frame sees water at that height")
+        return model_mesh, 0
+    lines.append(
+        f"water: {report.faces} faces on the plane at the given level "
+        f"({report.seen_share:.0%} of the frames' pixels see it); {report.dropped} faces in front "
+        "of the water that too few depth maps confirm dropped"
+    )
+    return trimesh.util.concatenate([model_mesh, surface]), report.faces
+
+
+def _reconstructed_mesh(
+    out_dir, rec, sfm_key, config, execution, lines, up_model, scale_m_per_unit, water=None
+):
+    """(mesh in the model frame, description, shading, water faces appended last) from the
+    reconstruction: dense and textured when the frames allow stereo, else the sparse Poisson mesh;
+    the water plane added where one is given. Reused when its key is unchanged."""
     import trimesh
 
     from .dense import TooLittleStereo, dense_mesh_cpu, load_workspace
@@ -481,13 +553,15 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
         identity["up"] = [round(float(x), 9) for x in up_model]
     if method in ("sweep", "sgbm"):  # the far cut is in metres
         identity["scale_m_per_unit"] = round(float(scale_m_per_unit), 9)
+    if water is not None:
+        identity["water"] = [round(float(x), 9) for x in (*water.normal, water.offset, scale_m_per_unit)]
     key = content_key(identity)
     cached = work / "reconstructed.glb"
     if _stage_done(work / "stage.json", key) and cached.exists():
         meta = read_json(work / "stage.json", "mesh stage")
         lines.append("mesh: unchanged, reused")
         loaded = trimesh.load(cached, force="mesh", process=False)
-        return loaded, meta["source"], meta["shading"]
+        return loaded, meta["source"], meta["shading"], int(meta.get("water_faces", 0))
     (work / "stage.json").unlink(missing_ok=True)
     dense_model = None
     if method in ("sweep", "sgbm"):
@@ -503,6 +577,7 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
                 config.sfm.reproducible,
                 up_model,
                 scale_m_per_unit,
+                water,
             )
             s = report.seconds
             lines.append(
@@ -517,6 +592,7 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
                     f"  depth maps good to 5% at one pixel of parallax out to {np.median(reach):.0f} m "
                     f"(median over views; {reach.min():.0f}-{reach.max():.0f} m); "
                     f"{report.beyond_range} fused points beyond {config.dense.max_range_m:g} m dropped"
+                    + (f", {report.under_water} under the water" if water is not None else "")
                 )
             if report.without_partner:
                 shown = ", ".join(report.without_partner[:8])
@@ -534,11 +610,19 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
     elif method == "patchmatch":
         dense_model = dense_mesh(workspace, work)
         source = "dense: pycolmap PatchMatch stereo + fusion + Poisson (CUDA)"
+    water_faces = 0
+    max_range = config.dense.max_range_m / scale_m_per_unit
     if dense_model is None:
         model_mesh = sparse_poisson_mesh(rec, work, reproducible=config.sfm.reproducible)
         source = "Poisson of the sparse points (coarse; vertex colours)"
         shading = "lit"
+        if water is not None:
+            model_mesh, water_faces = _add_water(model_mesh, water, workspace, max_range, lines, 0)
     else:
+        if water is not None:
+            dense_model, water_faces = _add_water(
+                dense_model, water, workspace, max_range, lines, config.dense.fusion_min_pixels
+            )
         views = load_workspace(workspace)[0]
         depth_dir = workspace / "stereo" / "depth_maps"
         model_mesh, info = texture_mesh(dense_model, views, workspace / "images", config.texture, depth_dir)
@@ -554,8 +638,11 @@ def _reconstructed_mesh(out_dir, rec, sfm_key, config, execution, lines, up_mode
     tmp = work / ".reconstructed.glb.tmp"
     scene.export(tmp, file_type="glb")
     tmp.replace(cached)
-    write_json_atomic(work / "stage.json", {"key": key, "source": source, "shading": shading})
-    return model_mesh, source, shading
+    if water_faces:
+        source += ", with a water plane"
+    meta = {"key": key, "source": source, "shading": shading, "water_faces": water_faces}
+    write_json_atomic(work / "stage.json", meta)
+    return model_mesh, source, shading, water_faces
 
 
 def _has_cuda() -> bool:

@@ -88,6 +88,8 @@ class DenseReport:
     precision (sub-pixel refinement reaches further, texture permitting)"""
     beyond_range: int = 0
     """fused points dropped beyond max_range_m"""
+    under_water: int = 0
+    """fused points dropped under the water plane"""
 
 
 @dataclass
@@ -291,8 +293,10 @@ def depth_maps(
     return DepthMaps(names, alone, len(todo), len(jobs) - len(todo), reach)
 
 
-def fuse(workspace: Path, config: DenseConfig) -> Path:
-    """pycolmap stereo fusion of the workspace's geometric maps -> stereo/fused.ply."""
+def fuse(workspace: Path, config: DenseConfig, reproducible: bool = True) -> Path:
+    """pycolmap stereo fusion of the workspace's geometric maps -> stereo/fused.ply. Reproducible:
+    on one thread (on several, the points fused differ run to run: 13464-13480 of one coast's
+    points fell under its water in three runs)."""
     import pycolmap
 
     out = Path(workspace) / FUSED
@@ -301,6 +305,8 @@ def fuse(workspace: Path, config: DenseConfig) -> Path:
     options.max_depth_error = config.fusion_max_depth_error
     options.max_normal_error = 180.0  # normals from depth differences are too noisy to gate on
     options.min_num_pixels = config.fusion_min_pixels
+    if reproducible:
+        options.num_threads = 1
     # output_type "ply" writes one file (the default "bin" wants a directory and fails after fusing)
     pycolmap.stereo_fusion(
         tmp, workspace, workspace_format="COLMAP", input_type="geometric", options=options, output_type="ply"
@@ -320,9 +326,11 @@ def _reach(view: ViewGeometry, sources: list[ViewGeometry]) -> float:
     return 0.05 * float(view.K[0, 0]) * b
 
 
-def drop_far_points(ply: Path, centres: np.ndarray, max_range: float) -> int:
+def drop_far_points(ply: Path, centres: np.ndarray, max_range: float, below=None) -> tuple[int, int]:
     """Rewrite a binary PLY point cloud (stereo fusion's) without the points farther than
-    `max_range` (model units) from every camera centre; returns how many were dropped."""
+    `max_range` (model units) from every camera centre, and without those under the plane `below`
+    (water.WaterPlane: moving water matched by chance puts points deep under it, which Poisson
+    closes into a bubble whose top hangs over the water); returns how many of each were dropped."""
     from scipy.spatial import cKDTree
 
     data = Path(ply).read_bytes()
@@ -341,13 +349,14 @@ def drop_far_points(ply: Path, centres: np.ndarray, max_range: float) -> int:
     points = np.frombuffer(data, np.dtype(fields), count=count, offset=end)
     xyz = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64)
     near = cKDTree(centres).query(xyz, k=1)[0] <= max_range
-    dropped = int((~near).sum())
-    if dropped:
-        kept = points[near]
+    above = np.ones(len(xyz), bool) if below is None else below.height(xyz) >= 0
+    keep = near & above
+    if not keep.all():
+        kept = points[keep]
         lines = [f"element vertex {len(kept)}" if ln.startswith("element vertex") else ln for ln in header]
         with atomic_path(Path(ply)) as tmp:
             tmp.write_bytes(("\n".join(lines) + "\n").encode("ascii") + kept.tobytes())
-    return dropped
+    return int((~near).sum()), int((near & ~above).sum())
 
 
 def fused_points(path: Path) -> np.ndarray:
@@ -411,21 +420,24 @@ def dense_mesh_cpu(
     reproducible: bool = True,
     up: np.ndarray | None = None,
     scale_m_per_unit: float | None = None,
+    water=None,
 ):
     """Steps 1-3 of the module docstring -> (trimesh.Trimesh in the model frame, DenseReport).
     up: the reconstruction's up in the model frame (the sweep's ground and side planes), if known;
-    scale_m_per_unit: the alignment's scale, for max_range_m (no cut without it)."""
+    scale_m_per_unit: the alignment's scale, for max_range_m (no cut without it); water: the
+    water.WaterPlane the user gave, under which no fused point is kept."""
     seconds = {}
     t0 = time.perf_counter()
     maps = depth_maps(workspace, config, backend, workers, ray_address, progress, up)
     seconds["depth"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    fused = fuse(workspace, config)
+    fused = fuse(workspace, config, reproducible)
     views = load_workspace(workspace)[0]
-    beyond = 0
-    if scale_m_per_unit is not None:
+    beyond = under_water = 0
+    if scale_m_per_unit is not None or water is not None:
         centres = np.array([views[n].centre for n in maps.names])
-        beyond = drop_far_points(fused, centres, config.max_range_m / scale_m_per_unit)
+        max_range = np.inf if scale_m_per_unit is None else config.max_range_m / scale_m_per_unit
+        beyond, under_water = drop_far_points(fused, centres, max_range, water)
     xyz = fused_points(fused)
     seconds["fusion"] = time.perf_counter() - t0
     if len(xyz) < 100:
@@ -450,5 +462,6 @@ def dense_mesh_cpu(
         maps.without_partner,
         maps.reach,
         beyond,
+        under_water,
     )
     return mesh, report
