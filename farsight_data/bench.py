@@ -810,11 +810,8 @@ def _case_demo(name: str, work: Path) -> dict:
 
     workdir = (work / "demo").resolve()
     shutil.rmtree(workdir, ignore_errors=True)
-    recipe = work / "demo.toml"
-    # top-level keys come before the first table: the workdir goes first
-    recipe.write_text(f"workdir = {json.dumps(str(workdir))}\n" + DEMO_RECIPE.read_text())
     t0 = time.perf_counter()
-    run_recipe(recipe, echo=lambda line: print(line, file=sys.stderr))
+    run_recipe(DEMO_RECIPE, echo=lambda line: print(line, file=sys.stderr), workdir=workdir)
     seconds = time.perf_counter() - t0
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
     summary = json.loads((workdir / "reports" / "summary" / "metrics.json").read_text())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import importlib
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -12,6 +13,61 @@ import click
 from click.core import ParameterSource
 
 from .errors import FarsightError
+
+
+class _OneLineErrors(click.Group):
+    """The command group: a usage error (an unknown option, a value of the wrong type) is one
+    `error:` line and exit 2, like every other bad input, not click's usage block."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.Abort:
+            click.echo("error: aborted", err=True)
+            sys.exit(1)
+        except click.exceptions.NoArgsIsHelpError as exc:  # bare `farsight`: the help, as before
+            click.echo(exc.ctx.get_help())
+            sys.exit(0)
+        except click.ClickException as exc:
+            hint = f" (see '{exc.ctx.command_path} --help')" if getattr(exc, "ctx", None) else ""
+            click.echo(f"error: {exc.format_message()}{hint}", err=True)
+            sys.exit(exc.exit_code)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+class _Finite(click.ParamType):
+    """A float option that is a finite number: NaN passes every `x < lo` check and inf every
+    `lo < x`, so neither gets past the command line."""
+
+    name = "number"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, float) and math.isfinite(value):
+            return value
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"must be a finite number, got {value!r}", param, ctx)
+        return number
+
+
+FINITE = _Finite()
+
+
+def _numbers(text: str, option: str, form: str, counts: tuple[int, ...]) -> tuple[float, ...]:
+    """Comma-separated finite numbers (LAT,LON[,ALT]), `counts` of them, or one error naming the
+    option and the form."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) not in counts or not all(math.isfinite(v) for v in values):
+        raise FarsightError(f"{option} must be {form}, got {text!r}")
+    return values
 
 
 def _user_errors(fn):
@@ -92,7 +148,7 @@ def _echo(summary) -> None:
         click.echo(line)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=_OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="farsight-data")
 @click.option("-v", "--verbose", is_flag=True, help="Log progress details.")
 def main(verbose: bool) -> None:
@@ -115,7 +171,7 @@ def main(verbose: bool) -> None:
 )
 @click.option(
     "--size-m",
-    type=float,
+    type=FINITE,
     help="Side of the square city in metres (300: tiny).",
     **_default(_CITY + "size_m"),
 )
@@ -128,7 +184,7 @@ def main(verbose: bool) -> None:
 @click.option("--steps", "old_frames", type=int, hidden=True, help="Deprecated: --frames.")
 @click.option(
     "--terrain-m",
-    type=float,
+    type=FINITE,
     help="Relief of rolling hills under the city, metres (0: flat); streets follow them.",
     **_default(_CITY + "terrain_m"),
 )
@@ -176,7 +232,7 @@ def procedural_city(
 @click.option("--all", "all_", is_flag=True, help="Render every trajectory listed in city.json.")
 @click.option("--frames", type=int, help="Frames per trajectory (default: the city's, or 100).")
 @click.option("--steps", "old_frames", type=int, hidden=True, help="Deprecated: --frames.")
-@click.option("--height-m", type=float, help="Camera height above the ground (default: the city's, or 1.7).")
+@click.option("--height-m", type=FINITE, help="Camera height above the ground (default: the city's, or 1.7).")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Dataset directory.")
 @click.option(
     "--gl",
@@ -216,14 +272,14 @@ def procedural_city(
     **_default(_DATASET + "seed"),
 )
 @click.option(
-    "--yaw-jitter-deg", type=float, help="Std. dev. of heading jitter.", **_default(_JITTER + "yaw_deg")
+    "--yaw-jitter-deg", type=FINITE, help="Std. dev. of heading jitter.", **_default(_JITTER + "yaw_deg")
 )
 @click.option(
-    "--pitch-jitter-deg", type=float, help="Std. dev. of pitch jitter.", **_default(_JITTER + "pitch_deg")
+    "--pitch-jitter-deg", type=FINITE, help="Std. dev. of pitch jitter.", **_default(_JITTER + "pitch_deg")
 )
 @click.option(
     "--height-range-m",
-    type=(float, float),
+    type=(FINITE, FINITE),
     help="Camera height above the ground drawn per trajectory, log-uniform in LOW HIGH metres "
     "(e.g. 1.5 150: street level to drone) [default: the trajectory's --height-m].",
 )
@@ -241,15 +297,15 @@ def procedural_city(
 )
 @click.option(
     "--haze-per-km",
-    type=(float, float),
+    type=(FINITE, FINITE),
     **_default("LookConfig.haze_per_km"),
     help="Aerial perspective: extinction coefficient (1/km) drawn per trajectory in LOW HIGH; "
     "visibility is about 3.9 / beta. RGB only: depth and labels are unchanged.",
 )
-@click.option("--near-m", type=float, help="Near clipping plane, metres.", **_default(_RENDER + "near_m"))
+@click.option("--near-m", type=FINITE, help="Near clipping plane, metres.", **_default(_RENDER + "near_m"))
 @click.option(
     "--far-m",
-    type=float,
+    type=FINITE,
     help="Far clipping plane, metres: nothing beyond has depth.",
     **_default(_RENDER + "far_m"),
 )
@@ -258,7 +314,7 @@ def procedural_city(
 )
 @click.option(
     "--tile-m",
-    type=float,
+    type=FINITE,
     help="Cut the mesh into square tiles of this side and draw only those a frame can see "
     "(0: never) [default: 500 m tiles for meshes of more than 2M triangles].",
 )
@@ -416,10 +472,10 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "already metric (give --center and --radius-m).",
 )
 @click.option("--center", help="--tiles: LAT,LON[,ALT] of the city's centre (ALT: the ENU origin's height).")
-@click.option("--radius-m", type=float, help="--tiles: keep tiles within this distance of --center.")
+@click.option("--radius-m", type=FINITE, help="--tiles: keep tiles within this distance of --center.")
 @click.option(
     "--max-error-m",
-    type=float,
+    type=FINITE,
     help="--tiles: refine while a tile's geometric error exceeds this (default: one pixel at its distance).",
 )
 @click.option("--crs", help="--tiles: the tileset's CRS (e.g. EPSG:2056) when it is not ECEF.")
@@ -439,7 +495,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option(
     "--fps",
-    type=float,
+    type=FINITE,
     help="Frames per second taken from the video.",
     **_default("FramesConfig.fps"),
 )
@@ -469,10 +525,10 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     "still seeded from --seed and two runs differ only by float noise in the multi-threaded solves.",
     **_default(_SFM + "reproducible"),
 )
-@click.option("--focal-px", type=float, help="Known focal length in pixels (fixed); default: estimated.")
+@click.option("--focal-px", type=FINITE, help="Known focal length in pixels (fixed); default: estimated.")
 @click.option(
     "--fov-deg",
-    type=float,
+    type=FINITE,
     help="Known horizontal field of view in degrees, instead of --focal-px (a drone's or phone's "
     "spec sheet gives it). Straight forward footage leaves the focal length weakly determined: "
     "give one of the two when you know it.",
@@ -508,7 +564,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option(
     "--water-level-m",
-    type=float,
+    type=FINITE,
     help="Height of still water the frames see (sea, river, lake), metres in the seeds' height datum "
     "(their alt; Earth Studio: ellipsoidal): a plane there fills the water as class ground, where "
     "moving water gave stereo nothing to match.",
@@ -604,13 +660,7 @@ def build_city(
     if origin_text is not None:
         from .geo.geodesy import GeoPoint
 
-        try:
-            lat, lon, alt = (float(v) for v in origin_text.split(","))
-        except ValueError:
-            raise FarsightError(
-                f"--origin must be LAT,LON,ALT (degrees, degrees, metres), got {origin_text!r}"
-            ) from None
-        origin = GeoPoint(lat, lon, alt)
+        origin = GeoPoint(*_numbers(origin_text, "--origin", "LAT,LON,ALT (degrees, degrees, metres)", (3,)))
     labels_file = None
     if labels not in ("heuristic", "none"):
         labels_file, labels = Path(labels), "file"
@@ -648,10 +698,7 @@ def _build_city_from_tiles(
 
     if center is None or radius_m is None:
         raise FarsightError("--tiles needs --center LAT,LON and --radius-m")
-    try:
-        centre = tuple(float(v) for v in center.split(","))
-    except ValueError:
-        raise FarsightError(f"--center must be LAT,LON[,ALT] in degrees, got {center!r}") from None
+    centre = _numbers(center, "--center", "LAT,LON[,ALT] (degrees, degrees, metres)", (2, 3))
     if labels not in ("heuristic", "none"):
         raise FarsightError("--tiles labels its faces by the heuristic or none (--labels FILE is for --mesh)")
     config = TilesConfig(
@@ -695,7 +742,7 @@ def _without_option(argv: list[str], name: str) -> list[str]:
 @click.option("--batch-size", type=int, help="Samples per optimiser step.", **_default(_TRAIN + "batch_size"))
 @click.option("--max-steps", type=int, help="Stop after this many steps (default: --epochs).")
 @click.option("--epochs", type=int, help="Passes over the training split.", **_default(_TRAIN + "epochs"))
-@click.option("--lr", type=float, help="Learning rate (default: the model's).")
+@click.option("--lr", type=FINITE, help="Learning rate (default: the model's).")
 @click.option("--seed", type=int, help="Seed of the weights, batches and flips.", **_default(_TRAIN + "seed"))
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), **_default(_TRAIN + "device"))
 @click.option(
@@ -879,12 +926,18 @@ def eval_cmd(
 @main.command("run")
 @click.argument("recipe", type=click.Path(path_type=Path))
 @click.option("--dry-run", is_flag=True, help="Print the plan (run / skip per task) and do nothing.")
+@click.option(
+    "--workdir",
+    type=click.Path(path_type=Path, file_okay=False),
+    help="Where the run's cities, datasets, runs and reports go (default: the recipe's workdir, "
+    "a relative path under this folder, else out/NAME).",
+)
 @_user_errors
-def run_cmd(recipe: Path, dry_run: bool) -> None:
+def run_cmd(recipe: Path, dry_run: bool, workdir: Path | None) -> None:
     """Run a pipeline recipe (pipelines/NAME.toml): cities, renders, training, evaluation; resumes."""
     from .pipeline import run_recipe
 
-    run_recipe(recipe, dry_run=dry_run, echo=click.echo)
+    run_recipe(recipe, dry_run=dry_run, echo=click.echo, workdir=workdir)
 
 
 @main.command("check-seeds")
@@ -926,7 +979,7 @@ def check_seeds(seeds_file: Path) -> None:
 @click.option("--seed", type=int, help="Seed of the frame choice.", **_default(_VERIFY + "seed"))
 @click.option(
     "--rel-tol",
-    type=float,
+    type=FINITE,
     help="Largest relative error on interior pixels.",
     **_default(_VERIFY + "rel_tol"),
 )

@@ -7,6 +7,7 @@ files or CLI dictionaries, so a misspelled key is an error naming where it was f
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -131,6 +132,8 @@ def _check_type(value: Any, hint: Any, where: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise FarsightError(f"{where} must be a number, got {value!r}")
+        if not math.isfinite(value):  # TOML has nan and inf; no setting of ours means either
+            raise FarsightError(f"{where} must be a finite number, got {value!r}")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):

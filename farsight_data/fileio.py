@@ -73,17 +73,52 @@ def atomic_path(final: Path) -> Iterator[Path]:
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
+    """Standard JSON, atomically. A value that is not finite (NaN, inf) is refused, naming where it
+    is: an output of ours never publishes one (a metric with nothing to average is null: see
+    nan_to_null)."""
+    try:
+        text = json.dumps(data, indent=2, sort_keys=False, allow_nan=False)
+    except ValueError:
+        where = _non_finite(data, "") or "a value"
+        raise FarsightError(f"{path}: {where} is not finite (NaN or infinity); nothing written") from None
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+        tmp.write_text(text + "\n")
+
+
+def _non_finite(value: Any, where: str) -> str | None:
+    """The key path of the first NaN or infinity in `value` (dicts, lists, floats), or None."""
+    if isinstance(value, float):
+        return None if value == value and value not in (float("inf"), float("-inf")) else where or "value"
+    if isinstance(value, dict):
+        items = ((f"{where}.{k}" if where else str(k), v) for k, v in value.items())
+    elif isinstance(value, list | tuple):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(value))
+    else:
+        return None
+    for key, v in items:
+        found = _non_finite(v, key)
+        if found:
+            return found
+    return None
+
+
+def nan_to_null(value: Any) -> Any:
+    """`value` with every NaN float as None: a statistic of nothing (an empty depth bin, no pixels
+    of a class) is written as null, which standard JSON has. Infinities are left to be refused."""
+    if isinstance(value, float):
+        return None if value != value else value
+    if isinstance(value, dict):
+        return {k: nan_to_null(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [nan_to_null(v) for v in value]
+    return value
 
 
 def read_json(path: Path, what: str) -> Any:
-    try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise FarsightError(f"{what}: {path} does not exist") from None
-    except json.JSONDecodeError as exc:
-        raise FarsightError(f"{what}: {path} is not valid JSON ({exc})") from None
+    """A JSON document from a regular file, strictly (untrusted.parse_json); one error naming it."""
+    from .untrusted import parse_json, read_text
+
+    return parse_json(read_text(path, what), f"{what} {path}")
 
 
 def read_toml(path: Path, what: str) -> dict[str, Any]:
@@ -91,11 +126,14 @@ def read_toml(path: Path, what: str) -> dict[str, Any]:
     The bytes are parsed as data only: TOML has no way to run anything."""
     import tomllib
 
+    from .untrusted import read_text
+
+    text = read_text(path, what)
     try:
-        return tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise FarsightError(f"{what} {path} does not exist") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        return tomllib.loads(text)
+    except RecursionError:
+        raise FarsightError(f"{path}: not valid TOML (nested too deeply)") from None
+    except tomllib.TOMLDecodeError as exc:
         raise FarsightError(f"{path}: not valid TOML ({exc})") from None
 
 

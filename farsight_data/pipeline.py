@@ -20,7 +20,7 @@ from .errors import FarsightError
 from .fileio import content_key, read_json, read_toml, write_json_atomic
 from .learn.train import TrainConfig
 from .render.render_trajectory import Execution, RenderTrajectoryConfig
-from .untrusted import check_plain_name
+from .untrusted import check_plain_name, check_relative_name
 
 RENAMED_KEYS = {
     "render": {"steps": "frames_per_trajectory"},
@@ -125,7 +125,9 @@ class Recipe:
     """every model's training seed unless it names its own"""
     eval: RecipeEval = field(default_factory=RecipeEval)
     workdir: str | None = None
-    """default: out/<name>"""
+    """where everything the recipe makes goes: a relative path under the folder `farsight run` is
+    run from (no `..`, not absolute: a recipe from elsewhere writes nowhere else); default
+    out/<name>; `farsight run --workdir DIR` puts it anywhere the user says"""
 
 
 def load_recipe(path: Path) -> Recipe:
@@ -144,6 +146,8 @@ def load_recipe(path: Path) -> Recipe:
     # names become folders under the workdir (cities/<name>, runs/<run>, reports/<run>): one plain
     # component each, so a recipe from elsewhere writes nowhere else
     check_plain_name(recipe.name, f"{path}: recipe name")
+    if recipe.workdir is not None:
+        check_relative_name(recipe.workdir, f"{path}: workdir")
     for c in recipe.cities:
         check_plain_name(c.name, f"{path}: city name")
     for m in recipe.models:
@@ -382,9 +386,12 @@ def _builder(c: RecipeCity, city_dir: Path):
     return build
 
 
-def run_recipe(path: Path, dry_run: bool = False, echo=print) -> dict[str, int]:
+def run_recipe(path: Path, dry_run: bool = False, echo=print, workdir: Path | None = None) -> dict[str, int]:
+    """Run (or with dry_run, plan) the recipe at `path` in `workdir` (the user's own choice, any
+    path), else in the recipe's workdir under the current folder."""
     recipe = load_recipe(path)
-    workdir = Path(recipe.workdir or f"out/{recipe.name}")
+    if workdir is None:
+        workdir = Path(recipe.workdir or f"out/{recipe.name}")
     tasks = plan(recipe, workdir)
     state_path = workdir / "pipeline.json"
     state = read_json(state_path, "pipeline state") if state_path.exists() else {}

@@ -10,6 +10,8 @@ against the bytes that are really there before anything is allocated for it.
 from __future__ import annotations
 
 import json
+import os
+import stat
 import struct
 import warnings
 from pathlib import Path, PurePosixPath
@@ -21,6 +23,8 @@ MAX_IMAGE_PIXELS = 120_000_000
 below what a decompression bomb claims; 1.4 GB as float32 RGB, the bound on one decode"""
 MAX_DATA_URI_BYTES = 8 << 20
 """largest embedded `data:` buffer accepted in a glTF (small embedded buffers are legitimate)"""
+MAX_TEXT_BYTES = 256 << 20
+"""largest JSON or TOML document read whole (a tileset, an Earth Studio export of hours, a recipe)"""
 GLB_MAGIC = b"glTF"
 _SCHEMES = ("http:", "https:", "ftp:", "file:", "s3:", "gs:")
 
@@ -38,6 +42,52 @@ def check_relative_name(name: str, what: str) -> PurePosixPath:
     if pure.is_absolute() or ".." in pure.parts:
         raise FarsightError(f"{what}: {name!r} leads outside its folder (absolute or '..')")
     return pure
+
+
+def check_regular_file(path: Path, what: str) -> int:
+    """The size of `path`, refused unless it is a regular file (a FIFO would block its reader
+    forever, a device never ends, a directory is not a document); symlinks are followed."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise FarsightError(f"{what}: {path} does not exist") from None
+    except (OSError, ValueError) as exc:  # a NUL byte, a name over 255 characters, no permission
+        raise FarsightError(f"{what}: cannot open {str(path)[:200]!r} ({exc})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise FarsightError(f"{what}: {path} is a directory, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise FarsightError(f"{what}: {path} is not a regular file (a pipe, socket or device)")
+    return st.st_size
+
+
+def read_text(path: Path, what: str, max_bytes: int = MAX_TEXT_BYTES) -> str:
+    """A whole text document from a regular file of at most `max_bytes`, as UTF-8."""
+    size = check_regular_file(path, what)
+    if size > max_bytes:
+        raise FarsightError(
+            f"{what}: {path} is {size / 1e6:.0f} MB, over the {max_bytes / 1e6:.0f} MB read whole"
+        )
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise FarsightError(f"{what}: {path} is not UTF-8 text ({exc})") from None
+    except OSError as exc:
+        raise FarsightError(f"{what}: cannot read {path} ({exc})") from None
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a number JSON allows")
+
+
+def parse_json(text: str | bytes, what: str):
+    """JSON as data, strictly: NaN and Infinity (Python's extensions) refused, nesting bounded by
+    the parser's recursion (a document nested 100000 deep is one error, not a RecursionError)."""
+    try:
+        return json.loads(text, parse_constant=_no_constant)
+    except RecursionError:
+        raise FarsightError(f"{what}: nested too deeply to be a document of ours") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:
+        raise FarsightError(f"{what}: not valid JSON ({exc})") from None
 
 
 PLAIN_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
@@ -114,10 +164,7 @@ def read_glb_json(path: Path, data: bytes | None = None) -> dict:
                     f"{path}: a chunk declares {n} bytes beyond the file's {length} (truncated or corrupt)"
                 )
             offset += 8 + n + (-n % 4)
-    try:
-        return json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FarsightError(f"{path}: the glTF JSON chunk is not valid JSON ({exc})") from None
+    return parse_json(text, f"{path}: the glTF JSON chunk")
 
 
 def _bytes_file(data: bytes):
@@ -134,10 +181,7 @@ def check_gltf_file(path: Path) -> None:
     if suffix == ".glb":
         doc = read_glb_json(path)
     elif suffix == ".gltf":
-        try:
-            doc = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise FarsightError(f"{path}: not valid glTF JSON ({exc})") from None
+        doc = parse_json(read_text(path, "glTF"), f"{path}: glTF")
     else:
         return
     for kind in ("buffers", "images"):

@@ -273,7 +273,7 @@ def test_poses_file_with_its_own_camera(tiny_city, tmp_path):
 @pytest.mark.parametrize(
     "content, needle",
     [
-        ("{not json", "is not JSON"),
+        ("{not json", "not valid JSON"),
         (json.dumps({"poses": [{"cam_to_world": (2 * np.eye(4)).tolist()}]}), "not rigid"),
         (
             json.dumps(

@@ -16,11 +16,8 @@ RECIPE = Path(__file__).resolve().parents[1] / "pipelines" / "ci_tiny.toml"
 
 
 def _copy(tmp_path: Path, text: str | None = None) -> Path:
-    body = (text or RECIPE.read_text()).replace(
-        'name = "ci_tiny"', f'name = "ci_tiny"\nworkdir = "{tmp_path / "w"}"', 1
-    )
     path = tmp_path / "recipe.toml"
-    path.write_text(body)
+    path.write_text(text or RECIPE.read_text())
     return path
 
 
@@ -31,7 +28,8 @@ def _run(args):
 
 def test_ci_tiny_runs_then_resumes_then_reruns_only_what_changed(tmp_path):
     recipe = _copy(tmp_path)
-    code, lines = _run(["run", str(recipe)])
+    work = ["--workdir", str(tmp_path / "w")]
+    code, lines = _run(["run", str(recipe), *work])
     assert code == 0, lines
     assert lines[-1].startswith("ci_tiny: 20 tasks run, 0 unchanged")
     reports = tmp_path / "w" / "reports"
@@ -40,18 +38,18 @@ def test_ci_tiny_runs_then_resumes_then_reruns_only_what_changed(tmp_path):
     assert (tmp_path / "w" / "runs" / "mae-full" / "stages" / "all.pt").exists()
     seg = [json.loads((reports / r / "metrics.json").read_text()) for r in ("seg-ce", "seg-lh")]
     assert seg[0] != seg[1]  # two runs of one model, each with its own report
-    code, lines = _run(["run", str(recipe)])
+    code, lines = _run(["run", str(recipe), *work])
     assert code == 0 and lines[-1].startswith(
         "ci_tiny: 0 tasks run, 20 unchanged"
     )  # nothing to do, and it says so
     changed = _copy(
         tmp_path, RECIPE.read_text().replace('model = "cgan"\nmax_steps = 3', 'model = "cgan"\nmax_steps = 4')
     )
-    code, lines = _run(["run", str(changed), "--dry-run"])
+    code, lines = _run(["run", str(changed), "--dry-run", *work])
     planned = [ln.split(None, 1) for ln in lines]
     assert len(planned) == 20
     assert [name for verb, name in planned if verb == "run"] == ["train cgan", "eval cgan", "report summary"]
-    code, lines = _run(["run", str(changed)])
+    code, lines = _run(["run", str(changed), *work])
     assert code == 0 and "run   train cgan" in lines and "run   eval cgan" in lines
     assert lines[-1].startswith("ci_tiny: 3 tasks run, 17 unchanged")  # cgan's train and eval, the summary
     assert (tmp_path / "w" / "reports" / "summary" / "report.md").exists()
@@ -89,7 +87,6 @@ def test_a_city_directory_with_frames_spread_over_its_trajectories(tiny_city, tm
     recipe = tmp_path / "dir.toml"
     recipe.write_text(
         f'''name = "dir"
-workdir = "{tmp_path / "w"}"
 split = "random:0.5"
 [[cities]]
 name = "mine"
@@ -102,7 +99,7 @@ max_steps = 1
 baselines = ["median"]
 '''
     )
-    code, lines = _run(["run", str(recipe)])
+    code, lines = _run(["run", str(recipe), "--workdir", str(tmp_path / "w")])
     assert code == 0, lines
     assert not any(ln.startswith("run   city") for ln in lines)  # the directory is used as it is
     data = DatasetReader(tmp_path / "w" / "datasets" / "mine")

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import read_json
-from ..untrusted import check_tar_member, open_image, resolve_inside
+from ..untrusted import check_tar_member, open_image, parse_json, resolve_inside
 from .exr import DEPTH_CHANNEL, LEGACY_DEPTH_CHANNEL, decode_depth_exr, encode_depth_exr
 
 DATASET_FORMAT = "farsight-dataset/1"
@@ -64,12 +64,20 @@ def encode_sample(
     meta: dict[str, Any],
     range_m: np.ndarray | None = None,
 ) -> dict[str, bytes]:
-    """Tar member payloads (extension -> bytes) of one sample."""
+    """Tar member payloads (extension -> bytes) of one sample; depth, range and the json must be
+    finite (a NaN pose or depth is a failed render, never a published sample)."""
+    for name, array in (("depth", depth_m), ("range", range_m)):
+        if array is not None and not np.isfinite(array).all():
+            raise FarsightError(f"sample {meta.get('key', '?')}: its {name} is not finite everywhere")
+    try:
+        text = json.dumps({**meta, "depth_channel": DEPTH_CHANNEL}, sort_keys=True, allow_nan=False)
+    except ValueError:
+        raise FarsightError(f"sample {meta.get('key', '?')}: its pose or camera is not finite") from None
     members = {
         "rgb.png": _png(np.ascontiguousarray(rgb, dtype=np.uint8)),
         "depth.exr": encode_depth_exr(depth_m),
         "sem.png": _png(np.ascontiguousarray(semantics, dtype=np.uint8)),
-        "json": json.dumps({**meta, "depth_channel": DEPTH_CHANNEL}, sort_keys=True).encode(),
+        "json": text.encode(),
     }
     if range_m is not None:
         members["range.exr"] = encode_depth_exr(range_m)
@@ -121,7 +129,9 @@ def decode_sample(key: str, members: dict[str, bytes]) -> Sample:
         with open_image(members[name], f"sample {key}: {name}") as im:
             return np.array(im)
 
-    meta = json.loads(members["json"])
+    meta = parse_json(members["json"], f"sample {key}: json")
+    if not isinstance(meta, dict):
+        raise FarsightError(f"sample {key}: its json is not an object")
     # samples written before the json named the channel have `Z`
     channel = meta.get("depth_channel", LEGACY_DEPTH_CHANNEL)
     return Sample(
@@ -153,7 +163,7 @@ def wds_decode(key: str, data: bytes) -> Any:
         with open_image(data, name) as im:
             return np.array(im.convert("RGB"), dtype=np.uint8)
     if name.endswith(".json"):
-        return json.loads(data)
+        return parse_json(data, name)
     return None
 
 

@@ -12,6 +12,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..errors import FarsightError
+
 
 @dataclass(frozen=True)
 class GeoPoint:
@@ -21,6 +23,14 @@ class GeoPoint:
     """longitude, WGS84 degrees"""
     alt: float = 0.0
     """ellipsoidal height, metres"""
+
+    def __post_init__(self) -> None:
+        # written so that NaN fails too (every comparison with NaN is false)
+        if not (-90.0 <= self.lat <= 90.0 and -180.0 <= self.lon <= 180.0 and abs(self.alt) <= 1e7):
+            raise FarsightError(
+                f"a point at lat {self.lat}, lon {self.lon}, alt {self.alt} m is not on Earth "
+                "(latitude -90..90, longitude -180..180 degrees, height within 10,000 km)"
+            )
 
 
 @lru_cache(maxsize=2)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FarsightError
-from ..fileio import atomic_path, package_versions, read_json, write_json_atomic
+from ..fileio import atomic_path, nan_to_null, package_versions, read_json, write_json_atomic
 from .metrics import NAMES, RANGE_CAPS_M, RANGES_M, DepthAccumulator, semantic_metrics
 
 BASELINES = ("median", "pixel-median", "ground-plane")
@@ -230,6 +230,12 @@ def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSu
                     f"{name}: prediction for {item['key']} is {pred.shape[1]}x{pred.shape[0]}, "
                     f"the truth {size[0]}x{size[1]}"
                 )
+            if not np.isfinite(pred).all():
+                bad = int((~np.isfinite(pred)).sum())
+                raise FarsightError(
+                    f"{name}: prediction for {item['key']} has {bad} values that are not finite "
+                    "(NaN or infinity): not scored"
+                )
             acc.add(pred, item["depth"][0].numpy())
             if i < n_examples:
                 examples.setdefault(name, []).append(pred)
@@ -248,7 +254,7 @@ def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSu
         "command": command,
         "versions": package_versions(),
     }
-    write_json_atomic(out_dir / "metrics.json", metrics)
+    write_json_atomic(out_dir / "metrics.json", nan_to_null(metrics))
     curves = {n: b for n, b in binned.items() if b}
     if curves:
         plot_rmse_vs_depth(curves, out_dir / "rmse_vs_depth.png")
@@ -272,10 +278,12 @@ def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
     for (name, b), colour in zip(curves.items(), colours, strict=True):
         e = np.asarray(b["edges_m"])
         centres = np.sqrt(e[:-1] * e[1:])
-        axes[0].plot(centres, b["rmse"], marker="o", label=name, color=colour)
-        axes[1].plot(centres, b["abs_rel"], marker="o", label=name, color=colour)
-        if "delta1" in b:  # reports from before it was binned have none
-            axes[2].plot(centres, b["delta1"], marker="o", label=name, color=colour)
+        # an empty bin is null in metrics.json: a gap in the curve
+        curve = {k: np.array(b[k], dtype=float) for k in ("rmse", "abs_rel", "delta1") if k in b}
+        axes[0].plot(centres, curve["rmse"], marker="o", label=name, color=colour)
+        axes[1].plot(centres, curve["abs_rel"], marker="o", label=name, color=colour)
+        if "delta1" in curve:  # reports from before it was binned have none
+            axes[2].plot(centres, curve["delta1"], marker="o", label=name, color=colour)
         axes[3].bar(centres, b["n_pixels"], width=np.diff(e) * 0.8, alpha=0.4, label=name)
     titles = ("RMSE (m)", "absolute relative error", "delta1 (share within 25%)", "pixels per bin")
     for ax, title in zip(axes, titles, strict=True):
@@ -320,6 +328,11 @@ def plot_examples(items, preds, name: str, out_png: Path) -> None:
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp, format="png", dpi=70)
     plt.close(fig)
+
+
+def _num(value) -> str:
+    """A metric for the report: 3 decimals, or - where it is undefined (null, NaN)."""
+    return "-" if value is None or value != value else f"{value:.3f}"
 
 
 def _table(results: dict[str, dict], key: str) -> list[str]:
@@ -383,8 +396,10 @@ def write_report(metrics: dict, out_md: Path) -> None:
             "|---" * (len(names) + 3) + "|",
         ]
         for n, m in sem.items():
-            ious = [f"{m['classes'][str(c)]['iou']:.3f}" if str(c) in m["classes"] else "-" for c in range(5)]
-            lines.append(f"| {n} | {m['pixel_accuracy']:.3f} | {m['miou']:.3f} | " + " | ".join(ious) + " |")
+            ious = [_num(m["classes"][str(c)]["iou"]) if str(c) in m["classes"] else "-" for c in range(5)]
+            lines.append(
+                f"| {n} | {_num(m['pixel_accuracy'])} | {_num(m['miou'])} | " + " | ".join(ious) + " |"
+            )
     lines += [
         "",
         "Sky and holes (depth 0) never enter a metric; predictions <= 0 are excluded and counted "
@@ -426,6 +441,6 @@ def compare(reports: list[Path], out_dir: Path) -> dict:
         "resolution": ["-", "-"],
         "command": " ".join(shlex.quote(a) for a in sys.argv),
     }
-    write_json_atomic(out_dir / "metrics.json", metrics)
+    write_json_atomic(out_dir / "metrics.json", nan_to_null(metrics))
     write_report(metrics, out_dir / "report.md")
     return metrics

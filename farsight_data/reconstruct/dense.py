@@ -370,7 +370,6 @@ def poisson_mesh(points_ply: Path, out_ply: Path, depth: int, trim: float, repro
     """pycolmap Poisson meshing of an oriented point cloud -> trimesh.Trimesh. Reproducible: on one
     thread (its multi-threaded solve gives a different mesh from the same points each run)."""
     import pycolmap
-    import trimesh
 
     options = pycolmap.PoissonMeshingOptions()
     options.depth = depth
@@ -383,9 +382,17 @@ def poisson_mesh(points_ply: Path, out_ply: Path, depth: int, trim: float, repro
         tmp.unlink(missing_ok=True)
         raise FarsightError(f"Poisson meshing of {points_ply.name} produced an empty mesh")
     tmp.replace(out_ply)
-    mesh = trimesh.load(out_ply, process=False)
-    if len(mesh.faces) == 0:
-        raise FarsightError(f"Poisson meshing of {points_ply.name} produced an empty mesh")
+    return load_mesh_ply(out_ply, f"Poisson meshing of {points_ply.name}")
+
+
+def load_mesh_ply(path: Path, what: str):
+    """A triangle mesh from a PLY that a mesher wrote; one that holds no triangle (trimesh returns
+    an empty Scene or a point cloud for it) is a FarsightError naming `what`, never a crash later."""
+    import trimesh
+
+    mesh = trimesh.load(path, process=False)
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise FarsightError(f"{what} produced an empty mesh")
     return mesh
 
 
@@ -444,9 +451,12 @@ def dense_mesh_cpu(
         raise TooLittleStereo(f"stereo fusion kept only {len(xyz)} points")
     t0 = time.perf_counter()
     work_dir.mkdir(parents=True, exist_ok=True)
-    mesh = poisson_mesh(
-        fused, work_dir / "dense_poisson.ply", config.poisson_depth, config.poisson_trim, reproducible
-    )
+    try:
+        mesh = poisson_mesh(
+            fused, work_dir / "dense_poisson.ply", config.poisson_depth, config.poisson_trim, reproducible
+        )
+    except FarsightError as exc:  # too few or too scattered points for a surface: the sparse route
+        raise TooLittleStereo(str(exc)) from None
     mesh = clean_mesh(mesh, xyz, config.clean_spacing, config.min_component_faces)
     seconds["mesh"] = time.perf_counter() - t0
     if len(mesh.faces) == 0:

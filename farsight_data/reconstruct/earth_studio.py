@@ -147,12 +147,9 @@ def _xyz(table, where: str) -> np.ndarray:
 def load_export(path: Path, origin: GeoPoint | None = None) -> EarthStudioExport:
     """Read and check an Earth Studio camera export (`origin`: a local export's origin)."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FarsightError(f"--earth-studio: {path} does not exist") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FarsightError(f"{path}: not an Earth Studio export (not valid JSON: {exc})") from None
+    from ..untrusted import parse_json, read_text
+
+    doc = parse_json(read_text(path, "Earth Studio export"), f"{path}: not an Earth Studio export:")
     if not isinstance(doc, dict):
         raise FarsightError(f"{path}: not an Earth Studio export (not a JSON object)")
     missing = [k for k in ("width", "height", "numFrames", "cameraFrames") if k not in doc]

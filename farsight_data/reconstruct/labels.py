@@ -30,7 +30,6 @@ JSON object {node name: class id} for a mesh file whose named parts carry the cl
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -223,10 +222,9 @@ def user_labels(path: Path, mesh_parts: dict[str, int]) -> np.ndarray | dict[str
         raise FarsightError(f"labels file {path} does not exist")
     valid = set(sem.CLASS_NAMES) | {sem.UNKNOWN}
     if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise FarsightError(f"labels file {path} is not JSON: {exc}") from None
+        from ..untrusted import parse_json, read_text
+
+        data = parse_json(read_text(path, "labels file"), f"labels file {path}")
         if not isinstance(data, dict) or not all(isinstance(v, int) for v in data.values()):
             raise FarsightError(f"{path}: must map mesh part names to class ids")
         unknown = sorted(set(data) - set(mesh_parts))

@@ -149,7 +149,6 @@ def dense_mesh(workspace: Path, work_dir: Path):
     when pycolmap reports CUDA. Its maps land in workspace/stereo like the CPU route's.
     """
     import pycolmap
-    import trimesh
 
     pycolmap.patch_match_stereo(workspace)
     fused = Path(workspace) / "stereo" / "fused.ply"
@@ -159,7 +158,9 @@ def dense_mesh(workspace: Path, work_dir: Path):
     pycolmap.poisson_meshing(fused, meshed)
     if not meshed.exists() or meshed.stat().st_size < 200:
         raise FarsightError("dense Poisson meshing produced an empty mesh; give --mesh")
-    return trimesh.load(meshed, process=False)
+    from .dense import load_mesh_ply
+
+    return load_mesh_ply(meshed, "dense Poisson meshing (give --mesh)")
 
 
 def face_labels(mesh_world, method: str = "heuristic", user=None) -> np.ndarray:

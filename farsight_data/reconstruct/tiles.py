@@ -203,12 +203,9 @@ def _sphere_ecef(volume: dict, transform: np.ndarray, frame: _Frame, where: str)
 
 
 def _read_tileset(path: Path, what: str) -> dict:
-    try:
-        doc = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise FarsightError(f"{what}: {path} does not exist") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FarsightError(f"{path}: not a tileset (not valid JSON: {exc})") from None
+    from ..untrusted import parse_json, read_text
+
+    doc = parse_json(read_text(path, what), f"{path}: not a tileset:")
     if not isinstance(doc, dict) or not isinstance(doc.get("root"), dict):
         raise FarsightError(f"{path}: not a tileset (no root tile)")
     for name in doc.get("extensionsRequired", []) + doc.get("extensionsUsed", []):
@@ -397,10 +394,9 @@ def _json_part(raw: bytes, path: Path, what: str) -> dict:
     text = raw.rstrip(b" \0")
     if not text:
         return {}
-    try:
-        value = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FarsightError(f"{path}: the {what} is not valid JSON ({exc})") from None
+    from ..untrusted import parse_json
+
+    value = parse_json(text, f"{path}: the {what}")
     return value if isinstance(value, dict) else {}
 
 
@@ -507,7 +503,9 @@ def _content_meshes(ref: ContentRef) -> tuple[list, np.ndarray, dict]:
         from ..untrusted import check_gltf_file
 
         check_gltf_file(path)
-        doc = json.loads(data)
+        from ..untrusted import parse_json
+
+        doc = parse_json(data, f"{path}: glTF")
         glb = None
     elif suffix in (".i3dm", ".cmpt"):
         raise FarsightError(f"{path}: {suffix[1:]} tiles (instanced / composite) are not supported yet")

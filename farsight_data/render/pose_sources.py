@@ -9,7 +9,6 @@ part (default: the pose's index, 5 digits).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -114,12 +113,9 @@ def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
 def poses_file_set(path: Path, default: Intrinsics) -> PoseSet:
     """A validated poses file (module docstring); `check_inside` checks it against the city."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FarsightError(f"poses file {path} does not exist") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FarsightError(f"poses file {path} is not JSON: {exc}") from None
+    from ..untrusted import parse_json, read_text
+
+    data = parse_json(read_text(path, "poses file"), f"poses file {path}")
     entries = data.get("poses") if isinstance(data, dict) else None
     if not isinstance(entries, list) or not entries:
         raise FarsightError(f"{path}: needs a non-empty list 'poses'")
