@@ -15,9 +15,13 @@ import numpy as np
 from .errors import FarsightError
 from .fileio import read_json, write_json_atomic
 from .semantics import UNKNOWN
-from .untrusted import resolve_inside
+from .untrusted import array, integer, matrix, number, resolve_inside, table, text, vector
 
 CITY_FORMAT = "farsight-city/1"
+MAX_FRAMES = 100_000
+"""most frames of one trajectory (geo.seeds.MAX_FRAMES)"""
+MAX_HEIGHT_M = 10_000.0
+"""highest camera above the ground, metres"""
 SHADINGS = ("lit", "unlit")
 
 
@@ -44,6 +48,22 @@ class TrajectorySpec:
     frames: int = 100
     height_m: float = 1.7
     via: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        # NaN-proof: `not (lo <= x <= hi)`; a height of 1e308 m overflows the renderer's float32
+        if (
+            isinstance(self.frames, bool)
+            or not isinstance(self.frames, int)
+            or not (1 <= self.frames <= MAX_FRAMES)
+        ):
+            raise FarsightError(
+                f"trajectory {self.name}: frames must be an integer in [1, {MAX_FRAMES}], got {self.frames!r}"
+            )
+        if not (0 < self.height_m <= MAX_HEIGHT_M):
+            raise FarsightError(
+                f"trajectory {self.name}: camera height must be in (0, {MAX_HEIGHT_M:g}] m, "
+                f"got {self.height_m!r}"
+            )
 
     @property
     def seeds(self) -> tuple[str, ...]:
@@ -100,60 +120,82 @@ def load_city(directory: Path) -> City:
     path = directory / "city.json"
     if not path.exists():
         raise FarsightError(f"{directory} is not a city directory: city.json is missing")
-    data = read_json(path, "city")
+    data = table(read_json(path, "city"), str(path))
     where = str(path)
     if data.get("format") != CITY_FORMAT:
         raise FarsightError(f"{where}: format must be {CITY_FORMAT!r}, got {data.get('format')!r}")
     for key in ("name", "mesh", "model_to_world", "scale_m_per_unit", "seeds", "trajectories"):
         if key not in data:
             raise FarsightError(f"{where}: missing field '{key}'")
-    m2w = np.asarray(data["model_to_world"], dtype=np.float64)
-    if m2w.shape != (4, 4) or not np.allclose(m2w[3], [0, 0, 0, 1]):
-        raise FarsightError(f"{where}: field 'model_to_world' must be a 4x4 affine matrix")
-    mesh_path = resolve_inside(directory, data["mesh"], f"{where}: field 'mesh'")
+    m2w = matrix(data["model_to_world"], 4, 4, f"{where}: field 'model_to_world'")
+    if not np.allclose(m2w[3], [0, 0, 0, 1]) or not abs(np.linalg.det(m2w[:3, :3])) > 1e-30:
+        raise FarsightError(f"{where}: field 'model_to_world' must be an invertible 4x4 affine matrix")
+    scale = number(data["scale_m_per_unit"], f"{where}: field 'scale_m_per_unit'", 1e-12, 1e12)
+    if scale <= 0:
+        raise FarsightError(f"{where}: field 'scale_m_per_unit' must be positive, got {scale}")
+    mesh_path = resolve_inside(
+        directory, text(data["mesh"], f"{where}: field 'mesh'"), f"{where}: field 'mesh'"
+    )
     if not mesh_path.exists():
         raise FarsightError(f"{where}: mesh file {mesh_path} does not exist")
     seeds = {}
-    for name, s in data["seeds"].items():
+    for name, s in table(data["seeds"], f"{where}: field 'seeds'").items():
+        at = f"{where}: seed '{name}'"
+        s = table(s, at)
         if "world" not in s:
-            raise FarsightError(f"{where}: seed '{name}' has no field 'world'")
+            raise FarsightError(f"{at} has no field 'world'")
+        lat, lon = s.get("lat"), s.get("lon")
         seeds[name] = Seed(
-            name=name,
-            world=tuple(float(v) for v in s["world"]),
-            model=None if s.get("model") is None else tuple(float(v) for v in s["model"]),
-            lat=s.get("lat"),
-            lon=s.get("lon"),
+            name=text(name, f"{where}: a seed's name"),
+            world=vector(s["world"], 3, f"{at} field 'world'"),
+            model=None if s.get("model") is None else vector(s["model"], 3, f"{at} field 'model'"),
+            lat=None if lat is None else number(lat, f"{at} field 'lat'", -90.0, 90.0),
+            lon=None if lon is None else number(lon, f"{at} field 'lon'", -180.0, 180.0),
         )
     trajectories = []
-    for i, t in enumerate(data["trajectories"]):
+    for i, t in enumerate(array(data["trajectories"], f"{where}: field 'trajectories'")):
+        at = f"{where}: trajectory {i}"
+        t = table(t, at)
         for key in ("from", "to"):
-            if t.get(key) not in seeds:
-                raise FarsightError(
-                    f"{where}: trajectory {i} field '{key}' names unknown seed {t.get(key)!r}"
-                )
+            if not isinstance(t.get(key), str) or t.get(key) not in seeds:
+                raise FarsightError(f"{at} field '{key}' names unknown seed {t.get(key)!r}")
         via = t.get("via", [])
-        if not isinstance(via, list) or any(v not in seeds for v in via):
-            raise FarsightError(f"{where}: trajectory {i} field 'via' must list known seeds, got {via!r}")
-        frames = int(t.get("frames", t.get("steps", 100)))  # "steps": a city.json of the last release
-        trajectories.append(
-            TrajectorySpec(t["from"], t["to"], frames, float(t.get("height_m", 1.7)), tuple(via))
-        )
+        if not isinstance(via, list) or any(not isinstance(v, str) or v not in seeds for v in via):
+            raise FarsightError(f"{at} field 'via' must list known seeds, got {via!r}")
+        # "steps": a city.json of the last release
+        frames = integer(t.get("frames", t.get("steps", 100)), f"{at} field 'frames'", 1, MAX_FRAMES)
+        height = number(t.get("height_m", 1.7), f"{at} field 'height_m'", 0.0, 10_000.0)
+        trajectories.append(TrajectorySpec(t["from"], t["to"], frames, height, tuple(via)))
+    origin = data.get("geo_origin")
+    if origin is not None:
+        o = table(origin, f"{where}: field 'geo_origin'")
+        origin = {
+            "lat": number(o.get("lat"), f"{where}: geo_origin lat", -90.0, 90.0),
+            "lon": number(o.get("lon"), f"{where}: geo_origin lon", -180.0, 180.0),
+            "alt": number(o.get("alt", 0.0), f"{where}: geo_origin alt", -1e7, 1e7),
+        }
+    ground = data.get("ground_plane")
+    optional = {}
+    for key in ("alignment", "reconstruction", "semantics", "provenance"):
+        if data.get(key) is not None:
+            optional[key] = table(data[key], f"{where}: field '{key}'")
+    classes = (optional.get("semantics") or {}).get("geometry_classes", {})
+    for geometry, c in table(classes, f"{where}: semantics.geometry_classes").items():
+        integer(c, f"{where}: semantics.geometry_classes.{geometry}", 0, 255)
     return City(
         directory=directory,
-        name=str(data["name"]),
+        name=text(data["name"], f"{where}: field 'name'"),
         mesh_path=mesh_path,
         model_to_world=m2w,
-        scale_m_per_unit=float(data["scale_m_per_unit"]),
-        geo_origin=data.get("geo_origin"),
+        scale_m_per_unit=scale,
+        geo_origin=origin,
         seeds=seeds,
         trajectories=tuple(trajectories),
-        alignment=data.get("alignment"),
-        reconstruction=data.get("reconstruction"),
-        semantics=data.get("semantics"),
-        provenance=data.get("provenance", {}),
-        ground_plane=None
-        if data.get("ground_plane") is None
-        else tuple(float(v) for v in data["ground_plane"]),
+        alignment=optional.get("alignment"),
+        reconstruction=optional.get("reconstruction"),
+        semantics=optional.get("semantics"),
+        provenance=optional.get("provenance", {}),
+        ground_plane=None if ground is None else vector(ground, 3, f"{where}: field 'ground_plane'"),
         shading=_shading(data.get("shading", "lit"), where),
     )
 

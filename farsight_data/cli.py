@@ -22,6 +22,11 @@ class _OneLineErrors(click.Group):
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        given = sys.argv[1:] if args is None else [str(a) for a in args]
+        nul = next((a for a in given if "\x00" in a), None)
+        if nul is not None:  # no path or name of ours holds one; the OS refuses it mid-run
+            click.echo(f"error: argument {nul[:80]!r} holds a NUL byte", err=True)
+            sys.exit(2)
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except click.exceptions.Abort:

@@ -75,6 +75,17 @@ def _table_keys(cls: type) -> dict[str, str]:
     return keys
 
 
+def check_range(name: str, value: Any, lo: float, hi: float, integer: bool = False) -> None:
+    """A setting's value in [lo, hi] (an integer where `integer`), or one FarsightError naming it.
+    Written as `not (lo <= value <= hi)`, which NaN fails: `value < lo` is false for NaN, and
+    `lo < value` true for inf, so range checks of that form let both through."""
+    kind = "an integer" if integer else "a number"
+    if isinstance(value, bool) or not isinstance(value, int if integer else int | float):
+        raise FarsightError(f"{name} must be {kind} in [{lo:g}, {hi:g}], got {value!r}")
+    if not (lo <= value <= hi):
+        raise FarsightError(f"{name} must be {kind} in [{lo:g}, {hi:g}], got {value!r}")
+
+
 def field_default(cls: type, name: str) -> Any:
     """The default of field `name` of dataclass `cls` (click options and recipes take theirs from it)."""
     f = {f.name: f for f in dataclasses.fields(cls)}[name]
@@ -149,4 +160,27 @@ def _check_type(value: Any, hint: Any, where: str) -> Any:
         return value
     if dataclasses.is_dataclass(hint):
         return from_mapping(hint, value, where)
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise FarsightError(f"{where} must be a table, got {value!r}")
+        key_hint, value_hint = get_args(hint) or (Any, Any)
+        return {
+            _check_type(k, key_hint, where): _check_type(v, value_hint, f"{where}.{k}")
+            for k, v in value.items()
+        }
+    if hint is Any:
+        _check_any(value, where)
     return value
+
+
+def _check_any(value: Any, where: str) -> None:
+    """A value of no declared type (a model's own settings, checked by its config later) holds no
+    number that is not finite."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise FarsightError(f"{where} must be a finite number, got {value!r}")
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            _check_any(v, f"{where}.{k}")
+    elif isinstance(value, list | tuple):
+        for v in value:
+            _check_any(v, where)

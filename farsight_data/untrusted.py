@@ -33,6 +33,8 @@ def check_relative_name(name: str, what: str) -> PurePosixPath:
     """A relative name that stays inside its folder: no absolute path, no `..`, no URL or drive."""
     if not isinstance(name, str) or not name.strip():
         raise FarsightError(f"{what}: expected a file name, got {name!r}")
+    if "\x00" in name or any(len(part) > 255 for part in name.split("/")):
+        raise FarsightError(f"{what}: {name[:80]!r} has a NUL byte or a name over 255 characters")
     lowered = name.strip().lower()
     if "://" in lowered or lowered.startswith(_SCHEMES) or lowered.startswith("data:"):
         raise FarsightError(f"{what}: {name!r} is a URL; only local files inside the folder are read")
@@ -88,6 +90,63 @@ def parse_json(text: str | bytes, what: str):
         raise FarsightError(f"{what}: nested too deeply to be a document of ours") from None
     except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:
         raise FarsightError(f"{what}: not valid JSON ({exc})") from None
+
+
+# Typed reads of a parsed document's values: each names where the value was and what was expected.
+# Numbers are checked as `not (lo <= x <= hi)`, which NaN fails (every comparison with it is false).
+
+
+def table(value, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise FarsightError(f"{where} must be a table (JSON object), got {_shown(value)}")
+    return value
+
+
+def array(value, where: str, max_len: int = 10_000_000) -> list:
+    if not isinstance(value, list) or len(value) > max_len:
+        raise FarsightError(f"{where} must be a list (of at most {max_len:,} items), got {_shown(value)}")
+    return value
+
+
+def number(value, where: str, lo: float = -1e12, hi: float = 1e12) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (lo <= value <= hi):
+        raise FarsightError(f"{where} must be a finite number in [{lo:g}, {hi:g}], got {_shown(value)}")
+    return float(value)
+
+
+def integer(value, where: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not (lo <= value <= hi):
+        raise FarsightError(f"{where} must be an integer in [{lo}, {hi}], got {_shown(value)}")
+    return value
+
+
+def text(value, where: str, max_len: int = 255) -> str:
+    if not isinstance(value, str) or not value or len(value) > max_len or "\x00" in value:
+        raise FarsightError(
+            f"{where} must be a non-empty string of at most {max_len} characters, got {_shown(value)}"
+        )
+    return value
+
+
+def vector(value, n: int, where: str, lo: float = -1e12, hi: float = 1e12) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != n:
+        raise FarsightError(f"{where} must be a list of {n} numbers, got {_shown(value)}")
+    return tuple(number(v, where, lo, hi) for v in value)
+
+
+def matrix(value, rows: int, cols: int, where: str):
+    import numpy as np
+
+    if not isinstance(value, list) or len(value) != rows:
+        raise FarsightError(
+            f"{where} must be a {rows}x{cols} matrix (a list of {rows} rows), got {_shown(value)}"
+        )
+    return np.array([vector(r, cols, where) for r in value], dtype=np.float64)
+
+
+def _shown(value) -> str:
+    r = repr(value)
+    return r if len(r) <= 60 else r[:57] + "..."
 
 
 PLAIN_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")

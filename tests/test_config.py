@@ -56,5 +56,5 @@ def test_an_inline_config_takes_its_keys_from_its_parents_table():
 def test_a_config_that_checks_itself_names_where_it_came_from():
     with pytest.raises(FarsightError, match="r.toml: samples per shard must be >= 1"):
         from_mapping(RenderTrajectoryConfig, {"samples_per_shard": 0}, "r.toml")
-    with pytest.raises(FarsightError, match="r.toml: image size must be positive, got 0x480"):
+    with pytest.raises(FarsightError, match="r.toml: image size must be 1 to 16384 pixels a side, got 0x480"):
         from_mapping(RenderTrajectoryConfig, {"intrinsics": {"width": 0}}, "r.toml")

@@ -114,7 +114,7 @@ def test_terrain_hills_under_a_city_and_cameras_on_them(tmp_path):
             assert np.allclose(above, above[0], atol=0.01)  # its height above the slope, to 1 cm
         rises.append(np.ptp(ground))
     assert max(rises) > 3.0  # the trajectories do climb
-    with pytest.raises(FarsightError, match="terrain_m must be >= 0"):
+    with pytest.raises(FarsightError, match=r"terrain_m must be a number in \[0, 1000\]"):
         generate_city(ProceduralCityConfig(style="garden", size_m=600.0, terrain_m=-1.0), tmp_path / "bad")
 
 

@@ -43,6 +43,14 @@ from .geodesy import GeoPoint, geodetic_to_enu
 SEED_KEYS = {"name", "lat", "lon", "alt", "enu", "model", "frame", "pixels"}
 TRAJECTORY_KEYS = {"from", "to", "via", "frames", "steps", "height_m"}
 """steps: the old name of frames, read with a FutureWarning until the next release"""
+MAX_COORD = 1e9
+"""largest model or ENU coordinate accepted (units or metres): beyond it, arithmetic loses metres"""
+MAX_ALT_M = 1e7
+"""largest height above or below the ellipsoid, metres (GeoPoint's bound)"""
+MAX_FRAMES = 100_000
+"""most frames of one trajectory (a render of that many is days; split the path to go beyond)"""
+MAX_HEIGHT_M = 10_000.0
+"""highest camera height above the ground, metres"""
 TOP_KEYS = {"city", "origin", "seeds", "trajectories"}
 
 
@@ -115,18 +123,26 @@ class _Checker:
         return table
 
     def number(
-        self, value: Any, what: str, field: str, lo: float | None = None, hi: float | None = None
+        self, value: Any, what: str, field: str, lo: float = -MAX_COORD, hi: float = MAX_COORD
     ) -> float:
+        """A finite number in [lo, hi] (written so that NaN fails: every comparison with it is false)."""
         if isinstance(value, bool) or not isinstance(value, int | float):
             self.fail(what, f"field '{field}' must be a number, got {value!r}")
-        if (lo is not None and value < lo) or (hi is not None and value > hi):
-            self.fail(what, f"field '{field}' must be in [{lo:g}, {hi:g}], got {value!r}")
+        if not (lo <= value <= hi):
+            self.fail(what, f"field '{field}' must be a finite number in [{lo:g}, {hi:g}], got {value!r}")
         return float(value)
 
     def vec3(self, value: Any, what: str, field: str) -> tuple[float, float, float]:
         if not isinstance(value, list) or len(value) != 3:
             self.fail(what, f"field '{field}' must be a list of 3 numbers, got {value!r}")
         return tuple(self.number(v, what, field) for v in value)
+
+    def name(self, value: Any, what: str, field: str, names: set[str]) -> str:
+        if not isinstance(value, str) or value not in names:
+            self.fail(
+                what, f"field '{field}' names unknown seed {value!r}; seeds are {', '.join(sorted(names))}"
+            )
+        return value
 
     def text(self, value: Any, what: str, field: str) -> str:
         if not isinstance(value, str) or not value:
@@ -159,7 +175,7 @@ def _seed(c: _Checker, raw: Any, index: int) -> SeedSpec:
     elif enu is None:
         c.fail(what, "field 'lat' is missing (give lat and lon, or enu)")
     if "alt" in raw:
-        alt = c.number(raw["alt"], what, "alt")
+        alt = c.number(raw["alt"], what, "alt", -MAX_ALT_M, MAX_ALT_M)
     located = [k for k in ("model", "frame", "pixels") if k in raw]
     if len(located) > 1:
         c.fail(what, f"fields {' and '.join(located)} both locate the seed; give exactly one")
@@ -202,12 +218,9 @@ def _trajectory(c: _Checker, raw: Any, index: int, names: set[str]) -> Trajector
     for key in ("from", "to"):
         if key not in raw:
             c.fail(what, f"missing field '{key}'")
-        if raw[key] not in names:
-            c.fail(
-                what, f"field '{key}' names unknown seed {raw[key]!r}; seeds are {', '.join(sorted(names))}"
-            )
+        c.name(raw[key], what, key, names)
     via = raw.get("via", [])
-    if not isinstance(via, list) or any(v not in names for v in via):
+    if not isinstance(via, list) or any(not isinstance(v, str) or v not in names for v in via):
         c.fail(what, f"field 'via' must be a list of known seeds, got {via!r}")
     path = [raw["from"], *via, raw["to"]]
     if any(a == b for a, b in zip(path, path[1:], strict=False)):
@@ -221,9 +234,9 @@ def _trajectory(c: _Checker, raw: Any, index: int, names: set[str]) -> Trajector
             stacklevel=2,
         )
     frames = raw.get("frames", raw.get("steps", 100))
-    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
-        c.fail(what, f"field 'frames' must be an integer >= 1, got {frames!r}")
-    height = c.number(raw.get("height_m", 1.7), what, "height_m")
+    if isinstance(frames, bool) or not isinstance(frames, int) or not (1 <= frames <= MAX_FRAMES):
+        c.fail(what, f"field 'frames' must be an integer in [1, {MAX_FRAMES}], got {frames!r}")
+    height = c.number(raw.get("height_m", 1.7), what, "height_m", 0.0, MAX_HEIGHT_M)
     if height <= 0:
         c.fail(what, f"field 'height_m' must be positive, got {height}")
     return TrajectorySpec(raw["from"], raw["to"], frames, height, tuple(via))
@@ -246,7 +259,10 @@ def load_seeds(path: Path) -> SeedsFile:
         if s.name in seeds:
             c.fail(f"seed '{s.name}'", "field 'name' is not unique")
         seeds[s.name] = s
-    trajectories = tuple(_trajectory(c, t, i, set(seeds)) for i, t in enumerate(data.get("trajectories", [])))
+    raw_trajectories = data.get("trajectories", [])
+    if not isinstance(raw_trajectories, list):
+        c.fail("file", f"trajectories must be a list of [[trajectories]] tables, got {raw_trajectories!r}")
+    trajectories = tuple(_trajectory(c, t, i, set(seeds)) for i, t in enumerate(raw_trajectories))
     origin = None
     if "origin" in data:
         o = c.keys(data["origin"], {"lat", "lon", "alt"}, "origin")
@@ -256,7 +272,7 @@ def load_seeds(path: Path) -> SeedsFile:
         origin = GeoPoint(
             c.number(o["lat"], "origin", "lat", -90, 90),
             c.number(o["lon"], "origin", "lon", -180, 180),
-            c.number(o.get("alt", 0.0), "origin", "alt"),
+            c.number(o.get("alt", 0.0), "origin", "alt", -MAX_ALT_M, MAX_ALT_M),
         )
     else:
         first = next((s for s in seeds.values() if s.lat is not None), None)

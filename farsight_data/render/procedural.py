@@ -223,12 +223,12 @@ class ProceduralCityConfig:
             raise FarsightError(f"unknown style {self.style!r}; choose one of {', '.join(STYLES)}")
         if self.layout not in LAYOUTS:
             raise FarsightError(f"unknown layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
-        if self.size_m < 100:
-            raise FarsightError(f"size_m must be at least 100 m, got {self.size_m}")
-        if self.frames < 1:
-            raise FarsightError(f"frames must be >= 1, got {self.frames}")
-        if self.terrain_m < 0:
-            raise FarsightError(f"terrain_m must be >= 0, got {self.terrain_m}")
+        from ..config import check_range
+
+        check_range("size_m", self.size_m, 100.0, 20_000.0)
+        check_range("frames", self.frames, 1, 100_000, integer=True)
+        check_range("height_m", self.height_m, 0.01, 10_000.0)
+        check_range("terrain_m", self.terrain_m, 0.0, 1_000.0)
         seed_layout(STYLES[self.style], self.size_m)  # too small a city for its blocks fails here
 
 

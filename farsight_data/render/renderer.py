@@ -28,6 +28,12 @@ TILE_AUTO_TRIANGLES = 2_000_000
 TILE_AUTO_M = 500.0
 
 
+MAX_SIDE_PX = 16384
+"""largest image side rendered (the GL framebuffer limit of common drivers)"""
+MAX_FAR_M = 1e6
+"""farthest far plane: the depth contract is 0.1 to 1000 m; past 1e6 m the projection overflows float32"""
+
+
 @dataclass(frozen=True)
 class RenderConfig:
     intrinsics: Intrinsics = Intrinsics()
@@ -47,15 +53,24 @@ class RenderConfig:
     TILE_AUTO_TRIANGLES triangles"""
 
     def __post_init__(self) -> None:
+        from ..config import check_range
+
         i = self.intrinsics
-        if i.width < 1 or i.height < 1:
-            raise FarsightError(f"image size must be positive, got {i.width}x{i.height}")
-        if not (i.fx > 0 and i.fy > 0):
-            raise FarsightError(f"focal lengths must be > 0 pixels, got fx={i.fx} fy={i.fy}")
-        if not 0 < self.near_m < self.far_m:
-            raise FarsightError(f"need 0 < near < far, got near={self.near_m} far={self.far_m}")
-        if self.tile_m is not None and self.tile_m < 0:
-            raise FarsightError(f"tile size must be >= 0 metres (0: no tiling), got {self.tile_m}")
+        if not (1 <= i.width <= MAX_SIDE_PX and 1 <= i.height <= MAX_SIDE_PX):
+            raise FarsightError(
+                f"image size must be 1 to {MAX_SIDE_PX} pixels a side, got {i.width}x{i.height}"
+            )
+        if not (0 < i.fx < 1e7 and 0 < i.fy < 1e7):
+            raise FarsightError(f"focal lengths must be finite and > 0 pixels, got fx={i.fx} fy={i.fy}")
+        for name, c in (("cx", i.cx), ("cy", i.cy)):
+            check_range(f"principal point {name}", c, -1e7, 1e7)
+        # written so that NaN and inf fail; the far plane stays where float32 depth can hold it
+        if not (0 < self.near_m < self.far_m <= MAX_FAR_M):
+            raise FarsightError(
+                f"need 0 < near < far <= {MAX_FAR_M:g} m, got near={self.near_m} far={self.far_m}"
+            )
+        if self.tile_m is not None:
+            check_range("tile size (metres, 0: no tiling)", self.tile_m, 0.0, 1e6)
 
     def tile_size(self, triangles: int) -> float:
         """The tile side in metres this config asks for with a mesh of `triangles` (0: no tiling)."""

@@ -39,11 +39,15 @@ class JitterConfig:
     from the street and frames from above the roofs"""
 
     def __post_init__(self) -> None:
-        if self.yaw_deg < 0 or self.pitch_deg < 0:
-            raise FarsightError("jitter yaw_deg and pitch_deg are standard deviations: >= 0")
-        if self.height_m is not None and not 0 < self.height_m[0] <= self.height_m[1]:
+        if not (0 <= self.yaw_deg <= 180 and 0 <= self.pitch_deg <= 90):
             raise FarsightError(
-                f"jitter height_m must be [low, high] with 0 < low <= high, got {list(self.height_m)}"
+                "jitter yaw_deg (0 to 180) and pitch_deg (0 to 90) are standard deviations in degrees, "
+                f"got {self.yaw_deg} and {self.pitch_deg}"
+            )
+        if self.height_m is not None and not 0 < self.height_m[0] <= self.height_m[1] <= 10_000.0:
+            raise FarsightError(
+                "jitter height_m must be [low, high] with 0 < low <= high <= 10000, "
+                f"got {list(self.height_m)}"
             )
         if self.climb and self.height_m is None:
             raise FarsightError("jitter climb needs height_m, the range it climbs through")

@@ -1,0 +1,415 @@
+"""Hostile inputs, mutated from valid examples of each format the project reads: the rule is exit 0
+with a sound output, or exit 2 with one `error:` line; never a traceback, a hang, a finished-looking
+output from a failed run, or a file written outside the output folder.
+
+Each property draws a valid example, mutates one value somewhere in it (NaN, infinities, huge and
+negative numbers, the wrong type, deep nesting, NUL bytes, long names) or truncates it, and runs
+the command that reads it. The mutations are ours; the inputs seen in the issue are the start of
+the list, not all of it."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import tomllib
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from farsight_data.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+DEEP = 100_000
+
+# values a hostile file puts where a valid one has a value
+VALUES = [
+    math.nan,
+    math.inf,
+    -math.inf,
+    1e308,
+    -1e308,
+    0,
+    -1,
+    10**30,
+    "x",
+    "",
+    "a" * 300,
+    "nul\x00byte",
+    [],
+    [1.0, 2.0],
+    {},
+    {"a": 1},
+    True,
+]
+
+
+@contextmanager
+def _time_limit(seconds: int):
+    """A hang is a failure: SIGALRM after `seconds`."""
+
+    def _alarm(signum, frame):
+        raise TimeoutError(f"no answer within {seconds} s (a hang)")
+
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def _rule(args, seconds: int = 120) -> tuple[int, list[str]]:
+    """Run the CLI; exceptions propagate (a traceback fails the test). Exit 0, or 2 with exactly one
+    `error:` line and no traceback text."""
+    with _time_limit(seconds):
+        result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    assert result.exit_code in (0, 2), (result.exit_code, lines)
+    assert not any("Traceback" in ln for ln in lines), lines
+    if result.exit_code == 2:
+        errors = [ln for ln in lines if ln.startswith("error:")]
+        assert len(errors) == 1, lines
+    return result.exit_code, lines
+
+
+def _paths(doc, prefix=()):
+    """Every path to a leaf or container inside a JSON-like document."""
+    out = []
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out.append((*prefix, k))
+            out += _paths(v, (*prefix, k))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            out.append((*prefix, i))
+            out += _paths(v, (*prefix, i))
+    return out
+
+
+def _set(doc, path, value):
+    import copy
+
+    doc = copy.deepcopy(doc)
+    node = doc
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    return doc
+
+
+def _drop(doc, path):
+    import copy
+
+    doc = copy.deepcopy(doc)
+    node = doc
+    for key in path[:-1]:
+        node = node[key]
+    del node[path[-1]]
+    return doc
+
+
+@st.composite
+def mutated(draw, doc):
+    """(document or None, raw text or None): one value replaced, one key dropped, deep nesting
+    spliced in, or the serialised text truncated."""
+    paths = _paths(doc)
+    kind = draw(st.sampled_from(["value", "value", "value", "drop", "deep", "truncate"]))
+    path = paths[draw(st.integers(0, len(paths) - 1))]
+    if kind == "value":
+        return _set(doc, path, draw(st.sampled_from(VALUES))), None
+    if kind == "drop":
+        return _drop(doc, path), None
+    if kind == "deep":
+        return _set(doc, path, "@DEEP@"), None
+    return None, draw(st.floats(0.0, 0.99))
+
+
+def _json_text(doc, cut) -> str:
+    if doc is None:
+        return cut
+    text = json.dumps(doc, allow_nan=True)
+    return text.replace('"@DEEP@"', "[" * DEEP + "]" * DEEP)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if v != v else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return "[" * DEEP + "]" * DEEP if v == "@DEEP@" else json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(type(v))
+
+
+def _toml_text(doc) -> str:
+    """A TOML document of `doc` with every table inline (valid for any dict of ours)."""
+    return "".join(f"{json.dumps(str(k))} = {_toml_value(v)}\n" for k, v in doc.items())
+
+
+def _write(path: Path, doc, cut, as_toml: bool, valid_text: str) -> None:
+    if doc is None:  # truncated: a prefix of the valid text
+        path.write_text(valid_text[: int(len(valid_text) * cut)])
+    else:
+        path.write_text(_toml_text(doc) if as_toml else _json_text(doc, None))
+
+
+FAST = settings(
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+    derandomize=True,
+)
+SLOW = settings(
+    max_examples=int(os.environ.get("FARSIGHT_HOSTILE_EXAMPLES", 8)),
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+    derandomize=True,
+)
+
+
+def test_the_toml_writer_of_these_tests_round_trips():
+    """The mutations go through _toml_text: it must write what it is given (else the properties
+    test the writer)."""
+    for name in ("city_seeds/highrise.toml", "pipelines/ci_tiny.toml"):
+        doc = tomllib.loads((REPO / name).read_text())
+        assert tomllib.loads(_toml_text(doc)) == doc
+
+
+SEEDS = tomllib.loads((REPO / "city_seeds" / "highrise.toml").read_text())
+
+
+@FAST
+@given(mutation=mutated(SEEDS))
+def test_mutated_seeds_files(tmp_path, mutation):
+    doc, cut = mutation
+    path = tmp_path / "seeds.toml"
+    _write(path, doc, cut, True, (REPO / "city_seeds" / "highrise.toml").read_text())
+    code, lines = _rule(["check-seeds", path])
+    if code == 0:  # what it accepted is sound: every seed at a finite ENU position
+        from farsight_data.geo.seeds import load_seeds
+
+        seeds = load_seeds(path)
+        assert all(np.isfinite(seeds.world(name)).all() for name in seeds.seeds), lines
+
+
+RECIPE = tomllib.loads((REPO / "pipelines" / "ci_tiny.toml").read_text())
+
+
+@FAST
+@given(mutation=mutated(RECIPE))
+def test_mutated_recipes_plan_or_refuse_and_write_nothing_outside(tmp_path, mutation):
+    doc, cut = mutation
+    inside = tmp_path / "here"
+    inside.mkdir(exist_ok=True)
+    path = inside / "recipe.toml"
+    _write(path, doc, cut, True, (REPO / "pipelines" / "ci_tiny.toml").read_text())
+    before = sorted(p.name for p in tmp_path.iterdir())
+    cwd = os.getcwd()
+    os.chdir(inside)
+    try:
+        _rule(["run", path, "--dry-run"])
+    finally:
+        os.chdir(cwd)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing beside the folder
+
+
+@pytest.mark.parametrize("workdir", ["../escape", "/tmp/farsight-escape", "a/../../b", "nul\x00"])
+def test_a_recipe_workdir_outside_the_folder_it_runs_from_is_refused(tmp_path, workdir):
+    text = (REPO / "pipelines" / "ci_tiny.toml").read_text()
+    path = tmp_path / "recipe.toml"
+    path.write_text(f"workdir = {json.dumps(workdir)}\n" + text)
+    code, lines = _rule(["run", path])
+    assert code == 2 and "workdir" in lines[-1], lines
+    assert not (tmp_path.parent / "escape").exists() and not Path("/tmp/farsight-escape").exists()
+
+
+def test_a_recipe_runs_where_the_user_says(tmp_path):
+    """--workdir is the user's own choice: any path (here: a dry run plans under it)."""
+    code, lines = _rule(
+        ["run", REPO / "pipelines" / "ci_tiny.toml", "--dry-run", "--workdir", tmp_path / "w"]
+    )
+    assert code == 0 and lines and all(ln.startswith(("run ", "skip")) for ln in lines), lines
+
+
+def _city_doc(tiny_city: Path) -> dict:
+    return json.loads((tiny_city / "city.json").read_text())
+
+
+@SLOW
+@given(data=st.data())
+def test_mutated_city_json(tiny_city, tmp_path_factory, data):
+    import shutil
+
+    doc = _city_doc(tiny_city)
+    mutation = data.draw(mutated(doc))
+    root = tmp_path_factory.mktemp("city")
+    city = root / "city"
+    shutil.copytree(tiny_city, city)
+    _write(city / "city.json", *mutation, False, (tiny_city / "city.json").read_text())
+    out = root / "ds"
+    code, _ = _rule(["render-trajectory", "--city", city, "--out", out, *_one_frame(tiny_city)])
+    _check_dataset(out, code)
+
+
+def _one_frame(tiny_city: Path) -> list[str]:
+    """Options for one frame of the tiny city's first trajectory, on this process."""
+    first = json.loads((tiny_city / "city.json").read_text())["trajectories"][0]
+    return ["--from", first["from"], "--to", first["to"], "--frames", "1", "--workers", "1"]
+
+
+def test_the_unmutated_inputs_give_datasets(tiny_city, tmp_path):
+    """The properties below start from inputs that work: without this, a property whose every
+    example fails for an unrelated reason would pass without testing anything."""
+    code, lines = _rule(
+        ["render-trajectory", "--city", tiny_city, "--out", tmp_path / "a", *_one_frame(tiny_city)]
+    )
+    assert code == 0 and (tmp_path / "a" / "dataset.json").exists(), lines
+    poses = tmp_path / "poses.json"
+    poses.write_text(json.dumps({"poses": [{"cam_to_world": _above(tiny_city)}]}))
+    code, lines = _rule(["render-trajectory", "--city", tiny_city, "--poses", poses, "--out", tmp_path / "b"])
+    assert code == 0 and (tmp_path / "b" / "dataset.json").exists(), lines
+    code, lines = _rule(["check-seeds", REPO / "city_seeds" / "highrise.toml"])
+    assert code == 0, lines
+    code, lines = _rule(
+        ["run", REPO / "pipelines" / "ci_tiny.toml", "--dry-run", "--workdir", tmp_path / "w"]
+    )
+    assert code == 0, lines
+
+
+def _check_dataset(out: Path, code: int) -> None:
+    """Exit 0: a finished dataset whose samples are finite; exit 2: nothing that looks finished."""
+    if code != 0:
+        assert not (out / "dataset.json").exists()
+        return
+    from farsight_data.dataset.shards import DatasetReader
+
+    for sample in DatasetReader(out):
+        assert np.isfinite(sample.depth_m).all() and (sample.depth_m >= 0).all()
+        assert np.isfinite(np.asarray(sample.meta["cam_to_world"])).all()
+
+
+POSES = {"poses": [{"cam_to_world": np.eye(4).tolist(), "name": "a"}, {"cam_to_world": np.eye(4).tolist()}]}
+
+
+@SLOW
+@given(mutation=mutated(POSES))
+def test_mutated_poses_files(tiny_city, tmp_path_factory, mutation):
+    root = tmp_path_factory.mktemp("poses")
+    doc, cut = mutation
+    path = root / "poses.json"
+    valid = dict(POSES)
+    valid["poses"] = [dict(p, cam_to_world=_above(tiny_city)) for p in POSES["poses"]]
+    if doc is not None:
+        doc = json.loads(
+            json.dumps(doc).replace(json.dumps(np.eye(4).tolist()), json.dumps(_above(tiny_city)))
+        )
+    _write(path, doc, cut, False, json.dumps(valid))
+    out = root / "ds"
+    code, _ = _rule(
+        ["render-trajectory", "--city", tiny_city, "--poses", path, "--out", out, "--workers", "1"]
+    )
+    _check_dataset(out, code)
+
+
+def _above(tiny_city: Path) -> list:
+    """A camera 30 m over the tiny city's centre, looking east (OpenCV axes)."""
+    from farsight_data.render.camera import look_pose
+
+    return look_pose(np.array([0.0, 0.0, 30.0]), 0.0, -0.3).tolist()
+
+
+NUMERIC = ["--yaw-jitter-deg", "--pitch-jitter-deg", "--height-m", "--near-m", "--far-m", "--tile-m"]
+
+
+@SLOW
+@given(
+    option=st.sampled_from(NUMERIC),
+    value=st.sampled_from(["nan", "inf", "-inf", "1e308", "-1", "0", "1e-300"]),
+)
+def test_numeric_options_of_render_trajectory(tiny_city, tmp_path_factory, option, value):
+    out = tmp_path_factory.mktemp("opt") / "ds"
+    args = ["render-trajectory", "--city", tiny_city, "--out", out, *_one_frame(tiny_city)]
+    code, lines = _rule(args + [option, value])
+    if value in ("nan", "inf", "-inf"):
+        assert code == 2 and option in lines[-1], lines
+    _check_dataset(out, code)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "directory", "missing", "nul", "long"])
+def test_file_kinds_where_a_file_is_expected(tiny_city, tmp_path, kind):
+    """A FIFO is never opened (its reader would block forever), a directory is not a document, and
+    names with NUL bytes or over 255 characters are one error, for a seeds file, a poses file and a
+    recipe alike."""
+    path = tmp_path / "input"
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "directory":
+        path.mkdir()
+    elif kind == "nul":
+        path = tmp_path / "in\x00put"
+    elif kind == "long":
+        path = tmp_path / ("n" * 300)
+    for args in (
+        ["check-seeds", path],
+        ["render-trajectory", "--city", tiny_city, "--poses", path, "--out", tmp_path / "ds"],
+        ["run", path, "--dry-run"],
+    ):
+        code, lines = _rule(args, seconds=30)
+        assert code == 2, (args, lines)
+    assert not (tmp_path / "ds" / "dataset.json").exists()
+
+
+def test_json_nested_deeply_is_one_error(tmp_path):
+    from farsight_data.errors import FarsightError
+    from farsight_data.fileio import read_json
+
+    path = tmp_path / "deep.json"
+    path.write_text("[" * DEEP + "]" * DEEP)
+    with pytest.raises(FarsightError, match="nested too deeply"):
+        read_json(path, "a document")
+    path.write_text('{"a": NaN}')
+    with pytest.raises(FarsightError, match="not valid JSON"):
+        read_json(path, "a document")
+
+
+def test_outputs_refuse_values_that_are_not_finite(tmp_path):
+    from farsight_data.errors import FarsightError
+    from farsight_data.fileio import nan_to_null, write_json_atomic
+
+    with pytest.raises(FarsightError, match=r"model_to_world\[1\]\[2\] is not finite"):
+        write_json_atomic(
+            tmp_path / "city.json", {"name": "x", "model_to_world": [[1.0], [0.0, 0.0, math.nan]]}
+        )
+    assert not (tmp_path / "city.json").exists()
+    write_json_atomic(tmp_path / "m.json", nan_to_null({"rmse": [1.0, math.nan]}))
+    assert json.loads((tmp_path / "m.json").read_text()) == {"rmse": [1.0, None]}
+
+
+def test_predictions_that_are_not_finite_are_not_scored(tiny_dataset, tmp_path):
+    from farsight_data.dataset.exr import write_depth_exr
+    from farsight_data.dataset.shards import DatasetReader
+
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    for sample in DatasetReader(tiny_dataset):
+        write_depth_exr(preds / f"{sample.key}.depth.exr", np.full(sample.depth_m.shape, np.inf, np.float32))
+    out = tmp_path / "report"
+    code, lines = _rule(
+        ["eval", "--predictions", preds, "--data", tiny_dataset, "--split", "all", "--out", out]
+    )
+    assert code == 2 and "not finite" in lines[-1], lines
+    assert not (out / "metrics.json").exists()
