@@ -413,3 +413,17 @@ def test_predictions_that_are_not_finite_are_not_scored(tiny_dataset, tmp_path):
     )
     assert code == 2 and "not finite" in lines[-1], lines
     assert not (out / "metrics.json").exists()
+
+
+def test_seeds_at_one_model_point_fix_no_scale(tiny_city, tmp_path):
+    """All seeds at one model point: the fit would be 0/0 and every output NaN (a city.json with a
+    NaN transform was once written); it is one error before any output."""
+    text = (REPO / "city_seeds" / "highrise.toml").read_text()
+    import re
+
+    seeds = tmp_path / "seeds.toml"
+    seeds.write_text(re.sub(r"model = \[[^\]]*\]", "model = [1.0, 2.0, 3.0]", text))
+    out = tmp_path / "city"
+    code, lines = _rule(["build-city", "--mesh", tiny_city / "mesh.glb", "--seeds", seeds, "--out", out])
+    assert code == 2 and "one model point" in lines[-1], lines
+    assert not (out / "city.json").exists()

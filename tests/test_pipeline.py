@@ -205,7 +205,10 @@ def test_the_train_key_is_what_the_weights_depend_on(tmp_path):
         (('model = "cnn"', 'model = "cnn"\nbatch_size = 0'), "batch_size, max_steps and epochs must be >= 1"),
         (("frames_per_trajectory = 4", "frames_per_trajectory = 0"), "frames_per_trajectory must be >= 1"),
         (("samples_per_shard = 8", "samples_per_shard = 0"), "samples per shard must be >= 1"),
-        (("samples_per_shard = 8", "samples_per_shard = 8\ntile_m = -1.0"), r"tile size \(metres, 0: no tiling\) must be a number in \[0, 1e\+06\]"),
+        (
+            ("samples_per_shard = 8", "samples_per_shard = 8\ntile_m = -1.0"),
+            r"tile size \(metres, 0: no tiling\) must be a number in \[0, 1e\+06\]",
+        ),
         (("samples_per_shard = 8", "samples_per_shard = 8\nparts = 2"), "a recipe renders all"),
         (('style = "highrise"', 'style = "highrise"\nlayout = "radial"'), "city .*unknown layout 'radial'"),
         (('style = "highrise"', 'style = "highrize"'), "city .*unknown style 'highrize'"),

@@ -175,6 +175,16 @@ def align(
     n = len(names)
     if n < 2 or model.shape != (n, 3) or world.shape != (n, 3):
         raise FarsightError(f"alignment needs at least two {what} with model and world positions, got {n}")
+    if not (np.isfinite(model).all() and np.isfinite(world).all()):
+        raise FarsightError(f"alignment: the {what}' positions are not all finite numbers")
+    # coincident points fix no scale (0/0): the fit would be NaN, every output with it
+    for label, pts in (("model", model), ("world", world)):
+        spread = float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
+        if not spread > 1e-9 * max(1.0, float(np.abs(pts).max())):
+            raise FarsightError(
+                f"alignment: the {what} all lie at one {label} point, which fixes no scale; "
+                f"give {what} at different places"
+            )
     known = np.ones(n, bool) if heights_known is None else np.asarray(heights_known, bool)
     col = collinearity(world)
     warnings: list[str] = []
