@@ -427,3 +427,72 @@ def test_seeds_at_one_model_point_fix_no_scale(tiny_city, tmp_path):
     code, lines = _rule(["build-city", "--mesh", tiny_city / "mesh.glb", "--seeds", seeds, "--out", out])
     assert code == 2 and "one model point" in lines[-1], lines
     assert not (out / "city.json").exists()
+
+
+def _dataset_copy(tiny_dataset: Path, root: Path) -> Path:
+    import shutil
+
+    out = root / "ds"
+    shutil.copytree(tiny_dataset, out)
+    return out
+
+
+SAMPLE_MUTATIONS = [
+    "json",
+    "rgb-grey",
+    "png-truncated",
+    "exr-truncated",
+    "exr-channel",
+    "tar-truncated",
+    "missing",
+]
+
+
+@SLOW
+@given(data=st.data())
+def test_mutated_datasets_inspect_or_refuse(tiny_dataset, tmp_path_factory, data):
+    """dataset.json mutated like any document, or one sample of the first shard broken: its json
+    mutated, a greyscale or truncated PNG, an EXR cut short or without its channel, the tar cut
+    inside a header, a member missing."""
+    import io
+
+    from PIL import Image
+
+    from farsight_data.dataset.shards import read_shard_members, shard_bytes
+
+    root = tmp_path_factory.mktemp("hostile-ds")
+    ds = _dataset_copy(tiny_dataset, root)
+    info = json.loads((ds / "dataset.json").read_text())
+    if data.draw(st.booleans()):
+        _write(ds / "dataset.json", *data.draw(mutated(info)), False, (ds / "dataset.json").read_text())
+    else:
+        shard = sorted((ds / "shards").glob("*.tar"))[0]
+        samples = list(read_shard_members(shard))
+        key, members = samples[0]
+        how = data.draw(st.sampled_from(SAMPLE_MUTATIONS))
+        if how == "json":
+            doc, cut = data.draw(mutated(json.loads(members["json"])))
+            members["json"] = (
+                _json_text(doc, None) if doc is not None else members["json"].decode()[: int(cut * 100)]
+            ).encode()
+        elif how == "rgb-grey":
+            buf = io.BytesIO()
+            Image.open(io.BytesIO(members["rgb.png"])).convert("L").save(buf, format="PNG")
+            members["rgb.png"] = buf.getvalue()
+        elif how == "png-truncated":
+            members["sem.png"] = members["sem.png"][: len(members["sem.png"]) // 2]
+        elif how == "exr-truncated":
+            members["depth.exr"] = members["depth.exr"][: len(members["depth.exr"]) // 2]
+        elif how == "exr-channel":
+            from farsight_data.dataset.exr import encode_depth_exr
+
+            members["depth.exr"] = encode_depth_exr(np.zeros((480, 640), np.float32), channel="G")
+        elif how == "missing":
+            del members["depth.exr"]
+        body = shard_bytes([(key, members), *samples[1:]])
+        if how == "tar-truncated":
+            body = body[: data.draw(st.integers(1, len(body) - 1))]
+        shard.write_bytes(body)
+    code, lines = _rule(["inspect", ds, "--out", root / "sheet.png", "-n", "2"])
+    if code == 2:
+        assert not (root / "sheet.png").exists()

@@ -53,14 +53,17 @@ def _channel(f, channel: str | None, where: str) -> np.ndarray:
         if not found and len(channels) == 1:
             found = list(channels)
         if not found:
-            raise KeyError(
+            raise FarsightError(
                 f"{where}: no depth channel {DEPTH_CHANNEL!r} or {LEGACY_DEPTH_CHANNEL!r} "
                 f"(has {', '.join(channels)})"
             )
         channel = found[0]
     if channel not in channels:
-        raise KeyError(f"{where}: no channel {channel!r} (has {', '.join(channels)})")
-    return np.array(channels[channel].pixels, dtype=np.float32)
+        raise FarsightError(f"{where}: no channel {channel!r} (has {', '.join(channels)})")
+    pixels = np.array(channels[channel].pixels, dtype=np.float32)
+    if pixels.ndim != 2:
+        raise FarsightError(f"{where}: channel {channel!r} is not one value per pixel")
+    return pixels
 
 
 def _check_size(source, where: str) -> None:
@@ -83,14 +86,27 @@ def decode_depth_exr(data: bytes, channel: str | None = None) -> np.ndarray:
     import OpenEXR
 
     _check_size(io.BytesIO(data), "EXR bytes")
-    with OpenEXR.File(io.BytesIO(data), separate_channels=True) as f:
-        return _channel(f, channel, "EXR bytes")
+    try:
+        with OpenEXR.File(io.BytesIO(data), separate_channels=True) as f:
+            return _channel(f, channel, "EXR bytes")
+    except FarsightError:
+        raise
+    except Exception as exc:  # the binding raises bare Exceptions for truncated pixel data
+        raise FarsightError(f"EXR bytes: not a readable EXR ({exc})") from None
 
 
 def read_depth_exr(path: Path, channel: str | None = None) -> np.ndarray:
     """(H, W) float32 metres from an EXR file; `channel` as in `decode_depth_exr`."""
     import OpenEXR
 
+    from ..untrusted import check_regular_file
+
+    check_regular_file(path, "EXR file")
     _check_size(str(path), str(path))
-    with OpenEXR.File(str(path), separate_channels=True) as f:
-        return _channel(f, channel, str(path))
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            return _channel(f, channel, str(path))
+    except FarsightError:
+        raise
+    except Exception as exc:
+        raise FarsightError(f"{path}: not a readable EXR ({exc})") from None

@@ -23,7 +23,18 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import read_json
-from ..untrusted import check_tar_member, open_image, parse_json, resolve_inside
+from ..untrusted import (
+    array,
+    check_regular_file,
+    check_tar_member,
+    integer,
+    matrix,
+    open_image,
+    parse_json,
+    resolve_inside,
+    table,
+    text,
+)
 from .exr import DEPTH_CHANNEL, LEGACY_DEPTH_CHANNEL, decode_depth_exr, encode_depth_exr
 
 DATASET_FORMAT = "farsight-dataset/1"
@@ -66,8 +77,8 @@ def encode_sample(
 ) -> dict[str, bytes]:
     """Tar member payloads (extension -> bytes) of one sample; depth, range and the json must be
     finite (a NaN pose or depth is a failed render, never a published sample)."""
-    for name, array in (("depth", depth_m), ("range", range_m)):
-        if array is not None and not np.isfinite(array).all():
+    for name, values in (("depth", depth_m), ("range", range_m)):
+        if values is not None and not np.isfinite(values).all():
             raise FarsightError(f"sample {meta.get('key', '?')}: its {name} is not finite everywhere")
     try:
         text = json.dumps({**meta, "depth_channel": DEPTH_CHANNEL}, sort_keys=True, allow_nan=False)
@@ -125,23 +136,47 @@ class Sample:
 
 
 def decode_sample(key: str, members: dict[str, bytes]) -> Sample:
-    def png(name: str) -> np.ndarray:
-        with open_image(members[name], f"sample {key}: {name}") as im:
-            return np.array(im)
+    """A sample from its tar members, checked: every member there, RGB three channels and labels
+    one, all of one size, depth finite and >= 0, K and cam_to_world finite matrices."""
+    where = f"sample {key}"
+    missing = [m for m in ("rgb.png", "depth.exr", "sem.png", "json") if m not in members]
+    if missing:
+        raise FarsightError(f"{where}: no {', '.join(missing)} in its shard")
 
-    meta = parse_json(members["json"], f"sample {key}: json")
-    if not isinstance(meta, dict):
-        raise FarsightError(f"sample {key}: its json is not an object")
+    def png(name: str, mode: str) -> np.ndarray:
+        with open_image(members[name], f"{where}: {name}") as im:
+            if im.mode != mode:
+                raise FarsightError(f"{where}: {name} is {im.mode}, not {mode}")
+            try:
+                return np.array(im)
+            except OSError as exc:  # truncated pixel data
+                raise FarsightError(f"{where}: {name} is not a readable PNG ({exc})") from None
+
+    meta = table(parse_json(members["json"], f"{where}: json"), f"{where}: json")
+    matrix(meta.get("K"), 3, 3, f"{where}: json field 'K'")
+    matrix(meta.get("cam_to_world"), 4, 4, f"{where}: json field 'cam_to_world'")
     # samples written before the json named the channel have `Z`
     channel = meta.get("depth_channel", LEGACY_DEPTH_CHANNEL)
-    return Sample(
+    if not isinstance(channel, str):
+        raise FarsightError(f"{where}: json field 'depth_channel' must be a channel name")
+    sample = Sample(
         key=key,
-        rgb=png("rgb.png"),
+        rgb=png("rgb.png", "RGB"),
         depth_m=decode_depth_exr(members["depth.exr"], channel),
-        semantics=png("sem.png"),
+        semantics=png("sem.png", "L"),
         meta=meta,
         range_m=decode_depth_exr(members["range.exr"], channel) if "range.exr" in members else None,
     )
+    shape = sample.rgb.shape[:2]
+    for name, values in (("depth", sample.depth_m), ("labels", sample.semantics), ("range", sample.range_m)):
+        if values is not None and values.shape != shape:
+            raise FarsightError(
+                f"{where}: its {name} is {values.shape[1]}x{values.shape[0]}, the RGB {shape[1]}x{shape[0]}"
+            )
+    for name, values in (("depth", sample.depth_m), ("range", sample.range_m)):
+        if values is not None and not (np.isfinite(values).all() and (values >= 0).all()):
+            raise FarsightError(f"{where}: its {name} holds values that are negative or not finite")
+    return sample
 
 
 def wds_decode(key: str, data: bytes) -> Any:
@@ -169,8 +204,15 @@ def wds_decode(key: str, data: bytes) -> Any:
 
 def read_shard_members(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
     """(key, {extension: bytes}) per sample, in tar order."""
+    size = check_regular_file(path, "shard")
+    try:
+        yield from _shard_members(path, size)
+    except tarfile.TarError as exc:  # a truncated or lying header, past what check_tar_member sees
+        raise FarsightError(f"shard {path}: not a readable tar ({exc})") from None
+
+
+def _shard_members(path: Path, size: int) -> Iterator[tuple[str, dict[str, bytes]]]:
     current, members = None, {}
-    size = Path(path).stat().st_size
     with tarfile.open(path, "r") as tar:
         for info in tar:
             if not info.isfile():
@@ -182,7 +224,10 @@ def read_shard_members(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
                 yield current, members
                 members = {}
             current = key
-            members[ext] = tar.extractfile(info).read()
+            data = tar.extractfile(info).read()
+            if len(data) != info.size:
+                raise FarsightError(f"shard {path}: member {info.name} is cut short")
+            members[ext] = data
     if current is not None:
         yield current, members
 
@@ -205,12 +250,18 @@ class DatasetReader:
                     f"{self.directory} is an unfinished dataset (no dataset.json); rerun to resume it"
                 )
             raise FarsightError(f"{self.directory} is not a dataset: dataset.json is missing")
-        self.info = read_json(path, "dataset")
+        self.info = table(read_json(path, "dataset"), str(path))
         if self.info.get("format") != DATASET_FORMAT:
             raise FarsightError(f"{path}: format must be {DATASET_FORMAT!r}")
+        shards = array(self.info.get("shards", []), f"{path}: field 'shards'")
+        for i, s in enumerate(shards):
+            table(s, f"{path}: shards[{i}]")
+            integer(s.get("samples"), f"{path}: shards[{i}].samples", 0, 10_000_000)
         self._shard_paths = [
-            resolve_inside(self.directory, s.get("file"), f"{path}: shards[{i}].file")
-            for i, s in enumerate(self.info.get("shards") or [])
+            resolve_inside(
+                self.directory, text(s.get("file"), f"{path}: shards[{i}].file"), f"{path}: shards[{i}].file"
+            )
+            for i, s in enumerate(shards)
         ]
 
     @property
@@ -232,10 +283,14 @@ class DatasetReader:
         if self._index is None:
             index = {}
             for path in self.shard_paths:
-                with tarfile.open(path, "r") as tar:
-                    for info in tar:
-                        key = info.name.rsplit("/", 1)[-1].partition(".")[0]
-                        index.setdefault(key, path)
+                check_regular_file(path, "shard")
+                try:
+                    with tarfile.open(path, "r") as tar:
+                        for info in tar:
+                            key = info.name.rsplit("/", 1)[-1].partition(".")[0]
+                            index.setdefault(key, path)
+                except tarfile.TarError as exc:
+                    raise FarsightError(f"shard {path}: not a readable tar ({exc})") from None
             self._index = index
         return self._index
 
@@ -243,14 +298,8 @@ class DatasetReader:
         index = self._build_index()
         if key not in index:
             raise KeyError(f"no sample {key!r} in {self.directory}")
-        path = index[key]
         members = {}
-        size = path.stat().st_size
-        with tarfile.open(path, "r") as tar:
-            for info in tar:
-                name = info.name.rsplit("/", 1)[-1]
-                k, _, ext = name.partition(".")
-                if k == key and info.isfile():
-                    check_tar_member(info, path, size)
-                    members[ext] = tar.extractfile(info).read()
+        for k, sample_members in read_shard_members(index[key]):
+            if k == key:
+                members.update(sample_members)
         return decode_sample(key, members)
