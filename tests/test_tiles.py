@@ -362,3 +362,57 @@ def test_classes_from_a_batch_table_property():
             assert np.array_equal(classes, np.where(face_ids < 5, face_ids, 255))
             checked += len(face_ids)
     assert checked > 0 and start == len(loaded.face_classes)
+
+
+def _external_levels(d: Path, levels: int, width: int) -> None:
+    """city/tileset.json's first tile names l0.json; each level's root has `width` children that
+    all name the next level's file (no cycle: a DAG whose walk is width^levels tiles)."""
+    city = d / "city" / "tileset.json"
+    doc = json.loads(city.read_text())
+    region = doc["root"]["boundingVolume"]
+    doc["root"]["children"][0]["content"] = {"uri": "l0.json"}
+    city.write_text(json.dumps(doc))
+    for k in range(levels):
+        child = {"boundingVolume": region, "geometricError": 1e6, "content": {"uri": f"l{k + 1}.json"}}
+        if k == levels - 1:
+            child["content"] = {"uri": "ll.b3dm"}
+        level = {
+            "asset": {"version": "1.0"},
+            "geometricError": 1e6,
+            "root": {
+                "boundingVolume": region,
+                "geometricError": 1e6,
+                "refine": "ADD",
+                "children": [child] * width,
+            },
+        }
+        (d / "city" / f"l{k}.json").write_text(json.dumps(level))
+
+
+def test_a_chain_of_external_tilesets_stops_at_the_depth_limit(tmp_path):
+    """100 external tilesets in a chain (once: a RecursionError at 600): the depth counts through them."""
+    ts = _sample_copy(tmp_path)
+    _external_levels(ts, 100, 1)
+    out = tmp_path / "city"
+    code, lines = _build_sample(ts / "tileset.json", out)
+    _failed(code, lines, "deeper than 64 (external tilesets included)")
+    assert not (out / "city.json").exists()
+
+
+def test_external_tilesets_that_share_files_are_walked_within_a_budget(tmp_path):
+    """14 levels of 4 children naming each level's one file: 4^14 tiles from 15 files (once: a walk
+    that never ended). The walk stops at the visit budget (200,000 by default; 5,000 here, so the
+    test is quick), each shared file read once."""
+    from farsight_data.errors import FarsightError
+    from farsight_data.geo.geodesy import GeoPoint
+    from farsight_data.reconstruct.tiles import TilesConfig, plan_tileset
+
+    ts = _sample_copy(tmp_path)
+    _external_levels(ts, 14, 4)
+    lat, lon = (float(v) for v in _building_center().split(","))
+    config = TilesConfig(center=(lat, lon), radius_m=300.0, max_tiles=5000)
+    with pytest.raises(FarsightError, match="more than 5,000 tiles to visit"):
+        plan_tileset(ts / "tileset.json", config, GeoPoint(lat, lon, 0.0), np.zeros((1, 3)))
+    _external_levels(ts, 3, 4)  # 4^3 leaves: within the budget, every one of them kept
+    plan = plan_tileset(ts / "tileset.json", config, GeoPoint(lat, lon, 0.0), np.zeros((1, 3)))
+    assert sum(c.path.name == "ll.b3dm" for c in plan.contents) == 4**3

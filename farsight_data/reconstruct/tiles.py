@@ -50,6 +50,13 @@ EARTH_SURFACE_HEIGHTS_M = (-1_000.0, 10_000.0)
 """ellipsoidal heights within which ECEF coordinates count as on the Earth's surface"""
 B3DM_HEADER = struct.Struct("<4sIIIIII")
 MAX_TILESET_DEPTH = 64
+"""deepest tile, counted from the root through external tilesets (a chain of 600 of them once
+overflowed Python's recursion)"""
+MAX_TILES_VISITED = 200_000
+"""most tiles a walk visits: external tilesets that share files (4 children, each naming the same
+next level, 14 deep) are 4^14 visits from 15 files, a walk that never ends"""
+MAX_TILE_BYTES = 1 << 30
+"""largest tile content read (1 GB): a tile is read whole into memory"""
 REFUSED_EXTENSIONS = {
     "EXT_meshopt_compression": "meshopt compression is not supported yet",
     "KHR_meshopt_compression": "meshopt compression is not supported yet",
@@ -101,16 +108,20 @@ class TilesConfig:
     """face classes from a b3dm batch-table property (per _BATCHID), or "node-name" (the glTF node
     or mesh name); values are our class ids or names matched by keyword (CLASS_WORDS); faces whose
     value matches nothing are labelled by the heuristic"""
+    max_tiles: int = MAX_TILES_VISITED
+    """most tiles the walk visits before it stops with an error (raise it for a huge tileset)"""
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.max_tiles, int) and self.max_tiles >= 1):
+            raise FarsightError(f"max_tiles must be a positive integer, got {self.max_tiles!r}")
         if len(self.center) not in (2, 3):
             raise FarsightError(f"--center must be LAT,LON or LAT,LON,ALT, got {self.center}")
         lat, lon = self.center[:2]
         if not (-90 <= lat <= 90 and -180 <= lon <= 180):
             raise FarsightError(f"--center {lat},{lon} is not a latitude and longitude")
-        if not self.radius_m > 0:
-            raise FarsightError(f"--radius-m must be > 0, got {self.radius_m}")
-        if self.max_error_m is not None and not self.max_error_m > 0:
+        if not 0 < self.radius_m <= 1e6:
+            raise FarsightError(f"--radius-m must be > 0 and at most 1000 km, got {self.radius_m}")
+        if self.max_error_m is not None and not 0 < self.max_error_m < 1e9:
             raise FarsightError(f"--max-error-m must be > 0, got {self.max_error_m}")
 
 
@@ -238,6 +249,7 @@ def plan_tileset(
     frame = _Frame(config.crs)
     plan = TilesetPlan()
     views = np.asarray(viewpoints_enu, dtype=np.float64).reshape(-1, 3)
+    docs: dict[Path, dict] = {}
 
     def needs_refinement(error: float, sphere) -> bool:
         if config.max_error_m is not None:
@@ -251,13 +263,17 @@ def plan_tileset(
         c = ecef_to_enu(sphere[0][None], origin)[0]
         return float(np.hypot(c[0], c[1])) - sphere[1] <= config.radius_m
 
-    def walk_tileset(ts_path: Path, parent: np.ndarray, refine: str, chain: tuple[Path, ...], where: str):
+    def walk_tileset(
+        ts_path: Path, parent: np.ndarray, refine: str, chain: tuple[Path, ...], where: str, depth: int = 0
+    ):
         real = ts_path.resolve()
         if real in chain:
             raise FarsightError(
                 f"{ts_path}: external tilesets form a cycle ({' -> '.join(p.name for p in chain)})"
             )
-        doc = _read_tileset(ts_path, where)
+        if real not in docs:  # a file named many times over is read once
+            docs[real] = _read_tileset(ts_path, where)
+        doc = docs[real]
         plan.tilesets += 1
         asset = doc.get("asset") or {}
         if asset.get("copyright"):
@@ -265,14 +281,21 @@ def plan_tileset(
         up = str(asset.get("gltfUpAxis", "Y")).upper()
         if len(chain) == 0:
             _check_surface(doc["root"], frame, ts_path)
-        return walk(doc["root"], ts_path.parent, parent, refine, up, (*chain, real), "root", ts_path)
+        return walk(doc["root"], ts_path.parent, parent, refine, up, (*chain, real), "root", ts_path, depth)
 
     def walk(tile, base, parent, refine, up, chain, tid, ts_path, depth=0):
         """(content refs of this subtree, whether every file it needs exists)"""
         if depth > MAX_TILESET_DEPTH:
-            raise FarsightError(f"{ts_path}: tile tree deeper than {MAX_TILESET_DEPTH}")
+            raise FarsightError(
+                f"{ts_path}: tile tree deeper than {MAX_TILESET_DEPTH} (external tilesets included)"
+            )
         where = f"{ts_path}: tile {tid}"
         plan.tiles_visited += 1
+        if plan.tiles_visited > config.max_tiles:
+            raise FarsightError(
+                f"{path}: more than {config.max_tiles:,} tiles to visit (external tilesets that name "
+                "the same files many times over?); give a smaller --radius-m or a coarser --max-error-m"
+            )
         transform = parent @ (_matrix(tile["transform"], where) if "transform" in tile else np.eye(4))
         if "implicitTiling" in tile or "3DTILES_implicit_tiling" in (tile.get("extensions") or {}):
             raise FarsightError(f"{where}: {REFUSED_EXTENSIONS['3DTILES_implicit_tiling']}")
@@ -287,7 +310,7 @@ def plan_tileset(
             uri = _uri(content, where)
             target = resolve_inside(base, uri.split("?")[0], f"{where}: content uri")
             if target.suffix.lower() == ".json":
-                sub, ok = walk_tileset(target, transform, refine, chain, where)
+                sub, ok = walk_tileset(target, transform, refine, chain, where, depth + 1)
                 own += sub
                 complete &= ok
             elif not target.is_file():
@@ -491,7 +514,14 @@ def _content_meshes(ref: ContentRef) -> tuple[list, np.ndarray, dict]:
     that takes them into the tileset frame, the b3dm batch table)."""
     import trimesh
 
+    from ..untrusted import check_regular_file
+
     path = ref.path
+    size = check_regular_file(path, "tile content")
+    if size > MAX_TILE_BYTES:
+        raise FarsightError(
+            f"{path}: a tile of {size / 1e9:.1f} GB, over the {MAX_TILE_BYTES >> 30} GB read whole"
+        )
     data = path.read_bytes()
     suffix = path.suffix.lower()
     centre, batch = None, {}
