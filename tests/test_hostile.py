@@ -496,3 +496,29 @@ def test_mutated_datasets_inspect_or_refuse(tiny_dataset, tmp_path_factory, data
     code, lines = _rule(["inspect", ds, "--out", root / "sheet.png", "-n", "2"])
     if code == 2:
         assert not (root / "sheet.png").exists()
+
+
+@FAST
+@given(data=st.data())
+def test_mutated_earth_studio_exports(tmp_path, data):
+    """A library-level rule for the export (build-city reads it first thing): one FarsightError,
+    or an export whose every camera is finite and on the Earth."""
+    from farsight_data.errors import FarsightError
+    from farsight_data.geo.geodesy import GeoPoint
+    from farsight_data.reconstruct import earth_studio
+    from farsight_data.render.camera import look_pose
+
+    origin = GeoPoint(47.6, -122.3, 50.0)
+    valid = tmp_path / "valid.json"
+    poses = [look_pose(np.array([10.0 * k, 0.0, 300.0]), 0.0, -0.5) for k in range(3)]
+    earth_studio.write_export(valid, np.array(poses), origin, 60.0)
+    doc = json.loads(valid.read_text())
+    path = tmp_path / "export.json"
+    _write(path, *data.draw(mutated(doc)), False, valid.read_text())
+    with _time_limit(30):
+        try:
+            export = earth_studio.load_export(path, origin)
+        except FarsightError:
+            return
+    world = export.cam_to_world(export.enu_origin())
+    assert np.isfinite(world).all() and np.isfinite(export.fov_vertical_deg).all()

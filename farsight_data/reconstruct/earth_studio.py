@@ -155,11 +155,11 @@ def load_export(path: Path, origin: GeoPoint | None = None) -> EarthStudioExport
     missing = [k for k in ("width", "height", "numFrames", "cameraFrames") if k not in doc]
     if missing:
         raise FarsightError(f"{path}: not an Earth Studio camera export (no {', '.join(missing)})")
-    width, height = (
-        int(_number(doc["width"], f"{path}: width")),
-        int(_number(doc["height"], f"{path}: height")),
-    )
-    num_frames = int(_number(doc["numFrames"], f"{path}: numFrames"))
+    from ..untrusted import integer
+
+    width = integer(doc["width"], f"{path}: width", 1, 16384)
+    height = integer(doc["height"], f"{path}: height", 1, 16384)
+    num_frames = integer(doc["numFrames"], f"{path}: numFrames", 0, 1_000_000)
     frames = doc["cameraFrames"]
     if not isinstance(frames, list) or len(frames) != num_frames + 1:
         raise FarsightError(
@@ -191,7 +191,17 @@ def load_export(path: Path, origin: GeoPoint | None = None) -> EarthStudioExport
             tracks[str(t.get("name") or f"track{k}")] = _xyz(
                 t["position"], f"{path}: trackPoints[{k}].position"
             )
-    local = bool(np.all(np.linalg.norm(poses[:, :3, 3], axis=1) < LOCAL_EXPORT_MAX_M))
+    with np.errstate(over="ignore"):  # 1e308 squared: inf, which the check below refuses
+        reach = np.linalg.norm(poses[:, :3, 3], axis=1)
+    local = bool(np.all(reach < LOCAL_EXPORT_MAX_M))
+    # a camera is within reach of the Earth: a global export's positions are ECEF metres, a local
+    # one's metres from its origin; past 1e8 m (a quarter of the way to the Moon) it is no tour
+    far = ~(reach <= 1e8)
+    if far.any():
+        k = int(np.argmax(far))
+        raise FarsightError(
+            f"{path}: cameraFrames[{k}].position is {poses[k, :3, 3].tolist()}: no camera over the Earth"
+        )
     if local:
         if origin is None:
             raise FarsightError(
@@ -202,6 +212,8 @@ def load_export(path: Path, origin: GeoPoint | None = None) -> EarthStudioExport
         poses[:, :3, 3] += o
         tracks = {n: p + o for n, p in tracks.items()}
     rate = _number(doc.get("frameRate", 30), f"{path}: frameRate")
+    if not 0 < rate <= 1000:
+        raise FarsightError(f"{path}: frameRate must be in (0, 1000] frames per second, got {rate}")
     return EarthStudioExport(
         path,
         width,
