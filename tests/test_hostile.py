@@ -522,3 +522,21 @@ def test_mutated_earth_studio_exports(tmp_path, data):
             return
     world = export.cam_to_world(export.enu_origin())
     assert np.isfinite(world).all() and np.isfinite(export.fov_vertical_deg).all()
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--model", "mae-flat", "--set", "hidden=100000000"], "hidden must be in [0, 65536]"),
+        (["--model", "cnn", "--width", "100000", "--height", "100000"], "each side must be 8 to 4096"),
+        (["--model", "cnn", "--set", "width=1e308"], "must be"),
+    ],
+)
+def test_model_sizes_that_cannot_be_allocated_are_refused(tiny_dataset, tmp_path, extra, needle):
+    """A hidden size of 1e8 or a 100000x100000 input once tried to allocate them."""
+    out = tmp_path / "run"
+    code, lines = _rule(
+        ["train", "--data", tiny_dataset, "--out", out, "--max-steps", "1", *extra], seconds=60
+    )
+    assert code == 2 and needle in lines[-1], lines
+    assert not (out / "checkpoint.pt").exists()

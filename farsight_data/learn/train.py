@@ -60,8 +60,8 @@ class TrainConfig:
                 f"batch_size, max_steps and epochs must be >= 1, got {self.batch_size}, "
                 f"{self.max_steps} and {self.epochs}"
             )
-        if self.lr is not None and not self.lr > 0:
-            raise FarsightError(f"lr must be > 0, got {self.lr}")
+        if self.lr is not None and not 0 < self.lr < 1e3:
+            raise FarsightError(f"lr must be > 0 (and finite), got {self.lr}")
         if self.checkpoint_every < 1:
             raise FarsightError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
 

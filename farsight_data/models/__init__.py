@@ -54,11 +54,20 @@ def native_size(name: str) -> tuple[int, int]:
     return tuple(_REGISTRY[name][0].native_size)
 
 
+MAX_TRAIN_SIDE = 4096
+"""largest training image side: a 100000x100000 size once tried to allocate it"""
+
+
 def resolve_size(name: str, width: int | None, height: int | None) -> tuple[int, int]:
     """The size to train `name` at: both given, or neither (the model's native size)."""
     if (width is None) != (height is None):
         w, h = native_size(name)
         raise FarsightError(f"give both width and height, or neither (model {name}'s native size is {w}x{h})")
+    if width is not None and not (8 <= width <= MAX_TRAIN_SIDE and 8 <= height <= MAX_TRAIN_SIDE):
+        raise FarsightError(
+            f"training size {width}x{height}: each side must be 8 to {MAX_TRAIN_SIDE} pixels "
+            "(the renders are 640x480)"
+        )
     return (width, height) if width is not None else native_size(name)
 
 
@@ -82,8 +91,21 @@ def load_run_model(run_dir: Path):
     return model
 
 
+MAX_MODEL_INT = 65_536
+"""largest integer setting of a model (a width, a hidden size, a bin count): a recipe's hidden size
+of 1e8 once tried to allocate its layers"""
+
+
 def build(name: str, config: dict[str, Any] | None, size: tuple[int, int], lr: float | None = None):
+    """Model `name` from its config mapping, at `size`; integer settings bounded before any layer
+    is allocated."""
+    import dataclasses
+
     cls_config = config_class(name)
     cfg = from_mapping(cls_config, config or {}, f"model {name} config")
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, int) and not isinstance(value, bool) and not (0 <= value <= MAX_MODEL_INT):
+            raise FarsightError(f"model {name} config: {f.name} must be in [0, {MAX_MODEL_INT}], got {value}")
     cls = _REGISTRY[name][0]
     return cls(cfg, size, lr)
