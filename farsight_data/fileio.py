@@ -33,6 +33,10 @@ _TRACKED_PACKAGES = (
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """sha256 (hex) of a regular file's bytes (a FIFO, which would block the read, is refused)."""
+    from .untrusted import check_regular_file
+
+    check_regular_file(path, "input")
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):

@@ -236,6 +236,7 @@ def check_gltf_file(path: Path) -> None:
     """A .glb or .gltf that is safe to hand to trimesh: lengths consistent (glb), every buffer and
     image URI a small embedded `data:` URI or a file inside the mesh's folder, no URL."""
     path = Path(path)
+    check_regular_file(path, "mesh")  # a FIFO would block trimesh's read forever
     suffix = path.suffix.lower()
     if suffix == ".glb":
         doc = read_glb_json(path)

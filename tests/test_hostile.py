@@ -540,3 +540,23 @@ def test_model_sizes_that_cannot_be_allocated_are_refused(tiny_dataset, tmp_path
     )
     assert code == 2 and needle in lines[-1], lines
     assert not (out / "checkpoint.pt").exists()
+
+
+def test_a_fifo_where_the_mesh_or_a_shard_should_be_does_not_block(tiny_city, tiny_dataset, tmp_path):
+    import shutil
+
+    city = tmp_path / "city"
+    shutil.copytree(tiny_city, city)
+    (city / "mesh.glb").unlink()
+    os.mkfifo(city / "mesh.glb")
+    code, lines = _rule(
+        ["render-trajectory", "--city", city, "--out", tmp_path / "ds", *_one_frame(tiny_city)], 30
+    )
+    assert code == 2 and "not a regular file" in lines[-1], lines
+    ds = tmp_path / "data"
+    shutil.copytree(tiny_dataset, ds)
+    shard = sorted((ds / "shards").glob("*.tar"))[0]
+    shard.unlink()
+    os.mkfifo(shard)
+    code, lines = _rule(["inspect", ds, "--out", tmp_path / "sheet.png"], 30)
+    assert code == 2 and "not a regular file" in lines[-1], lines

@@ -35,10 +35,10 @@ def load_mesh_file(path: Path):
     their node names); `metadata["parts"]` lists (node name, face count) in that order."""
     import trimesh
 
+    from ..untrusted import check_gltf_file, check_regular_file
+
     path = Path(path)
-    if not path.is_file():
-        raise FarsightError(f"mesh {path} does not exist")
-    from ..untrusted import check_gltf_file
+    check_regular_file(path, "mesh")
 
     try:
         check_gltf_file(path)  # lengths and URIs before trimesh reads anything
