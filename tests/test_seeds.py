@@ -80,8 +80,8 @@ def test_a_city_json_of_the_last_release_keeps_its_frame_counts(tiny_city, tmp_p
     "change, message",
     [
         (('name = "b"', 'name = "a"'), "seed 'a': field 'name' is not unique"),
-        (("lat = 41.001", "lat = 91.0"), "seed 'b': field 'lat' must be in [-90, 90]"),
-        (("lon = -87.0\nmodel", "lon = -187.0\nmodel"), "seed 'a': field 'lon' must be in [-180, 180]"),
+        (("lat = 41.001", "lat = 91.0"), "seed 'b': field 'lat' must be a finite number in [-90, 90]"),
+        (("lon = -87.0\nmodel", "lon = -187.0\nmodel"), "seed 'a': field 'lon' must be a finite number in [-180, 180]"),
         (
             ("model = [0.0, 0.0, 0.0]", 'model = [0.0, 0.0, 0.0]\nframe = "x.jpg"'),
             "seed 'a': fields model and frame",
@@ -100,7 +100,7 @@ def test_a_city_json_of_the_last_release_keeps_its_frame_counts(tiny_city, tmp_p
         (('to = "b"', 'to = "c"'), "trajectory 0: field 'to' names unknown seed 'c'"),
         (('to = "b"', 'to = "b"\nvia = ["c"]'), "trajectory 0: field 'via' must be a list of known seeds"),
         (('to = "b"', 'to = "b"\nvia = ["b"]'), "two consecutive seeds of the path are the same seed"),
-        (("frames = 10", "frames = 0"), "trajectory 0: field 'frames' must be an integer >= 1"),
+        (("frames = 10", "frames = 0"), "trajectory 0: field 'frames' must be an integer in [1, 100000]"),
         (("lat = 41.001\n", ""), "seed 'b': field 'lat' is missing"),
         (('name = "a"\nlat', 'name = "a"\nlatt = 1.0\nlat'), "seed 'a': unknown field(s) latt"),
         (("lat = 41.0\n", "lat = 'north'\n"), "seed 'a': field 'lat' must be a number"),
