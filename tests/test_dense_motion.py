@@ -206,7 +206,7 @@ def test_a_water_level_above_every_camera_is_refused(coast, tmp_path):
     assert len(errors) == 1 and "water level 500 m is above every camera" in errors[0], lines
     assert not (copy / "city.json").exists()
     code, lines = _run(args[:-2] + ["--water-level-m", "nan"])
-    assert code == 2 and any("water level must be a finite height" in line for line in lines), lines
+    assert code == 2 and any("--water-level-m': must be a finite number" in line for line in lines), lines
 
 
 def test_stereo_working_size_larger_than_the_frames_is_refused(flight, tmp_path):
