@@ -483,6 +483,12 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     type=FINITE,
     help="--tiles: refine while a tile's geometric error exceeds this (default: one pixel at its distance).",
 )
+@click.option(
+    "--max-tiles",
+    type=click.IntRange(min=1),
+    help="--tiles: most tiles the walk visits before it stops with an error (default 200,000; raise "
+    "it for a huge tileset).",
+)
 @click.option("--crs", help="--tiles: the tileset's CRS (e.g. EPSG:2056) when it is not ECEF.")
 @click.option(
     "--classes-from",
@@ -607,6 +613,7 @@ def build_city(
     center,
     radius_m,
     max_error_m,
+    max_tiles,
     crs,
     classes_from,
     seeds_path,
@@ -651,10 +658,22 @@ def build_city(
         if water_level_m is not None:
             raise FarsightError("--water-level-m fills the water that footage sees: not with --tiles")
         return _build_city_from_tiles(
-            tiles, center, radius_m, max_error_m, crs, classes_from, seeds_path, labels, out_dir, resume
+            tiles,
+            center,
+            radius_m,
+            max_error_m,
+            max_tiles,
+            crs,
+            classes_from,
+            seeds_path,
+            labels,
+            out_dir,
+            resume,
         )
-    if any(v is not None for v in (center, radius_m, crs, max_error_m, classes_from)):
-        raise FarsightError("--center, --radius-m, --max-error-m, --crs and --classes-from go with --tiles")
+    if any(v is not None for v in (center, radius_m, crs, max_error_m, max_tiles, classes_from)):
+        raise FarsightError(
+            "--center, --radius-m, --max-error-m, --max-tiles, --crs and --classes-from go with --tiles"
+        )
     if seeds_path is None and earth_studio is None:
         raise FarsightError(
             "--seeds is needed to fix the scale (--tiles and --earth-studio are metric without)"
@@ -695,7 +714,7 @@ def build_city(
 
 
 def _build_city_from_tiles(
-    tiles, center, radius_m, max_error_m, crs, classes_from, seeds_path, labels, out_dir, resume
+    tiles, center, radius_m, max_error_m, max_tiles, crs, classes_from, seeds_path, labels, out_dir, resume
 ):
     from .fileio import read_json
     from .reconstruct.build_city import build_city_from_tiles
@@ -706,8 +725,14 @@ def _build_city_from_tiles(
     centre = _numbers(center, "--center", "LAT,LON[,ALT] (degrees, degrees, metres)", (2, 3))
     if labels not in ("heuristic", "none"):
         raise FarsightError("--tiles labels its faces by the heuristic or none (--labels FILE is for --mesh)")
+    budget = {} if max_tiles is None else {"max_tiles": max_tiles}
     config = TilesConfig(
-        center=centre, radius_m=radius_m, max_error_m=max_error_m, crs=crs, classes_from=classes_from
+        center=centre,
+        radius_m=radius_m,
+        max_error_m=max_error_m,
+        crs=crs,
+        classes_from=classes_from,
+        **budget,
     )
     previous = Path(out_dir) / "city.json"
     rebuild = not resume or (

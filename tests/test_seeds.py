@@ -81,7 +81,10 @@ def test_a_city_json_of_the_last_release_keeps_its_frame_counts(tiny_city, tmp_p
     [
         (('name = "b"', 'name = "a"'), "seed 'a': field 'name' is not unique"),
         (("lat = 41.001", "lat = 91.0"), "seed 'b': field 'lat' must be a finite number in [-90, 90]"),
-        (("lon = -87.0\nmodel", "lon = -187.0\nmodel"), "seed 'a': field 'lon' must be a finite number in [-180, 180]"),
+        (
+            ("lon = -87.0\nmodel", "lon = -187.0\nmodel"),
+            "seed 'a': field 'lon' must be a finite number in [-180, 180]",
+        ),
         (
             ("model = [0.0, 0.0, 0.0]", 'model = [0.0, 0.0, 0.0]\nframe = "x.jpg"'),
             "seed 'a': fields model and frame",

@@ -413,6 +413,8 @@ def test_external_tilesets_that_share_files_are_walked_within_a_budget(tmp_path)
     config = TilesConfig(center=(lat, lon), radius_m=300.0, max_tiles=5000)
     with pytest.raises(FarsightError, match="more than 5,000 tiles to visit"):
         plan_tileset(ts / "tileset.json", config, GeoPoint(lat, lon, 0.0), np.zeros((1, 3)))
+    code, lines = _build_sample(ts / "tileset.json", tmp_path / "city", None, "--max-tiles", "5000")
+    _failed(code, lines, "more than 5,000 tiles to visit")
     _external_levels(ts, 3, 4)  # 4^3 leaves: within the budget, every one of them kept
     plan = plan_tileset(ts / "tileset.json", config, GeoPoint(lat, lon, 0.0), np.zeros((1, 3)))
     assert sum(c.path.name == "ll.b3dm" for c in plan.contents) == 4**3

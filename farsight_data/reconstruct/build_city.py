@@ -12,7 +12,8 @@ and settings are unchanged (`resume`), `overwrite` starts again:
 4. mesh      --mesh (in the reconstruction's frame); else dense: per-view depth maps in
              sfm/undistorted/stereo (SGBM on the CPU, PatchMatch with CUDA), fused, Poisson-meshed
              and cleaned (dense.py), textured from the frames (texture.py); frames too few or too
-             close for stereo: Poisson of the sparse points (coarse), with a warning
+             close for stereo: Poisson of the sparse points (coarse), with a warning; with a
+             water level, the plane where the frames see water (water.py), class ground
 5. city      mesh.glb (one geometry per semantic class) + city.json, written last
 
 A tileset (build_city_from_tiles) skips all of that: tiles.py reads the meshes in ENU metres.
