@@ -32,7 +32,9 @@ RENAMED_KEYS = {
 @dataclass(frozen=True)
 class RecipeCity:
     """A city: procedural (style, size_m, seed), an existing city directory (dir), or build-city
-    inputs (video or images, with seeds). Paths are relative to the directory `farsight run` runs in."""
+    inputs (video or images, with seeds). Paths are relative to the directory `farsight run` runs in
+    and stay under it (no `..`, not absolute: a recipe from elsewhere reads nothing outside; a link
+    you place there may lead anywhere)."""
 
     name: str
     style: str = "highrise"
@@ -160,6 +162,9 @@ def load_recipe(path: Path) -> Recipe:
         raise FarsightError(f"{path}: run names must be unique (give two runs of one model a run = name)")
     for c in recipe.cities:
         where = f"{path}: city {c.name}"
+        for key in ("dir", "video", "images", "seeds"):
+            if getattr(c, key) is not None:
+                check_relative_name(getattr(c, key), f"{where}: {key}")
         if c.dir is not None and (c.video or c.images or c.seeds):
             raise FarsightError(f"{where}: give dir, or build-city inputs (video/images and seeds), not both")
         if c.video and c.images:

@@ -560,3 +560,19 @@ def test_a_fifo_where_the_mesh_or_a_shard_should_be_does_not_block(tiny_city, ti
     os.mkfifo(shard)
     code, lines = _rule(["inspect", ds, "--out", tmp_path / "sheet.png"], 30)
     assert code == 2 and "not a regular file" in lines[-1], lines
+
+
+@pytest.mark.parametrize(
+    "city",
+    [
+        'dir = "/etc"',
+        'dir = "../city"',
+        'video = "/etc/passwd"\nseeds = "s.toml"',
+        'images = "i"\nseeds = "../s.toml"',
+    ],
+)
+def test_a_recipe_reads_its_inputs_only_under_the_folder_it_runs_from(tmp_path, city):
+    path = tmp_path / "recipe.toml"
+    path.write_text(f'name = "r"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nmodel = "cnn"\n')
+    code, lines = _rule(["run", path, "--dry-run", "--workdir", tmp_path / "w"])
+    assert code == 2 and "leads outside its folder" in lines[-1], lines

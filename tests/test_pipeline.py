@@ -79,25 +79,29 @@ def test_every_shipped_recipe_loads_and_plans(recipe, tmp_path):
     assert len(tasks) == made + len(r.cities) + len(r.models) + evals + 1
 
 
-def test_a_city_directory_with_frames_spread_over_its_trajectories(tiny_city, tmp_path):
+def test_a_city_directory_with_frames_spread_over_its_trajectories(tiny_city, tmp_path, monkeypatch):
+    import shutil
+
     from farsight_data.dataset.shards import DatasetReader
     from farsight_data.pipeline import spread_frames
 
     assert spread_frames(250, 4) == [63, 63, 62, 62] and sum(spread_frames(7, 3)) == 7
+    monkeypatch.chdir(tmp_path)  # the recipe's dir is relative to the folder it runs from
+    shutil.copytree(tiny_city, tmp_path / "tiny")
     recipe = tmp_path / "dir.toml"
     recipe.write_text(
-        f'''name = "dir"
+        """name = "dir"
 split = "random:0.5"
 [[cities]]
 name = "mine"
-dir = "{tiny_city}"
+dir = "tiny"
 frames = 7
 [[models]]
 model = "cnn"
 max_steps = 1
 [eval]
 baselines = ["median"]
-'''
+"""
     )
     code, lines = _run(["run", str(recipe), "--workdir", str(tmp_path / "w")])
     assert code == 0, lines
@@ -131,15 +135,16 @@ def test_two_runs_of_one_model_need_two_names(tmp_path):
         load_recipe(bad)
 
 
-def test_build_city_inputs_plan_a_build_task_keyed_by_their_bytes(tmp_path):
+def test_build_city_inputs_plan_a_build_task_keyed_by_their_bytes(tmp_path, monkeypatch):
     from farsight_data.pipeline import plan
 
+    monkeypatch.chdir(tmp_path)  # a recipe's paths are relative to the folder it runs from
     video, seeds = tmp_path / "fly.mp4", tmp_path / "seeds.toml"
     video.write_bytes(b"not really a video")
     seeds.write_text('city = "c"\n')
     recipe = tmp_path / "build.toml"
     recipe.write_text(
-        f'name = "b"\n[[cities]]\nname = "c"\nvideo = "{video}"\nseeds = "{seeds}"\n'
+        'name = "b"\n[[cities]]\nname = "c"\nvideo = "fly.mp4"\nseeds = "seeds.toml"\n'
         '[[models]]\nmodel = "cnn"\nmax_steps = 1\n'
     )
     first = plan(load_recipe(recipe), tmp_path / "w")
@@ -224,15 +229,16 @@ def test_a_misspelt_model_or_setting_fails_when_the_recipe_loads(tmp_path, chang
         load_recipe(bad)
 
 
-def test_a_city_directory_is_keyed_by_its_mesh_too(tiny_city, tmp_path):
+def test_a_city_directory_is_keyed_by_its_mesh_too(tiny_city, tmp_path, monkeypatch):
     import shutil
 
     from farsight_data.pipeline import plan
 
+    monkeypatch.chdir(tmp_path)
     city = tmp_path / "city"
     shutil.copytree(tiny_city, city)
     recipe = tmp_path / "dir.toml"
-    recipe.write_text(f'name = "d"\n[[cities]]\nname = "mine"\ndir = "{city}"\n[[models]]\nmodel = "cnn"\n')
+    recipe.write_text('name = "d"\n[[cities]]\nname = "mine"\ndir = "city"\n[[models]]\nmodel = "cnn"\n')
     before = {s.name: s.key for s in plan(load_recipe(recipe), tmp_path / "w")}
     (city / "mesh.glb").write_bytes((city / "mesh.glb").read_bytes() + b"\0\0\0\0")
     after = {s.name: s.key for s in plan(load_recipe(recipe), tmp_path / "w")}
