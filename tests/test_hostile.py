@@ -576,3 +576,34 @@ def test_a_recipe_reads_its_inputs_only_under_the_folder_it_runs_from(tmp_path, 
     path.write_text(f'name = "r"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nmodel = "cnn"\n')
     code, lines = _rule(["run", path, "--dry-run", "--workdir", tmp_path / "w"])
     assert code == 2 and "leads outside its folder" in lines[-1], lines
+
+
+@FAST
+@given(data=st.data())
+def test_mutated_labels_files(tmp_path, data):
+    """build-city --mesh --labels FILE: a {part: class id} JSON or one id per face (text), mutated;
+    one FarsightError, or labels that are all known class ids for every face or part."""
+    from farsight_data import semantics as sem
+    from farsight_data.errors import FarsightError
+    from farsight_data.reconstruct.labels import user_labels
+
+    parts = {"walls": 6, "road": 4}
+    valid = set(sem.CLASS_NAMES) | {sem.UNKNOWN}
+    if data.draw(st.booleans()):
+        path = tmp_path / "labels.json"
+        doc = {"walls": 2, "road": 1}
+        _write(path, *data.draw(mutated(doc)), False, json.dumps(doc))
+    else:
+        path = tmp_path / "labels.txt"
+        ids = ["2"] * 6 + ["1"] * 4
+        k = data.draw(st.integers(0, len(ids) - 1))
+        ids[k] = data.draw(st.sampled_from(["nan", "inf", "-1", "999", "1e308", "x", "", "2 2", "\x00"]))
+        path.write_text("\n".join(ids) + "\n")
+    try:
+        labels = user_labels(path, parts)
+    except FarsightError:
+        return
+    values = list(labels.values()) if isinstance(labels, dict) else labels.tolist()
+    assert all(isinstance(v, int) and not isinstance(v, bool) and v in valid for v in values), labels
+    if not isinstance(labels, dict):
+        assert len(labels) == sum(parts.values())

@@ -217,15 +217,18 @@ def _absorb_fragments(mesh, labels: np.ndarray, fragment: np.ndarray, area: np.n
 def user_labels(path: Path, mesh_parts: dict[str, int]) -> np.ndarray | dict[str, int]:
     """The labels in `path`: (F,) class ids (npy or text, one per face) or {part name: class id} (JSON).
     mesh_parts: part name -> face count of the mesh the labels are for (to check them)."""
+    from ..untrusted import check_regular_file
+
     path = Path(path)
-    if not path.is_file():
-        raise FarsightError(f"labels file {path} does not exist")
+    check_regular_file(path, "labels file")
     valid = set(sem.CLASS_NAMES) | {sem.UNKNOWN}
     if path.suffix.lower() == ".json":
         from ..untrusted import parse_json, read_text
 
         data = parse_json(read_text(path, "labels file"), f"labels file {path}")
-        if not isinstance(data, dict) or not all(isinstance(v, int) for v in data.values()):
+        if not isinstance(data, dict) or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in data.values()
+        ):
             raise FarsightError(f"{path}: must map mesh part names to class ids")
         unknown = sorted(set(data) - set(mesh_parts))
         if unknown:
