@@ -172,12 +172,14 @@ FAST = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture],
     derandomize=True,
+    database=None,
 )
 SLOW = settings(
     max_examples=int(os.environ.get("FARSIGHT_HOSTILE_EXAMPLES", 8)),
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture],
     derandomize=True,
+    database=None,
 )
 
 
