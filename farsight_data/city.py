@@ -19,7 +19,7 @@ from .untrusted import array, integer, matrix, number, resolve_inside, table, te
 
 CITY_FORMAT = "farsight-city/1"
 MAX_FRAMES = 100_000
-"""most frames of one trajectory (geo.seeds.MAX_FRAMES)"""
+"""most frames of one trajectory (a render of that many is days; split the path to go beyond)"""
 MAX_HEIGHT_M = 10_000.0
 """highest camera above the ground, metres"""
 SHADINGS = ("lit", "unlit")

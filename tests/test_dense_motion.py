@@ -43,20 +43,25 @@ def flight(tmp_path_factory):
     with CityRenderer(load_city(truth), RenderConfig(SMALL)) as r:
         frames = [r.render(p) for p in FLIGHT]
     video = encode_video([f.rgb for f in frames], root / "flight.mp4", FPS)
+    seeds = _seeds_file(root / "seeds.toml", "flight", FLIGHT, "f")
+    return root, video, seeds, frames
+
+
+def _seeds_file(path, city: str, poses, prefix: str):
+    """Seeds at the camera centres of frames 0, 5, 10 and 15, with their lat/lon/alt."""
     lines = [
-        'city = "flight"',
+        f'city = "{city}"',
         "[origin]",
         f"lat = {ORIGIN.lat}",
         f"lon = {ORIGIN.lon}",
         f"alt = {ORIGIN.alt}",
     ]
     for k in (0, 5, 10, 15):
-        lat, lon, alt = (float(v) for v in enu_to_geodetic(FLIGHT[k][:3, 3][None], ORIGIN)[0])
-        lines += ["[[seeds]]", f'name = "f{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
+        lat, lon, alt = (float(v) for v in enu_to_geodetic(poses[k][:3, 3][None], ORIGIN)[0])
+        lines += ["[[seeds]]", f'name = "{prefix}{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
         lines.append(f'frame = "frame_{k:06d}.jpg"')
-    seeds = root / "seeds.toml"
-    seeds.write_text("\n".join(lines) + "\n")
-    return root, video, seeds, frames
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 @pytest.mark.slow
@@ -140,19 +145,7 @@ def coast(flight):
     with CityRenderer(load_city(root / "truth"), RenderConfig(SMALL)) as r:
         frames = [_flood(r.render(p), p, rng) for p in COAST]
     video = encode_video([f[0] for f in frames], root / "coast.mp4", FPS)
-    lines = [
-        'city = "coast"',
-        "[origin]",
-        f"lat = {ORIGIN.lat}",
-        f"lon = {ORIGIN.lon}",
-        f"alt = {ORIGIN.alt}",
-    ]
-    for k in (0, 5, 10, 15):
-        lat, lon, alt = (float(v) for v in enu_to_geodetic(COAST[k][:3, 3][None], ORIGIN)[0])
-        lines += ["[[seeds]]", f'name = "c{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
-        lines.append(f'frame = "frame_{k:06d}.jpg"')
-    seeds = root / "coast.toml"
-    seeds.write_text("\n".join(lines) + "\n")
+    seeds = _seeds_file(root / "coast.toml", "coast", COAST, "c")
     out = root / "coast_city"
     args = ["build-city", "--video", str(video), "--fps", str(FPS), "--fov-deg", "74.6079"]
     args += ["--seeds", str(seeds), "--out", str(out), "--workers", "2"]

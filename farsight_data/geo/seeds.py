@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ..city import TrajectorySpec
+from ..city import MAX_FRAMES, MAX_HEIGHT_M, TrajectorySpec
 from ..errors import FarsightError
 from ..fileio import read_toml
 from ..untrusted import check_relative_name
@@ -47,10 +47,6 @@ MAX_COORD = 1e9
 """largest model or ENU coordinate accepted (units or metres): beyond it, arithmetic loses metres"""
 MAX_ALT_M = 1e7
 """largest height above or below the ellipsoid, metres (GeoPoint's bound)"""
-MAX_FRAMES = 100_000
-"""most frames of one trajectory (a render of that many is days; split the path to go beyond)"""
-MAX_HEIGHT_M = 10_000.0
-"""highest camera height above the ground, metres"""
 TOP_KEYS = {"city", "origin", "seeds", "trajectories"}
 
 
