@@ -609,3 +609,220 @@ def test_mutated_labels_files(tmp_path, data):
     assert all(isinstance(v, int) and not isinstance(v, bool) and v in valid for v in values), labels
     if not isinstance(labels, dict):
         assert len(labels) == sum(parts.values())
+
+
+@pytest.fixture(scope="module")
+def short_run(tiny_dataset, tmp_path_factory):
+    """A 2-step cnn run at 64x48, and its report: the run folder and metrics.json to mutate."""
+    from farsight_data.learn.train import TrainConfig, train
+
+    out = tmp_path_factory.mktemp("run") / "cnn"
+    config = TrainConfig(model="cnn", split="random:0.5", width=64, height=48, batch_size=2, max_steps=2)
+    train([tiny_dataset], out, config, progress=False)
+    report = out.parent / "report"
+    code, lines = _rule(["eval", "--run", out, "--data", tiny_dataset, "--out", report])
+    assert code == 0, lines
+    code, lines = _rule(["eval", "--compare", report, "--out", out.parent / "compared"])
+    assert code == 0, lines  # the unmutated report compares: the property below starts from it
+    return out, report
+
+
+def _run_copy(short_run, root: Path) -> Path:
+    import shutil
+
+    run = root / "run"
+    shutil.copytree(short_run[0], run)
+    return run
+
+
+@SLOW
+@given(data=st.data())
+def test_mutated_run_folders_are_scored_or_refused(short_run, tiny_dataset, tmp_path_factory, data):
+    """A run folder from elsewhere: config.json or split.json mutated, or the checkpoint's weights
+    those of another size. Scored (a sound metrics.json) or one error and no report."""
+    root = tmp_path_factory.mktemp("hostile-run")
+    run = _run_copy(short_run, root)
+    name = data.draw(st.sampled_from(["config.json", "split.json"]))
+    doc = json.loads((run / name).read_text())
+    _write(run / name, *data.draw(mutated(doc)), False, (run / name).read_text())
+    out = root / "report"
+    code, lines = _rule(["eval", "--run", run, "--data", tiny_dataset, "--out", out], seconds=60)
+    if code == 0:
+        metrics = json.loads((out / "metrics.json").read_text())  # standard JSON: no NaN tokens
+        assert metrics["methods"], lines
+    else:
+        assert not (out / "metrics.json").exists()
+
+
+def test_a_run_whose_weights_do_not_fit_its_config_is_one_error(short_run, tiny_dataset, tmp_path):
+    run = _run_copy(short_run, tmp_path)
+    config = json.loads((run / "config.json").read_text())
+    config["train"]["model_config"] = {"width": 8}  # the weights were trained at width 32
+    (run / "config.json").write_text(json.dumps(config))
+    code, lines = _rule(["eval", "--run", run, "--data", tiny_dataset, "--out", tmp_path / "r"])
+    assert code == 2 and "do not fit model cnn" in lines[-1], lines
+
+
+@FAST
+@given(data=st.data())
+def test_mutated_reports_compare_or_refuse(short_run, tmp_path_factory, data):
+    """eval --compare reads reports it did not write: a mutated metrics.json is compared (a
+    report.md that names every method) or refused with one error."""
+    root = tmp_path_factory.mktemp("hostile-report")
+    import shutil
+
+    report = root / "report"
+    shutil.copytree(short_run[1], report)
+    doc = json.loads((report / "metrics.json").read_text())
+    part = data.draw(st.sampled_from(["methods", "by_depth", None]))
+    if part is None:
+        mutation = data.draw(mutated({"methods": {}, "by_depth": {}}))
+    else:  # mutate inside one method's result or curve, where the structure is deep
+        first = sorted(doc[part])[0]
+        inner = data.draw(mutated(doc[part][first]))
+        mutation = (_set(doc, (part, first), inner[0]), None) if inner[0] is not None else (None, inner[1])
+    _write(report / "metrics.json", *mutation, False, (report / "metrics.json").read_text())
+    out = root / "compared"
+    code, lines = _rule(["eval", "--compare", report, "--out", out], seconds=60)
+    if code == 0:
+        assert (out / "report.md").exists()
+
+
+@pytest.mark.parametrize("kind", ["shape", "tiny", "negative", "truncated", "channel", "directory", "fifo"])
+def test_prediction_files_of_the_wrong_kind(tiny_dataset, tmp_path, kind):
+    """Predictions from elsewhere: another size or 1x1 (refused: scoring them would mean resizing
+    someone's prediction), negative depth (excluded and counted), a cut-short EXR, two channels
+    and neither Y nor Z, a folder or a FIFO in its place."""
+    from farsight_data.dataset.exr import write_depth_exr
+    from farsight_data.dataset.shards import DatasetReader
+
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    keys = []
+    for sample in DatasetReader(tiny_dataset):
+        keys.append(sample.key)
+        write_depth_exr(preds / f"{sample.key}.depth.exr", sample.depth_m.astype(np.float32) + 1.0)
+    first = preds / f"{keys[0]}.depth.exr"
+    if kind == "shape":
+        write_depth_exr(first, np.ones((100, 50), np.float32))
+    elif kind == "tiny":
+        write_depth_exr(first, np.ones((1, 1), np.float32))
+    elif kind == "negative":
+        write_depth_exr(first, -np.ones((480, 640), np.float32))
+    elif kind == "truncated":
+        first.write_bytes(first.read_bytes()[:200])
+    elif kind == "channel":  # two channels, neither Y nor Z: which is depth is not known
+        import OpenEXR
+
+        plane = np.ones((480, 640), np.float32)
+        OpenEXR.File({"type": OpenEXR.scanlineimage}, {"R": plane, "G": plane}).write(str(first))
+    elif kind == "directory":
+        first.unlink()
+        first.mkdir()
+    elif kind == "fifo":
+        first.unlink()
+        os.mkfifo(first)
+    out = tmp_path / "report"
+    code, lines = _rule(
+        ["eval", "--predictions", preds, "--data", tiny_dataset, "--split", "all", "--out", out], 60
+    )
+    if kind == "negative":
+        assert code == 0, lines
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert next(iter(metrics["methods"].values()))["n_excluded_pred_le_0"] > 0
+    else:
+        assert code == 2, lines
+        assert not (out / "metrics.json").exists()
+
+
+def test_a_training_log_cut_by_a_kill_does_not_stop_a_resume(short_run, tiny_dataset, tmp_path):
+    """A kill mid-write leaves half a line in log.jsonl; --resume keeps the whole lines up to the
+    checkpoint and drops the rest."""
+    run = _run_copy(short_run, tmp_path)
+    log = run / "log.jsonl"
+    whole = log.read_text()
+    log.write_text(whole + '{"step": 3, "lo')
+    code, lines = _rule(
+        [
+            "train",
+            "--data",
+            tiny_dataset,
+            "--out",
+            run,
+            "--model",
+            "cnn",
+            "--split",
+            "random:0.5",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--batch-size",
+            "2",
+            "--max-steps",
+            "3",
+            "--resume",
+        ],
+        seconds=120,
+    )
+    assert code == 0, lines
+    entries = [json.loads(ln) for ln in log.read_text().splitlines()]
+    assert [e["step"] for e in entries][-1] == 3
+
+
+@pytest.fixture(scope="module")
+def written_tileset(tiny_city, tmp_path_factory) -> Path:
+    """The tiny city as a tileset with every trap of the format (tests/tileset_writer.py): an
+    external tileset, a scaling transform, REPLACE levels, b3dm, glb, Draco."""
+    import sys
+
+    sys.path.insert(0, str(REPO / "tests"))
+    from tileset_writer import write_tileset
+
+    return write_tileset(tiny_city, tmp_path_factory.mktemp("tiles") / "ts").parent
+
+
+def _load_tileset(folder: Path):
+    from tileset_writer import ORIGIN
+
+    from farsight_data.reconstruct.tiles import TilesConfig, load_tiles
+
+    config = TilesConfig(center=(ORIGIN.lat, ORIGIN.lon), radius_m=600.0)
+    return load_tiles(folder / "tileset.json", config, progress=False)
+
+
+def test_the_unmutated_tileset_loads(written_tileset):
+    loaded = _load_tileset(written_tileset)
+    assert loaded.triangles > 0 and len(loaded.plan.contents) == 4
+
+
+@SLOW
+@given(data=st.data())
+def test_mutated_tilesets_load_or_refuse(written_tileset, tmp_path_factory, data):
+    """The root tileset.json or the external one mutated like any document (bounding volumes,
+    transforms, geometric errors, refine, content uris, children), or one uint32 of a b3dm header
+    (its lengths) set to any value: one FarsightError, or meshes whose every vertex is finite."""
+    import shutil
+
+    from farsight_data.errors import FarsightError
+
+    folder = tmp_path_factory.mktemp("hostile-tiles") / "ts"
+    shutil.copytree(written_tileset, folder)
+    target = data.draw(st.sampled_from(["tileset.json", "ext/tileset.json", "q0.b3dm"]))
+    path = folder / target
+    if target.endswith(".json"):
+        valid = path.read_text()
+        _write(path, *data.draw(mutated(json.loads(valid))), False, valid)
+    else:
+        body = bytearray(path.read_bytes())
+        field = data.draw(st.integers(2, 6))  # byteLength and the four table lengths
+        body[4 * field : 4 * field + 4] = data.draw(st.integers(0, 2**32 - 1)).to_bytes(4, "little")
+        path.write_bytes(bytes(body))
+    with _time_limit(60):
+        try:
+            loaded = _load_tileset(folder)
+        except FarsightError:
+            return
+    assert loaded.triangles > 0
+    for _, mesh in loaded.meshes:
+        assert np.isfinite(np.asarray(mesh.vertices)).all()

@@ -29,18 +29,18 @@ DEPTH_BIN_EDGES_M = np.geomspace(1.0, 1000.0, 16)
 def _run_predictor(run_dir: Path, inputs: str | None = None):
     import torch
 
-    cfg = read_json(run_dir / "config.json", "run config")
-    from ..models import load_run_model
+    from ..models import load_run_model, read_run_info
 
+    info = read_run_info(run_dir)
     model = load_run_model(run_dir)
-    size = tuple(cfg["size"])
+    size = info.size
     if inputs is not None:
         from ..models.mae import INPUT_SETS
 
         if inputs not in INPUT_SETS:
             raise FarsightError(f"--inputs {inputs!r}: choose one of {', '.join(INPUT_SETS)}")
         if not model.takes_partial_inputs:
-            raise FarsightError(f"--inputs: model {cfg['train']['model']} takes RGB only (use an mae-* run)")
+            raise FarsightError(f"--inputs: model {info.model} takes RGB only (use an mae-* run)")
 
     def predict(item) -> dict[str, np.ndarray]:
         out = {}
@@ -60,7 +60,7 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
                 out["semantics"] = model.predict_semantics(item["rgb"][None])[0].numpy()
         return out
 
-    return cfg["train"]["model"], predict, size, cfg
+    return info.model, predict, size, info
 
 
 def _file_predictor(pred_dir: Path, keys: list[str]):
@@ -181,11 +181,12 @@ def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSu
     methods: dict[str, Callable] = {}
     described = {}
     if run is not None:
-        name, predict, size, cfg = _run_predictor(Path(run), inputs)
+        from ..models import read_run_split
+
+        name, predict, size, info = _run_predictor(Path(run), inputs)
         if split is None:
-            saved = json.loads((Path(run) / "split.json").read_text())
-            train_keys, test_keys = tuple(saved["train"]), tuple(saved["test"])
-            described = {"split": cfg["train"]["split"], "from": "the run's split.json"}
+            train_keys, test_keys = read_run_split(Path(run))
+            described = {"split": str(info.train.get("split")), "from": "the run's split.json"}
         else:
             sp = parse_split(split, keys_by_city(data_dirs), seed)
             train_keys, test_keys = sp.train, sp.test
@@ -330,9 +331,9 @@ def plot_examples(items, preds, name: str, out_png: Path) -> None:
     plt.close(fig)
 
 
-def _num(value) -> str:
+def _num(value, spec: str = ".3f") -> str:
     """A metric for the report: 3 decimals, or - where it is undefined (null, NaN)."""
-    return "-" if value is None or value != value else f"{value:.3f}"
+    return "-" if value is None or value != value else format(value, spec)
 
 
 def _table(results: dict[str, dict], key: str) -> list[str]:
@@ -341,7 +342,7 @@ def _table(results: dict[str, dict], key: str) -> list[str]:
         m = r.get(key, {})
         lines.append(
             f"| {name} | "
-            + " | ".join(f"{m[k]:.4g}" if k in m else "-" for k in NAMES)
+            + " | ".join(_num(m[k], ".4g") if k in m else "-" for k in NAMES)
             + f" | {r.get('n_pixels', 0)} |"
         )
     return lines
@@ -352,7 +353,9 @@ def _resolution(metrics: dict) -> str:
     return f"resolution {w}x{h}" if w != "-" else "resolution: each method at its own (see its report)"
 
 
-def write_report(metrics: dict, out_md: Path) -> None:
+def write_report(metrics: dict, out_md: Path | None) -> str:
+    """report.md of `metrics` (its figures linked where they exist beside it); written to `out_md`
+    unless that is None. Returns the text."""
     res = metrics["methods"]
     lines = [
         "# Depth evaluation",
@@ -383,7 +386,7 @@ def write_report(metrics: dict, out_md: Path) -> None:
         cells = []
         for key in keys:
             b = r.get("ranges", {}).get(key, {})
-            cells.append(f"{b['rmse']:.3g} ({b['n_pixels']} px)" if "rmse" in b else "-")
+            cells.append(f"{_num(b['rmse'], '.3g')} ({b['n_pixels']} px)" if "rmse" in b else "-")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     sem = {n: r["semantics"] for n, r in res.items() if "semantics" in r}
     if sem:
@@ -406,19 +409,66 @@ def write_report(metrics: dict, out_md: Path) -> None:
         "(`n_excluded_pred_le_0` in metrics.json).",
         "",
     ]
-    if (out_md.parent / "rmse_vs_depth.png").exists():
+    if out_md is not None and (out_md.parent / "rmse_vs_depth.png").exists():
         lines += ["![RMSE and relative error against true depth](rmse_vs_depth.png)", ""]
-    if (out_md.parent / "examples.png").exists():
+    if out_md is not None and (out_md.parent / "examples.png").exists():
         lines += ["![examples](examples.png)", ""]
     lines += ["Command:", "", "```", metrics.get("command", ""), "```", ""]
-    out_md.write_text("\n".join(lines))
+    text = "\n".join(lines)
+    if out_md is not None:
+        out_md.write_text(text)
+    return text
+
+
+def _read_report(path: Path) -> dict:
+    """An eval report's metrics.json, checked by type before any of it is drawn or tabled: a report
+    handed over from elsewhere is a file from elsewhere."""
+    from ..untrusted import array, integer, number, table
+
+    m = table(read_json(path, "report"), f"{path}: the document")
+    methods = table(m.get("methods"), f"{path}: field 'methods'")
+    curves = table(m.get("by_depth", {}), f"{path}: field 'by_depth'")
+
+    def numbers(values, where, n):
+        values = array(values, where, 1000)
+        if n is not None and len(values) != n:
+            raise FarsightError(f"{where} must hold {n} values, got {len(values)}")
+        return [None if v is None else number(v, where, -1e300, 1e300) for v in values]
+
+    for name, r in methods.items():
+        where = f"{path}: method {name!r:.80}"
+        table(r, where)
+        try:  # a result is what write_report can show: render its rows once
+            write_report({"methods": {name: r}, "data": [], "split": "", "resolution": ["-", "-"]}, None)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            why = f"{type(exc).__name__}: {exc!s:.100}"
+            raise FarsightError(f"{where} is not an eval result ({why})") from None
+    for name, b in curves.items():
+        where = f"{path}: field 'by_depth' {name!r:.80}"
+        if name not in methods:
+            raise FarsightError(f"{where} names no method of the report")
+        if not b:
+            continue
+        table(b, where)
+        edges = numbers(b.get("edges_m"), f"{where} 'edges_m'", None)
+        if len(edges) < 2 or None in edges or min(edges) <= 0:
+            raise FarsightError(f"{where} 'edges_m' must be at least 2 positive numbers")
+        for key in ("rmse", "abs_rel", "delta1"):
+            if key in b or key != "delta1":
+                numbers(b.get(key), f"{where} {key!r}", len(edges) - 1)
+        counts = array(b.get("n_pixels"), f"{where} 'n_pixels'", 1000)
+        if len(counts) != len(edges) - 1:
+            raise FarsightError(f"{where} 'n_pixels' must hold {len(edges) - 1} counts")
+        for c in counts:
+            integer(c, f"{where} 'n_pixels'", 0, 2**62)
+    return m
 
 
 def compare(reports: list[Path], out_dir: Path) -> dict:
     """Several reports on one figure and one table."""
     curves, results, seen = {}, {}, {}
     for rep in reports:
-        m = read_json(Path(rep) / "metrics.json", "report")
+        m = _read_report(Path(rep) / "metrics.json")
         for name, b in m["by_depth"].items():
             # a baseline scored on the same test set by several reports appears once
             fingerprint = json.dumps(m["methods"][name], sort_keys=True)

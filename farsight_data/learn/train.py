@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,8 +24,9 @@ import numpy as np
 
 from ..config import to_dict
 from ..errors import FarsightError
-from ..fileio import atomic_path, package_versions, read_json, write_json_atomic
+from ..fileio import atomic_path, package_versions, write_json_atomic
 from ..models.checkpoint import load_checkpoint, save_checkpoint
+from ..untrusted import read_text
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +128,7 @@ def train(
     if resume:
         if not (out_dir / "config.json").exists():
             raise FarsightError(f"--resume: {out_dir} is not a run (no config.json)")
-        previous = read_json(out_dir / "config.json", "run config")["train"]
+        previous = models.read_run_info(out_dir).train
         if previous["model"] != config.model:
             raise FarsightError(
                 f"--resume: {out_dir} is a run of model {previous['model']!r}, not {config.model!r}"
@@ -313,8 +315,19 @@ def _truncate_log(path: Path, step: int) -> None:
     """Keep the log lines of the steps the checkpoint contains (a stop may have logged a few more)."""
     if not path.exists():
         return
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    lines = [ln for ln in read_text(path, "training log").splitlines() if _logged_step(ln) <= step]
     path.write_text("".join(ln + "\n" for ln in lines))
+
+
+def _logged_step(line: str) -> float:
+    """The step of one log line; a line that is not one (cut short by a kill, edited) is dropped as
+    if after every step."""
+    try:
+        entry = json.loads(line)
+    except (ValueError, RecursionError):
+        return math.inf
+    step = entry.get("step") if isinstance(entry, dict) else None
+    return step if isinstance(step, int) and not isinstance(step, bool) else math.inf
 
 
 def read_log(run_dir: Path) -> list[dict[str, Any]]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -71,22 +72,75 @@ def resolve_size(name: str, width: int | None, height: int | None) -> tuple[int,
     return (width, height) if width is not None else native_size(name)
 
 
+@dataclass(frozen=True)
+class RunInfo:
+    """What a run directory's config.json says, read by type (a run folder may come from
+    elsewhere: a downloaded run is a file from elsewhere like any other)."""
+
+    model: str
+    model_config: dict[str, Any]
+    size: tuple[int, int]
+    train: dict[str, Any]
+    """the run's training settings as written (TrainConfig's fields)"""
+
+
+def read_run_info(run_dir: Path) -> RunInfo:
+    """config.json of `run_dir`, checked: a registered model, its config a table, a size that
+    can be allocated."""
+    from ..fileio import read_json
+    from ..untrusted import integer, table, text
+
+    path = Path(run_dir) / "config.json"
+    where = f"{path}:"
+    cfg = table(read_json(path, "run config"), f"{where} the document")
+    train = table(cfg.get("train"), f"{where} field 'train'")
+    model = text(train.get("model"), f"{where} field 'train.model'")
+    config_class(model)  # a registered model, or one error naming the registered ones
+    model_config = table(train.get("model_config", {}), f"{where} field 'train.model_config'")
+    size = cfg.get("size")
+    if not isinstance(size, list) or len(size) != 2:
+        raise FarsightError(f"{where} field 'size' must be [width, height], got {size!r:.80}")
+    w, h = (integer(v, f"{where} field 'size'", 8, MAX_TRAIN_SIDE) for v in size)
+    return RunInfo(model, model_config, (w, h), train)
+
+
+def read_run_split(run_dir: Path) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(train keys, test keys) of split.json in `run_dir`, each a list of sample keys."""
+    from ..fileio import read_json
+    from ..untrusted import array, text
+
+    path = Path(run_dir) / "split.json"
+    doc = read_json(path, "run split")
+    if not isinstance(doc, dict):
+        raise FarsightError(f"{path}: must be a table with 'train' and 'test' key lists")
+    out = []
+    for part in ("train", "test"):
+        keys = array(doc.get(part), f"{path}: field {part!r}")
+        out.append(tuple(text(k, f"{path}: a key in {part!r}", 1000) for k in keys))
+    return out[0], out[1]
+
+
 def load_run_model(run_dir: Path):
     """The trained model of a run directory (config.json + checkpoint.pt), in eval mode. Here, not
     in learn, so that a model built on another run's (seg's frozen depth network) needs no import
     of the training side."""
-    from ..fileio import read_json
     from .checkpoint import load_checkpoint
 
     run_dir = Path(run_dir)
-    cfg = read_json(run_dir / "config.json", "run config")
+    info = read_run_info(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     if not ckpt_path.exists():
         raise FarsightError(f"{run_dir} has no checkpoint.pt (the run never saved)")
     ckpt = load_checkpoint(ckpt_path)
-    train = cfg["train"]
-    model = build(train["model"], train["model_config"], tuple(cfg["size"]))
-    model.load_state_dict(ckpt["model"])
+    model = build(info.model, info.model_config, info.size)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except (RuntimeError, KeyError, TypeError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise FarsightError(
+            f"{ckpt_path}: its weights do not fit model {info.model} as config.json describes it: "
+            f"{first[:200]}"
+        ) from None
     model.eval()
     return model
 

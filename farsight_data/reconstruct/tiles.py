@@ -40,7 +40,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..geo.geodesy import GeoPoint, ecef_to_enu, ecef_to_geodetic, geodetic_to_ecef
-from ..untrusted import read_glb_json, resolve_inside
+from ..untrusted import array, number, read_glb_json, resolve_inside, table, text, vector
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +57,9 @@ MAX_TILES_VISITED = 200_000
 next level, 14 deep) are 4^14 visits from 15 files, a walk that never ends"""
 MAX_TILE_BYTES = 1 << 30
 """largest tile content read (1 GB): a tile is read whole into memory"""
+MAX_COORD_M = 1e9
+"""largest coordinate of a bounding volume or transform (ECEF metres are at most ~6.4e6; a
+projected CRS's are below 1e8)"""
 REFUSED_EXTENSIONS = {
     "EXT_meshopt_compression": "meshopt compression is not supported yet",
     "KHR_meshopt_compression": "meshopt compression is not supported yet",
@@ -172,9 +175,7 @@ class _Frame:
 
 
 def _matrix(values: Any, where: str) -> np.ndarray:
-    a = np.asarray(values, dtype=np.float64)
-    if a.shape != (16,) or not np.isfinite(a).all():
-        raise FarsightError(f"{where}: transform must be 16 numbers")
+    a = np.array(vector(values, 16, f"{where}: transform", -MAX_COORD_M, MAX_COORD_M))
     m = a.reshape(4, 4).T  # column-major
     if not np.allclose(m[3], [0, 0, 0, 1]):
         raise FarsightError(f"{where}: transform is not affine (column-major, last row 0 0 0 1)")
@@ -187,30 +188,43 @@ def _apply(m: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def _sphere_ecef(volume: dict, transform: np.ndarray, frame: _Frame, where: str):
     """(centre ECEF, radius m) bounding a tile's volume (box, region or sphere)."""
+    volume = table(volume, f"{where}: boundingVolume")
     if "region" in volume:
-        w, s, e, n, lo, hi = (float(v) for v in volume["region"])
+        w, s, e, n, lo, hi = vector(volume["region"], 6, f"{where}: region", -1e7, 1e7)
+        if not (
+            -np.pi <= min(w, e) <= max(w, e) <= np.pi and -np.pi / 2 <= min(s, n) <= max(s, n) <= np.pi / 2
+        ):
+            raise FarsightError(f"{where}: region west, south, east, north must be radians on the Earth")
         lats = np.degrees(np.linspace(s, n, 5))
         lons = np.degrees(np.linspace(w, e, 5))
         la, lo_, h = np.meshgrid(lats, lons, [lo, hi], indexing="ij")
         pts = geodetic_to_ecef(la.ravel(), lo_.ravel(), h.ravel())
     elif "box" in volume:
-        b = np.asarray(volume["box"], dtype=np.float64)
-        if b.shape != (12,):
-            raise FarsightError(f"{where}: box bounding volume must have 12 numbers")
+        b = np.array(vector(volume["box"], 12, f"{where}: box bounding volume", -MAX_COORD_M, MAX_COORD_M))
         c, axes = b[:3], b[3:].reshape(3, 3)
         signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=np.float64)
         pts = frame.to_ecef(_apply(transform, c + signs @ axes))
     elif "sphere" in volume:
-        sp = np.asarray(volume["sphere"], dtype=np.float64)
-        if sp.shape != (4,):
-            raise FarsightError(f"{where}: sphere bounding volume must have 4 numbers")
+        sp = np.array(
+            vector(volume["sphere"], 4, f"{where}: sphere bounding volume", -MAX_COORD_M, MAX_COORD_M)
+        )
+        if sp[3] < 0:
+            raise FarsightError(f"{where}: sphere bounding volume has a negative radius ({sp[3]:g})")
         scale = float(np.linalg.norm(transform[:3, :3], axis=0).max())
         centre = frame.to_ecef(_apply(transform, sp[None, :3]))[0]
-        return centre, sp[3] * scale
+        return _finite_sphere(centre, sp[3] * scale, where)
     else:
         raise FarsightError(f"{where}: boundingVolume needs a box, region or sphere")
     centre = pts.mean(0)
-    return centre, float(np.linalg.norm(pts - centre, axis=1).max())
+    return _finite_sphere(centre, float(np.linalg.norm(pts - centre, axis=1).max()), where)
+
+
+def _finite_sphere(centre: np.ndarray, radius: float, where: str):
+    """A bounding sphere whose centre and radius are numbers a walk can compare (finite values
+    times a huge transform are not)."""
+    if not (np.isfinite(centre).all() and np.isfinite(radius) and np.abs(centre).max() <= MAX_COORD_M):
+        raise FarsightError(f"{where}: bounding volume is not within {MAX_COORD_M:g} m of the Earth's centre")
+    return centre, radius
 
 
 def _read_tileset(path: Path, what: str) -> dict:
@@ -219,15 +233,17 @@ def _read_tileset(path: Path, what: str) -> dict:
     doc = parse_json(read_text(path, what), f"{path}: not a tileset:")
     if not isinstance(doc, dict) or not isinstance(doc.get("root"), dict):
         raise FarsightError(f"{path}: not a tileset (no root tile)")
-    for name in doc.get("extensionsRequired", []) + doc.get("extensionsUsed", []):
-        if name in REFUSED_EXTENSIONS:
-            raise FarsightError(f"{path}: {REFUSED_EXTENSIONS[name]} ({name})")
+    for key in ("extensionsRequired", "extensionsUsed"):
+        for name in array(doc.get(key, []), f"{path}: field {key!r}", 1000):
+            if name in REFUSED_EXTENSIONS:
+                raise FarsightError(f"{path}: {REFUSED_EXTENSIONS[name]} ({name})")
+    table(doc.get("asset") or {}, f"{path}: field 'asset'")
     return doc
 
 
 def _contents(tile: dict) -> list[dict]:
     if "contents" in tile:  # 1.1: several contents per tile
-        return [c for c in tile["contents"] if isinstance(c, dict)]
+        return [c for c in array(tile["contents"], "a tile's contents", 10_000) if isinstance(c, dict)]
     return [tile["content"]] if isinstance(tile.get("content"), dict) else []
 
 
@@ -278,7 +294,7 @@ def plan_tileset(
         asset = doc.get("asset") or {}
         if asset.get("copyright"):
             plan.copyright.append(str(asset["copyright"]))
-        up = str(asset.get("gltfUpAxis", "Y")).upper()
+        up = text(str(asset.get("gltfUpAxis", "Y")), f"{ts_path}: asset.gltfUpAxis", 8).upper()
         if len(chain) == 0:
             _check_surface(doc["root"], frame, ts_path)
         return walk(doc["root"], ts_path.parent, parent, refine, up, (*chain, real), "root", ts_path, depth)
@@ -320,8 +336,10 @@ def plan_tileset(
                 plan.skipped_point_clouds += 1
             else:
                 own.append(ContentRef(target, transform, up, f"{tid}" + (f"#{k}" if k else "")))
-        children = [c for c in tile.get("children") or [] if isinstance(c, dict)]
-        error = float(tile.get("geometricError", 0.0))
+        children = [
+            c for c in array(tile.get("children") or [], f"{where}: children", 100_000) if isinstance(c, dict)
+        ]
+        error = number(tile.get("geometricError", 0.0), f"{where}: geometricError", 0.0, 1e12)
         if not children or not needs_refinement(error, sphere):
             return own, complete
         below, below_complete = [], True
@@ -351,7 +369,7 @@ def plan_tileset(
 
 def _check_surface(root: dict, frame: _Frame, path: Path) -> None:
     """Without --crs a tileset must be ECEF: its root's box or sphere near the ellipsoid."""
-    volume = root.get("boundingVolume") or {}
+    volume = table(root.get("boundingVolume") or {}, f"{path}: root boundingVolume")
     if "region" in volume:
         return  # regions are always WGS84: the contents are checked when they load
     transform = _matrix(root["transform"], f"{path}: root") if "transform" in root else np.eye(4)
