@@ -18,8 +18,13 @@ from .semantics import UNKNOWN
 from .untrusted import array, integer, matrix, number, resolve_inside, table, text, vector
 
 CITY_FORMAT = "farsight-city/1"
-MAX_FRAMES = 100_000
-"""most frames of one trajectory (a render of that many is days; split the path to go beyond)"""
+MAX_FRAMES = 100_000_000
+"""most frames a trajectory may name anywhere (a city.json, a seeds file, --frames): a bound on
+what a file can ask for. What one render may allocate is lower, and the user's to raise:
+render-trajectory --max-frames (DEFAULT_MAX_FRAMES)."""
+DEFAULT_MAX_FRAMES = 100_000
+"""most frames one render-trajectory run plans by default (a render of that many is days; a
+city.json asking for 1e9 once ran out of memory building their poses)"""
 MAX_HEIGHT_M = 10_000.0
 """highest camera above the ground, metres"""
 SHADINGS = ("lit", "unlit")

@@ -342,6 +342,13 @@ def procedural_city(
     type=click.Path(path_type=Path),
     help="Render at the cameras of a poses JSON file (cam_to_world, optional K) instead of trajectories.",
 )
+@click.option(
+    "--max-frames",
+    type=int,
+    help="Most frames this run plans over all its trajectories: a guard before any pose is made "
+    "(a city.json can ask for any number); raise it for a longer render.",
+    **_default(_RUN + "max_frames"),
+)
 @click.option("--overwrite", is_flag=True, help="Discard an existing dataset at --out.")
 @_user_errors
 def render_trajectory(
@@ -376,6 +383,7 @@ def render_trajectory(
     write_range,
     source_frames,
     poses_file,
+    max_frames,
     overwrite,
 ) -> None:
     """Render RGB, metric depth and semantics along trajectories into WebDataset shards.
@@ -416,7 +424,7 @@ def render_trajectory(
     )
     part = _renamed(part, old_part, "--shard-index", "--part", 0)
     parts = _renamed(parts, old_parts, "--num-shards", "--parts", 1)
-    execution = Execution(backend, workers, ray_address, part, parts)
+    execution = Execution(backend, workers, ray_address, part, parts, max_frames)
     summary = render_trajectories(
         city_dir, out_dir, specs, config, overwrite=overwrite, execution=execution, source=source
     )

@@ -826,3 +826,24 @@ def test_mutated_tilesets_load_or_refuse(written_tileset, tmp_path_factory, data
     assert loaded.triangles > 0
     for _, mesh in loaded.meshes:
         assert np.isfinite(np.asarray(mesh.vertices)).all()
+
+
+def test_the_frame_ceiling_guards_before_any_pose_and_is_the_users_to_raise(tiny_city, tmp_path):
+    """A city.json asking for 1e8 frames is refused before any pose is made (1e9 once ran out of
+    memory); the ceiling is --max-frames: 3 frames under --max-frames 2 are refused, and render
+    under --max-frames 3."""
+    import shutil
+
+    city = tmp_path / "city"
+    shutil.copytree(tiny_city, city)
+    doc = json.loads((city / "city.json").read_text())
+    doc["trajectories"][0]["frames"] = 10**8
+    (city / "city.json").write_text(json.dumps(doc))
+    code, lines = _rule(["render-trajectory", "--city", city, "--all", "--out", tmp_path / "a"], 30)
+    assert code == 2 and "more than --max-frames 100,000" in lines[-1], lines
+    args = ["render-trajectory", "--city", tiny_city, *_one_frame(tiny_city)[:-4], "--frames", "3"]
+    code, lines = _rule([*args, "--workers", "1", "--out", tmp_path / "b", "--max-frames", "2"])
+    assert code == 2 and "more than --max-frames 2" in lines[-1], lines
+    assert not (tmp_path / "b" / "dataset.json").exists()
+    code, lines = _rule([*args, "--workers", "1", "--out", tmp_path / "c", "--max-frames", "3"])
+    assert code == 0 and json.loads((tmp_path / "c" / "dataset.json").read_text())["n_samples"] == 3, lines

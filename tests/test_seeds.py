@@ -103,7 +103,7 @@ def test_a_city_json_of_the_last_release_keeps_its_frame_counts(tiny_city, tmp_p
         (('to = "b"', 'to = "c"'), "trajectory 0: field 'to' names unknown seed 'c'"),
         (('to = "b"', 'to = "b"\nvia = ["c"]'), "trajectory 0: field 'via' must be a list of known seeds"),
         (('to = "b"', 'to = "b"\nvia = ["b"]'), "two consecutive seeds of the path are the same seed"),
-        (("frames = 10", "frames = 0"), "trajectory 0: field 'frames' must be an integer in [1, 100000]"),
+        (("frames = 10", "frames = 0"), "trajectory 0: field 'frames' must be an integer in [1, 100000000]"),
         (("lat = 41.001\n", ""), "seed 'b': field 'lat' is missing"),
         (('name = "a"\nlat', 'name = "a"\nlatt = 1.0\nlat'), "seed 'a': unknown field(s) latt"),
         (("lat = 41.0\n", "lat = 'north'\n"), "seed 'a': field 'lat' must be a number"),

@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..city import City, TrajectorySpec, load_city
+from ..city import DEFAULT_MAX_FRAMES, MAX_FRAMES, City, TrajectorySpec, load_city
 from ..config import INLINE, to_dict
 from ..dataset.exr import DEPTH_CHANNEL
 from ..dataset.shards import DATASET_FORMAT, check_key_part, shard_name
@@ -91,8 +91,15 @@ class Execution:
     part: int = 0
     parts: int = 1
     """render only trajectories i with i % parts == part (an array job's task)"""
+    max_frames: int = DEFAULT_MAX_FRAMES
+    """most frames this run plans, over all its trajectories: a guard before any pose is
+    allocated (raise it for a longer render)"""
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.max_frames, int) and 1 <= self.max_frames <= MAX_FRAMES):
+            raise FarsightError(
+                f"--max-frames must be an integer in [1, {MAX_FRAMES}], got {self.max_frames!r}"
+            )
         if self.backend not in ("local", "ray"):
             raise FarsightError(f"unknown execution backend {self.backend!r}; use local or ray")
         if self.workers is not None and self.workers < 1:
@@ -358,6 +365,12 @@ def render_trajectories(
         else [_Unit(pose_set.name, len(pose_set))]
     )
     mine = partition(tuple(units), execution.part, execution.parts)
+    planned = sum(u.count for u in mine)
+    if planned > execution.max_frames:
+        raise FarsightError(
+            f"{planned:,} frames to render, more than --max-frames {execution.max_frames:,} (a guard "
+            "before any pose is made: raise --max-frames to render them, or give --frames)"
+        )
     identity = _identity(city, trajectories, config, pose_set)
     all_jobs = _plan(units, config.samples_per_shard)
     jobs = _plan(mine, config.samples_per_shard)
