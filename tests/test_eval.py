@@ -69,6 +69,22 @@ def test_ten_percent_too_far():
     assert out["n_pixels"] == 3 * 15 * 30  # 5 of 20 rows are sky
 
 
+def test_the_far_field_shares_within_10_and_25_percent_by_hand():
+    """Per band beyond a sensor's reach: 300 m predicted 5% and 30% long, 600 m 9% short, 15% long
+    and 24% short, 800 m exact. Ratios just off each threshold, so a <= for < fails too."""
+    g = np.array([[300.0, 300.0, 600.0, 600.0, 600.0, 800.0, 50.0]])
+    p = g * np.array([[1.05, 1.30, 0.91, 1.15, 0.76, 1.0, 1.101]])
+    acc = DepthAccumulator()
+    acc.add(p, g)
+    out = acc.result()
+    near, far = out["ranges"]["250-500"], out["ranges"]["500-1000"]
+    assert (near["within10"], near["within25"]) == (0.5, 0.5)
+    assert (far["within10"], far["within25"]) == (0.5, 1.0)
+    assert np.isclose(out["pixels"]["within10"], 3 / 7) and np.isclose(out["pixels"]["within25"], 6 / 7)
+    b = acc.binned(np.array([10.0, 400.0, 1000.0]))  # 50 m and 300 m; 600 m and 800 m
+    assert np.allclose(b["within10"], [1 / 3, 0.5]) and np.allclose(b["within25"], [2 / 3, 1.0])
+
+
 def test_sky_never_counts_and_non_positive_predictions_are_excluded_and_counted():
     g = np.array([[0.0, 10.0, 10.0, 10.0]])
     p = np.array([[123.0, 10.0, 0.0, -5.0]])
@@ -136,6 +152,9 @@ def test_eval_of_a_run_writes_the_report(short_run, tiny_dataset, tmp_path):
         assert {"sq_rel", "rmse_log", "log10", "silog"} <= set(r["images"])
     report = (out / "report.md").read_text()
     assert "| median |" in report and "Command:" in report and "rmse_vs_depth.png" in report
+    far = report.split("## The far field")[1].split("##")[0]  # the first table, one row a method
+    assert "500-1000 m within 10% | within 25%" in far
+    assert sum(f"| {name} |" in far for name in metrics["methods"]) == len(metrics["methods"])
     assert (out / "rmse_vs_depth.png").stat().st_size > 10_000 and (out / "examples.png").exists()
     both = tmp_path / "both"
     result = CliRunner().invoke(

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import atomic_path, nan_to_null, package_versions, read_json, write_json_atomic
-from .metrics import NAMES, RANGE_CAPS_M, RANGES_M, DepthAccumulator, semantic_metrics
+from .metrics import FAR_BANDS, NAMES, RANGE_CAPS_M, RANGES_M, DepthAccumulator, semantic_metrics
 
 BASELINES = ("median", "pixel-median", "ground-plane")
 DEPTH_BIN_EDGES_M = np.geomspace(1.0, 1000.0, 16)
@@ -158,9 +158,15 @@ class EvalSummary:
                 out.append(f"{name:32s} pixel accuracy {sem['pixel_accuracy']:.3f}  mIoU {sem['miou']:.3f}")
             m = r.get("images", {})
             if m:
+                far = r.get("ranges", {}).get(FAR_BANDS[-1], {})
                 out.append(
                     f"{name:32s} abs_rel {m['abs_rel']:.4f}  rmse {m['rmse']:8.2f} m  "
                     f"si_log_rmse {m['si_log_rmse']:.4f}  delta1 {m['delta1']:.3f}"
+                    + (
+                        f"  {FAR_BANDS[-1]} m within 10% {far['within10']:.3f} / 25% {far['within25']:.3f}"
+                        if "within10" in far
+                        else ""
+                    )
                 )
         return [*out, f"report: {self.out_dir / 'report.md'}"]
 
@@ -266,6 +272,11 @@ def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSu
     return EvalSummary(out_dir, metrics)
 
 
+CURVES = ("rmse", "abs_rel", "delta1", "within10", "within25")
+"""the per-bin curves of by_depth (rmse and abs_rel always; the rest in reports since they were
+binned)"""
+
+
 def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
     import matplotlib
 
@@ -273,20 +284,29 @@ def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = (len(curves) + 1) // 2  # legend rows below the plots, two columns
-    fig, axes = plt.subplots(1, 4, figsize=(19, 4.2 + 0.2 * rows), layout="constrained")
+    fig, axes = plt.subplots(1, 5, figsize=(23, 4.2 + 0.2 * rows), layout="constrained")
     # more curves than the default cycle's 10 colours: 20 distinct ones
     colours = plt.cm.tab20(np.arange(len(curves)) % 20) if len(curves) > 10 else [None] * len(curves)
     for (name, b), colour in zip(curves.items(), colours, strict=True):
         e = np.asarray(b["edges_m"])
         centres = np.sqrt(e[:-1] * e[1:])
         # an empty bin is null in metrics.json: a gap in the curve
-        curve = {k: np.array(b[k], dtype=float) for k in ("rmse", "abs_rel", "delta1") if k in b}
+        curve = {k: np.array(b[k], dtype=float) for k in CURVES if k in b}
         axes[0].plot(centres, curve["rmse"], marker="o", label=name, color=colour)
         axes[1].plot(centres, curve["abs_rel"], marker="o", label=name, color=colour)
         if "delta1" in curve:  # reports from before it was binned have none
             axes[2].plot(centres, curve["delta1"], marker="o", label=name, color=colour)
-        axes[3].bar(centres, b["n_pixels"], width=np.diff(e) * 0.8, alpha=0.4, label=name)
-    titles = ("RMSE (m)", "absolute relative error", "delta1 (share within 25%)", "pixels per bin")
+        if "within10" in curve:  # nor these, before the far field had its own figure
+            (line,) = axes[3].plot(centres, curve["within10"], marker="o", color=colour)
+            axes[3].plot(centres, curve["within25"], marker="x", ls="--", color=line.get_color())
+        axes[4].bar(centres, b["n_pixels"], width=np.diff(e) * 0.8, alpha=0.4, label=name)
+    titles = (
+        "RMSE (m)",
+        "absolute relative error",
+        "delta1 (max(p/g, g/p) < 1.25)",
+        "share within 10% (o) and 25% (x, dashed)",
+        "pixels per bin",
+    )
     for ax, title in zip(axes, titles, strict=True):
         ax.set_xscale("log")
         ax.set_xlabel("true depth (m)")
@@ -294,7 +314,10 @@ def plot_rmse_vs_depth(curves: dict[str, dict], out_png: Path) -> None:
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_yscale("log")
     axes[2].set_ylim(0, 1)
-    axes[3].set_yscale("log")
+    axes[3].set_ylim(0, 1)
+    for ax in axes[:4]:  # the bands a depth sensor does not reach
+        ax.axvspan(float(FAR_BANDS[0].split("-")[0]), 1000.0, color="0.9", zorder=0)
+    axes[4].set_yscale("log")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=2, fontsize=8)
     with atomic_path(out_png) as tmp:
@@ -353,6 +376,27 @@ def _resolution(metrics: dict) -> str:
     return f"resolution {w}x{h}" if w != "-" else "resolution: each method at its own (see its report)"
 
 
+def _far_field(results: dict[str, dict]) -> list[str]:
+    """The report's first table: beyond a depth sensor's reach, the share of pixels whose depth is
+    right to within 10% and 25%, per band (pooled over the band's pixels)."""
+    header = " | ".join(f"{band} m within 10% | within 25%" for band in FAR_BANDS)
+    lines = [
+        "## The far field",
+        "",
+        "Share of pixels whose predicted depth is within 10% (and 25%) of the truth, per band of",
+        "true depth, pooled over the band's pixels.",
+        "",
+        f"| method | {header} | pixels |",
+        "|---" * (2 * len(FAR_BANDS) + 2) + "|",
+    ]
+    for name, r in results.items():
+        bands = [r.get("ranges", {}).get(band, {}) for band in FAR_BANDS]
+        cells = [_num(b.get(k)) if k in b else "-" for b in bands for k in ("within10", "within25")]
+        counts = " / ".join(str(b.get("n_pixels", 0)) for b in bands)
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {counts} |")
+    return [*lines, ""]
+
+
 def write_report(metrics: dict, out_md: Path | None) -> str:
     """report.md of `metrics` (its figures linked where they exist beside it); written to `out_md`
     unless that is None. Returns the text."""
@@ -362,6 +406,7 @@ def write_report(metrics: dict, out_md: Path | None) -> str:
         "",
         f"Data: {', '.join(metrics['data'])}; split {metrics['split']}; " + _resolution(metrics) + ".",
         "",
+        *_far_field(res),
         "## Averaged over images (as in the papers)",
         "",
         *_table(res, "images"),
@@ -420,9 +465,9 @@ def write_report(metrics: dict, out_md: Path | None) -> str:
     return text
 
 
-def _read_report(path: Path) -> dict:
-    """An eval report's metrics.json, checked by type before any of it is drawn or tabled: a report
-    handed over from elsewhere is a file from elsewhere."""
+def _read_report(path: Path) -> tuple[dict, dict]:
+    """(methods, curves by depth) of an eval report's metrics.json, checked by type before any of it
+    is drawn or tabled: a report handed over from elsewhere is a file from elsewhere."""
     from ..untrusted import array, integer, number, table
 
     m = table(read_json(path, "report"), f"{path}: the document")
@@ -453,32 +498,33 @@ def _read_report(path: Path) -> dict:
         edges = numbers(b.get("edges_m"), f"{where} 'edges_m'", None)
         if len(edges) < 2 or None in edges or min(edges) <= 0:
             raise FarsightError(f"{where} 'edges_m' must be at least 2 positive numbers")
-        for key in ("rmse", "abs_rel", "delta1"):
-            if key in b or key != "delta1":
+        for key in CURVES:
+            if key in b or key in ("rmse", "abs_rel"):
                 numbers(b.get(key), f"{where} {key!r}", len(edges) - 1)
         counts = array(b.get("n_pixels"), f"{where} 'n_pixels'", 1000)
         if len(counts) != len(edges) - 1:
             raise FarsightError(f"{where} 'n_pixels' must hold {len(edges) - 1} counts")
         for c in counts:
             integer(c, f"{where} 'n_pixels'", 0, 2**62)
-    return m
+    return methods, curves
 
 
 def compare(reports: list[Path], out_dir: Path) -> dict:
     """Several reports on one figure and one table."""
     curves, results, seen = {}, {}, {}
     for rep in reports:
-        m = _read_report(Path(rep) / "metrics.json")
-        for name, b in m["by_depth"].items():
+        methods, by_depth = _read_report(Path(rep) / "metrics.json")
+        for name, result in methods.items():
+            b = by_depth.get(name)
             # a baseline scored on the same test set by several reports appears once
-            fingerprint = json.dumps(m["methods"][name], sort_keys=True)
+            fingerprint = json.dumps(result, sort_keys=True)
             if seen.get(name) == fingerprint:
                 continue
             seen.setdefault(name, fingerprint)
             label = f"{Path(rep).name}: {name}"
             if b:
                 curves[label] = b
-            results[label] = m["methods"][name]
+            results[label] = result
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if curves:

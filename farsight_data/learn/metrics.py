@@ -10,6 +10,8 @@ convention) and pooled over pixels, overall and per true-depth range.
 - si_log_rmse = sqrt(si_mse);  delta_k = fraction with max(p / g, g / p) < 1.25^k
 - sq_rel = mean (p - g)^2 / g;  rmse_log = sqrt(mean (log p - log g)^2);  log10 = mean |log10 p - log10 g|
 - silog = 100 sqrt(mean(e^2) - mean(e)^2), e = log p - log g: KITTI's ranking metric (100 si_log_rmse)
+- within10, within25 = fraction with |p - g| / g < 0.10 (0.25): the far-field figures (FAR_BANDS), where
+  "right to within a tenth" says more than delta1's asymmetric 1.25 ratio
 
 Depth ranges: the bands RANGES_M (0-10, 10-100, 100-250, 250-500, 500-1000 m: each true depth in one),
 and the field's cumulative caps RANGE_CAPS_M ("0-80" as KITTI, "0-250" as DDAD: every pixel nearer
@@ -25,6 +27,9 @@ import numpy as np
 RANGES_M = ((0.0, 10.0), (10.0, 100.0), (100.0, 250.0), (250.0, 500.0), (500.0, 1000.0))
 RANGE_CAPS_M = (80.0, 250.0)
 """cumulative ranges 0 to the cap, reported as "0-80" and "0-250" beside the bands"""
+FAR_BANDS = ("250-500", "500-1000")
+"""the bands of RANGES_M beyond a depth sensor's reach: report.md and the summary show their
+within10 and within25 first"""
 NAMES = (
     "abs_rel",
     "sq_rel",
@@ -37,6 +42,8 @@ NAMES = (
     "delta1",
     "delta2",
     "delta3",
+    "within10",
+    "within25",
 )
 
 
@@ -57,6 +64,8 @@ def _metrics(p: np.ndarray, g: np.ndarray) -> dict[str, float]:
         "delta1": float(np.mean(ratio < 1.25)),
         "delta2": float(np.mean(ratio < 1.25**2)),
         "delta3": float(np.mean(ratio < 1.25**3)),
+        "within10": float(np.mean(np.abs(p - g) < 0.10 * g)),
+        "within25": float(np.mean(np.abs(p - g) < 0.25 * g)),
     }
 
 
@@ -116,19 +125,20 @@ class DepthAccumulator:
         return out
 
     def binned(self, edges: np.ndarray) -> dict[str, list[float]]:
-        """RMSE, abs_rel and delta1 per true-depth bin (for the plots)."""
+        """RMSE, abs_rel, delta1, within10 and within25 per true-depth bin (for the plots); NaN
+        where a bin is empty."""
         p, g = np.concatenate(self.pred), np.concatenate(self.true)
         idx = np.digitize(g, edges) - 1
-        rmse, rel, delta1, count = [], [], [], []
+        keys = ("rmse", "abs_rel", "delta1", "within10", "within25")
+        out: dict[str, list] = {k: [] for k in keys}
+        count = []
         for b in range(len(edges) - 1):
             m = idx == b
             count.append(int(m.sum()))
-            rmse.append(float(np.sqrt(np.mean((p[m] - g[m]) ** 2))) if m.any() else float("nan"))
-            rel.append(float(np.mean(np.abs(p[m] - g[m]) / g[m])) if m.any() else float("nan"))
-            delta1.append(
-                float(np.mean(np.maximum(p[m] / g[m], g[m] / p[m]) < 1.25)) if m.any() else float("nan")
-            )
-        return {"edges_m": edges.tolist(), "rmse": rmse, "abs_rel": rel, "delta1": delta1, "n_pixels": count}
+            scores = _metrics(p[m], g[m]) if m.any() else {}
+            for k in keys:
+                out[k].append(scores.get(k, float("nan")))
+        return {"edges_m": edges.tolist(), **out, "n_pixels": count}
 
 
 def semantic_metrics(pred: np.ndarray, truth: np.ndarray, classes=(0, 1, 2, 3, 4)) -> dict:
