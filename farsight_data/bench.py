@@ -191,11 +191,13 @@ def _case_tiling(name: str, work: Path) -> dict:
 
 def _case_bare(name: str, work: Path) -> dict:
     """The bare reference: pyrender's two passes (colour+depth, labels) over the same scene and poses,
-    nothing else. Setup (mesh load and upload) is timed apart."""
+    nothing else; name CASE:rgbd, its colour+depth pass alone (what a user scripting pyrender for
+    RGB-D would run). Setup (mesh load and upload) is timed apart."""
     from .city import load_city
     from .render.renderer import CityRenderer, RenderConfig, load_city_meshes
     from .render.trajectory import GroundProbe, trajectory_poses
 
+    name, _, passes = name.partition(":")
     city = load_city(work / f"city-{name}")
     t0 = time.perf_counter()
     meshes = load_city_meshes(city)
@@ -206,7 +208,7 @@ def _case_bare(name: str, work: Path) -> dict:
     t0 = time.perf_counter()
     for pose in poses:
         renderer.set_camera(pose)
-        renderer.plain_pass(labels=True)
+        renderer.plain_pass(labels=passes != "rgbd")
     seconds = time.perf_counter() - t0
     return {
         "frames": len(poses),
@@ -880,11 +882,16 @@ def _render_rows(work: Path) -> list[dict]:
         # pipeline, each figure the median run of its rounds (one run apart from the others swung
         # by 30% on this shared machine)
         _run_one("pipeline", name, work, cores=1)
-        runs: dict[str, list[dict]] = {"bare-renderer": [], "bare": [], "pipeline": []}
+        runs: dict[str, list[dict]] = {"bare-renderer": [], "bare": [], "bare-rgbd": [], "pipeline": []}
         for _ in range(RENDER_ROUNDS):
             for kind, got in runs.items():
-                got.append(_run_one(kind, name, work, cores=1))
-        loop, bare, pipe = (_median_run(runs[k]) for k in ("bare-renderer", "bare", "pipeline"))
+                if kind == "bare-rgbd":
+                    got.append(_run_one("bare", f"{name}:rgbd", work, cores=1))
+                else:
+                    got.append(_run_one(kind, name, work, cores=1))
+        loop, bare, rgbd, pipe = (
+            _median_run(runs[k]) for k in ("bare-renderer", "bare", "bare-rgbd", "pipeline")
+        )
         rows.append(
             {
                 "what": f"render-trajectory on one core, {name} city "
@@ -897,12 +904,15 @@ def _render_rows(work: Path) -> list[dict]:
                 f"(pipeline / that = {pipe['fps'] / bare['fps']:.2f}; its frames' part, "
                 f"{pipe['frames_fps']:.2f} frames/s after {pipe['seconds'] - pipe['frames_seconds']:.1f} s "
                 f"of set-up, / that = {pipe['frames_fps'] / bare['fps']:.2f}; "
-                f"bare loop / that = {loop['fps'] / bare['fps']:.2f})",
+                f"bare loop / that = {loop['fps'] / bare['fps']:.2f}); "
+                f"pyrender's RGB+depth pass alone {rgbd['fps']:.2f} frames/s (pipeline / that = "
+                f"{pipe['fps'] / rgbd['fps']:.2f}, target >= 0.8)",
                 "ratio": pipe["fps"] / loop["fps"],
                 "ratio_with_setup": pipe["fps"] / loop["fps_with_setup"],
-                "target": ">= 0.8",
+                "ratio_to_rgbd_pass": pipe["fps"] / rgbd["fps"],
+                "target": ">= 0.9",
                 "pipeline": pipe,
-                "bare": {**bare, "renderer_loop": loop},
+                "bare": {**bare, "renderer_loop": loop, "rgbd_pass": rgbd},
             }
         )
     for name in RENDER_CASES:
@@ -910,13 +920,13 @@ def _render_rows(work: Path) -> list[dict]:
         rows.append(
             {
                 "what": f"a frame of render-trajectory on one core, {name} city ({f['triangles']} triangles, "
-                f"{f['frames']} frames): RGB (depth pre-pass), precise depth + labels, PNG/EXR "
-                "encoding, tar entry, sha256",
+                f"{f['frames']} frames): one pass (RGB with its depth pre-pass; precise depth + "
+                "labels in a second render target), PNG/EXR encoding, tar entry, sha256",
                 "figure": f"{f['ours_ms']:.1f} ms/frame",
                 "reference": "pyrender's two plain passes (RGB+24-bit depth, labels) "
                 f"{f['bare_ms']:.1f} ms/frame, interleaved frame by frame",
                 "ratio": f["bare_ms"] / f["ours_ms"],
-                "target": ">= 0.9 (per-core throughput against pyrender's plain passes)",
+                "target": ">= 1.3 (per-core throughput against pyrender's plain passes)",
                 "pipeline": f,
                 "bare": {},
             }
@@ -1240,12 +1250,13 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "",
         "- *render-trajectory on one core*: the process pinned to one core (sched_setaffinity) and",
         "  llvmpipe to one raster thread (LP_NUM_THREADS=1). Figure: `render_trajectories` end to end",
-        "  (city load, scene upload, ground ray casts, two render passes, PNG/EXR encoding on a worker",
+        "  (city load, scene upload, ground ray casts, the render pass, PNG/EXR encoding on a worker",
         "  thread, tar writing, sha256, progress records). Reference: the bare render loop, our",
-        "  renderer's passes (RGB; precise depth with the labels, one pass on EGL) over the same poses;",
+        "  renderer's passes (on EGL one pass: RGB with its depth pre-pass, precise depth and labels in",
+        "  a second render target; on OSMesa RGB, precise depth and labels apart) over the same poses;",
         "  ratio = pipeline frames/s / loop frames/s (1.0 = no overhead), each the median of 3 rounds",
-        "  of the three run in turn. pyrender's two plain passes",
-        "  (RGB+24-bit depth, labels) are shown too: against them the precise depth pass is overhead.",
+        "  of the four run in turn. pyrender's two plain passes (RGB+24-bit depth, labels) and its",
+        "  RGB+depth pass alone (what a user scripting pyrender for RGB-D runs) are shown too.",
         "  The pipeline's frames' part (RenderSummary.frames_seconds: renderer start and scene upload,",
         "  frames, encoding, shards written; the set-up before it, mostly importing trimesh and",
         "  loading the mesh, apart) is its per-frame rate, the figure a long run tends to.",

@@ -213,33 +213,41 @@ def test_zbuffer_mode_is_what_a_24_bit_buffer_allows(tmp_path):
         assert rel.max() <= 6.0 * quantum * d + 2e-6, (d, rel.max())
 
 
-def test_labels_drawn_with_the_depth_in_one_pass_are_the_label_pass_s(tiny_city):
-    """On EGL the class id is written beside the precise depth in one pass (a float target); on
-    OSMesa, and as the reference here, a label pass of its own. Every byte of RGB, depth and labels
-    is the same either way, over varied poses of the tiny city (street level to 150 m, yaw, pitch),
-    and the RGB is the same with the colour drawn in one plain pass (no depth pre-pass)."""
+@pytest.mark.parametrize("shading", ["lit", "unlit"])
+def test_one_pass_and_the_separate_passes_give_the_same_bytes(tiny_city, shading):
+    """On EGL a frame is one colour pass writing two render targets (colour; precise depth and
+    class id); the references: the colour pass and a depth + labels pass (a float target), and
+    as on OSMesa a label pass of its own. Every byte of RGB, depth and labels is the same all
+    three ways, over varied poses of the tiny city (street level to 150 m, yaw, pitch), lit
+    (with the depth pre-pass) and unlit (flat shading, one pass), and the RGB is the same with
+    the colour drawn in one plain pass (no depth pre-pass)."""
+    from dataclasses import replace
+
     from farsight_data.city import load_city
     from farsight_data.render.renderer import CityRenderer, load_city_meshes
     from farsight_data.render.trajectory import GroundProbe, JitterConfig, trajectory_poses
 
-    city = load_city(tiny_city)
+    city = replace(load_city(tiny_city), shading=shading)
     meshes = load_city_meshes(city)
     probe = GroundProbe(city, meshes)
     jitter = JitterConfig(yaw_deg=20.0, pitch_deg=8.0, height_m=(1.5, 150.0))
     poses = [p for t in city.trajectories for p in trajectory_poses(city, t, probe, 5, jitter)[:4]]
     with CityRenderer(city, RenderConfig(Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)), meshes) as r:
-        if not r.one_pass_labels:
+        if not r.one_pass:
             pytest.skip(f"no framebuffer objects on {r.platform}: labels take their own pass there")
         one = [r.render(p) for p in poses]
+        r.one_pass = False
+        two = [r.render(p) for p in poses]
         r.one_pass_labels = False
         separate = [r.render(p) for p in poses]
         r._offscreen.depth_prepass = False  # and the colour in one plain pass, without the pre-pass
         plain_colour = [r.render(p).rgb for p in poses]
-    for a, b, rgb in zip(one, separate, plain_colour, strict=True):
-        assert np.array_equal(a.rgb, b.rgb)
+    for a, b, c, rgb in zip(one, two, separate, plain_colour, strict=True):
+        for ref in (b, c):
+            assert np.array_equal(a.rgb, ref.rgb)
+            assert np.array_equal(a.depth_m.view(np.uint32), ref.depth_m.view(np.uint32))
+            assert np.array_equal(a.semantics, ref.semantics)
         assert np.array_equal(a.rgb, rgb)
-        assert np.array_equal(a.depth_m.view(np.uint32), b.depth_m.view(np.uint32))
-        assert np.array_equal(a.semantics, b.semantics)
     classes = np.unique(np.concatenate([f.semantics.ravel() for f in one]))
     assert {0, 1, 2}.issubset(set(classes.tolist()))  # sky, ground and buildings were all drawn
 
@@ -290,3 +298,75 @@ def test_the_depth_prepass_shades_the_pixels_one_pass_would(tmp_path, front_alph
         assert front_px[1] > 2 * max(front_px[0], front_px[2]), front_px  # green
     else:
         assert front_px[0] > front_px[2] and front_px[1] > front_px[2], front_px  # green over red
+
+
+def _walls(tmp_path, front_alpha: int):
+    """A red and a blue copy of one wall (a tie in depth; different classes, so the label says
+    which won), a nearer front wall over part of them (opaque or half transparent), the ground;
+    and the camera looking at them from 1.7 m up, 50 m away."""
+    from farsight_data.render.renderer import LabelledMesh
+
+    wall = grid_quad([-20.0, 20.0, -5.0], [40.0, 0.0, 0.0], [0.0, 0.0, 30.0])
+    front = grid_quad([-20.0, 10.0, -5.0], [15.0, 0.0, 0.0], [0.0, 0.0, 30.0])
+    ground = grid_quad([-200.0, -200.0, 0.0], [400.0, 0.0, 0.0], [0.0, 400.0, 0.0])
+    geometries = {"ground": (ground, 1), "wall": (wall, 2), "front": (front, 2)}
+    city = make_city_dir(tmp_path / "city", geometries, {"a": (0, 0, 0), "b": (0, 1, 0)}, [("a", "b", 2)])
+    meshes = [
+        LabelledMesh("a-ground", _coloured(ground, [90, 110, 80, 255]), 1),
+        LabelledMesh("b-wall-red", _coloured(wall, [220, 30, 30, 255]), 2),
+        LabelledMesh("c-wall-blue", _coloured(wall, [30, 30, 220, 255]), 3),
+        LabelledMesh("d-front", _coloured(front, [30, 200, 30, front_alpha]), 4),
+    ]
+    pose = np.eye(4)
+    pose[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # OpenCV axes: looking along +y, image down -z
+    pose[:3, 3] = [0.0, -30.0, 1.7]  # far enough back for sky over the walls
+    return city, meshes, pose
+
+
+def _one_and_separate(tmp_path, front_alpha: int):
+    from farsight_data.render.renderer import CityRenderer
+
+    city, meshes, pose = _walls(tmp_path, front_alpha)
+    with CityRenderer(city, RenderConfig(Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)), meshes) as r:
+        if not r.one_pass:
+            pytest.skip(f"no framebuffer objects on {r.platform}: one pass needs them")
+        one = r.render(pose)
+        r.one_pass = False
+        separate = r.render(pose)
+    return one, separate
+
+
+def _same_frame(a, b) -> bool:
+    return (
+        np.array_equal(a.rgb, b.rgb)
+        and np.array_equal(a.depth_m.view(np.uint32), b.depth_m.view(np.uint32))
+        and np.array_equal(a.semantics, b.semantics)
+    )
+
+
+@pytest.mark.parametrize("front_alpha", [255, 128])
+def test_one_pass_keeps_the_tie_and_the_blended_surface(tmp_path, front_alpha):
+    """The cases where one pass could differ: a tie in depth (the first drawn, red, class 2 wins
+    in every pass), a nearer wall, and that wall half transparent (the colour blends what shows
+    through; the depth and class of the second target must not blend)."""
+    one, separate = _one_and_separate(tmp_path, front_alpha)
+    assert _same_frame(one, separate)
+    seen = set(np.unique(one.semantics).tolist())
+    assert {2, 4} <= seen and 3 not in seen  # the front wall, and the tie went to the red wall
+    sky = one.semantics == 0
+    assert sky.any() and np.array_equal(sky, one.depth_m == 0)  # sky: cleared to no surface
+
+
+@pytest.mark.parametrize("rule", ["second-clear", "no-blend"])
+def test_each_rule_of_one_pass_matters(tmp_path, monkeypatch, rule):
+    """Break one rule of the one-pass render and the frame is no longer the separate passes':
+    without its own clear the second target keeps the sky colour as depth; with blending on it,
+    the half-transparent wall blends depth and class ids."""
+    from farsight_data.render import offscreen
+
+    if rule == "second-clear":
+        monkeypatch.setattr(offscreen.GL, "glClearBufferfv", lambda *a: None)
+    else:
+        monkeypatch.setattr(offscreen.GL, "glDisablei", lambda *a: None)
+    one, separate = _one_and_separate(tmp_path, 128)
+    assert not _same_frame(one, separate)

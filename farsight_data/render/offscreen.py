@@ -28,6 +28,78 @@ class LinearDepthShaders(pyrender.shader_program.ShaderProgramCache):
         return super().get_program("linear_depth.vert", self.fragment, None, defines)
 
 
+class _DepthAndClassProgram(pyrender.shader_program.ShaderProgram):
+    """pyrender's mesh or flat program, patched as it is loaded to write two render targets: its
+    colour at location 0 and (eye-space z-depth, class id / 255) at location 1. The depth is the
+    linear-depth pass's (linear_depth.vert: float64 model-to-camera from hi + lo halves); the
+    rasterised position and the colour are pyrender's own expressions, untouched."""
+
+    VERTEX = (
+        (
+            "uniform mat4 P;\n",
+            "uniform mat4 P;\nuniform mat4 model_to_camera_hi;\nuniform mat4 model_to_camera_lo;\n"
+            "out float eye_depth;\n",
+        ),
+        (
+            "    gl_Position = P * V * M * inst_m * vec4(position, 1);\n",
+            "    gl_Position = P * V * M * inst_m * vec4(position, 1);\n"
+            "    dmat4 model_to_camera = dmat4(model_to_camera_hi) + dmat4(model_to_camera_lo);\n"
+            "    eye_depth = float(-(model_to_camera * dmat4(inst_m) * dvec4(position, 1.0)).z);\n",
+        ),
+    )
+    FRAGMENT = (
+        (
+            "out vec4 frag_color;\n",
+            "layout(location = 0) out vec4 frag_color;\nlayout(location = 1) out vec4 depth_and_class;\n"
+            "in float eye_depth;\nuniform float class_value;\n",
+        ),
+    )
+
+    def _load(self, shader_filename):
+        text = super()._load(shader_filename)
+        vertex = shader_filename.endswith(".vert")
+        edits = self.VERTEX if vertex else self.FRAGMENT
+        for old, new in edits:
+            if text.count(old) != 1:  # pyrender is pinned; a new release must be read again
+                raise RuntimeError(f"{shader_filename}: expected one {old.strip()!r} to patch")
+            text = text.replace(old, new)
+        text = text.replace("#version 330 core", "#version 410 core", 1)  # dmat4 (as linear_depth.vert)
+        if not vertex:  # main is the last function of both fragment shaders
+            end = text.rindex("}")
+            text = text[:end] + "    depth_and_class = vec4(eye_depth, class_value, 0.0, 0.0);\n" + text[end:]
+        return text
+
+
+class DepthAndClassShaders(pyrender.shader_program.ShaderProgramCache):
+    """pyrender's programs for the colour pass (mesh or flat, with pyrender's defines), each as a
+    _DepthAndClassProgram."""
+
+    PATCHED = ("mesh.vert", "mesh.frag", "flat.vert", "flat.frag")
+
+    def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        import os
+
+        import OpenGL
+
+        if vertex_shader not in self.PATCHED or fragment_shader not in self.PATCHED or geometry_shader:
+            raise RuntimeError(f"no one-pass program for {vertex_shader} + {fragment_shader}")
+        defines = defines or {}
+        key = (
+            OpenGL.contextdata.getContext(),
+            vertex_shader,
+            fragment_shader,
+            tuple(sorted(defines.items())),
+        )
+        if key not in self._program_cache:
+            self._program_cache[key] = _DepthAndClassProgram(
+                os.path.join(self.shader_dir, vertex_shader),
+                os.path.join(self.shader_dir, fragment_shader),
+                None,
+                defines,
+            )
+        return self._program_cache[key]
+
+
 class SingleSampleRenderer(pyrender.Renderer):
     """pyrender's renderer with single-sampled framebuffers, no back-face culling in any pass,
     a fixed draw order, a colour pass that shades each pixel once (`depth_prepass`), a precise
@@ -55,6 +127,13 @@ class SingleSampleRenderer(pyrender.Renderer):
         self.depth_prepass = False  # set by Offscreen.render_color
         self._prepass_stage: str | None = None  # "depth" or "shade" while a pre-passed pass runs
         self._uniform_locations: dict[tuple[int, str], int] = {}
+        # one pass: the colour pass also writes (depth, class) into a second target (see
+        # Offscreen.render_all); set while such a pass runs
+        self._one_pass_shaders = DepthAndClassShaders()
+        self._one_pass: dict[int, float] | None = None  # id(primitive) -> class id / 255
+        self._one_pass_view = None  # (4, 4) float64 world-to-camera
+        self._one_pass_result = None  # (H, W, 4) float32 (depth, class / 255, 0, 0) read back
+        self._aux_rb = None  # RGBA32F renderbuffer at COLOR_ATTACHMENT1 of pyrender's main framebuffer
 
     def _uniform_location(self, program_id: int, name: str) -> int:
         key = (program_id, name)
@@ -69,10 +148,22 @@ class SingleSampleRenderer(pyrender.Renderer):
         # it does (its program caches are cleared only in delete), so each is asked once
         original = shader_module.glGetUniformLocation
         shader_module.glGetUniformLocation = self._uniform_location
+        clear = module.glClear
+        if self._one_pass is not None:
+            # pyrender clears every draw buffer to the background; the second target's "no
+            # surface" is 0 (as the depth pass clears to), so it is cleared again after each clear
+            # (under the pre-pass's colour mask, like the first target)
+            def clear_both(mask):
+                clear(mask)
+                if mask & GL.GL_COLOR_BUFFER_BIT:
+                    GL.glClearBufferfv(GL.GL_COLOR, 1, np.zeros(4, np.float32))
+
+            module.glClear = clear_both
         try:
             return super().render(scene, flags, seg_node_map)
         finally:
             shader_module.glGetUniformLocation = original
+            module.glClear = clear
 
     def _forward_pass(self, scene, flags, seg_node_map=None):
         if not self.depth_prepass:
@@ -92,6 +183,11 @@ class SingleSampleRenderer(pyrender.Renderer):
     def _configure_forward_pass_viewport(self, flags):
         if not self._float_target:
             super()._configure_forward_pass_viewport(flags)
+            if flags & pyrender.RenderFlags.OFFSCREEN:  # draw buffers are the framebuffer's state
+                targets = [GL.GL_COLOR_ATTACHMENT0] + (
+                    [GL.GL_COLOR_ATTACHMENT1] if self._one_pass is not None else []
+                )
+                GL.glDrawBuffers(len(targets), targets)
             if self._prepass_stage == "depth":  # pyrender's clear then clears the depth only
                 GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
             elif self._prepass_stage == "shade":  # ... and the colour only
@@ -150,6 +246,12 @@ class SingleSampleRenderer(pyrender.Renderer):
         fmt, channels = (GL.GL_RGBA, 4) if flags & pyrender.RenderFlags.RGBA else (GL.GL_RGB, 3)
         data = GL.glReadPixels(0, 0, w, h, fmt, GL.GL_UNSIGNED_BYTE)
         color = np.flip(np.frombuffer(data, dtype=np.uint8).reshape(h, w, channels), axis=0)
+        if self._one_pass is not None:
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
+            GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT1)
+            data = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_FLOAT)  # PyOpenGL 3.1.0 knows no GL_RG
+            GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0)
+            self._one_pass_result = np.flip(np.frombuffer(data, dtype=np.float32).reshape(h, w, 4), axis=0)
         return color, None
 
     def read_depth_buf(self):
@@ -157,9 +259,12 @@ class SingleSampleRenderer(pyrender.Renderer):
         return None if self.skip_depth_readback else super().read_depth_buf()
 
     def _get_primitive_program(self, primitive, flags, program_flags):
-        if self._depth_pass_view is None:
+        if self._depth_pass_view is None and self._one_pass is None:
             return super()._get_primitive_program(primitive, flags, program_flags)
-        ours = self._labelled_shaders if self._float_target else self._depth_shaders
+        if self._one_pass is not None:  # both stages of a pre-pass: the same program, the same depths
+            ours = self._one_pass_shaders
+        else:
+            ours = self._labelled_shaders if self._float_target else self._depth_shaders
         pyrender_shaders, self._program_cache = self._program_cache, ours
         try:
             return super()._get_primitive_program(primitive, flags, program_flags)
@@ -170,6 +275,7 @@ class SingleSampleRenderer(pyrender.Renderer):
         self._uniform_locations.clear()
         self._depth_shaders.clear()
         self._labelled_shaders.clear()
+        self._one_pass_shaders.clear()
         if self._float_fb is not None:
             fb, colour, depth = self._float_fb
             GL.glDeleteFramebuffers(1, [fb])
@@ -204,6 +310,21 @@ class SingleSampleRenderer(pyrender.Renderer):
         finally:
             module.glRenderbufferStorageMultisample, module.glRenderbufferStorage = storage_ms, storage
             module.glFramebufferRenderbuffer = attach
+        if self._aux_rb is None:  # (depth, class) of a one-pass render, beside the colour
+            self._aux_rb = int(GL.glGenRenderbuffers(1))
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, self._aux_rb)
+            w, h = self._main_fb_dims
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_RGBA32F, w, h)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb_ms)
+            GL.glFramebufferRenderbuffer(
+                GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT1, GL.GL_RENDERBUFFER, self._aux_rb
+            )
+
+    def _delete_main_framebuffer(self):
+        if self._aux_rb is not None:
+            GL.glDeleteRenderbuffers(1, [self._aux_rb])
+            self._aux_rb = None
+        super()._delete_main_framebuffer()
 
     def _sorted_mesh_nodes(self, scene):
         # pyrender draws the nodes of a set, in an order that changes between runs; where two
@@ -220,25 +341,32 @@ class SingleSampleRenderer(pyrender.Renderer):
         # depth bits with the cleared background).
         original = module.glEnable
         depth_pass = self._depth_pass_view is not None
+        one_pass = self._one_pass is not None
         blocked = (GL.GL_CULL_FACE, GL.GL_BLEND) if depth_pass else (GL.GL_CULL_FACE,)
 
         def enable_except_blocked(cap):
             if cap not in blocked:
                 original(cap)
+                if one_pass and cap == GL.GL_BLEND:  # a blended colour, never a blended depth
+                    GL.glDisablei(GL.GL_BLEND, 1)
 
         module.glEnable = enable_except_blocked
         try:
             for cap in blocked:
                 GL.glDisable(cap)
-            if depth_pass:
+            view = self._depth_pass_view if depth_pass else self._one_pass_view if one_pass else None
+            if view is not None:
                 # model-to-camera composed in float64 and handed over as a float32 pair (hi + lo
                 # carries ~48 bits); PyOpenGL finds no glUniformMatrix4dv under OSMesa.
-                mv = self._depth_pass_view @ pose
+                mv = view @ pose
                 hi = mv.astype(np.float32)
                 lo = (mv - hi).astype(np.float32)
                 for name, m in (("model_to_camera_hi", hi), ("model_to_camera_lo", lo)):
                     loc = self._uniform_location(program._program_id, name)
                     GL.glUniformMatrix4fv(loc, 1, GL.GL_TRUE, np.ascontiguousarray(m))
+            if one_pass:
+                loc = self._uniform_location(program._program_id, "class_value")
+                GL.glUniform1f(loc, self._one_pass[id(primitive)])
             super()._bind_and_draw_primitive(primitive, pose, program, flags)
         finally:
             module.glEnable = original
@@ -297,6 +425,39 @@ class Offscreen(pyrender.OffscreenRenderer):
             scene.bg_color = background
             self._platform.make_uncurrent()
         return np.ascontiguousarray(rgba).view("<f4")[..., 0].copy()
+
+    def one_pass_possible(self, scene, seg_node_map) -> bool:
+        """Whether `render_all` can draw this scene: framebuffer objects (EGL; OSMesa renders into
+        its own buffer) and a class for every mesh node (the label pass skips a node without one,
+        the colour pass would not)."""
+        return bool(self._platform.supports_framebuffers()) and all(
+            n in seg_node_map for n in scene.mesh_nodes
+        )
+
+    def render_all(self, scene, camera_pose_gl: np.ndarray, seg_node_map, flags=pyrender.RenderFlags.NONE):
+        """(rgb, depth, labels) in one colour pass (with its depth pre-pass where `render_color`
+        has one): the colour of `render_color`, and in a second render target the float32
+        eye-space z-depth of `render_eye_depth` (the same float64 model-to-camera) and the class id
+        of `render_labelled_depth`, from the fragment that shades each pixel. GL's invariance
+        rules keep the same fragments as the separate passes (tested against them)."""
+        renderer = self._renderer
+        classes = {}
+        for node in scene.mesh_nodes:
+            value = seg_node_map[node]
+            value = value[0] if isinstance(value, list | tuple | np.ndarray) else value
+            for primitive in node.mesh.primitives:
+                classes[id(primitive)] = float(value) / 255.0
+        renderer._one_pass = classes
+        renderer._one_pass_view = np.linalg.inv(np.asarray(camera_pose_gl, dtype=np.float64))
+        try:
+            rgb = self.render_color(scene, flags=flags)
+            rg = renderer._one_pass_result
+        finally:
+            renderer._one_pass = None
+            renderer._one_pass_view = None
+            renderer._one_pass_result = None
+        labels = np.rint(rg[..., 1] * 255.0).astype(np.uint8)
+        return rgb, np.ascontiguousarray(rg[..., 0]), labels
 
     @property
     def labels_with_depth(self) -> bool:

@@ -259,6 +259,9 @@ class CityRenderer:
         self._pyrender = pyrender
         self.one_pass_labels = self._offscreen.labels_with_depth
         """labels drawn with the precise depth in one pass (EGL); else a label pass of their own"""
+        self.one_pass = self._offscreen.one_pass_possible(self.scene, self.seg_node_map)
+        """colour, precise depth and labels drawn in one pass with two render targets (EGL); else
+        the colour pass and the depth + labels pass (the same bytes: tests/test_render_depth.py)"""
         self.gl_info = self._query_gl()
 
     def _query_gl(self) -> dict[str, str]:
@@ -291,7 +294,9 @@ class CityRenderer:
             self.tiles_drawn.append(int(visible.sum()))
         colour_flags = flags.FLAT if self.city.shading == "unlit" else flags.NONE
         off, seg = self._offscreen, None
-        if self.config.depth == "precise":
+        if self.config.depth == "precise" and self.one_pass:
+            rgb, depth, seg = off.render_all(self.scene, pose_gl, self.seg_node_map, flags=colour_flags)
+        elif self.config.depth == "precise":
             rgb = off.render_color(self.scene, flags=colour_flags)
             if self.one_pass_labels:
                 depth, seg = off.render_labelled_depth(self.scene, pose_gl, self.seg_node_map)
