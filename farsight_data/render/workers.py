@@ -104,6 +104,11 @@ def range_from_depth(depth_m: np.ndarray, rays: np.ndarray) -> np.ndarray:
     return (depth_m * np.linalg.norm(rays, axis=-1)).astype(np.float32)
 
 
+ENCODE_AHEAD = 4
+"""frames rendered ahead of their encoding (PNG/EXR on the encoder thread) before the render
+thread waits: the arrays held are those of a few frames, whatever the shard size"""
+
+
 class ShardRenderer:
     """One city's scene, ready to render shards (one per worker process or Ray actor)."""
 
@@ -150,6 +155,7 @@ class ShardRenderer:
         # samples grouped by camera (one scene upload per camera), written in their own order
         order = sorted(range(n), key=lambda i: () if cameras[i] is None else astuple(cameras[i]))
         futures: dict[int, Any] = {}
+        in_flight: list[Any] = []
         gl_info: dict[str, str] = {}
         for i in order:
             index, pose, photo = job.frames[i], job.poses[i], photos[i]
@@ -183,6 +189,9 @@ class ShardRenderer:
                 }
             rng = range_from_depth(depth, self._rays(rc.intrinsics)) if self.write_range else None
             futures[i] = self._encoder.submit(encode_sample, rgb, depth, sem, meta, rng)
+            in_flight.append(futures[i])
+            if len(in_flight) > ENCODE_AHEAD:  # memory bounded: a few frames' arrays, not a shard's
+                in_flight.pop(0).result()
             if on_frame is not None:
                 on_frame()
         samples = [(f"{self.city.name}-{job.trajectory}-{labels[i]}", futures[i].result()) for i in range(n)]
