@@ -76,7 +76,7 @@ class SweepConfig:
     max_size: int | None = None
     """working size, the longer side in pixels: frames are matched and mapped at this size (it may
     not exceed the frames'); None: the frames' own size, capped at WORKING_SIZE"""
-    families: tuple[str, ...] = ("fronto",)
+    families: tuple[str, ...] = ("fronto", "ground")
     """plane families swept (fronto-parallel always; ground and side need the reconstruction's up)"""
 
     def __post_init__(self):
@@ -246,6 +246,11 @@ def _relative(ref: ViewGeometry, src: ViewGeometry) -> tuple[np.ndarray, np.ndar
     return R, t
 
 
+GROUND_BAND_PERCENTILE = 90.0
+"""the ground family's planes span the heights below the camera from 0.7 x this percentile of the
+sparse points' to 1.3 x their 99.5th"""
+
+
 def _plane_families(
     ref: ViewGeometry, points_cam: np.ndarray, up: np.ndarray | None, depth_range, config: SweepConfig
 ) -> list[tuple[str, np.ndarray, float, float]]:
@@ -265,8 +270,10 @@ def _plane_families(
         delta = points_cam @ n
         below = delta[delta > 0]
         if len(below) >= 10:
-            lo, hi = np.percentile(below, [1, 99])
-            out.append(("ground", n, 1.0 / (hi * 1.5), 1.0 / max(lo * 0.5, 1e-9)))
+            # the ground is the lowest of what lies below the camera (facade points between it
+            # and the camera are the fronto family's): a narrow band of heights around it
+            lo, hi = np.percentile(below, [GROUND_BAND_PERCENTILE, 99.5])
+            out.append(("ground", n, 1.0 / (hi * 1.3), 1.0 / max(lo * 0.7, 1e-9)))
     if "side" in config.families:
         x = ref.R[0] - (ref.R[0] @ up) * np.asarray(up) / (np.linalg.norm(up) ** 2)
         if np.linalg.norm(x) > 0.5:
@@ -372,8 +379,16 @@ def sweep_depth(
     best = np.full((ch, cw), -np.inf, np.float32)
     rho0 = np.zeros((ch, cw), np.float32)
     drho0 = np.zeros((ch, cw), np.float32)
-    for _name, n, lo, hi in _plane_families(ref, points_cam, up, depth_range, config):
-        sigmas = _sigmas(n, lo, hi, rel, Kr, Ks, (cw, ch), near, config)
+    nearest = near
+    for name, n, lo, hi in _plane_families(ref, points_cam, up, depth_range, config):
+        nr = (rays @ n).astype(np.float32)
+        # a ground or side family reaches as near as its planes come inside the image: the road
+        # under a car-height camera is nearer than any sparse point (those lie on the facades)
+        fam_near = near if name == "fronto" else _family_near(nr, lo, hi, near)
+        if name != "fronto" and fam_near > FAMILY_REACH * near:
+            continue  # the fronto planes already reach all it would: sweeping it costs and gains little
+        nearest = min(nearest, fam_near)
+        sigmas = _sigmas(n, lo, hi, rel, Kr, Ks, (cw, ch), fam_near, config)
         fam_best = np.full((ch, cw), -np.inf, np.float32)
         fam_k = np.zeros((ch, cw), np.int32)
         for k, sigma in enumerate(sigmas):
@@ -392,10 +407,11 @@ def sweep_depth(
             better = s > fam_best
             fam_best[better] = s[better]
             fam_k[better] = k
-        nr = (rays @ n).astype(np.float32)
         fam_rho = sigmas[fam_k].astype(np.float32) * nr
         # a best plane at either end of the family's range is no minimum inside it
-        inside = (fam_k > 0) & (fam_k < len(sigmas) - 1) & (fam_rho >= 1.0 / far) & (fam_rho <= 1.0 / near)
+        inside = (
+            (fam_k > 0) & (fam_k < len(sigmas) - 1) & (fam_rho >= 1.0 / far) & (fam_rho <= 1.0 / fam_near)
+        )
         take = inside & (fam_best > best)
         best[take] = fam_best[take]
         rho0[take] = fam_rho[take]
@@ -419,8 +435,26 @@ def sweep_depth(
     keep = ok0 & (best_score >= config.min_score) & (rho0 > 0) & (texture(image) >= config.min_texture)
     with np.errstate(divide="ignore"):
         depth = np.where(keep, 1.0 / rho0, 0.0).astype(np.float32)
-    depth[(depth < near) | (depth > far)] = 0.0
+    depth[(depth < nearest) | (depth > far)] = 0.0
     return depth, best_score.astype(np.float32)
+
+
+FAMILY_REACH = 0.5
+"""a ground or side family is swept in a view only where it reaches nearer than this fraction of
+the fronto family's near bound (the road under a car-height camera, nearer than every sparse
+point); elsewhere (a drone over the city, an orbit) the fronto planes cover what it would"""
+FAMILY_NEAR_FLOOR = 0.01
+"""a ground or side family reaches no nearer than this fraction of the fronto near bound"""
+
+
+def _family_near(nr: np.ndarray, lo: float, hi: float, near: float) -> float:
+    """The nearest depth a plane family (sigma in [lo, hi], n . r per pixel) reaches inside the
+    image, if nearer than the fronto bound `near` (at most FAMILY_NEAR_FLOOR x nearer)."""
+    rho = np.maximum(lo * nr, hi * nr)
+    top = float(rho.max()) if rho.size else 0.0
+    if top <= 0:
+        return near
+    return float(np.clip(1.0 / top, near * FAMILY_NEAR_FLOOR, near))
 
 
 def _refine(level, rel, rho0, drho0, score, config: SweepConfig):
