@@ -450,15 +450,34 @@ def _case_bare_sfm(name: str, work: Path) -> dict:
 DENSE_FRAMES = 60
 
 
-def _dense_poses(motion: str):
+DENSE_STYLES = {"aerial": "garden", "forward": "garden", "street": "highrise"}
+"""the procedural style each dense closed loop films (a street drive needs streets between tall
+facades)"""
+
+
+def _dense_poses(motion: str, truth_dir: Path):
     """(60, 4, 4) cameras of a dense closed loop and the build's up mode: "aerial" the orbit of
     tests/test_dense.py over 150 degrees, "forward" a drone flying straight ahead 60 m up, pitched
-    35 degrees down, 5 m a frame (tests/test_dense_motion.py's flight, longer)."""
+    35 degrees down, 5 m a frame (tests/test_dense_motion.py's flight, longer), "street" a
+    car-height camera (2 m) driving along the city's first trajectory, looking ahead, a frame every
+    2 m (tests/test_dense_motion.py's drive, longer)."""
     import numpy as np
 
     from .render.camera import look_pose
     from .render.trajectory import orbit_poses
 
+    if motion == "street":
+        from .city import TrajectorySpec, load_city
+        from .render.renderer import load_city_meshes
+        from .render.trajectory import GroundProbe, trajectory_poses
+
+        city = load_city(truth_dir)
+        meshes = load_city_meshes(city)
+        street = city.trajectories[0]
+        a, b = (np.asarray(city.seeds[s].world) for s in (street.start, street.end))
+        along = max(DENSE_FRAMES, int(np.linalg.norm((b - a)[:2]) / 2.0))
+        spec = TrajectorySpec(street.start, street.end, along, 2.0)
+        return trajectory_poses(city, spec, GroundProbe(city, meshes), 0)[:DENSE_FRAMES], "auto"
     if motion == "forward":
         flight = [
             look_pose(np.array([-150.0 + 5.0 * k, 10.0, 60.0]), 0.0, np.radians(-35)) for k in range(60)
@@ -468,8 +487,9 @@ def _dense_poses(motion: str):
 
 
 def _case_dense(name: str, work: Path) -> dict:
-    """build-city, dense route, on a filmed closed loop (`name`: aerial orbit or forward flight,
-    _dense_poses): stage times, peak memory, and the built city's depth and colour against the truth."""
+    """build-city, dense route, on a filmed closed loop (`name`: aerial orbit, forward flight or
+    street drive, _dense_poses): stage times, peak memory, and the built city's depth and colour
+    against the truth."""
     import shutil
 
     import numpy as np
@@ -485,9 +505,10 @@ def _case_dense(name: str, work: Path) -> dict:
     root = work / ("dense" if name == "aerial" else f"dense-{name}")
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
-    generate_city(ProceduralCityConfig(style="garden", size_m=800.0, seed=3, frames=4), root / "truth")
+    style = DENSE_STYLES[name]
+    generate_city(ProceduralCityConfig(style=style, size_m=800.0, seed=3, frames=4), root / "truth")
     truth = load_city(root / "truth")
-    poses, up = _dense_poses(name)
+    poses, up = _dense_poses(name, root / "truth")
     with CityRenderer(truth, RenderConfig()) as r:
         frames = [r.render(p) for p in poses]
     video = encode_video([f.rgb for f in frames], root / "orbit.mp4", 10)
@@ -1133,6 +1154,8 @@ def _dense_rows(work: Path) -> list[dict]:
     rows = _dense_motion_rows(
         forward, "forward drone flight (garden city, 60 m up, 35 deg down, 5 m a frame)"
     )
+    street = _run_one("dense", "street", work)
+    rows += _dense_motion_rows(street, "street drive (highrise city, 2 m up, looking ahead, 2 m a frame)")
     d = _run_one("dense", "aerial", work)
     bare = _run_one("bare-sgbm", "aerial", work)
     per_view = (
