@@ -370,3 +370,27 @@ def test_each_rule_of_one_pass_matters(tmp_path, monkeypatch, rule):
         monkeypatch.setattr(offscreen.GL, "glDisablei", lambda *a: None)
     one, separate = _one_and_separate(tmp_path, 128)
     assert not _same_frame(one, separate)
+
+
+def test_a_pyrender_whose_shaders_cannot_be_patched_falls_back_to_the_separate_passes(
+    tmp_path, monkeypatch, caplog
+):
+    """Another pyrender release may not have the lines the one-pass program patches: the frame
+    then comes from the separate passes (the same bytes), with one warning, not a traceback."""
+    from farsight_data.render import offscreen
+    from farsight_data.render.renderer import CityRenderer
+
+    city, meshes, pose = _walls(tmp_path, 255)
+    with CityRenderer(city, RenderConfig(Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)), meshes) as r:
+        if not r.one_pass:
+            pytest.skip(f"no framebuffer objects on {r.platform}: one pass needs them")
+        r.one_pass = False
+        separate = r.render(pose)
+        r.one_pass = True
+        monkeypatch.setattr(offscreen._DepthAndClassProgram, "VERTEX", (("no such line;\n", ""),))
+        r._offscreen._renderer._one_pass_shaders.clear()
+        with caplog.at_level("WARNING"):
+            fallen_back = r.render(pose)
+            again = r.render(pose)
+    assert not r.one_pass and "one pass a frame is off" in caplog.text
+    assert _same_frame(fallen_back, separate) and _same_frame(again, separate)

@@ -28,6 +28,11 @@ class LinearDepthShaders(pyrender.shader_program.ShaderProgramCache):
         return super().get_program("linear_depth.vert", self.fragment, None, defines)
 
 
+class PatchError(RuntimeError):
+    """pyrender's shaders are not those the one-pass program patches (a pyrender other than the
+    pinned one): the renderer falls back to its separate passes."""
+
+
 class _DepthAndClassProgram(pyrender.shader_program.ShaderProgram):
     """pyrender's mesh or flat program, patched as it is loaded to write two render targets: its
     colour at location 0 and (eye-space z-depth, class id / 255) at location 1. The depth is the
@@ -61,7 +66,7 @@ class _DepthAndClassProgram(pyrender.shader_program.ShaderProgram):
         edits = self.VERTEX if vertex else self.FRAGMENT
         for old, new in edits:
             if text.count(old) != 1:  # pyrender is pinned; a new release must be read again
-                raise RuntimeError(f"{shader_filename}: expected one {old.strip()!r} to patch")
+                raise PatchError(f"{shader_filename}: expected one {old.strip()!r} to patch")
             text = text.replace(old, new)
         text = text.replace("#version 330 core", "#version 410 core", 1)  # dmat4 (as linear_depth.vert)
         if not vertex:  # main is the last function of both fragment shaders
@@ -82,7 +87,7 @@ class DepthAndClassShaders(pyrender.shader_program.ShaderProgramCache):
         import OpenGL
 
         if vertex_shader not in self.PATCHED or fragment_shader not in self.PATCHED or geometry_shader:
-            raise RuntimeError(f"no one-pass program for {vertex_shader} + {fragment_shader}")
+            raise PatchError(f"no one-pass program for {vertex_shader} + {fragment_shader}")
         defines = defines or {}
         key = (
             OpenGL.contextdata.getContext(),

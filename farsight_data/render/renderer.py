@@ -260,6 +260,9 @@ class CityRenderer:
         self.one_pass_labels = self._offscreen.labels_with_depth
         """labels drawn with the precise depth in one pass (EGL); else a label pass of their own"""
         self.one_pass = self._offscreen.one_pass_possible(self.scene, self.seg_node_map)
+        from .offscreen import PatchError  # offscreen is loaded: make_offscreen chose the platform
+
+        self._patch_error = PatchError
         """colour, precise depth and labels drawn in one pass with two render targets (EGL); else
         the colour pass and the depth + labels pass (the same bytes: tests/test_render_depth.py)"""
         self.gl_info = self._query_gl()
@@ -294,8 +297,11 @@ class CityRenderer:
             self.tiles_drawn.append(int(visible.sum()))
         colour_flags = flags.FLAT if self.city.shading == "unlit" else flags.NONE
         off, seg = self._offscreen, None
+        one_pass = None
         if self.config.depth == "precise" and self.one_pass:
-            rgb, depth, seg = off.render_all(self.scene, pose_gl, self.seg_node_map, flags=colour_flags)
+            one_pass = self._render_all(pose_gl, colour_flags)
+        if one_pass is not None:
+            rgb, depth, seg = one_pass
         elif self.config.depth == "precise":
             rgb = off.render_color(self.scene, flags=colour_flags)
             if self.one_pass_labels:
@@ -310,6 +316,16 @@ class CityRenderer:
         # 0 = no surface in [near, far]: the cut is made on the depth we report
         depth[(depth < self.config.near_m) | (depth > self.config.far_m)] = 0.0
         return Frame(rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg))
+
+    def _render_all(self, pose_gl: np.ndarray, colour_flags):
+        """The one-pass frame, or None (and the separate passes from now on) where pyrender's
+        programs could not be patched for it: a pyrender other than the pinned one."""
+        try:
+            return self._offscreen.render_all(self.scene, pose_gl, self.seg_node_map, flags=colour_flags)
+        except self._patch_error as exc:
+            log.warning("one pass a frame is off (%s): colour, then depth and labels", exc)
+            self.one_pass = False
+            return None
 
     # the bare references the benchmarks time render() against: pyrender's own passes, this scene
     def set_camera(self, cam_to_world: np.ndarray) -> np.ndarray:
