@@ -260,50 +260,11 @@ def _coloured(mesh, rgba):
     return m
 
 
-@pytest.mark.parametrize("front_alpha", [255, 128])
-def test_the_depth_prepass_shades_the_pixels_one_pass_would(tmp_path, front_alpha):
-    """The colour pass draws depth first and then shades each pixel's nearest surface once; every
-    RGB byte must be what one plain pass gives. The scene has the cases that could differ: a red
-    and a blue copy of one wall (a tie in depth, which the first drawn wins in one pass), a
-    nearer wall covering part of them, and that front wall half transparent (blending: the scene
-    is then drawn in one pass, else the pre-pass would hide what shows through)."""
-    from farsight_data.render.renderer import CityRenderer, LabelledMesh
-
-    wall = grid_quad([-20.0, 20.0, -5.0], [40.0, 0.0, 0.0], [0.0, 0.0, 30.0])
-    front = grid_quad([-20.0, 10.0, -5.0], [15.0, 0.0, 0.0], [0.0, 0.0, 30.0])
-    ground = grid_quad([-200.0, -200.0, 0.0], [400.0, 0.0, 0.0], [0.0, 400.0, 0.0])
-    geometries = {"ground": (ground, 1), "wall": (wall, 2), "front": (front, 2)}
-    city = make_city_dir(tmp_path / "city", geometries, {"a": (0, 0, 0), "b": (0, 1, 0)}, [("a", "b", 2)])
-    meshes = [
-        LabelledMesh("a-ground", _coloured(ground, [90, 110, 80, 255]), 1),
-        LabelledMesh("b-wall-red", _coloured(wall, [220, 30, 30, 255]), 2),
-        LabelledMesh("c-wall-blue", _coloured(wall, [30, 30, 220, 255]), 2),
-        LabelledMesh("d-front", _coloured(front, [30, 200, 30, front_alpha]), 2),
-    ]
-    pose = np.eye(4)
-    pose[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # OpenCV axes: looking along +y, image down -z
-    pose[:3, 3] = [0.0, 0.0, 1.7]
-    with CityRenderer(city, RenderConfig(Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)), meshes) as r:
-        if not r._offscreen.labels_with_depth:
-            pytest.skip(f"no framebuffer objects on {r.platform}: the pre-pass needs them")
-        prepassed = r.render(pose).rgb
-        r._offscreen.depth_prepass = False
-        one_pass = r.render(pose).rgb
-    assert np.array_equal(prepassed, one_pass)
-    # the tie went to the first drawn (red) wall, right of the front wall
-    wall_px = prepassed[60, 300].astype(int)
-    assert wall_px[0] > 2 * wall_px[2], wall_px
-    front_px = prepassed[60, 40].astype(int)
-    if front_alpha == 255:
-        assert front_px[1] > 2 * max(front_px[0], front_px[2]), front_px  # green
-    else:
-        assert front_px[0] > front_px[2] and front_px[1] > front_px[2], front_px  # green over red
-
-
-def _walls(tmp_path, front_alpha: int):
+def _walls(tmp_path, front_alpha: int, camera_y: float = -30.0):
     """A red and a blue copy of one wall (a tie in depth; different classes, so the label says
     which won), a nearer front wall over part of them (opaque or half transparent), the ground;
-    and the camera looking at them from 1.7 m up, 50 m away."""
+    and the camera looking at them from 1.7 m up at y = camera_y (-30: 50 m away, with sky over
+    the walls)."""
     from farsight_data.render.renderer import LabelledMesh
 
     wall = grid_quad([-20.0, 20.0, -5.0], [40.0, 0.0, 0.0], [0.0, 0.0, 30.0])
@@ -319,8 +280,35 @@ def _walls(tmp_path, front_alpha: int):
     ]
     pose = np.eye(4)
     pose[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # OpenCV axes: looking along +y, image down -z
-    pose[:3, 3] = [0.0, -30.0, 1.7]  # far enough back for sky over the walls
+    pose[:3, 3] = [0.0, camera_y, 1.7]
     return city, meshes, pose
+
+
+@pytest.mark.parametrize("front_alpha", [255, 128])
+def test_the_depth_prepass_shades_the_pixels_one_pass_would(tmp_path, front_alpha):
+    """The colour pass draws depth first and then shades each pixel's nearest surface once; every
+    RGB byte must be what one plain pass gives. The scene has the cases that could differ: a red
+    and a blue copy of one wall (a tie in depth, which the first drawn wins in one pass), a
+    nearer wall covering part of them, and that front wall half transparent (blending: the scene
+    is then drawn in one pass, else the pre-pass would hide what shows through)."""
+    from farsight_data.render.renderer import CityRenderer
+
+    city, meshes, pose = _walls(tmp_path, front_alpha, camera_y=0.0)
+    with CityRenderer(city, RenderConfig(Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)), meshes) as r:
+        if not r._offscreen.labels_with_depth:
+            pytest.skip(f"no framebuffer objects on {r.platform}: the pre-pass needs them")
+        prepassed = r.render(pose).rgb
+        r._offscreen.depth_prepass = False
+        one_pass = r.render(pose).rgb
+    assert np.array_equal(prepassed, one_pass)
+    # the tie went to the first drawn (red) wall, right of the front wall
+    wall_px = prepassed[60, 300].astype(int)
+    assert wall_px[0] > 2 * wall_px[2], wall_px
+    front_px = prepassed[60, 40].astype(int)
+    if front_alpha == 255:
+        assert front_px[1] > 2 * max(front_px[0], front_px[2]), front_px  # green
+    else:
+        assert front_px[0] > front_px[2] and front_px[1] > front_px[2], front_px  # green over red
 
 
 def _one_and_separate(tmp_path, front_alpha: int):

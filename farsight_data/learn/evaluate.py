@@ -32,7 +32,7 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
     from ..models import load_run_model, read_run_info
 
     info = read_run_info(run_dir)
-    model = load_run_model(run_dir)
+    model = load_run_model(run_dir, info)
     size = info.size
     if inputs is not None:
         from ..models.mae import INPUT_SETS

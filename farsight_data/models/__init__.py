@@ -120,14 +120,14 @@ def read_run_split(run_dir: Path) -> tuple[tuple[str, ...], tuple[str, ...]]:
     return out[0], out[1]
 
 
-def load_run_model(run_dir: Path):
-    """The trained model of a run directory (config.json + checkpoint.pt), in eval mode. Here, not
-    in learn, so that a model built on another run's (seg's frozen depth network) needs no import
-    of the training side."""
+def load_run_model(run_dir: Path, info: RunInfo | None = None):
+    """The trained model of a run directory (config.json + checkpoint.pt), in eval mode; `info`:
+    its config.json if already read. Here, not in learn, so that a model built on another run's
+    (seg's frozen depth network) needs no import of the training side."""
     from .checkpoint import load_checkpoint
 
     run_dir = Path(run_dir)
-    info = read_run_info(run_dir)
+    info = info or read_run_info(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     if not ckpt_path.exists():
         raise FarsightError(f"{run_dir} has no checkpoint.pt (the run never saved)")
