@@ -100,7 +100,7 @@ _CONFIG_MODULES = {
     "FramesConfig": "reconstruct.frames",
     "SfmConfig": "reconstruct.sfm",
     "BuildCityConfig": "reconstruct.build_city",
-    "BuildExecution": "reconstruct.build_city",
+    "BuildExecution": "executors",
     "DenseConfig": "reconstruct.dense",
     "TextureConfig": "reconstruct.texture",
     "TrainConfig": "learn.train",
@@ -535,6 +535,20 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     **_default(_SFM + "mapper"),
 )
 @click.option(
+    "--chunk-frames",
+    type=int,
+    help="Map a long video or numbered image sequence as overlapping chunks of this many frames, "
+    "run in parallel by --workers / --backend ray, and merged by their shared frames into one "
+    "bundle-adjusted model; --resume remaps only unfinished chunks. Default: one mapper over every "
+    "frame. Worth it from a few hundred frames (docs/architecture.md has the measured curve).",
+)
+@click.option(
+    "--chunk-overlap",
+    type=int,
+    help="Frames each chunk shares with the next (at least 3).",
+    **_default(_SFM + "chunk_overlap"),
+)
+@click.option(
     "--max-image-size", type=int, help="Longest image side for SIFT.", **_default(_SFM + "max_image_size")
 )
 @click.option(
@@ -595,12 +609,14 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     type=click.Choice(["atlas", "vertex"]),
     help="Dense meshes: texture atlas from the frames, or the fused points' colours.",
 )
-@click.option("--workers", type=int, help="Processes for per-view depth maps (default: all cores).")
+@click.option(
+    "--workers", type=int, help="Processes for SfM chunks and per-view depth maps (default: all cores)."
+)
 @click.option(
     "--backend",
     type=click.Choice(["local", "ray"]),
     **_default("BuildExecution.backend"),
-    help="Run per-view depth maps here or as Ray tasks (the city folder on a shared path).",
+    help="Run SfM chunks and per-view depth maps here or as Ray tasks (the city folder on a shared path).",
 )
 @click.option("--ray-address", help="Ray cluster for --backend ray (default: $RAY_ADDRESS or local).")
 @click.option("--seed", type=int, help="Seed of pycolmap and RANSAC.", **_default(_SFM + "seed"))
@@ -631,6 +647,8 @@ def build_city(
     gps_csv,
     matcher,
     mapper,
+    chunk_frames,
+    chunk_overlap,
     max_image_size,
     reproducible,
     focal_px,
@@ -702,6 +720,8 @@ def build_city(
         sfm=SfmConfig(
             matcher=matcher,
             mapper=mapper,
+            chunk_frames=chunk_frames,
+            chunk_overlap=chunk_overlap,
             max_image_size=max_image_size,
             focal_px=focal_px,
             fov_deg=fov_deg,

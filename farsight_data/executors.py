@@ -10,11 +10,24 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, Literal
 
 from .errors import FarsightError
 
 Backend = Literal["local", "ray"]
+
+
+@dataclass(frozen=True)
+class BuildExecution:
+    """How build-city's independent work (SfM chunks, per-view depth maps) runs; never changes the
+    output."""
+
+    backend: Literal["local", "ray"] = "local"
+    workers: int | None = None
+    """local: processes (None: all cores; 1: this process); ray: one task per chunk or view"""
+    ray_address: str | None = None
+    progress: bool | None = None
 
 
 def cores_available() -> int:

@@ -33,6 +33,7 @@ from .. import semantics as sem
 from ..city import City, Seed, load_city, write_city
 from ..config import to_dict
 from ..errors import FarsightError
+from ..executors import BuildExecution
 from ..fileio import content_key, package_versions, read_json, sha256_file, write_json_atomic
 from ..geo.align import (
     IMAGE_AXES_MIN_SPREAD,
@@ -88,17 +89,6 @@ class BuildCityConfig:
     def __post_init__(self) -> None:
         if self.water_level_m is not None and not np.isfinite(self.water_level_m):
             raise FarsightError(f"water level must be a finite height in metres, not {self.water_level_m}")
-
-
-@dataclass(frozen=True)
-class BuildExecution:
-    """How build-city's independent work (per-view depth maps) runs; never changes the output."""
-
-    backend: Literal["local", "ray"] = "local"
-    workers: int | None = None
-    """local: processes (None: all cores; 1: this process); ray: one task per view"""
-    ray_address: str | None = None
-    progress: bool | None = None
 
 
 @dataclass
@@ -263,7 +253,13 @@ def build_city(
             )
         else:
             result = run_sfm(
-                frame_set.image_dir, frame_set.names, sfm_dir, frame_set.source, config.sfm, frame_set.size
+                frame_set.image_dir,
+                frame_set.names,
+                sfm_dir,
+                frame_set.source,
+                config.sfm,
+                frame_set.size,
+                execution,
             )
             write_json_atomic(sfm_dir / "stage.json", {"key": key})
             lines.append(
@@ -271,7 +267,12 @@ def build_city(
                 f"reprojection error {result.mean_reprojection_error_px:.2f} px "
                 f"({', '.join(f'{k} {v:.1f} s' for k, v in result.seconds.items())})"
             )
+            if result.chunks:
+                lines.append(f"  chunks: {result.chunks}")
         sfm_report = read_json(sfm_dir / "manifest.json", "sfm manifest")
+        sfm_gaps = _chunk_gaps(sfm_report)
+        if sfm_gaps:
+            lines.append(f"  warning: chunked SfM left frames out of the model: {'; '.join(sfm_gaps)}")
         sfm_key = key
         views, rec = load_views(sfm_dir / "sparse")
         if export is None and not config.sfm.known_focal:
@@ -293,7 +294,13 @@ def build_city(
             raise FarsightError("--labels FILE labels the faces of your own mesh: give it with --mesh")
         user_labels = read_user_labels(config.labels_file, dict(imported.metadata["parts"]))
         inputs["labels"] = sha256_file(config.labels_file)
-    located = locate_seeds(seeds, views) if seeds is not None else {}
+    try:
+        located = locate_seeds(seeds, views) if seeds is not None else {}
+    except FarsightError as exc:
+        gaps = _chunk_gaps(sfm_report)
+        if gaps:
+            raise FarsightError(f"{exc}: chunked SfM left it out ({'; '.join(gaps)})") from None
+        raise
     if export is not None:
         similarity, report, up = _earth_studio_alignment(export, seeds, located, world_origin)
     else:
@@ -644,6 +651,13 @@ def _reconstructed_mesh(
     meta = {"key": key, "source": source, "shading": shading, "water_faces": water_faces}
     write_json_atomic(work / "stage.json", meta)
     return model_mesh, source, shading, water_faces
+
+
+def _chunk_gaps(sfm_report: dict | None) -> list[str]:
+    """The gaps a chunked SfM run named in its manifest (none for one model)."""
+    chunks = (sfm_report or {}).get("chunks")
+    gaps = chunks.get("gaps") if isinstance(chunks, dict) else None
+    return [str(g) for g in gaps] if isinstance(gaps, list) else []
 
 
 def _has_cuda() -> bool:

@@ -14,9 +14,10 @@ export's poses.
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -49,6 +50,12 @@ class SfmConfig:
     the frames' width, (width / 2) / tan(fov / 2)"""
     mapper_tries: int = 3
     """the mapper is rerun with the next seeds while fewer than 90% of the frames register"""
+    chunk_frames: int | None = None
+    """map an ordered sequence longer than this as overlapping chunks of this many frames, each
+    independent work on the executors (--workers, --backend ray), merged by their shared frames into
+    one bundle-adjusted model (sfm_chunks.py); None: one mapper over every frame"""
+    chunk_overlap: int = 10
+    """frames each chunk shares with the next (at least 3: an alignment needs three camera centres)"""
     seed: int = 0
     reproducible: bool = False
     """True: the same frames give the same bytes (frames, sparse model, mesh, city): the mapper and
@@ -68,6 +75,15 @@ class SfmConfig:
             raise FarsightError(f"focal length must be a positive number of pixels (got {self.focal_px})")
         if self.fov_deg is not None and not (np.isfinite(self.fov_deg) and 1.0 <= self.fov_deg <= 179.0):
             raise FarsightError(f"field of view must be between 1 and 179 degrees (got {self.fov_deg})")
+        if not (isinstance(self.chunk_overlap, int) and 3 <= self.chunk_overlap <= 10_000):
+            raise FarsightError(f"chunk overlap must be 3 to 10000 frames (got {self.chunk_overlap!r})")
+        if self.chunk_frames is not None and not (
+            isinstance(self.chunk_frames, int) and self.chunk_overlap + 5 <= self.chunk_frames <= 1_000_000
+        ):
+            raise FarsightError(
+                f"chunk size must be a whole number of frames from the overlap + 5 "
+                f"({self.chunk_overlap + 5}) to 1000000 (got {self.chunk_frames!r})"
+            )
 
     @property
     def known_focal(self) -> bool:
@@ -124,6 +140,10 @@ class SfmResult:
     points: int
     mean_reprojection_error_px: float
     seconds: dict[str, float]
+    chunks: str | None = None
+    """how a chunked run merged its chunks (one line), None: one model"""
+    gaps: list[str] = field(default_factory=list)
+    """chunks a chunked run left out of the merged model, and why"""
 
     def report(self) -> dict:
         return {
@@ -142,70 +162,53 @@ def run_sfm(
     source: str,
     config: SfmConfig,
     image_size: tuple[int, int] | None = None,
+    execution=None,
 ) -> SfmResult:
-    """Reconstruct `image_names` in `image_dir`; writes out_dir/{database.db, sparse/, manifest.json}."""
+    """Reconstruct `image_names` in `image_dir`; writes out_dir/{database.db, sparse/, manifest.json}.
+    With config.chunk_frames and a longer sequence, as overlapping chunks run by `execution`
+    (executors.BuildExecution; None: in this process) and merged (sfm_chunks.py)."""
     import pycolmap
 
     matcher, image_names = _matching_order(config, source, image_names)
-    mappers = (
-        [config.mapper] * max(1, config.mapper_tries)
-        if config.mapper != "auto"
-        else (["global"] + ["incremental"] * max(1, config.mapper_tries))
-    )
-    mapper = "/".join(dict.fromkeys(mappers))  # for messages
-    used = mappers[0]
+    if config.known_focal and image_size is None:
+        raise FarsightError("a known focal length needs the image size")
     seconds: dict[str, float] = {}
-    with atomic_dir(Path(out_dir), overwrite=True) as tmp:
-        db, extraction, reader = _database(pycolmap, tmp, config)
+
+    def prepare_database(db: Path) -> dict[str, float]:
+        extraction, reader = _options(pycolmap, config)
         if config.known_focal:
-            if image_size is None:
-                raise FarsightError("a known focal length needs the image size")
             reader.camera_model = "SIMPLE_PINHOLE"
             reader.camera_params = f"{config.focal(image_size[0])},{image_size[0] / 2},{image_size[1] / 2}"
+        times: dict[str, float] = {}
         _features_and_matches(
-            pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds
+            pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, times
         )
+        return times
+
+    if config.chunk_frames is not None and len(image_names) > config.chunk_frames:
+        if matcher != "sequential":
+            raise FarsightError(
+                f"chunked SfM (chunk_frames {config.chunk_frames}) maps an ordered sequence: a video or "
+                f"a numbered image sequence matched sequentially, not {matcher} matching of "
+                f"{len(image_names)} images (unordered sets are not chunked: leave chunk_frames unset)"
+            )
+        return _run_chunked(
+            image_dir, image_names, Path(out_dir), matcher, config, prepare_database, execution
+        )
+    with atomic_dir(Path(out_dir), overwrite=True) as tmp:
+        db = tmp / "database.db"
+        seconds.update(prepare_database(db))
         t0 = time.perf_counter()
-        total = len(image_names)
-        best = None
-        for attempt, mapper in enumerate(mappers):
-            # the incremental mapper's result depends on its seed; a retry is cheap next to matching
-            pycolmap.set_random_seed(config.seed + attempt)
-            models = tmp / f"models{attempt}"
-            models.mkdir()
-            recs = _map(pycolmap, mapper, db, image_dir, models, config, config.seed + attempt)
-            for rec in recs.values():
-                if best is None or (rec.num_reg_images(), rec.num_points3D()) > (
-                    best.num_reg_images(),
-                    best.num_points3D(),
-                ):
-                    best, used = rec, mapper
-            if best is not None and best.num_reg_images() >= 0.9 * total:
-                break
-            log.info(
-                "mapper attempt %d registered %s of %d frames", attempt, best and best.num_reg_images(), total
-            )
+        best, used = best_model(pycolmap, db, image_dir, tmp, config, len(image_names))
         seconds["map"] = time.perf_counter() - t0
-        if best is None:
-            raise FarsightError(
-                f"SfM registered no frames of {total} ({matcher} matching, {mapper} mapper); try "
-                "more overlap (--fps higher), --matcher exhaustive, or --mapper incremental"
-            )
-        registered = best.num_reg_images()
-        if registered < max(3, config.min_registered_fraction * total):
-            raise FarsightError(
-                f"SfM registered only {registered} of {total} frames ({matcher} matching, {mapper} mapper); "
-                "try more overlap between frames (a higher --fps), --matcher exhaustive or another --mapper"
-            )
+        _check_registered(best, len(image_names), matcher, config)
         sparse = tmp / "sparse"
         sparse.mkdir()
         best.write(sparse)
-        for models in tmp.glob("models*"):
-            shutil.rmtree(models)
         result = SfmResult(
             Path(out_dir) / "sparse",
-            registered,
-            total,
+            best.num_reg_images(),
+            len(image_names),
             best.num_points3D(),
             float(best.compute_mean_reprojection_error()),
             seconds,
@@ -214,6 +217,108 @@ def run_sfm(
             tmp / "manifest.json",
             {"matcher": matcher, "mapper": used, **result.report(), "pycolmap": pycolmap.__version__},
         )
+    return result
+
+
+def _mapper_sequence(config: SfmConfig) -> list[str]:
+    if config.mapper != "auto":
+        return [config.mapper] * max(1, config.mapper_tries)
+    return ["global"] + ["incremental"] * max(1, config.mapper_tries)
+
+
+def best_model(
+    pycolmap, db: Path, image_dir: Path, work: Path, config: SfmConfig, total: int, names=None, threads=None
+):
+    """(the model with the most registered images, its mapper) over the mapper attempts: the
+    configured mapper (auto: global, then incremental with successive seeds) until 90% of the
+    `total` images (`names`, else all the database's) register; (None, None) when none did."""
+    mappers = _mapper_sequence(config)
+    best, used = None, None
+    for attempt, mapper in enumerate(mappers):
+        # the incremental mapper's result depends on its seed; a retry is cheap next to matching
+        pycolmap.set_random_seed(config.seed + attempt)
+        models = work / f"models{attempt}"
+        models.mkdir()
+        recs = _map(pycolmap, mapper, db, image_dir, models, config, config.seed + attempt, names, threads)
+        for rec in recs.values():
+            if best is None or (rec.num_reg_images(), rec.num_points3D()) > (
+                best.num_reg_images(),
+                best.num_points3D(),
+            ):
+                best, used = rec, mapper
+        shutil.rmtree(models)
+        if best is not None and best.num_reg_images() >= 0.9 * total:
+            break
+        log.info(
+            "mapper attempt %d registered %s of %d frames", attempt, best and best.num_reg_images(), total
+        )
+    return best, used
+
+
+def _check_registered(best, total: int, matcher: str, config: SfmConfig, where: str = "") -> None:
+    mapper = "/".join(dict.fromkeys(_mapper_sequence(config)))
+    if best is None:
+        raise FarsightError(
+            f"SfM registered no frames of {total}{where} ({matcher} matching, {mapper} mapper); try "
+            "more overlap (--fps higher), --matcher exhaustive, or --mapper incremental"
+        )
+    registered = best.num_reg_images()
+    if registered < max(3, config.min_registered_fraction * total):
+        raise FarsightError(
+            f"SfM registered only {registered} of {total} frames{where} ({matcher} matching, {mapper} "
+            "mapper); try more overlap between frames (a higher --fps), --matcher exhaustive or another "
+            "--mapper"
+        )
+
+
+def _run_chunked(image_dir, image_names, out_dir: Path, matcher, config, prepare_database, execution):
+    import pycolmap
+
+    from .sfm_chunks import merge_chunks, run_chunks
+
+    work = out_dir.parent / f"{out_dir.name}.chunks"
+    database, chunks, reports, mapped, seconds = run_chunks(
+        image_dir, image_names, work, config, prepare_database, execution
+    )
+    with atomic_dir(out_dir, overwrite=True) as tmp:
+        t0 = time.perf_counter()
+        rec, merge = merge_chunks(database, image_dir, work, chunks, reports, config, config.known_focal)
+        seconds["merge"] = time.perf_counter() - t0
+        where = f" after merging {len(chunks)} chunks ({'; '.join(merge.gaps)})" if merge.gaps else ""
+        _check_registered(rec, len(image_names), matcher, config, where)
+        sparse = tmp / "sparse"
+        sparse.mkdir()
+        rec.write(sparse)
+        result = SfmResult(
+            out_dir / "sparse",
+            rec.num_reg_images(),
+            len(image_names),
+            rec.num_points3D(),
+            float(rec.compute_mean_reprojection_error()),
+            seconds,
+            merge.line(),
+            merge.gaps,
+        )
+        os.replace(database, tmp / "database.db")
+        write_json_atomic(
+            tmp / "manifest.json",
+            {
+                "matcher": matcher,
+                "mapper": "/".join(sorted({r.mapper for r in reports.values() if r.mapper})),
+                **result.report(),
+                "chunks": {
+                    **merge.report(),
+                    "frames": config.chunk_frames,
+                    "overlap": config.chunk_overlap,
+                    "mapped_this_run": mapped,
+                    "per_chunk": [
+                        {"first": c.first, "frames": len(c.names), **vars(reports[c.index])} for c in chunks
+                    ],
+                },
+                "pycolmap": pycolmap.__version__,
+            },
+        )
+    shutil.rmtree(work)
     return result
 
 
@@ -279,7 +384,8 @@ def run_sfm_fixed_poses(
     matcher, image_names = _matching_order(config, source, image_names)
     seconds: dict[str, float] = {}
     with atomic_dir(Path(out_dir), overwrite=True) as tmp:
-        db, extraction, reader = _database(pycolmap, tmp, config)
+        db = tmp / "database.db"
+        extraction, reader = _options(pycolmap, config)
         reader.camera_model = "PINHOLE"  # the database's model must be the reconstruction's
         reader.camera_params = ",".join(repr(float(v)) for v in intrinsics)
         _features_and_matches(
@@ -333,6 +439,8 @@ def reconstruction_at_poses(db: Path, cam_to_world: dict[str, np.ndarray]):
             rec.add_rig(rig)
         frames = database.read_all_frames()
         for image in database.read_all_images():
+            if image.name not in cam_to_world:
+                continue  # not posed (a frame a chunked run could not register)
             pose = np.asarray(cam_to_world[image.name], dtype=np.float64)
             rotation = pose[:3, :3].T
             frame = next(f for f in frames if any(d.id == image.image_id for d in f.data_ids))
@@ -355,12 +463,12 @@ def _matching_order(config: SfmConfig, source: str, image_names: list[str]) -> t
     return matcher, list(image_names)
 
 
-def _database(pycolmap, tmp: Path, config: SfmConfig):
-    """(database path, extraction options, reader options) of a run in `tmp`, seeded."""
+def _options(pycolmap, config: SfmConfig):
+    """(extraction options, reader options) of a run, pycolmap seeded."""
     pycolmap.set_random_seed(config.seed)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
-    return tmp / "database.db", extraction, pycolmap.ImageReaderOptions()
+    return extraction, pycolmap.ImageReaderOptions()
 
 
 def _natural_key(name: str):
@@ -369,20 +477,37 @@ def _natural_key(name: str):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
-def _map(pycolmap, mapper: str, db: Path, image_dir: Path, models: Path, config: SfmConfig, seed: int):
+def _map(
+    pycolmap,
+    mapper: str,
+    db: Path,
+    image_dir: Path,
+    models: Path,
+    config: SfmConfig,
+    seed: int,
+    names=None,
+    threads=None,
+):
+    """pycolmap's `mapper` over the database's images (or only `names`) on `threads` threads (None:
+    every core; one when reproducible)."""
+    threads = MAPPER_THREADS if config.reproducible else threads
     if mapper == "global":
         options = pycolmap.GlobalPipelineOptions()
         options.random_seed = seed
-        if config.reproducible:
-            options.num_threads = MAPPER_THREADS
+        if threads is not None:
+            options.num_threads = threads
+        if names is not None:
+            options.image_names = list(names)
         if config.known_focal:
             ba = options.mapper.bundle_adjustment
             ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
         return pycolmap.global_mapping(db, image_dir, models, options)
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = seed
-    if config.reproducible:
-        options.num_threads = MAPPER_THREADS
+    if threads is not None:
+        options.num_threads = threads
+    if names is not None:
+        options.image_names = list(names)
     if config.known_focal:
         options.ba_refine_focal_length = options.ba_refine_principal_point = (
             options.ba_refine_extra_params

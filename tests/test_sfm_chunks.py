@@ -1,0 +1,185 @@
+"""Chunked structure from motion (reconstruct/sfm_chunks.py) on a fly-over the test films itself.
+
+60 frames at 320x240 of the garden city from 120 m up, pitched 40 degrees down, along a gentle
+curve, saved as a numbered image sequence (matched sequentially). Mapped as 3 chunks of 27 frames
+(10-11 shared a boundary), merged and bundle-adjusted, the camera centres agree with one mapper
+over all 60 frames and with the true cameras; 1 and 2 workers give the same bytes; a run killed
+after two chunks remaps only the third. A blank stretch of footage is a gap named in the manifest,
+and a seed in it is one error naming the gap. Measured values in the comments.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from farsight_data.errors import FarsightError
+from farsight_data.executors import BuildExecution
+from farsight_data.geo.align import umeyama
+from farsight_data.reconstruct import sfm_chunks
+from farsight_data.reconstruct.sfm import SfmConfig, load_views, run_sfm
+from farsight_data.reconstruct.sfm_chunks import plan_chunks
+
+N_FRAMES = 60
+MATCHED = 6
+"""each frame matched with the next 6 (the default 10 costs more matching and changes nothing here)"""
+CHUNKED = SfmConfig(overlap=MATCHED, reproducible=True, chunk_frames=27, chunk_overlap=10)
+
+
+def _fly_over(n: int) -> list[np.ndarray]:
+    from farsight_data.render.camera import look_pose
+
+    poses = []
+    for k in range(n):
+        t = k / (n - 1)
+        heading = np.arctan2(80 * np.pi * np.cos(np.pi * t), 600)
+        poses.append(
+            look_pose(np.array([-300 + 600 * t, 80 * np.sin(np.pi * t), 120.0]), heading, np.radians(-40))
+        )
+    return poses
+
+
+@pytest.fixture(scope="module")
+def footage(tmp_path_factory):
+    from PIL import Image
+
+    from farsight_data.city import load_city
+    from farsight_data.render.camera import Intrinsics
+    from farsight_data.render.procedural import ProceduralCityConfig, generate_city
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    root = tmp_path_factory.mktemp("fly_over")
+    generate_city(ProceduralCityConfig(style="garden", size_m=1200.0, seed=5, frames=4), root / "truth")
+    images = root / "images"
+    images.mkdir()
+    poses = _fly_over(N_FRAMES)
+    with CityRenderer(
+        load_city(root / "truth"), RenderConfig(Intrinsics(320, 240, 220.0, 220.0, 160.0, 120.0))
+    ) as r:
+        for k, pose in enumerate(poses):
+            Image.fromarray(r.render(pose).rgb).save(images / f"frame_{k:06d}.jpg", quality=92)
+    names = sorted(p.name for p in images.iterdir())
+    return root, images, names, np.array([p[:3, 3] for p in poses])
+
+
+def _centres(sfm_dir) -> dict[str, np.ndarray]:
+    views, _ = load_views(sfm_dir / "sparse")
+    return {name: -v.world_to_cam[:, :3].T @ v.world_to_cam[:, 3] for name, v in views.items()}
+
+
+def _agreement(a: dict, b: dict) -> tuple[float, float]:
+    """(median, max) distance between two sets of camera centres after the best similarity, as a
+    share of the second set's extent."""
+    names = sorted(set(a) & set(b))
+    src, dst = np.array([a[n] for n in names]), np.array([b[n] for n in names])
+    error = np.linalg.norm(umeyama(src, dst).apply(src) - dst, axis=1)
+    extent = np.linalg.norm(dst.max(0) - dst.min(0))
+    return float(np.median(error) / extent), float(error.max() / extent)
+
+
+def test_chunks_cover_the_sequence_with_the_overlap_asked_for():
+    names = [f"f{i}" for i in range(60)]
+    chunks = plan_chunks(names, 27, 10)
+    assert [(c.first, len(c.names)) for c in chunks] == [(0, 27), (16, 27), (33, 27)]
+    assert chunks[-1].names[-1] == "f59"
+    for a, b in zip(chunks, chunks[1:], strict=False):
+        assert len(set(a.names) & set(b.names)) >= 10
+    assert plan_chunks(names[:20], 27, 10) == [sfm_chunks.Chunk(0, 0, tuple(names[:20]))]
+    many = plan_chunks([f"f{i}" for i in range(1000)], 100, 10)
+    assert len(many) == 11 and all(len(c.names) == 100 for c in many)
+    assert min(len(set(a.names) & set(b.names)) for a, b in zip(many, many[1:], strict=False)) >= 10
+
+
+@pytest.mark.parametrize(
+    "fields", [{"chunk_overlap": 2}, {"chunk_frames": 12, "chunk_overlap": 10}, {"chunk_frames": 30.5}]
+)
+def test_chunk_settings_that_cannot_link_are_refused(fields):
+    with pytest.raises(FarsightError, match="chunk"):
+        SfmConfig(**fields)
+
+
+@pytest.mark.slow
+def test_a_fly_over_in_three_chunks_matches_one_model_and_resumes(footage, monkeypatch):
+    root, images, names, truth = footage
+    single = run_sfm(images, names, root / "single", "images", SfmConfig(overlap=MATCHED), (320, 240))
+    assert single.registered == N_FRAMES
+
+    # a run killed while mapping its third chunk keeps the two it finished
+    real = sfm_chunks.map_chunk
+
+    def killed_at_the_third(job):
+        if job.chunk.index == 2:
+            raise KeyboardInterrupt
+        return real(job)
+
+    monkeypatch.setattr(sfm_chunks, "map_chunk", killed_at_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        run_sfm(images, names, root / "one", "images", CHUNKED, (320, 240), BuildExecution(workers=1))
+    assert not (root / "one").exists()  # nothing that looks finished
+    # the two-worker run below starts from the same database, with no chunk mapped
+    shutil.copytree(root / "one.chunks", root / "two.chunks", ignore=shutil.ignore_patterns("chunk_*"))
+    monkeypatch.setattr(sfm_chunks, "map_chunk", real)
+    resumed = run_sfm(images, names, root / "one", "images", CHUNKED, (320, 240), BuildExecution(workers=1))
+    manifest = json.loads((root / "one" / "manifest.json").read_text())
+    assert manifest["chunks"]["mapped_this_run"] == 1  # only the chunk the kill cut off
+    assert "extract" not in resumed.seconds  # the database was reused too
+    assert manifest["chunks"]["merged"] == [0, 1, 2] and manifest["chunks"]["gaps"] == []
+    assert [c["registered"] for c in manifest["chunks"]["per_chunk"]] == [27, 27, 27]
+    assert not (root / "one.chunks").exists()  # the work folder goes once the model is written
+    assert resumed.registered == N_FRAMES
+    assert "3 of 3 chunks merged by shared frames (10-11 a boundary" in resumed.chunks
+
+    # the merged model against one mapper over every frame, and against the true cameras
+    # (measured: 0.080% / 0.20% of the extent against one model; 0.11% / 0.26% against the truth,
+    # where one model gives 0.044% / 0.15%)
+    median, worst = _agreement(_centres(root / "one"), _centres(root / "single"))
+    assert median < 0.001 and worst < 0.004
+    median, worst = _agreement(_centres(root / "one"), dict(zip(names, truth, strict=True)))
+    assert median < 0.002 and worst < 0.005
+
+    # two workers: the same bytes
+    two = run_sfm(images, names, root / "two", "images", CHUNKED, (320, 240), BuildExecution(workers=2))
+    assert json.loads((root / "two" / "manifest.json").read_text())["chunks"]["mapped_this_run"] == 3
+    assert "extract" not in two.seconds
+    for part in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (root / "two" / "sparse" / part).read_bytes() == (root / "one" / "sparse" / part).read_bytes()
+
+
+@pytest.mark.slow
+def test_a_blank_stretch_is_a_gap_and_a_seed_in_it_names_the_gap(footage, tmp_path):
+    from farsight_data.cli import main
+    from farsight_data.geo.geodesy import GeoPoint, enu_to_geodetic
+
+    root, images, names, truth = footage
+    blanked = tmp_path / "images"
+    shutil.copytree(images, blanked)
+    grey = np.full((240, 320, 3), 128, np.uint8)
+    from PIL import Image
+
+    for name in names[46:]:  # the camera's lens cap for the last 14 frames
+        Image.fromarray(grey).save(blanked / name, quality=92)
+    origin = GeoPoint(47.6, -122.3, 50.0)
+    lines = ['city = "gap"', "[origin]", f"lat = {origin.lat}", f"lon = {origin.lon}", f"alt = {origin.alt}"]
+    for k in (0, 20, 40, 50):
+        lat, lon, alt = (float(v) for v in enu_to_geodetic(truth[k][None], origin)[0])
+        lines += ["[[seeds]]", f'name = "s{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
+        lines.append(f'frame = "{names[k]}"')
+    seeds = tmp_path / "seeds.toml"
+    seeds.write_text("\n".join(lines) + "\n")
+    args = ["build-city", "--images", str(blanked), "--seeds", str(seeds), "--out", str(tmp_path / "city")]
+    args += ["--chunk-frames", "16", "--chunk-overlap", "4", "--reproducible", "--workers", "1"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2, result.output
+    error = [line for line in result.output.splitlines() if line.startswith("error")]
+    assert len(error) == 1
+    assert "seed 's50'" in error[0] and "chunk 4 (frames 44-59) registered no model" in error[0]
+    # the SfM stage itself finished: the gap is in its manifest, the rest merged
+    manifest = json.loads((tmp_path / "city" / "sfm" / "manifest.json").read_text())
+    assert manifest["chunks"]["gaps"] == ["chunk 4 (frames 44-59) registered no model"]
+    assert manifest["chunks"]["merged"] == [0, 1, 2, 3]
+    assert manifest["registered"] == 46
+    assert not (tmp_path / "city" / "city.json").exists()
