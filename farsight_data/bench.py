@@ -863,7 +863,7 @@ def machine() -> str:
     return f"{platform.node()} ({cores} cores, {arch}, Python {py})"
 
 
-GROUPS = ("render", "tiling", "other", "dense", "tiles", "variety", "demo")
+GROUPS = ("render", "tiling", "other", "dense", "sfm", "tiles", "variety", "demo")
 
 
 def run_all(work: Path, only: str | None = None) -> list[dict]:
@@ -877,6 +877,10 @@ def run_all(work: Path, only: str | None = None) -> list[dict]:
         rows += [{**r, "group": "other"} for r in _other_rows(work)]
     if only in (None, "dense"):
         rows += [{**r, "group": "dense"} for r in _dense_rows(work)]
+    if only in (None, "sfm"):
+        from . import bench_sfm
+
+        rows += [{**r, "group": "sfm"} for r in bench_sfm.rows(work, _run_one)]
     if only in (None, "tiles"):
         rows += [{**r, "group": "tiles"} for r in _tiles_rows(work)]
     if only in (None, "variety"):
@@ -1306,8 +1310,15 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "- *make demo from nothing*: `farsight run pipelines/demo.toml` with its workdir under `.bench`,",
         "  removed first; ratio = wall time / the 15-minute budget. Peak RSS: the largest of the run's",
         "  process and its render workers.",
-        "- `python -m farsight_data.bench --only GROUP` (render, tiling, other, dense, tiles, variety,",
-        "  demo) reruns one group and keeps the",
+        "- *SfM mapping* (group sfm, farsight_data/bench_sfm.py): a circuit over the garden city (2.4 km)",
+        "  120 m up, pitched 40 degrees down, a frame every 5 m, 320x240; the database (features and",
+        "  sequential matches) built once per length, each route mapping from a copy of it in its own",
+        "  process: one global mapper, one incremental mapper (up to 300 frames), and build-city's",
+        "  chunked route (50 frames a chunk, overlap 10; merge and global bundle adjustment included) at",
+        "  1 and 2 workers. Centres: median distance to the true cameras after the best similarity, as",
+        "  a share of the circuit's extent. Peak RSS: the largest of the process and its workers.",
+        "- `python -m farsight_data.bench --only GROUP` (render, tiling, other, dense, sfm, tiles,",
+        "  variety, demo) reruns one group and keeps the",
         "  other rows (with their own machine and date).",
         "",
     ]
@@ -1352,6 +1363,9 @@ def main(argv: list[str] | None = None) -> None:
             "bare-tiles": _case_bare_tiles,
             "demo": _case_demo,
         }
+        from . import bench_sfm
+
+        cases |= {"sfm-footage": bench_sfm.case_footage, "sfm-map": bench_sfm.case_map}
         result = cases[kind](name, args.work)
         print(json.dumps(result))
         return

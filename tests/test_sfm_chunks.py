@@ -155,16 +155,19 @@ def test_a_blank_stretch_is_a_gap_and_a_seed_in_it_names_the_gap(footage, tmp_pa
     from farsight_data.geo.geodesy import GeoPoint, enu_to_geodetic
 
     root, images, names, truth = footage
+    names = names[:45]  # a sequence still (more than 40 numbered frames), in 4 chunks of 16
     blanked = tmp_path / "images"
-    shutil.copytree(images, blanked)
-    grey = np.full((240, 320, 3), 128, np.uint8)
+    blanked.mkdir()
     from PIL import Image
 
-    for name in names[46:]:  # the camera's lens cap for the last 14 frames
-        Image.fromarray(grey).save(blanked / name, quality=92)
+    for k, name in enumerate(names):
+        if k < 31:
+            shutil.copy(images / name, blanked / name)
+        else:  # the camera's lens cap for the last 14 frames
+            Image.fromarray(np.full((240, 320, 3), 128, np.uint8)).save(blanked / name, quality=92)
     origin = GeoPoint(47.6, -122.3, 50.0)
     lines = ['city = "gap"', "[origin]", f"lat = {origin.lat}", f"lon = {origin.lon}", f"alt = {origin.alt}"]
-    for k in (0, 20, 40, 50):
+    for k in (0, 10, 20, 40):
         lat, lon, alt = (float(v) for v in enu_to_geodetic(truth[k][None], origin)[0])
         lines += ["[[seeds]]", f'name = "s{k}"', f"lat = {lat!r}", f"lon = {lon!r}", f"alt = {alt!r}"]
         lines.append(f'frame = "{names[k]}"')
@@ -176,10 +179,10 @@ def test_a_blank_stretch_is_a_gap_and_a_seed_in_it_names_the_gap(footage, tmp_pa
     assert result.exit_code == 2, result.output
     error = [line for line in result.output.splitlines() if line.startswith("error")]
     assert len(error) == 1
-    assert "seed 's50'" in error[0] and "chunk 4 (frames 44-59) registered no model" in error[0]
+    assert "seed 's40'" in error[0] and "chunk 3 (frames 29-44) registered no model" in error[0]
     # the SfM stage itself finished: the gap is in its manifest, the rest merged
     manifest = json.loads((tmp_path / "city" / "sfm" / "manifest.json").read_text())
-    assert manifest["chunks"]["gaps"] == ["chunk 4 (frames 44-59) registered no model"]
-    assert manifest["chunks"]["merged"] == [0, 1, 2, 3]
-    assert manifest["registered"] == 46
+    assert manifest["chunks"]["gaps"] == ["chunk 3 (frames 29-44) registered no model"]
+    assert manifest["chunks"]["merged"] == [0, 1, 2]
+    assert manifest["registered"] == 31
     assert not (tmp_path / "city" / "city.json").exists()

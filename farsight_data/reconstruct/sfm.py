@@ -175,15 +175,7 @@ def run_sfm(
     seconds: dict[str, float] = {}
 
     def prepare_database(db: Path) -> dict[str, float]:
-        extraction, reader = _options(pycolmap, config)
-        if config.known_focal:
-            reader.camera_model = "SIMPLE_PINHOLE"
-            reader.camera_params = f"{config.focal(image_size[0])},{image_size[0] / 2},{image_size[1] / 2}"
-        times: dict[str, float] = {}
-        _features_and_matches(
-            pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, times
-        )
-        return times
+        return build_database(db, image_dir, image_names, matcher, config, image_size)
 
     if config.chunk_frames is not None and len(image_names) > config.chunk_frames:
         if matcher != "sequential":
@@ -218,6 +210,27 @@ def run_sfm(
             {"matcher": matcher, "mapper": used, **result.report(), "pycolmap": pycolmap.__version__},
         )
     return result
+
+
+def build_database(
+    db: Path,
+    image_dir: Path,
+    image_names: list[str],
+    matcher: str,
+    config: SfmConfig,
+    image_size: tuple[int, int] | None = None,
+) -> dict[str, float]:
+    """The SfM database of `image_names` (in the order `matcher` pairs them): images, SIFT features
+    and verified matches; returns the seconds of each step."""
+    import pycolmap
+
+    extraction, reader = _options(pycolmap, config)
+    if config.known_focal:
+        reader.camera_model = "SIMPLE_PINHOLE"
+        reader.camera_params = f"{config.focal(image_size[0])},{image_size[0] / 2},{image_size[1] / 2}"
+    seconds: dict[str, float] = {}
+    _features_and_matches(pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds)
+    return seconds
 
 
 def _mapper_sequence(config: SfmConfig) -> list[str]:

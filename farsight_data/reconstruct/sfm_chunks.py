@@ -47,6 +47,7 @@ MIN_SHARED = 3
 ALIGN_TOLERANCE = 0.05
 """RANSAC inlier distance of the chunk alignment, as a share of the shared frames' extent"""
 DATABASE = "database.db"
+DATABASE_MANIFEST = "database.json"
 CHUNK_MANIFEST = "manifest.json"
 
 
@@ -158,11 +159,10 @@ def run_chunks(
 
     work.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
-    features = {k: v for k, v in to_dict(config).items() if k not in ("chunk_frames", "chunk_overlap")}
-    images = [(n, sha256_file(Path(image_dir) / n)) for n in image_names]
-    db_key = content_key({"images": images, "config": features})
+    features = _unchunked(config)
+    db_key = database_key(image_dir, image_names, config)
     database = work / DATABASE
-    db_manifest = work / "database.json"
+    db_manifest = work / DATABASE_MANIFEST
     if not (database.exists() and _key(db_manifest) == db_key):
         shutil.rmtree(work)
         work.mkdir(parents=True)
@@ -206,6 +206,17 @@ def run_chunks(
     bar.close()
     seconds["map chunks"] = time.perf_counter() - t0
     return database, chunks, reports, len(todo), seconds
+
+
+def _unchunked(config) -> dict:
+    return {k: v for k, v in to_dict(config).items() if k not in ("chunk_frames", "chunk_overlap")}
+
+
+def database_key(image_dir: Path, image_names: list[str], config) -> str:
+    """What the features and matches depend on: every image's bytes (new pixels under an old name
+    are new work) and the SfM settings other than the chunking."""
+    images = [(n, sha256_file(Path(image_dir) / n)) for n in image_names]
+    return content_key({"images": images, "config": _unchunked(config)})
 
 
 def _key(path: Path) -> str | None:

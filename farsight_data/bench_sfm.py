@@ -1,0 +1,205 @@
+"""`make bench`, group sfm: chunked structure from motion against one mapper, on fly-overs the
+bench films itself (bench.py registers these cases and rows).
+
+The footage: a circuit over the garden city (2.4 km) 120 m up, pitched 40 degrees down, looking
+along the flight, a frame every STEP_M metres, at 320x240 (SIFT and matching at 640x480 would
+take the 1000-frame case past an hour here). The database (features and sequential matches, linear
+in the frames) is built once per length; every route then maps from a copy of it in its own
+process, so the rows compare the mapping routes alone: one mapper over every frame (global, and
+incremental where it finishes in time), and the chunked route of build-city (`run_sfm` with
+chunk_frames; merge and global bundle adjustment included) at 1 and 2 workers.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+SFM_LENGTHS = (100, 300, 1000)
+INCREMENTAL_UP_TO = 300
+"""the incremental mapper is measured up to this many frames (it grows worse than linearly)"""
+CHUNK_FRAMES, CHUNK_OVERLAP = 50, 10
+STEP_M, HEIGHT_M, PITCH_DEG = 5.0, 120.0, -40.0
+SIZE = (320, 240)
+FOCAL_PX = 220.0
+
+
+def _circuit(n: int) -> list[np.ndarray]:
+    """n cameras on a circle STEP_M metres apart (radius n * STEP_M / 2 pi), each looking along it."""
+    from .render.camera import look_pose
+
+    radius = n * STEP_M / (2 * np.pi)
+    poses = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        position = np.array([radius * np.cos(a), radius * np.sin(a), HEIGHT_M])
+        poses.append(look_pose(position, a + np.pi / 2, np.radians(PITCH_DEG)))
+    return poses
+
+
+def _footage_dir(work: Path, n: int) -> Path:
+    return work / "sfm" / f"circuit{n}"
+
+
+def _config(**fields):
+    from .reconstruct.sfm import SfmConfig
+
+    return SfmConfig(**fields)
+
+
+def case_footage(name: str, work: Path) -> dict:
+    """Film the circuit of `name` frames (once) and build its database: images, features, matches."""
+    from PIL import Image
+
+    from .city import load_city
+    from .reconstruct.sfm import build_database
+    from .render.camera import Intrinsics
+    from .render.procedural import ProceduralCityConfig, generate_city
+    from .render.renderer import CityRenderer, RenderConfig
+
+    n = int(name)
+    root = _footage_dir(work, n)
+    truth = work / "sfm" / "garden2400"
+    if not (truth / "city.json").exists():
+        generate_city(ProceduralCityConfig(style="garden", size_m=2400.0, seed=5, frames=4), truth)
+    images = root / "images"
+    poses = _circuit(n)
+    if not (root / "poses.npy").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        images.mkdir(parents=True)
+        K = Intrinsics(*SIZE, FOCAL_PX, FOCAL_PX, SIZE[0] / 2, SIZE[1] / 2)
+        with CityRenderer(load_city(truth), RenderConfig(K)) as r:
+            for k, pose in enumerate(poses):
+                Image.fromarray(r.render(pose).rgb).save(images / f"frame_{k:06d}.jpg", quality=92)
+        np.save(root / "poses.npy", np.array(poses))
+    names = sorted(p.name for p in images.glob("*.jpg"))
+    db = root / "database.db"
+    db.unlink(missing_ok=True)
+    seconds = build_database(db, images, names, "sequential", _config())
+    return {"frames": n, "seconds": seconds}
+
+
+def case_map(name: str, work: Path) -> dict:
+    """One mapping route on a prepared circuit, name N:ROUTE:WORKERS with ROUTE global,
+    incremental or chunked: wall time, peak memory (with worker processes), registered frames and
+    the camera centres against the true ones (median distance after the best similarity, as a share
+    of the circuit's extent); the centres are kept for the rows' route-against-route figure."""
+    import resource
+
+    import pycolmap
+
+    from .executors import BuildExecution
+    from .reconstruct import sfm_chunks
+    from .reconstruct.sfm import best_model, load_views, run_sfm
+
+    n_text, route, workers = name.split(":")
+    n, workers = int(n_text), int(workers)
+    root = _footage_dir(work, n)
+    images = root / "images"
+    names = sorted(p.name for p in images.glob("*.jpg"))
+    out = root / f"{route}{workers}"
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.rmtree(out.parent / f"{out.name}.chunks", ignore_errors=True)
+    report: dict = {"frames": n, "route": route, "workers": workers}
+    if route == "chunked":
+        config = _config(chunk_frames=CHUNK_FRAMES, chunk_overlap=CHUNK_OVERLAP)
+        chunks = out.parent / f"{out.name}.chunks"
+        chunks.mkdir(parents=True)
+        shutil.copy2(root / "database.db", chunks / sfm_chunks.DATABASE)
+        key = sfm_chunks.database_key(images, names, config)
+        (chunks / sfm_chunks.DATABASE_MANIFEST).write_text(json.dumps({"key": key}))
+        t0 = time.perf_counter()
+        result = run_sfm(images, names, out, "images", config, SIZE, BuildExecution(workers=workers))
+        report["seconds"] = time.perf_counter() - t0
+        report["phases"] = result.seconds
+        report["merge"] = result.chunks
+        sparse = out / "sparse"
+    else:
+        config = _config(mapper=route)
+        out.mkdir(parents=True)
+        shutil.copy2(root / "database.db", out / "database.db")
+        t0 = time.perf_counter()
+        rec, _ = best_model(pycolmap, out / "database.db", images, out, config, n)
+        report["seconds"] = time.perf_counter() - t0
+        sparse = out / "sparse"
+        sparse.mkdir()
+        rec.write(sparse)
+    views, rec = load_views(sparse)
+    centres = {k: (-v.world_to_cam[:, :3].T @ v.world_to_cam[:, 3]).tolist() for k, v in views.items()}
+    (out / "centres.json").write_text(json.dumps(centres))
+    truth = dict(zip(names, np.load(root / "poses.npy")[:, :3, 3], strict=True))
+    report["registered"] = len(views)
+    report["points"] = rec.num_points3D()
+    report["vs_truth"] = agreement(centres, truth)
+    self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    children_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    report["peak_rss_mb"] = max(self_mb, children_mb)
+    return report
+
+
+def agreement(a: dict, b: dict) -> float:
+    """Median distance between two sets of camera centres (by frame) after the best similarity,
+    as a share of the second set's extent."""
+    from .geo.align import umeyama
+
+    names = sorted(set(a) & set(b))
+    src = np.array([a[k] for k in names], dtype=np.float64)
+    dst = np.array([b[k] for k in names], dtype=np.float64)
+    error = np.linalg.norm(umeyama(src, dst).apply(src) - dst, axis=1)
+    return float(np.median(error) / np.linalg.norm(dst.max(0) - dst.min(0)))
+
+
+def rows(work: Path, run_one, lengths=SFM_LENGTHS) -> list[dict]:
+    """The sfm group's rows (run_one(kind, name, work) runs a case in its own process)."""
+    out = []
+    for n in lengths:
+        footage = run_one("sfm-footage", str(n), work)
+        routes = ["global:1", "chunked:1", "chunked:2"]
+        if n <= INCREMENTAL_UP_TO:
+            routes.insert(1, "incremental:1")
+        runs = {r: run_one("sfm-map", f"{n}:{r}", work) for r in routes}
+        root = _footage_dir(work, n)
+        centres = {
+            r: json.loads((root / f"{r.replace(':', '')}" / "centres.json").read_text()) for r in routes
+        }
+        one, two = runs["chunked:1"], runs["chunked:2"]
+        database = sum(footage["seconds"].values())
+        for route, run in runs.items():
+            out.append(
+                {
+                    "what": f"SfM mapping, {n}-frame circuit (320x240, 120 m up), {_route_name(route)}",
+                    "figure": f"{run['seconds']:.0f} s ({1000 * run['seconds'] / n:.0f} ms a frame), "
+                    f"peak RSS {run['peak_rss_mb']:.0f} MB, {run['registered']}/{n} registered, "
+                    f"centres vs the true cameras {100 * run['vs_truth']:.3f}% of the extent"
+                    + (f"; {run['merge']}" if run.get("merge") else ""),
+                    "reference": f"the database before it (features + sequential matches): {database:.0f} s",
+                    "ratio": run["seconds"] / runs["global:1"]["seconds"],
+                    "target": "time against one global mapper",
+                    "pipeline": run,
+                    "bare": footage,
+                }
+            )
+        out.append(
+            {
+                "what": f"SfM chunked, {n} frames: 2 workers against 1, and against one global mapper",
+                "figure": f"{one['seconds']:.0f} s -> {two['seconds']:.0f} s; chunked centres vs one "
+                f"mapper's {100 * agreement(centres['chunked:1'], centres['global:1']):.3f}% of the extent",
+                "reference": "target: >= 1.7x; centres within 0.1% of the scene extent",
+                "ratio": one["seconds"] / two["seconds"],
+                "target": ">= 1.7",
+                "pipeline": two,
+                "bare": one,
+            }
+        )
+    return out
+
+
+def _route_name(route: str) -> str:
+    kind, workers = route.split(":")
+    if kind == "chunked":
+        return f"chunked ({CHUNK_FRAMES} frames, overlap {CHUNK_OVERLAP}), {workers} worker(s)"
+    return f"one {kind} mapper"
