@@ -1,13 +1,14 @@
 """`make bench`, group sfm: chunked structure from motion against one mapper, on fly-overs the
 bench films itself (bench.py registers these cases and rows).
 
-The footage: a circuit over the garden city (2.4 km) 120 m up, pitched 40 degrees down, looking
-along the flight, a frame every STEP_M metres, at 320x240 (SIFT and matching at 640x480 would
-take the 1000-frame case past an hour here). The database (features and sequential matches, linear
-in the frames) is built once per length; every route then maps from a copy of it in its own
-process, so the rows compare the mapping routes alone: one mapper over every frame (global, and
-incremental where it finishes in time), and the chunked route of build-city (`run_sfm` with
-chunk_frames; merge and global bundle adjustment included) at 1 and 2 workers.
+The footage: a flight along a circle of 800 m radius over the garden city (2.4 km), 120 m up,
+pitched 40 degrees down, looking along the flight, a frame every STEP_M metres, at 320x240 (SIFT
+and matching at 640x480 would take the 1000-frame case past an hour here). The database (features
+and sequential matches, linear in the frames) is built once per length; every route then maps
+from a copy of it in its own process, so the rows compare the mapping routes alone: one mapper
+over every frame (global, and incremental up to INCREMENTAL_UP_TO frames), and build-city's
+chunked route (`run_sfm` with chunk_frames; merge and global bundle adjustment included) at 1 and
+2 workers.
 """
 
 from __future__ import annotations
@@ -23,20 +24,23 @@ SFM_LENGTHS = (100, 300, 1000)
 INCREMENTAL_UP_TO = 300
 """the incremental mapper is measured up to this many frames (it grows worse than linearly)"""
 CHUNK_FRAMES, CHUNK_OVERLAP = 50, 10
-STEP_M, HEIGHT_M, PITCH_DEG = 5.0, 120.0, -40.0
+STEP_M, HEIGHT_M, PITCH_DEG, CIRCUIT_RADIUS_M = 5.0, 120.0, -40.0, 800.0
 SIZE = (320, 240)
+CORES = {"chunked:1": 1, "chunked:2": 2}
+"""cores each route is pinned to (the others: unpinned)"""
 FOCAL_PX = 220.0
 
 
 def _circuit(n: int) -> list[np.ndarray]:
-    """n cameras on a circle STEP_M metres apart (radius n * STEP_M / 2 pi), each looking along it."""
+    """n cameras STEP_M metres apart along a circle of CIRCUIT_RADIUS_M, each looking along it: 100
+    frames are an eighth of the circle, 1000 nearly all of it. (A tighter circle, turning 3.6
+    degrees a frame, was mostly rotation: one mapper's centres came out 27% of the extent off.)"""
     from .render.camera import look_pose
 
-    radius = n * STEP_M / (2 * np.pi)
     poses = []
     for k in range(n):
-        a = 2 * np.pi * k / n
-        position = np.array([radius * np.cos(a), radius * np.sin(a), HEIGHT_M])
+        a = k * STEP_M / CIRCUIT_RADIUS_M
+        position = np.array([CIRCUIT_RADIUS_M * np.cos(a), CIRCUIT_RADIUS_M * np.sin(a), HEIGHT_M])
         poses.append(look_pose(position, a + np.pi / 2, np.radians(PITCH_DEG)))
     return poses
 
@@ -161,7 +165,9 @@ def rows(work: Path, run_one, lengths=SFM_LENGTHS) -> list[dict]:
         routes = ["global:1", "chunked:1", "chunked:2"]
         if n <= INCREMENTAL_UP_TO:
             routes.insert(1, "incremental:1")
-        runs = {r: run_one("sfm-map", f"{n}:{r}", work) for r in routes}
+        # the chunked route pinned to as many cores as it has workers (its mapper threads follow),
+        # so 2 against 1 is its scaling; one mapper has every core
+        runs = {r: run_one("sfm-map", f"{n}:{r}", work, CORES.get(r)) for r in routes}
         root = _footage_dir(work, n)
         centres = {
             r: json.loads((root / f"{r.replace(':', '')}" / "centres.json").read_text()) for r in routes
@@ -185,7 +191,8 @@ def rows(work: Path, run_one, lengths=SFM_LENGTHS) -> list[dict]:
             )
         out.append(
             {
-                "what": f"SfM chunked, {n} frames: 2 workers against 1, and against one global mapper",
+                "what": f"SfM chunked, {n} frames: 2 workers on 2 cores against 1 on 1, and against one "
+                "global mapper",
                 "figure": f"{one['seconds']:.0f} s -> {two['seconds']:.0f} s; chunked centres vs one "
                 f"mapper's {100 * agreement(centres['chunked:1'], centres['global:1']):.3f}% of the extent",
                 "reference": "target: >= 1.7x; centres within 0.1% of the scene extent",
@@ -201,5 +208,7 @@ def rows(work: Path, run_one, lengths=SFM_LENGTHS) -> list[dict]:
 def _route_name(route: str) -> str:
     kind, workers = route.split(":")
     if kind == "chunked":
-        return f"chunked ({CHUNK_FRAMES} frames, overlap {CHUNK_OVERLAP}), {workers} worker(s)"
-    return f"one {kind} mapper"
+        return (
+            f"chunked ({CHUNK_FRAMES} frames, overlap {CHUNK_OVERLAP}), {workers} worker(s) on as many cores"
+        )
+    return f"one {kind} mapper (every core)"
