@@ -345,11 +345,11 @@ BUILD_FRAMES = 60
 
 def _fly_video(work: Path) -> tuple[Path, Path]:
     """A 60-frame street-level video of the tiny city and seeds at four of its frames."""
-    import av
     import numpy as np
 
     from .city import load_city
     from .geo.geodesy import GeoPoint, enu_to_geodetic
+    from .reconstruct.frames import encode_video
     from .render.camera import look_pose
     from .render.renderer import CityRenderer, RenderConfig
 
@@ -358,14 +358,8 @@ def _fly_video(work: Path) -> tuple[Path, Path]:
         return video, seeds
     city = load_city(work / "city-tiny")
     poses = [look_pose(np.array([x, 0.0, 1.7]), 0.45) for x in np.linspace(-100, 20, BUILD_FRAMES)]
-    with CityRenderer(city, RenderConfig()) as r, av.open(str(video), "w") as c:
-        stream = c.add_stream("libx264", rate=10)
-        stream.width, stream.height, stream.pix_fmt = 640, 480, "yuv420p"
-        for p in poses:
-            for pkt in stream.encode(av.VideoFrame.from_ndarray(r.render(p).rgb, format="rgb24")):
-                c.mux(pkt)
-        for pkt in stream.encode():
-            c.mux(pkt)
+    with CityRenderer(city, RenderConfig()) as r:
+        encode_video([r.render(p).rgb for p in poses], video, 10, crf=23)  # libx264's default quality
     origin = GeoPoint(*(city.geo_origin[k] for k in ("lat", "lon", "alt")))
     lines = [f'city = "{city.name}"']
     for k in (0, 20, 40, 59):
@@ -656,19 +650,14 @@ def _case_mae_latency(name: str, work: Path) -> dict:
 
 
 def _tileset(name: str, work: Path) -> Path:
-    """The round-trip tileset of tests/test_tiles.py (tests/tileset_writer.py, loaded by path: the
-    writer is test code) of the `name` city."""
-    import importlib.util
+    """The round-trip tileset of tests/test_tiles.py (reconstruct/tiles_writer.py) of the `name` city."""
+    from .reconstruct.tiles_writer import write_tileset
 
     out = work / f"tiles-{name}"
     if (out / "tileset.json").exists():
         return out / "tileset.json"
-    writer = Path(__file__).resolve().parents[1] / "tests" / "tileset_writer.py"
-    spec = importlib.util.spec_from_file_location("tileset_writer", writer)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
     shutil.rmtree(out, ignore_errors=True)
-    return module.write_tileset(_city(name, work), out)
+    return write_tileset(_city(name, work), out)
 
 
 def _case_tiles(name: str, work: Path) -> dict:

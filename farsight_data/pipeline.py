@@ -19,7 +19,7 @@ from .config import INLINE, field_default, from_mapping, to_dict
 from .errors import FarsightError
 from .fileio import content_key, read_json, read_toml, write_json_atomic
 from .learn.train import TrainConfig
-from .render.render_trajectory import Execution, RenderTrajectoryConfig
+from .render.render_trajectory import Execution, PoseSource, RenderTrajectoryConfig
 from .untrusted import check_plain_name, check_relative_name
 
 RENAMED_KEYS = {
@@ -54,6 +54,11 @@ class RecipeCity:
     images: str | None = None
     seeds: str | None = None
     """city_seeds/<city>.toml for build-city (with video or images)"""
+    source_frames: bool = False
+    """a city from footage (dir or video/images): render it at the footage's own registered cameras
+    with the real frames as RGB (render-trajectory --source-frames: metric depth where the city has
+    a surface that agrees with the photo, 0 elsewhere) instead of along its trajectories; with
+    `split = "city:NAME"` (NAME: the built city's name) the real frames are the test split"""
 
     @property
     def source(self) -> str:
@@ -173,6 +178,12 @@ def load_recipe(path: Path) -> Recipe:
             raise FarsightError(f"{where}: build-city needs seeds and one of video or images")
         if c.frames is not None and c.frames < 1:
             raise FarsightError(f"{where}: frames must be >= 1")
+        if c.source_frames and c.source == "procedural":
+            raise FarsightError(f"{where}: source_frames renders a city's footage: give dir, video or images")
+        if c.source_frames and c.frames is not None:
+            raise FarsightError(
+                f"{where}: source_frames renders every registered frame; frames does not apply"
+            )
         if c.source == "procedural":
             try:
                 _procedural_config(c, recipe.render)
@@ -298,9 +309,21 @@ def plan(recipe: Recipe, workdir: Path) -> list[Task]:
                     lambda cfg=cfg, d=city_dir: generate_city(cfg, d, overwrite=True),
                 )
             )
-        rk = _key("render", ck, recipe.render.key_settings(), c.frames)
+        real = ("source frames",) if c.source_frames else ()  # trajectory renders keep their keys
+        rk = _key("render", ck, recipe.render.key_settings(), c.frames, *real)
 
-        def do_render(d=city_dir, o=ds_dir, frames=c.frames, r=recipe.render):
+        def do_render(d=city_dir, o=ds_dir, frames=c.frames, r=recipe.render, real=c.source_frames):
+            if real:
+                return render_trajectories(
+                    d,
+                    o,
+                    None,
+                    r.dataset,
+                    overwrite=True,
+                    progress=False,
+                    execution=r.execution,
+                    source=PoseSource(source_frames=True),
+                )
             specs = _trajectories(d, r.frames_per_trajectory, frames)
             return render_trajectories(
                 d, o, specs, r.dataset, overwrite=True, progress=False, execution=r.execution

@@ -219,6 +219,66 @@ def test_source_frames_dataset_is_the_real_frames_with_metric_depth(aerial, tmp_
     assert max(fractions) < 0.05, fractions
 
 
+@pytest.mark.slow
+def test_a_recipe_scores_a_procedural_model_on_the_real_frames(aerial, tmp_path, monkeypatch):
+    """Issue 32's question: a model trained on a procedural city, scored on the footage's own
+    frames (real RGB, metric depth where the built city agrees with the photo, 0 elsewhere)."""
+    from farsight_data.dataset.shards import DatasetReader
+    from farsight_data.pipeline import run_recipe
+
+    root, truth, poses, true_depths, out, lines = aerial
+    (tmp_path / "footage").symlink_to(out, target_is_directory=True)
+    (tmp_path / "real.toml").write_text(
+        "\n".join(
+            [
+                'name = "real_frames"',
+                'split = "city:aerial"',  # the built city's name (its seeds file's)
+                "[[cities]]",
+                'name = "train"',
+                'style = "garden"',
+                "size_m = 300.0",
+                "seed = 1",
+                "[[cities]]",
+                'name = "footage"',
+                'dir = "footage"',
+                "source_frames = true",
+                "[render]",
+                "frames_per_trajectory = 3",
+                "[[models]]",
+                'model = "cnn"',
+                "max_steps = 3",
+                "[eval]",
+                'baselines = ["median"]',
+            ]
+        )
+        + "\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    said = []
+    run_recipe(Path("real.toml"), echo=said.append)
+    work = tmp_path / "out" / "real_frames"
+    real = list(DatasetReader(work / "datasets" / "footage"))
+    assert len(real) == N_FRAMES and all(s.meta["rgb_source"] == "frame" for s in real)
+    metrics = json.loads((work / "reports" / "cnn" / "metrics.json").read_text())
+    for name in ("cnn", "median"):
+        m = metrics["methods"][name]
+        assert m["n_images"] == N_FRAMES  # the test split is the real frames, every one
+        # the masked share is the share of the frames without depth (measured 0.013 here, mostly the
+        # pasted object and what the city has no surface for), and those pixels are not scored
+        native = np.mean([(s.depth_m == 0).mean() for s in real])
+        assert abs(m["masked_share"] - native) < 0.01, (m["masked_share"], native)
+        w, h = metrics["resolution"]
+        assert m["n_pixels"] + m["n_excluded_pred_le_0"] == N_FRAMES * w * h - m["n_pixels_without_truth"]
+        assert np.isfinite(m["images"]["abs_rel"])
+    report = (work / "reports" / "cnn" / "report.md").read_text()
+    assert f"({100 * metrics['methods']['cnn']['masked_share']:.1f}% of the test pixels here" in report
+    assert (work / "reports" / "cnn" / "examples.png").exists()
+    # a rerun renders nothing again
+    said.clear()
+    run_recipe(Path("real.toml"), echo=said.append)
+    assert "skip  render footage (unchanged)" in said
+
+
 def test_poses_file_renders_the_bytes_of_the_same_trajectory(tiny_city, tiny_dataset, tmp_path):
     from farsight_data.dataset.shards import DatasetReader
 

@@ -772,20 +772,19 @@ def test_a_training_log_cut_by_a_kill_does_not_stop_a_resume(short_run, tiny_dat
 
 @pytest.fixture(scope="module")
 def written_tileset(tiny_city, tmp_path_factory) -> Path:
-    """The tiny city as a tileset with every trap of the format (tests/tileset_writer.py): an
+    """The tiny city as a tileset with every trap of the format (reconstruct/tiles_writer.py): an
     external tileset, a scaling transform, REPLACE levels, b3dm, glb, Draco."""
     import sys
 
     sys.path.insert(0, str(REPO / "tests"))
-    from tileset_writer import write_tileset
+    from farsight_data.reconstruct.tiles_writer import write_tileset
 
     return write_tileset(tiny_city, tmp_path_factory.mktemp("tiles") / "ts").parent
 
 
 def _load_tileset(folder: Path):
-    from tileset_writer import ORIGIN
-
     from farsight_data.reconstruct.tiles import TilesConfig, load_tiles
+    from farsight_data.reconstruct.tiles_writer import ORIGIN
 
     config = TilesConfig(center=(ORIGIN.lat, ORIGIN.lon), radius_m=600.0)
     return load_tiles(folder / "tileset.json", config, progress=False)

@@ -134,12 +134,12 @@ def test_a_fly_over_in_three_chunks_matches_one_model_and_resumes(footage, monke
     assert "3 of 3 chunks merged by shared frames (10-11 a boundary" in resumed.chunks
 
     # the merged model against one mapper over every frame, and against the true cameras
-    # (measured: 0.080% / 0.20% of the extent against one model; 0.11% / 0.26% against the truth,
-    # where one model gives 0.044% / 0.15%)
+    # (measured: a median 0.026%, max 0.054% of the extent from one model's; 0.069% / 0.19% from the
+    # truth, where one model is 0.057%; aligned by camera centres instead of points: 0.080% / 0.20%)
     median, worst = _agreement(_centres(root / "one"), _centres(root / "single"))
-    assert median < 0.001 and worst < 0.004
+    assert median < 0.0006 and worst < 0.0015, (median, worst)
     median, worst = _agreement(_centres(root / "one"), dict(zip(names, truth, strict=True)))
-    assert median < 0.002 and worst < 0.005
+    assert median < 0.0015 and worst < 0.004, (median, worst)
 
     # two workers: the same bytes
     two = run_sfm(images, names, root / "two", "images", CHUNKED, (320, 240), BuildExecution(workers=2))

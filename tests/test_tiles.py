@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from tileset_writer import ORIGIN, TRAPS, write_tileset
 
 from farsight_data.city import load_city
 from farsight_data.cli import main
 from farsight_data.errors import FarsightError
 from farsight_data.geo.geodesy import ecef_to_enu, enu_to_ecef
+from farsight_data.reconstruct.tiles_writer import ORIGIN, TRAPS, write_tileset
 
 SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "3d-tiles-samples"
 ROUND_TRIP_SHARE = 0.9999  # of pixels within 1e-5 relative: a pixel on a triangle edge may flip

@@ -448,10 +448,13 @@ def write_report(metrics: dict, out_md: Path | None) -> str:
             lines.append(
                 f"| {n} | {_num(m['pixel_accuracy'])} | {_num(m['miou'])} | " + " | ".join(ious) + " |"
             )
+    shares = [r["masked_share"] for r in res.values() if isinstance(r.get("masked_share"), int | float)]
+    masked = f" ({100 * shares[0]:.1f}% of the test pixels here, `masked_share`)" if shares else ""
     lines += [
         "",
-        "Sky and holes (depth 0) never enter a metric; predictions <= 0 are excluded and counted "
-        "(`n_excluded_pred_le_0` in metrics.json).",
+        f"Pixels without ground truth (depth 0: sky, and in source frames where the city has no surface "
+        f"or the photo disagrees with it) never enter a metric{masked}; predictions <= 0 are excluded and "
+        "counted (`n_excluded_pred_le_0` in metrics.json).",
         "",
     ]
     if out_md is not None and (out_md.parent / "rmse_vs_depth.png").exists():

@@ -79,10 +79,16 @@ class DepthAccumulator:
     n_pixels: int = 0
     n_excluded: int = 0
     n_images_without_pixels: int = 0
+    n_without_truth: int = 0
+    """pixels with no ground truth (sky; in source frames also where the city has no surface or the
+    photo disagrees with it): masked, never scored"""
+    n_seen: int = 0
 
     def add(self, pred: np.ndarray, truth: np.ndarray) -> None:
         has = truth > 0
         ok = has & (pred > 0)
+        self.n_seen += int(truth.size)
+        self.n_without_truth += int((~has).sum())
         self.n_excluded += int((has & ~ok).sum())
         if not ok.any():
             self.n_images_without_pixels += 1
@@ -93,13 +99,18 @@ class DepthAccumulator:
         self.true.append(truth[ok].astype(np.float32))
 
     def result(self) -> dict:
+        masked = {
+            "n_pixels_without_truth": self.n_without_truth,
+            "masked_share": self.n_without_truth / self.n_seen if self.n_seen else None,
+        }
         if not self.pred:
-            return {"n_pixels": 0, "n_excluded_pred_le_0": self.n_excluded}
+            return {"n_pixels": 0, "n_excluded_pred_le_0": self.n_excluded, **masked}
         p, g = np.concatenate(self.pred), np.concatenate(self.true)
         out = {
             "n_pixels": self.n_pixels,
             "n_images": len(self.per_image),
             "n_excluded_pred_le_0": self.n_excluded,
+            **masked,
             "images_without_valid_pixels": self.n_images_without_pixels,
             "averaging": {
                 "images": "mean of per-image metrics (the papers)",

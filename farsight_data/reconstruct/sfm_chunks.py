@@ -12,7 +12,8 @@ linearly. Here (`SfmConfig.chunk_frames`):
    folder). A finished chunk is a folder with its key, so a rerun after a kill maps only the
    chunks that had not finished;
 3. the chunks are merged in order (`merge_chunks`): each is brought into the previous chunk's frame
-   by the similarity of their shared frames' camera centres (pycolmap's
+   by the similarity of the 3D points both triangulated from the same keypoints of their shared
+   frames (else of the shared frames' camera centres: pycolmap's
    align_reconstructions_via_proj_centers, RANSAC), the poses of every registered frame are
    gathered (a shared frame keeps the earlier chunk's pose), points are triangulated at those poses
    from every match in the database (so the overlaps' matches tie the chunks together), and one
@@ -31,7 +32,7 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -174,8 +175,9 @@ def run_chunks(
     chunks = plan_chunks(image_names, config.chunk_frames, config.chunk_overlap)
     workers = execution.workers if execution is not None else 1
     backend = execution.backend if execution is not None else "local"
-    parallel = len(chunks) if workers is None else max(1, min(workers, len(chunks)))
-    threads = 1 if config.reproducible else max(1, cores_available() // parallel)
+    # the cores shared among the chunks mapped at once (a Ray task has one CPU)
+    parallel = max(1, min(workers if workers is not None else cores_available(), len(chunks)))
+    threads = 1 if config.reproducible or backend == "ray" else max(1, cores_available() // parallel)
     jobs = [
         ChunkJob(
             c,
@@ -236,8 +238,11 @@ class Merge:
     gaps: list[str]
     """chunks left out, and why"""
     boundaries: list[dict]
-    """per linked pair: shared frames, and the largest distance between a shared frame's two
-    centres after alignment as a share of the shared frames' extent"""
+    """per linked pair: shared frames, what aligned them (points or camera centres), and the median
+    distance between a shared frame's two centres after alignment as a share of the shared frames'
+    extent"""
+    seconds: dict[str, float] = field(default_factory=dict)
+    """align, triangulate, bundle adjustment"""
 
     def report(self) -> dict:
         return {
@@ -245,16 +250,19 @@ class Merge:
             "merged": self.merged,
             "gaps": self.gaps,
             "boundaries": self.boundaries,
+            "seconds": self.seconds,
         }
 
     def line(self) -> str:
         shared = [b["shared"] for b in self.boundaries]
         residual = max((b["residual"] for b in self.boundaries), default=0.0)
+        by = sorted({b["by"] for b in self.boundaries})
         text = f"{len(self.merged)} of {self.chunks} chunks merged"
         if shared:
             text += (
-                f" by shared frames ({min(shared)}-{max(shared)} a boundary, centres within "
-                f"{100 * residual:.2g}% of their extent after alignment)"
+                f" by shared frames ({min(shared)}-{max(shared)} a boundary, aligned by "
+                f"{' and '.join(by)}; their centres a median {100 * residual:.2g}% of their extent "
+                "apart at worst before the global bundle adjustment)"
             )
         if self.gaps:
             text += "; left out: " + "; ".join(self.gaps)
@@ -267,6 +275,7 @@ def merge_chunks(database: Path, image_dir: Path, work: Path, chunks, reports, c
 
     from .sfm import reconstruction_at_poses
 
+    t0 = time.perf_counter()
     models = {}
     gaps = []
     for c in chunks:
@@ -312,6 +321,8 @@ def merge_chunks(database: Path, image_dir: Path, work: Path, chunks, reports, c
     rec = reconstruction_at_poses(database, poses)
     camera_id = next(iter(rec.cameras))
     rec.cameras[camera_id].params = np.median([models[i].cameras[camera_id].params for i in merged], axis=0)
+    seconds = {"align": time.perf_counter() - t0}
+    t0 = time.perf_counter()
     triangulated = work / "triangulated"
     shutil.rmtree(triangulated, ignore_errors=True)
     triangulated.mkdir()
@@ -326,8 +337,11 @@ def merge_chunks(database: Path, image_dir: Path, work: Path, chunks, reports, c
         options.ceres.solver_options.num_threads = 1
     if known_focal:
         options.refine_focal_length = options.refine_extra_params = False
+    seconds["triangulate"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     pycolmap.bundle_adjustment(rec, options)
-    merge = Merge(len(chunks), merged, gaps, [boundaries[i] for i in merged[1:]])
+    seconds["bundle adjustment"] = time.perf_counter() - t0
+    merge = Merge(len(chunks), merged, gaps, [boundaries[i] for i in merged[1:]], seconds)
     return rec, merge
 
 
@@ -336,8 +350,10 @@ def _centres(rec) -> dict[str, np.ndarray]:
 
 
 def _align(source, target) -> dict | None:
-    """Transform `source` in place into `target`'s frame by their shared frames' camera centres;
-    the boundary's figures, or None when it cannot be aligned."""
+    """Transform `source` in place into `target`'s frame; the boundary's figures, or None when it
+    cannot be aligned. By the 3D points both chunks triangulated from the same keypoints of their
+    shared frames (hundreds, spread over the scene: a long lever arm), else by the shared frames'
+    camera centres alone (a short one: they span a few steps of the path)."""
     import pycolmap
 
     a, b = _centres(source), _centres(target)
@@ -348,10 +364,54 @@ def _align(source, target) -> dict | None:
     extent = float(np.linalg.norm(points.max(0) - points.min(0)))
     if not extent > 0:
         return None
-    sim = pycolmap.align_reconstructions_via_proj_centers(source, target, ALIGN_TOLERANCE * extent)
+    sim, by_points = _align_by_points(source, target, shared), True
+    if sim is None:
+        by_points = False
+        sim = pycolmap.align_reconstructions_via_proj_centers(source, target, ALIGN_TOLERANCE * extent)
     if sim is None:
         return None
     source.transform(sim)
     a = _centres(source)
-    residual = max(float(np.linalg.norm(a[n] - b[n])) for n in shared) / extent
-    return {"shared": len(shared), "residual": residual, "scale": float(sim.scale)}
+    distance = np.array([np.linalg.norm(a[n] - b[n]) for n in shared]) / extent
+    return {
+        "shared": len(shared),
+        "by": "points" if by_points else "camera centres",
+        "residual": float(np.median(distance)),
+        "scale": float(sim.scale),
+    }
+
+
+MIN_COMMON_POINTS = 20
+"""3D points two chunks must share (each seen by two or more shared frames in both) to be aligned
+by points"""
+
+
+def _align_by_points(source, target, shared):
+    """The similarity taking `source`'s points onto `target`'s, for the points that the same
+    keypoints of at least two shared frames observe in both (the chunks come from one database, so
+    a keypoint is the same in both); least squares (Umeyama) with the points beyond 3x the median
+    residual dropped, four rounds. None with too few points."""
+    import pycolmap
+
+    from ..geo.align import umeyama
+
+    pairs: dict[tuple[int, int], int] = {}
+    for name in shared:
+        a, b = source.find_image_with_name(name), target.find_image_with_name(name)
+        for pa, pb in zip(a.points2D, b.points2D, strict=True):
+            if pa.has_point3D() and pb.has_point3D():
+                key = (pa.point3D_id, pb.point3D_id)
+                pairs[key] = pairs.get(key, 0) + 1
+    keys = sorted(k for k, v in pairs.items() if v >= 2)
+    if len(keys) < MIN_COMMON_POINTS:
+        return None
+    src = np.array([source.points3D[i].xyz for i, _ in keys])
+    dst = np.array([target.points3D[j].xyz for _, j in keys])
+    keep = np.ones(len(keys), bool)
+    for _ in range(4):
+        sim = umeyama(src[keep], dst[keep])
+        error = np.linalg.norm(sim.apply(src) - dst, axis=1)
+        keep = error <= 3.0 * np.median(error[keep])
+        if keep.sum() < MIN_COMMON_POINTS:
+            return None
+    return pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.rotation), sim.translation)

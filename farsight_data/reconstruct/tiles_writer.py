@@ -1,5 +1,6 @@
-"""A city directory written as an OGC 3D Tiles tileset with every trap of the format in it, for
-tests/test_tiles.py and `make bench` (which loads this file by path).
+"""A city directory written as an OGC 3D Tiles tileset with every trap of the format in it: the
+inverse of tiles.py, for the round-trip tests (tests/test_tiles.py, tests/test_hostile.py) and
+`make bench`, as earth_studio.write_export is for Earth Studio exports.
 
 ECEF; RTC_CENTER inline and as float32 at a byteOffset; y-up glb; a glTF node matrix; Draco; a
 scaling tile transform on an external tileset; two REPLACE levels (a coarse root 3 m too high over
