@@ -260,18 +260,20 @@ def test_a_recipe_scores_a_procedural_model_on_the_real_frames(aerial, tmp_path,
     real = list(DatasetReader(work / "datasets" / "footage"))
     assert len(real) == N_FRAMES and all(s.meta["rgb_source"] == "frame" for s in real)
     metrics = json.loads((work / "reports" / "cnn" / "metrics.json").read_text())
-    for name in ("cnn", "median"):
+    cnn = next(name for name in metrics["methods"] if name.startswith("cnn"))  # "cnn (cnn)": run (model)
+    for name in (cnn, "median"):
         m = metrics["methods"][name]
         assert m["n_images"] == N_FRAMES  # the test split is the real frames, every one
-        # the masked share is the share of the frames without depth (measured 0.013 here, mostly the
-        # pasted object and what the city has no surface for), and those pixels are not scored
+        # the masked share is the share of the frames without depth (measured 0.192 at the run's
+        # 160x120 against 0.190 at 640x480: the sky over the horizon, what the city has no surface
+        # for, the pasted object), and those pixels are not scored
         native = np.mean([(s.depth_m == 0).mean() for s in real])
         assert abs(m["masked_share"] - native) < 0.01, (m["masked_share"], native)
         w, h = metrics["resolution"]
         assert m["n_pixels"] + m["n_excluded_pred_le_0"] == N_FRAMES * w * h - m["n_pixels_without_truth"]
         assert np.isfinite(m["images"]["abs_rel"])
     report = (work / "reports" / "cnn" / "report.md").read_text()
-    assert f"({100 * metrics['methods']['cnn']['masked_share']:.1f}% of the test pixels here" in report
+    assert f"({100 * metrics['methods'][cnn]['masked_share']:.1f}% of the test pixels here" in report
     assert (work / "reports" / "cnn" / "examples.png").exists()
     # a rerun renders nothing again
     said.clear()
