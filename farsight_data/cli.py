@@ -540,7 +540,8 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
     help="Map a long video or numbered image sequence as overlapping chunks of this many frames, "
     "run in parallel by --workers / --backend ray, and merged by their shared frames into one "
     "bundle-adjusted model; --resume remaps only unfinished chunks. Default: one mapper over every "
-    "frame. Worth it from a few hundred frames (docs/architecture.md has the measured curve).",
+    "frame. Measured on 2 cores: worth it from about 1000 frames, sooner with more workers "
+    "(docs/architecture.md, build-city).",
 )
 @click.option(
     "--chunk-overlap",
