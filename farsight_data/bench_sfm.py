@@ -146,15 +146,11 @@ def case_map(name: str, work: Path) -> dict:
 
 
 def agreement(a: dict, b: dict) -> float:
-    """Median distance between two sets of camera centres (by frame) after the best similarity,
-    as a share of the second set's extent."""
-    from .geo.align import umeyama
+    """Median distance between two sets of camera centres after the best similarity, as a share of
+    the second set's extent (quality.centre_agreement)."""
+    from .reconstruct.quality import centre_agreement
 
-    names = sorted(set(a) & set(b))
-    src = np.array([a[k] for k in names], dtype=np.float64)
-    dst = np.array([b[k] for k in names], dtype=np.float64)
-    error = np.linalg.norm(umeyama(src, dst).apply(src) - dst, axis=1)
-    return float(np.median(error) / np.linalg.norm(dst.max(0) - dst.min(0)))
+    return centre_agreement(a, b)[0]
 
 
 def rows(work: Path, run_one, lengths=SFM_LENGTHS) -> list[dict]:

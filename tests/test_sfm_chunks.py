@@ -19,8 +19,8 @@ from click.testing import CliRunner
 
 from farsight_data.errors import FarsightError
 from farsight_data.executors import BuildExecution
-from farsight_data.geo.align import umeyama
 from farsight_data.reconstruct import sfm_chunks
+from farsight_data.reconstruct.quality import centre_agreement
 from farsight_data.reconstruct.sfm import SfmConfig, load_views, run_sfm
 from farsight_data.reconstruct.sfm_chunks import plan_chunks
 
@@ -69,16 +69,6 @@ def footage(tmp_path_factory):
 def _centres(sfm_dir) -> dict[str, np.ndarray]:
     views, _ = load_views(sfm_dir / "sparse")
     return {name: -v.world_to_cam[:, :3].T @ v.world_to_cam[:, 3] for name, v in views.items()}
-
-
-def _agreement(a: dict, b: dict) -> tuple[float, float]:
-    """(median, max) distance between two sets of camera centres after the best similarity, as a
-    share of the second set's extent."""
-    names = sorted(set(a) & set(b))
-    src, dst = np.array([a[n] for n in names]), np.array([b[n] for n in names])
-    error = np.linalg.norm(umeyama(src, dst).apply(src) - dst, axis=1)
-    extent = np.linalg.norm(dst.max(0) - dst.min(0))
-    return float(np.median(error) / extent), float(error.max() / extent)
 
 
 def test_chunks_cover_the_sequence_with_the_overlap_asked_for():
@@ -136,9 +126,9 @@ def test_a_fly_over_in_three_chunks_matches_one_model_and_resumes(footage, monke
     # the merged model against one mapper over every frame, and against the true cameras
     # (measured: a median 0.026%, max 0.054% of the extent from one model's; 0.069% / 0.19% from the
     # truth, where one model is 0.057%; aligned by camera centres instead of points: 0.080% / 0.20%)
-    median, worst = _agreement(_centres(root / "one"), _centres(root / "single"))
+    median, worst = centre_agreement(_centres(root / "one"), _centres(root / "single"))
     assert median < 0.0006 and worst < 0.0015, (median, worst)
-    median, worst = _agreement(_centres(root / "one"), dict(zip(names, truth, strict=True)))
+    median, worst = centre_agreement(_centres(root / "one"), dict(zip(names, truth, strict=True)))
     assert median < 0.0015 and worst < 0.004, (median, worst)
 
     # two workers: the same bytes

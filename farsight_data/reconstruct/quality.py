@@ -1,5 +1,6 @@
 """How close a built city is to the truth and to its footage (closed-loop tests and make bench).
 
+Cameras: camera centres against others after the best similarity (centre_agreement).
 Depth: coverage of the true surface (pixels with true depth that the built city also covers),
 median relative error and the share within 5% on the pixels both cover. Colour: PSNR of the city
 rendered (unlit) at each registered camera against that undistorted frame, over covered pixels.
@@ -73,3 +74,16 @@ def source_frame_psnr(city, every: int = 1, skip: tuple[str, ...] = ()) -> list[
                 mse = ((built.rgb.astype(np.float64) - real)[covered] ** 2).mean()
                 out.append(float(10 * np.log10(255**2 / mse)))
     return out
+
+
+def centre_agreement(a: dict, b: dict) -> tuple[float, float]:
+    """(median, max) distance between two sets of camera centres (by frame name, the frames both
+    have) after the best similarity taking `a` onto `b`, as a share of `b`'s extent."""
+    from ..geo.align import umeyama
+
+    names = sorted(set(a) & set(b))
+    src = np.array([a[k] for k in names], dtype=np.float64)
+    dst = np.array([b[k] for k in names], dtype=np.float64)
+    error = np.linalg.norm(umeyama(src, dst).apply(src) - dst, axis=1)
+    extent = float(np.linalg.norm(dst.max(0) - dst.min(0)))
+    return float(np.median(error) / extent), float(error.max() / extent)

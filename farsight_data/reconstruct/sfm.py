@@ -17,7 +17,7 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -141,9 +141,7 @@ class SfmResult:
     mean_reprojection_error_px: float
     seconds: dict[str, float]
     chunks: str | None = None
-    """how a chunked run merged its chunks (one line), None: one model"""
-    gaps: list[str] = field(default_factory=list)
-    """chunks a chunked run left out of the merged model, and why"""
+    """how a chunked run merged its chunks (one line; its gaps are in the manifest), None: one model"""
 
     def report(self) -> dict:
         return {
@@ -310,7 +308,6 @@ def _run_chunked(image_dir, image_names, out_dir: Path, matcher, config, prepare
             float(rec.compute_mean_reprojection_error()),
             seconds,
             merge.line(),
-            merge.gaps,
         )
         os.replace(database, tmp / "database.db")
         write_json_atomic(
