@@ -663,18 +663,23 @@ def _tileset(name: str, work: Path) -> Path:
 def _case_tiles(name: str, work: Path) -> dict:
     """build-city --tiles on the round-trip tileset: walk, decode (b3dm, glb, Draco), place in ENU,
     label, write the city."""
-    from .reconstruct.build_city import build_city_from_tiles
+    from .executors import BuildExecution
+    from .reconstruct.build_city import BuildCityConfig, BuildSources, build_city
     from .reconstruct.tiles import TilesConfig
 
     tileset = _tileset(name, work)
     config = TilesConfig(center=(47.3769, 8.5417, 408.0), radius_m=5000.0)  # the writer's origin
     t0 = time.perf_counter()
-    summary = build_city_from_tiles(
-        work / f"tiles-city-{name}", tileset, config, overwrite=True, progress=False
+    summary = build_city(
+        work / f"tiles-city-{name}",
+        BuildSources(tiles=tileset),
+        BuildCityConfig(tiles=config),
+        overwrite=True,
+        execution=BuildExecution(progress=False),
     )
     seconds = time.perf_counter() - t0
     tiles = summary.city.provenance["tileset"]["contents"]
-    triangles = int(summary.notes[0].split(" tiles visited, ")[1].split(" triangles")[0])
+    triangles = summary.city.provenance["tileset"]["triangles"]
     from .reconstruct.tiles import load_tiles
 
     t0 = time.perf_counter()

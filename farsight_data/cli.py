@@ -110,12 +110,48 @@ _CONFIG_MODULES = {
 input is ever imported)"""
 
 
-class _ConfigDefault(click.Option):
-    """An option whose default is a stage config's field default (config.field_default), so the
-    config is the one place it is written. It is looked up only when click needs it (--help, or the
-    command runs), so the CLI still imports no stage at start-up."""
+def _config_class(of: str) -> tuple[type, str]:
+    """(the config class, the field name) of "CONFIG.FIELD" (a config of _CONFIG_MODULES)."""
+    cls, _, name = of.partition(".")
+    if cls not in _CONFIG_MODULES or not name:
+        raise TypeError(f"{of!r}: give CONFIG.FIELD of a config in _CONFIG_MODULES")
+    return getattr(importlib.import_module(f"farsight_data.{_CONFIG_MODULES[cls]}"), cls), name
 
-    def __init__(self, *args, default_of: str, **kwargs) -> None:
+
+class _FieldChoice(click.Choice):
+    """The choices of a Literal config field (config.field_choices), read when click first needs
+    them, so they are written once, in the config's type."""
+
+    def __init__(self, of: str) -> None:
+        self.of = of
+        self._choices: tuple | None = None
+        self.case_sensitive = True
+
+    @property
+    def choices(self) -> tuple:
+        if self._choices is None:
+            from .config import field_choices
+
+            found = field_choices(*_config_class(self.of))
+            if found is None:
+                raise TypeError(f"{self.of} is not a Literal field: it has no choices")
+            self._choices = found
+        return self._choices
+
+    @choices.setter
+    def choices(self, value) -> None:
+        self._choices = tuple(value)
+
+
+class _ConfigDefault(click.Option):
+    """An option derived from a stage config's field: its default (config.field_default), its
+    choices where the field is a Literal (`_FieldChoice`) and, where the option gives no help of its
+    own, the field's docstring (config.field_doc), so the config is the one place each is written.
+    They are looked up only when click needs them (--help, or the command runs), so the CLI still
+    imports no stage at start-up."""
+
+    def __init__(self, *args, default_of: str, beyond_choices: str | None = None, **kwargs) -> None:
+        self.beyond_choices = beyond_choices
         cls, _, name = default_of.partition(".")
         if cls not in _CONFIG_MODULES or not name:
             raise TypeError(f"default_of {default_of!r}: give CONFIG.FIELD of a config in _CONFIG_MODULES")
@@ -126,14 +162,26 @@ class _ConfigDefault(click.Option):
     def get_default(self, ctx, call: bool = True):
         from .config import field_default
 
-        cls, name = self.default_of
-        module = importlib.import_module(f"farsight_data.{_CONFIG_MODULES[cls]}")
-        return field_default(getattr(module, cls), name)
+        return field_default(*_config_class(".".join(self.default_of)))
+
+    def get_help_record(self, ctx):
+        if not self.help:
+            from .config import field_doc
+
+            doc = field_doc(*_config_class(".".join(self.default_of)))
+            self.help = doc[0].upper() + doc[1:] if doc else None
+        return super().get_help_record(ctx)
 
 
-def _default(of: str) -> dict:
-    """click.option keywords for the default of a config field, "TrainConfig.batch_size"."""
-    return {"cls": _ConfigDefault, "default_of": of}
+def _default(of: str, beyond_choices: str | None = None) -> dict:
+    """click.option keywords for the default of a config field, "TrainConfig.batch_size";
+    `beyond_choices` says what else an option of a Literal field takes (so it is free text)."""
+    return {"cls": _ConfigDefault, "default_of": of, "beyond_choices": beyond_choices}
+
+
+def _choice(of: str) -> dict:
+    """click.option keywords for a Literal config field: its default and its choices."""
+    return {"cls": _ConfigDefault, "default_of": of, "type": _FieldChoice(of), "beyond_choices": None}
 
 
 _CITY = "ProceduralCityConfig."
@@ -170,9 +218,8 @@ def main(verbose: bool) -> None:
 @click.option("--seed", type=int, help="Seed of the layout and textures.", **_default(_CITY + "seed"))
 @click.option(
     "--style",
-    type=click.Choice(["highrise", "sprawl", "garden", "oldtown"]),
     help="Look and structure of the city.",
-    **_default(_CITY + "style"),
+    **_choice(_CITY + "style"),
 )
 @click.option(
     "--size-m",
@@ -195,8 +242,7 @@ def main(verbose: bool) -> None:
 )
 @click.option(
     "--layout",
-    type=click.Choice(["grid", "varied"]),
-    **_default(_CITY + "layout"),
+    **_choice(_CITY + "layout"),
     help="grid: one regular street grid (the paper's setup). varied: irregular blocks, wide and "
     "diagonal avenues, a river with bridges, plazas, gable roofs, towers to 300 m, and trajectories "
     "that turn a corner at the centre.",
@@ -241,9 +287,8 @@ def procedural_city(
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Dataset directory.")
 @click.option(
     "--gl",
-    type=click.Choice(["auto", "egl", "osmesa"]),
     help="Headless OpenGL platform (auto: EGL if it works, else OSMesa).",
-    **_default(_RENDER + "gl"),
+    **_choice(_RENDER + "gl"),
 )
 @click.option(
     "--workers",
@@ -253,10 +298,9 @@ def procedural_city(
 )
 @click.option(
     "--backend",
-    type=click.Choice(["local", "ray"]),
     help="Where to render: processes on this machine, or actors on a Ray cluster "
     "(pip install 'farsight-data[ray]').",
-    **_default(_RUN + "backend"),
+    **_choice(_RUN + "backend"),
 )
 @click.option("--ray-address", help="Ray cluster to join (default: $RAY_ADDRESS, else a new local one).")
 @click.option(
@@ -291,6 +335,7 @@ def procedural_city(
 @click.option(
     "--climb",
     is_flag=True,
+    **_default(_JITTER + "climb"),
     help="With --height-range-m: each trajectory climbs or descends between a height in the lowest "
     "third of the range and one in the highest third (every trajectory sees from the street and "
     "from above the roofs).",
@@ -298,6 +343,7 @@ def procedural_city(
 @click.option(
     "--vary-light",
     is_flag=True,
+    **_default("LookConfig.vary_light"),
     help="Draw the sun's direction and colour and the sky's gradient per trajectory.",
 )
 @click.option(
@@ -326,8 +372,7 @@ def procedural_city(
 @click.option(
     "--range/--no-range",
     "write_range",
-    default=False,
-    show_default=True,
+    **_default(_DATASET + "write_range"),
     help="Also write range.exr (distance along the ray).",
 )
 @click.option(
@@ -524,15 +569,13 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option(
     "--matcher",
-    type=click.Choice(["auto", "sequential", "exhaustive", "spatial"]),
     help="Which frame pairs SIFT features are matched between (auto: from the frame names and GPS).",
-    **_default(_SFM + "matcher"),
+    **_choice(_SFM + "matcher"),
 )
 @click.option(
     "--mapper",
-    type=click.Choice(["auto", "global", "incremental"]),
     help="pycolmap's mapper.",
-    **_default(_SFM + "mapper"),
+    **_choice(_SFM + "mapper"),
 )
 @click.option(
     "--chunk-frames",
@@ -569,22 +612,19 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option(
     "--up",
-    type=click.Choice(["auto", "image-axes", "cameras", "ground"]),
     help="How the reconstruction's up direction is found.",
-    **_default(_BUILD + "up"),
+    **_choice(_BUILD + "up"),
 )
 @click.option(
     "--labels",
-    default="heuristic",
-    show_default=True,
+    **_default(_BUILD + "labels", beyond_choices="a FILE of the user's own labels"),
     help="Semantic labels of the mesh faces: heuristic (one class per surface), none, or a FILE of "
     "your own for --mesh: class ids per face (.npy or text) or {part name: class id} (.json).",
 )
 @click.option(
     "--dense",
     "dense_method",
-    **_default("DenseConfig.method"),
-    type=click.Choice(["auto", "sweep", "sgbm", "patchmatch", "sparse"]),
+    **_choice("DenseConfig.method"),
     help="Mesh from dense stereo (auto: PatchMatch with CUDA, else the plane sweep on the CPU, "
     "which takes any camera motion; sgbm: rectified pairs, sideways motion only) or from the "
     "sparse points only.",
@@ -606,8 +646,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 @click.option(
     "--texture",
     "texture_method",
-    **_default("TextureConfig.method"),
-    type=click.Choice(["atlas", "vertex"]),
+    **_choice("TextureConfig.method"),
     help="Dense meshes: texture atlas from the frames, or the fused points' colours.",
 )
 @click.option(
@@ -615,8 +654,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option(
     "--backend",
-    type=click.Choice(["local", "ray"]),
-    **_default("BuildExecution.backend"),
+    **_choice("BuildExecution.backend"),
     help="Run SfM chunks and per-view depth maps here or as Ray tasks (the city folder on a shared path).",
 )
 @click.option("--ray-address", help="Ray cluster for --backend ray (default: $RAY_ADDRESS or local).")
@@ -679,34 +717,13 @@ def build_city(
 
     if workers is not None and workers < 1:
         raise FarsightError(f"--workers must be >= 1, got {workers}")
+    tiles_config = None
     if tiles is not None:
-        if video is not None or images is not None or mesh is not None:
-            raise FarsightError("--tiles is a city of its own: give it without --video, --images or --mesh")
-        if water_level_m is not None:
-            raise FarsightError("--water-level-m fills the water that footage sees: not with --tiles")
-        return _build_city_from_tiles(
-            tiles,
-            center,
-            radius_m,
-            max_error_m,
-            max_tiles,
-            crs,
-            classes_from,
-            seeds_path,
-            labels,
-            out_dir,
-            resume,
-        )
-    if any(v is not None for v in (center, radius_m, crs, max_error_m, max_tiles, classes_from)):
+        tiles_config = _tiles_config(center, radius_m, max_error_m, max_tiles, crs, classes_from)
+    elif any(v is not None for v in (center, radius_m, crs, max_error_m, max_tiles, classes_from)):
         raise FarsightError(
             "--center, --radius-m, --max-error-m, --max-tiles, --crs and --classes-from go with --tiles"
         )
-    if seeds_path is None and earth_studio is None:
-        raise FarsightError(
-            "--seeds is needed to fix the scale (--tiles and --earth-studio are metric without)"
-        )
-    if origin_text is not None and earth_studio is None:
-        raise FarsightError("--origin goes with --earth-studio (the origin of a local export)")
     origin = None
     if origin_text is not None:
         from .geo.geodesy import GeoPoint
@@ -715,6 +732,7 @@ def build_city(
     labels_file = None
     if labels not in ("heuristic", "none"):
         labels_file, labels = Path(labels), "file"
+    sources = BuildSources(seeds_path, video, images, mesh, gps_csv, earth_studio, origin, tiles)
 
     config = BuildCityConfig(
         frames=FramesConfig(fps=fps, max_frames=max_frames),
@@ -736,26 +754,20 @@ def build_city(
         dense=DenseConfig(method=dense_method, sweep=SweepConfig(max_size=stereo_size)),
         texture=TextureConfig(method=texture_method),
         water_level_m=water_level_m,
+        tiles=tiles_config,
     )
     execution = BuildExecution(backend=backend, workers=workers, ray_address=ray_address)
-    sources = BuildSources(seeds_path, video, images, mesh, gps_csv, earth_studio, origin)
     _echo(run(out_dir, sources, config, overwrite=not resume, execution=execution))
 
 
-def _build_city_from_tiles(
-    tiles, center, radius_m, max_error_m, max_tiles, crs, classes_from, seeds_path, labels, out_dir, resume
-):
-    from .fileio import read_json
-    from .reconstruct.build_city import build_city_from_tiles
+def _tiles_config(center, radius_m, max_error_m, max_tiles, crs, classes_from):
     from .reconstruct.tiles import TilesConfig
 
     if center is None or radius_m is None:
         raise FarsightError("--tiles needs --center LAT,LON and --radius-m")
     centre = _numbers(center, "--center", "LAT,LON[,ALT] (degrees, degrees, metres)", (2, 3))
-    if labels not in ("heuristic", "none"):
-        raise FarsightError("--tiles labels its faces by the heuristic or none (--labels FILE is for --mesh)")
     budget = {} if max_tiles is None else {"max_tiles": max_tiles}
-    config = TilesConfig(
+    return TilesConfig(
         center=centre,
         radius_m=radius_m,
         max_error_m=max_error_m,
@@ -763,12 +775,6 @@ def _build_city_from_tiles(
         classes_from=classes_from,
         **budget,
     )
-    previous = Path(out_dir) / "city.json"
-    rebuild = not resume or (
-        previous.exists()
-        and "--tiles" in str(read_json(previous, "city").get("provenance", {}).get("generator"))
-    )
-    _echo(build_city_from_tiles(out_dir, tiles, config, seeds_path, labels, overwrite=rebuild))
 
 
 def _without_option(argv: list[str], name: str) -> list[str]:
@@ -803,7 +809,7 @@ def _without_option(argv: list[str], name: str) -> list[str]:
 @click.option("--epochs", type=int, help="Passes over the training split.", **_default(_TRAIN + "epochs"))
 @click.option("--lr", type=FINITE, help="Learning rate (default: the model's).")
 @click.option("--seed", type=int, help="Seed of the weights, batches and flips.", **_default(_TRAIN + "seed"))
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), **_default(_TRAIN + "device"))
+@click.option("--device", **_choice(_TRAIN + "device"))
 @click.option(
     "--checkpoint-every",
     type=int,

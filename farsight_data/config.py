@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import textwrap
 import types
 import typing
 from collections.abc import Mapping
@@ -94,6 +95,38 @@ def field_default(cls: type, name: str) -> Any:
     if f.default is dataclasses.MISSING:
         raise TypeError(f"{cls.__name__}.{name} has no default")
     return f.default
+
+
+def field_choices(cls: type, name: str) -> tuple[Any, ...] | None:
+    """The values a Literal field `name` of dataclass `cls` takes (also when Optional), else None:
+    what the CLI offers as the option's choices."""
+    hint = typing.get_type_hints(cls)[name]
+    for part in (hint, *get_args(hint)):
+        if get_origin(part) is Literal:
+            return get_args(part)
+    return None
+
+
+def field_doc(cls: type, name: str) -> str | None:
+    """The docstring written under field `name` in the source of dataclass `cls` (or of the class
+    that declares it), as one line; None without one: what the CLI shows as the option's help."""
+    import ast
+    import inspect
+
+    for owner in cls.__mro__:
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(owner)))
+        except (OSError, TypeError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for stmt, after in zip(body, body[1:], strict=False):
+            target = getattr(stmt, "target", None)
+            if isinstance(stmt, ast.AnnAssign) and isinstance(target, ast.Name) and target.id == name:
+                if isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant):
+                    text = after.value.value
+                    return " ".join(text.split()) if isinstance(text, str) else None
+                return None
+    return None
 
 
 def to_dict(config: Any) -> dict[str, Any]:

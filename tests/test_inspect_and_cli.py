@@ -168,3 +168,77 @@ def test_the_old_steps_flags_still_work_with_a_deprecation_message(tmp_path):
     result = CliRunner().invoke(main, [*args, "--steps", "2", "--workers", "1"])
     assert result.exit_code == 0, result.output
     assert "--steps is deprecated" in result.output and "2 frames" in result.output
+
+
+# -- the CLI derived from the configs ----------------------------------------------------------
+
+COMMAND_CONFIGS = {
+    "procedural-city": ["ProceduralCityConfig"],
+    "render-trajectory": [
+        "RenderConfig",
+        "RenderTrajectoryConfig",
+        "Execution",
+        "JitterConfig",
+        "LookConfig",
+    ],
+    "build-city": [
+        "FramesConfig",
+        "SfmConfig",
+        "BuildCityConfig",
+        "BuildExecution",
+        "DenseConfig",
+        "TextureConfig",
+    ],
+    "train": ["TrainConfig"],
+    "eval": ["EvalConfig"],
+    "verify-depth": ["VerifyDepthConfig"],
+}
+
+
+def test_every_option_named_after_a_config_field_is_derived_from_it():
+    """An option whose name is a field of the configs its command builds takes the field's
+    default (and its choices, for a Literal) from the config, so nothing is written twice; a
+    derived option has help (its own, or the field's docstring)."""
+    import dataclasses
+
+    import click
+
+    from farsight_data import cli
+    from farsight_data.config import field_choices, field_default
+
+    problems = []
+    for command, configs in COMMAND_CONFIGS.items():
+        fields = {}
+        for name in configs:
+            cls, _ = cli._config_class(f"{name}.x")
+            for f in dataclasses.fields(cls):
+                fields.setdefault(f.name, []).append((cls, f.name))
+        ctx = click.Context(cli.main.commands[command])
+        for param in cli.main.commands[command].params:
+            if not isinstance(param, click.Option):
+                continue
+            where = f"{command} {param.opts[0]}"
+            if isinstance(param, cli._ConfigDefault):
+                cls, name = cli._config_class(".".join(param.default_of))
+                literal = field_choices(cls, name) is not None
+                if literal and not isinstance(param.type, cli._FieldChoice) and not param.beyond_choices:
+                    problems.append(f"{where}: choices written by hand for a Literal field")
+                if not param.get_help_record(ctx)[1].strip():
+                    problems.append(f"{where}: no help")
+                continue
+            for cls, name in fields.get(param.name, []):
+                try:
+                    default = field_default(cls, name)
+                except TypeError:
+                    continue  # a required field: nothing to copy
+                given = param.get_default(ctx)
+                unset = given is None or given == () or given is getattr(click.core, "UNSET", None)
+                if default is not None and default != () and not unset:
+                    problems.append(f"{where}: default written by hand (the field {cls.__name__}.{name})")
+                if isinstance(param.type, click.Choice) and field_choices(cls, name) is not None:
+                    problems.append(f"{where}: choices copied from {cls.__name__}.{name}")
+    assert not problems, "\n".join(problems)
+    # the lazily read choices are the Literal's, and a derived option's default is the field's
+    option = next(p for p in cli.main.commands["build-city"].params if p.name == "up")
+    assert option.type.choices == ("auto", "image-axes", "cameras", "ground")
+    assert option.get_default(click.Context(cli.main.commands["build-city"])) == "auto"

@@ -49,6 +49,7 @@ class TrainConfig:
     """None: the model's own default"""
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where to train: cuda when torch sees a GPU (auto), else the CPU; cuda without one is an error"""
     checkpoint_every: int = 100
     augment: bool = True
     """horizontal flips"""
