@@ -790,7 +790,8 @@ def _case_bare_earth_studio(name: str, work: Path) -> dict:
     t0 = time.perf_counter()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
-    reader.camera_params = ",".join(str(v) for v in export.intrinsics())
+    i = export.intrinsics()
+    reader.camera_params = ",".join(str(v) for v in (i.fx, i.fy, i.cx, i.cy))
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = 1024
     pycolmap.extract_features(

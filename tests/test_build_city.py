@@ -483,3 +483,31 @@ def test_seeds_and_cameras_stand_on_the_same_ground(tmp_path):
     probe = GroundProbe(city, load_city_meshes(city))
     assert np.isclose(seed[2], 8.0, atol=0.05), seed
     assert np.isclose(probe.heights(seed[None, :2])[0], seed[2], atol=1e-6)
+
+
+def test_the_sfm_stage_is_keyed_by_the_frames_content(tmp_path):
+    """New pixels under the old file names give the SfM stage a new key (it maps again); the same
+    pixels give the same key (it is reused)."""
+    from PIL import Image
+
+    from farsight_data.fileio import content_key
+    from farsight_data.reconstruct.build_city import BuildCityConfig, BuildSources
+    from farsight_data.reconstruct.frames import list_image_folder
+    from farsight_data.reconstruct.routes.footage import FootageRoute
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+
+    def key(seed_file):
+        route = FootageRoute(BuildSources(seeds=seed_file, images=folder), BuildCityConfig())
+        route._frames_dir = tmp_path / "out" / "frames"
+        return content_key(route._sfm_identity(list_image_folder(folder, route._frames_dir)))
+
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(folder / f"{i}.jpg")
+    seeds = tmp_path / "s.toml"
+    first = key(seeds)
+    assert key(seeds) == first
+    Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(folder / "1.jpg")
+    assert key(seeds) != first

@@ -372,7 +372,8 @@ def test_source_frames_on_a_mesh_only_city(tiny_city, tmp_path):
 
 
 def test_frames_too_close_for_stereo_have_no_partner():
-    from farsight_data.reconstruct.stereo import StereoConfig, ViewGeometry, choose_neighbours
+    from farsight_data.reconstruct.stereo import StereoConfig, choose_neighbours
+    from farsight_data.render.camera import PosedCamera
 
     rng = np.random.default_rng(0)
     points = np.column_stack(
@@ -382,7 +383,9 @@ def test_frames_too_close_for_stereo_have_no_partner():
 
     def views(step_m):
         return {
-            f"v{i}": ViewGeometry(f"v{i}", K, np.eye(3), np.array([i * step_m, 0.0, 0.0]), 640, 480)
+            f"v{i}": PosedCamera.from_K(
+                K, np.column_stack([np.eye(3), [-i * step_m, 0.0, 0.0]]), 640, 480, f"v{i}"
+            )
             for i in range(4)
         }
 

@@ -75,7 +75,7 @@ def test_rotation_convention_nadir_and_heading():
 def test_full_vertical_field_of_view(tmp_path, filmed):
     _, _, poses, _ = filmed
     export = load_export(write_export(tmp_path / "e.json", poses, False, {}))
-    assert np.isclose(export.fy, 420.0) and export.intrinsics()[2:] == (320.0, 240.0)
+    assert np.isclose(export.fy, 420.0) and (export.intrinsics().cx, export.intrinsics().cy) == (320.0, 240.0)
 
 
 @pytest.mark.slow

@@ -10,8 +10,9 @@ import pytest
 from farsight_data.errors import FarsightError
 from farsight_data.geo.geodesy import GeoPoint, enu_to_geodetic, geodesic_distance_m, geodetic_to_enu
 from farsight_data.geo.gps import interpolate_gps, read_exif_gps, read_gps_csv
-from farsight_data.geo.locate import CameraView, locate_seed, triangulate
+from farsight_data.geo.locate import locate_seed, triangulate
 from farsight_data.geo.seeds import load_seeds
+from farsight_data.render.camera import PosedCamera
 from farsight_data.render.procedural import STYLES, seeds_toml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,8 +175,8 @@ def test_geodesy_round_trip_and_distances_a_few_km_apart():
 def _view(centre, yaw):
     f = np.array([np.cos(yaw), np.sin(yaw), 0.0])
     r = np.array([np.cross(f, [0, 0, 1.0]), [0, 0, -1.0], f])
-    return CameraView(
-        np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), np.column_stack([r, -r @ centre])
+    return PosedCamera.from_K(
+        np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), np.column_stack([r, -r @ centre]), 640, 480
     )
 
 

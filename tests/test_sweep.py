@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from farsight_data.city import load_city
-from farsight_data.reconstruct.stereo import ViewGeometry
-from farsight_data.render.camera import Intrinsics, look_pose
+from farsight_data.render.camera import Intrinsics, PosedCamera, look_pose
 
 SMALL = Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)
 
@@ -17,10 +16,7 @@ SMALL = Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)
 def _views(poses, intrinsics=SMALL):
     out = {}
     for k, p in enumerate(poses):
-        w2c = np.linalg.inv(p)
-        out[f"v{k:02d}"] = ViewGeometry(
-            f"v{k:02d}", intrinsics.K, w2c[:3, :3], p[:3, 3].copy(), intrinsics.width, intrinsics.height
-        )
+        out[f"v{k:02d}"] = PosedCamera.from_cam_to_world(intrinsics, p, f"v{k:02d}")
     return out
 
 

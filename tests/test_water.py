@@ -7,9 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from farsight_data.reconstruct.stereo import ViewGeometry
 from farsight_data.reconstruct.water import WaterPlane, water_surface
-from farsight_data.render.camera import Intrinsics, look_pose
+from farsight_data.render.camera import Intrinsics, PosedCamera, look_pose
 
 SMALL = Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)
 
@@ -17,8 +16,7 @@ SMALL = Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0)
 def _views(poses):
     out = []
     for k, p in enumerate(poses):
-        w2c = np.linalg.inv(p)
-        out.append(ViewGeometry(f"v{k}", SMALL.K, w2c[:3, :3], p[:3, 3].copy(), SMALL.width, SMALL.height))
+        out.append(PosedCamera.from_cam_to_world(SMALL, p, f"v{k}"))
     return out
 
 

@@ -8,30 +8,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import FarsightError
 from .seeds import SeedSpec
 
-
-@dataclass(frozen=True)
-class CameraView:
-    """A registered image: intrinsics and the model-frame world-to-camera transform (OpenCV)."""
-
-    K: np.ndarray
-    """(3, 3)"""
-    world_to_cam: np.ndarray
-    """(3, 4) [R | t]"""
-
-    @property
-    def centre(self) -> np.ndarray:
-        r, t = self.world_to_cam[:, :3], self.world_to_cam[:, 3]
-        return -r.T @ t
-
-    def project(self, point: np.ndarray) -> np.ndarray:
-        p = self.K @ (self.world_to_cam[:, :3] @ point + self.world_to_cam[:, 3])
-        return p[:2] / p[2]
+if TYPE_CHECKING:
+    from ..render.camera import PosedCamera
 
 
 @dataclass(frozen=True)
@@ -42,7 +27,7 @@ class LocatedSeed:
     reprojection_error_px: float | None = None
 
 
-def triangulate(views: list[CameraView], uvs: list[tuple[float, float]]) -> tuple[np.ndarray, float]:
+def triangulate(views: list[PosedCamera], uvs: list[tuple[float, float]]) -> tuple[np.ndarray, float]:
     """Linear (DLT) triangulation refined by Gauss-Newton; returns the point and RMS reprojection error."""
     rows = []
     for v, (u, w) in zip(views, uvs, strict=True):
@@ -73,7 +58,7 @@ def triangulate(views: list[CameraView], uvs: list[tuple[float, float]]) -> tupl
     return x, float(err)
 
 
-def locate_seed(seed: SeedSpec, views: Mapping[str, CameraView] | None) -> LocatedSeed | None:
+def locate_seed(seed: SeedSpec, views: Mapping[str, PosedCamera] | None) -> LocatedSeed | None:
     """The seed's model position, or None for a lat/lon-only seed (placed later from GPS)."""
     kind = seed.location
     if kind == "model":

@@ -23,6 +23,14 @@ NORMAL_DIR = "stereo/normal_maps"
 FUSION_CFG = "stereo/fusion.cfg"
 
 
+def registered_cameras(rec) -> dict:
+    """{image name: render.camera.PosedCamera} of every registered image of a pycolmap
+    Reconstruction, in its own frame: the one place COLMAP images become cameras."""
+    from ..render.camera import PosedCamera
+
+    return {im.name: PosedCamera.from_colmap(rec, im) for im in rec.images.values() if im.has_pose}
+
+
 def map_name(image_name: str, kind: str = "geometric") -> str:
     return f"{image_name}.{kind}.bin"
 

@@ -34,8 +34,9 @@ import numpy as np
 from ..config import to_dict
 from ..errors import FarsightError
 from ..fileio import atomic_path, content_key, read_json, write_json_atomic
+from ..render.camera import PosedCamera
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
-from .stereo import StereoConfig, ViewGeometry, choose_neighbours, depth_normals, view_depth
+from .stereo import StereoConfig, choose_neighbours, depth_normals, view_depth
 from .sweep import SweepConfig, choose_sources, sweep_depth
 
 log = logging.getLogger(__name__)
@@ -112,8 +113,8 @@ class TooLittleStereo(FarsightError):
 @dataclass(frozen=True)
 class ViewJob:
     workspace: str
-    view: ViewGeometry
-    neighbours: tuple[ViewGeometry, ...]
+    view: PosedCamera
+    neighbours: tuple[PosedCamera, ...]
     depth_range: tuple[float, float]
     config: StereoConfig | SweepConfig
     key: str
@@ -128,30 +129,21 @@ def load_workspace(workspace: Path):
     dense workspace (undistorted PINHOLE model in workspace/sparse)."""
     import pycolmap
 
+    from .colmap_io import registered_cameras
+
     rec = pycolmap.Reconstruction(str(Path(workspace) / "sparse"))
     ids = {pid: i for i, pid in enumerate(rec.points3D)}
     points = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
-    views, visible = {}, {}
+    views, visible = registered_cameras(rec), {}
     for image in rec.images.values():
         if not image.has_pose:
             continue
-        cam = rec.cameras[image.camera_id]
-        K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
-        pose = image.cam_from_world()
-        views[image.name] = ViewGeometry(
-            image.name,
-            K,
-            np.asarray(pose.rotation.matrix()),
-            np.asarray(image.projection_center()),
-            int(cam.width),
-            int(cam.height),
-        )
         seen = [ids[p.point3D_id] for p in image.points2D if p.has_point3D()]
         visible[image.name] = np.array(sorted(set(seen)), dtype=np.int64)
     return views, points, visible
 
 
-def _depth_range(view: ViewGeometry, points: np.ndarray, seen: np.ndarray) -> tuple[float, float]:
+def _depth_range(view: PosedCamera, points: np.ndarray, seen: np.ndarray) -> tuple[float, float]:
     z = (points[seen] - view.centre) @ view.axis
     z = z[z > 0]
     return float(np.percentile(z, 1)) * 0.5, float(np.percentile(z, 99)) * 2.0
@@ -317,7 +309,7 @@ def fuse(workspace: Path, config: DenseConfig, reproducible: bool = True) -> Pat
     return out
 
 
-def _reach(view: ViewGeometry, sources: list[ViewGeometry]) -> float:
+def _reach(view: PosedCamera, sources: list[PosedCamera]) -> float:
     """0.05 f b: the depth (model units) where one pixel of parallax over the widest baseline b is
     5% of the depth."""
     if not sources:

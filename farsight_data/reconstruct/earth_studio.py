@@ -39,6 +39,7 @@ from ..geo.geodesy import (
     enu_to_ecef,
     geodetic_to_ecef,
 )
+from ..render.camera import Intrinsics
 
 LOCAL_EXPORT_MAX_M = 1.0e6
 """positions all nearer the origin than this: a "local" export (the Earth's radius is 6.37e6 m)"""
@@ -83,9 +84,11 @@ class EarthStudioExport:
         fov = float(np.median(self.fov_vertical_deg))
         return (self.height / 2.0) / math.tan(math.radians(fov) / 2.0)
 
-    def intrinsics(self) -> tuple[float, float, float, float]:
-        """(fx, fy, cx, cy): square pixels, principal point at the centre."""
-        return self.fy, self.fy, self.width / 2.0, self.height / 2.0
+    def intrinsics(self) -> Intrinsics:
+        """The frames' pinhole intrinsics: square pixels, principal point at the centre."""
+        return Intrinsics(
+            int(self.width), int(self.height), self.fy, self.fy, self.width / 2.0, self.height / 2.0
+        )
 
     def enu_origin(self) -> GeoPoint:
         """The city's ENU origin: the local export's origin, else the first track point, else the

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import atomic_dir, write_json_atomic
+from ..render.camera import Intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -383,11 +384,11 @@ def run_sfm_fixed_poses(
     out_dir: Path,
     source: str,
     config: SfmConfig,
-    intrinsics: tuple[float, float, float, float],
+    intrinsics: Intrinsics,
     cam_to_world: dict[str, np.ndarray],
 ) -> SfmResult:
     """Features and matches as in run_sfm, then points triangulated with every camera held at its
-    known pose and pinhole intrinsics (fx, fy, cx, cy) (an Earth Studio export): the model is in
+    known pose and pinhole intrinsics (an Earth Studio export): the model is in
     the poses' own frame, metric, with no mapping and no scale to fix."""
     import pycolmap
 
@@ -397,7 +398,8 @@ def run_sfm_fixed_poses(
         db = tmp / "database.db"
         extraction, reader = _options(pycolmap, config)
         reader.camera_model = "PINHOLE"  # the database's model must be the reconstruction's
-        reader.camera_params = ",".join(repr(float(v)) for v in intrinsics)
+        i = intrinsics
+        reader.camera_params = ",".join(repr(float(v)) for v in (i.fx, i.fy, i.cx, i.cy))
         _features_and_matches(
             pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds
         )
@@ -526,19 +528,11 @@ def _map(
 
 
 def load_views(sparse_dir: Path):
-    """The registered images of a sparse model as {name: CameraView} (distortion ignored), plus the
-    reconstruction itself."""
+    """The registered images of a sparse model as {name: render.camera.PosedCamera} (distortion
+    ignored), plus the reconstruction itself."""
     import pycolmap
 
-    from ..geo.locate import CameraView
+    from .colmap_io import registered_cameras
 
     rec = pycolmap.Reconstruction(str(sparse_dir))
-    views = {}
-    for image in rec.images.values():
-        if not image.has_pose:
-            continue
-        pose = image.cam_from_world()
-        world_to_cam = np.column_stack([pose.rotation.matrix(), pose.translation])
-        K = rec.cameras[image.camera_id].calibration_matrix()
-        views[image.name] = CameraView(np.asarray(K), world_to_cam)
-    return views, rec
+    return registered_cameras(rec), rec

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..render.camera import PosedCamera
+
 
 @dataclass(frozen=True)
 class StereoConfig:
@@ -48,27 +50,8 @@ class StereoConfig:
     get no depth: matching is guesswork on a flat sky or a blank wall"""
 
 
-@dataclass(frozen=True)
-class ViewGeometry:
-    """A registered, undistorted (pinhole) view in the model frame."""
-
-    name: str
-    K: np.ndarray
-    """(3, 3) in continuous pixel coordinates (pixel centres at +0.5)"""
-    R: np.ndarray
-    """(3, 3) world-to-camera rotation (OpenCV axes)"""
-    centre: np.ndarray
-    """(3,) camera centre, model frame"""
-    width: int
-    height: int
-
-    @property
-    def axis(self) -> np.ndarray:
-        return self.R[2]
-
-
 def choose_neighbours(
-    views: dict[str, ViewGeometry],
+    views: dict[str, PosedCamera],
     points: np.ndarray,
     visible: dict[str, np.ndarray],
     config: StereoConfig,
@@ -120,7 +103,7 @@ def choose_neighbours(
     return out
 
 
-def _rectifying_rotation(a: ViewGeometry, b: ViewGeometry) -> np.ndarray:
+def _rectifying_rotation(a: PosedCamera, b: PosedCamera) -> np.ndarray:
     """World-to-rectified rotation: x along the baseline a -> b, z the mean optical axis made
     orthogonal to it."""
     x = b.centre - a.centre
@@ -139,8 +122,8 @@ def _warp_corners(H: np.ndarray, w: int, h: int) -> np.ndarray:
 
 
 def pair_depth(
-    ref: ViewGeometry,
-    nbr: ViewGeometry,
+    ref: PosedCamera,
+    nbr: PosedCamera,
     ref_image: np.ndarray,
     nbr_image: np.ndarray,
     depth_range: tuple[float, float],
@@ -226,9 +209,9 @@ def pair_depth(
 
 
 def view_depth(
-    ref: ViewGeometry,
+    ref: PosedCamera,
     ref_image: np.ndarray,
-    neighbours: list[tuple[ViewGeometry, np.ndarray]],
+    neighbours: list[tuple[PosedCamera, np.ndarray]],
     depth_range: tuple[float, float],
     config: StereoConfig,
 ) -> np.ndarray:

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .stereo import ViewGeometry, texture
+from ..render.camera import PosedCamera
+from .stereo import texture
 
 
 @dataclass(frozen=True)
@@ -113,19 +114,19 @@ WORKING_SIZE = 1024
 1024x576, 4K drone video at 1024x576; 640x480 frames at their own size"""
 
 
-def working_scale(view: ViewGeometry, max_size: int | None) -> float:
+def working_scale(view: PosedCamera, max_size: int | None) -> float:
     """The factor from a view's frame size to its working size (1 when it fits)."""
     return min(1.0, (max_size or WORKING_SIZE) / max(view.width, view.height))
 
 
-def working_size(view: ViewGeometry, max_size: int | None) -> tuple[int, int]:
+def working_size(view: PosedCamera, max_size: int | None) -> tuple[int, int]:
     """(width, height) of the view's working size and so of its depth map."""
     s = working_scale(view, max_size)
     return max(1, int(round(view.width * s))), max(1, int(round(view.height * s)))
 
 
 def choose_sources(
-    views: dict[str, ViewGeometry],
+    views: dict[str, PosedCamera],
     points: np.ndarray,
     visible: dict[str, np.ndarray],
     config: SweepConfig,
@@ -239,7 +240,7 @@ def _best_of(scores: list[np.ndarray], k: int) -> np.ndarray:
     return out / np.float32(k) if k > 1 else out
 
 
-def _relative(ref: ViewGeometry, src: ViewGeometry) -> tuple[np.ndarray, np.ndarray]:
+def _relative(ref: PosedCamera, src: PosedCamera) -> tuple[np.ndarray, np.ndarray]:
     """(R, t): x_src = R x_ref + t for camera-frame points."""
     R = src.R @ ref.R.T
     t = src.R @ (ref.centre - src.centre)
@@ -252,7 +253,7 @@ sparse points' to 1.3 x their 99.5th"""
 
 
 def _plane_families(
-    ref: ViewGeometry, points_cam: np.ndarray, up: np.ndarray | None, depth_range, config: SweepConfig
+    ref: PosedCamera, points_cam: np.ndarray, up: np.ndarray | None, depth_range, config: SweepConfig
 ) -> list[tuple[str, np.ndarray, float, float]]:
     """(name, unit normal n in the reference camera frame, sigma_lo, sigma_hi) of each plane family
     to sweep: planes n.X = 1 / sigma (X in the camera frame), so a pixel with ray r (z = 1) has
@@ -323,9 +324,9 @@ def _sigmas(
 
 
 def sweep_depth(
-    ref: ViewGeometry,
+    ref: PosedCamera,
     ref_image: np.ndarray,
-    sources: list[tuple[ViewGeometry, np.ndarray]],
+    sources: list[tuple[PosedCamera, np.ndarray]],
     depth_range: tuple[float, float],
     config: SweepConfig,
     points: np.ndarray | None = None,

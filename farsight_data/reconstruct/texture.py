@@ -28,9 +28,8 @@ from typing import Literal
 import numpy as np
 
 from ..errors import FarsightError
-from ..render.camera import pixel_rays
+from ..render.camera import PosedCamera, pixel_rays
 from .mesh import face_colours
-from .stereo import ViewGeometry
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +88,7 @@ def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return top * (1 - ay) + bottom * ay
 
 
-def _project(view: ViewGeometry, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _project(view: PosedCamera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) continuous pixel coordinates and (N,) depth of model-frame points in `view`."""
     p = (points - view.centre) @ view.R.T
     z = p[:, 2]
@@ -100,7 +99,7 @@ def _project(view: ViewGeometry, points: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def face_visibility(
     mesh,
-    views: list[ViewGeometry],
+    views: list[PosedCamera],
     images: list[np.ndarray],
     config: TextureConfig,
     depth_maps: list[np.ndarray | None] | None = None,
@@ -189,7 +188,7 @@ def choose_views(best_view, best_score, best_colour, consistency: float) -> np.n
 
 def texture_mesh(
     mesh,
-    views: dict[str, ViewGeometry],
+    views: dict[str, PosedCamera],
     image_dir: Path,
     config: TextureConfig,
     depth_dir: Path | None = None,

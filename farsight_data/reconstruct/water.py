@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .stereo import ViewGeometry
+from ..render.camera import PosedCamera
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class WaterReport:
     """faces of the reconstructed mesh dropped: in front of water, matched by no view"""
 
 
-def _sample_rays(view: ViewGeometry, step: int):
+def _sample_rays(view: PosedCamera, step: int):
     """Pixel centres every `step` pixels of `view`: (rows, cols) shape and (N, 3) model-frame
     directions with camera z = 1."""
     us = np.arange(step / 2.0, view.width, step)
@@ -81,7 +81,7 @@ def _sample_rays(view: ViewGeometry, step: int):
     return (len(vs), len(us)), rays_cam @ view.R, (u.ravel(), v.ravel())
 
 
-def _map_lookup(depth_map: np.ndarray | None, view: ViewGeometry, u: np.ndarray, v: np.ndarray):
+def _map_lookup(depth_map: np.ndarray | None, view: PosedCamera, u: np.ndarray, v: np.ndarray):
     """The depth map's values at image points (u, v) of `view` (0 where there is no map): COLMAP's
     grid, map[r, c] at the point (c, r) of K scaled to the map (colmap_io)."""
     if depth_map is None:
@@ -154,7 +154,7 @@ def unconfirmed_over_water(
     return over_water & ((confirmed < min_views) | (confirmed < min_share * seen))
 
 
-def water_samples(mesh, view: ViewGeometry, sample: _ViewWater):
+def water_samples(mesh, view: PosedCamera, sample: _ViewWater):
     """(mask of shape (rows, cols), (M, 3) water points, (M, 2) their pixels) of one view: its
     water rays that no face of `mesh` stops before the plane (a hit beyond or under it does not)."""
     water, t, dirs = sample.water.copy(), sample.t, sample.dirs
@@ -184,7 +184,7 @@ def _basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def water_surface(
     mesh,
-    views: list[ViewGeometry],
+    views: list[PosedCamera],
     images: list[np.ndarray],
     plane: WaterPlane,
     max_range: float,

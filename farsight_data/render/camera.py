@@ -32,6 +32,111 @@ class Intrinsics:
         return pixel_rays(self.K, self.width, self.height)
 
 
+@dataclass(frozen=True, eq=False)
+class PosedCamera:
+    """A posed pinhole camera, the one camera type of the project: intrinsics and a pose in some
+    frame (a reconstruction's model frame, or the world in metres), OpenCV axes. Checked when made:
+    a proper rotation, a finite centre, positive focal lengths and size. Made from a COLMAP image
+    (`from_colmap`), a cam_to_world pose (`from_cam_to_world`) or K and [R | t] (`from_K`)."""
+
+    intrinsics: Intrinsics
+    R: np.ndarray
+    """(3, 3) world-to-camera rotation"""
+    centre: np.ndarray
+    """(3,) the camera centre"""
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        from ..errors import FarsightError
+
+        R = np.asarray(self.R, dtype=np.float64)
+        centre = np.asarray(self.centre, dtype=np.float64).reshape(-1)
+        i = self.intrinsics
+        where = f"camera {self.name!r}" if self.name else "camera"
+        if R.shape != (3, 3) or centre.shape != (3,):
+            raise FarsightError(f"{where}: rotation must be 3x3 and centre 3 numbers")
+        if not (np.isfinite(R).all() and np.isfinite(centre).all()):
+            raise FarsightError(f"{where}: pose is not finite")
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) <= 0:
+            raise FarsightError(f"{where}: rotation is not a proper rotation")
+        if not (i.width > 0 and i.height > 0 and i.fx > 0 and i.fy > 0):
+            raise FarsightError(f"{where}: size and focal lengths must be positive, got {i}")
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "centre", centre)
+
+    @classmethod
+    def from_cam_to_world(cls, intrinsics: Intrinsics, cam_to_world: np.ndarray, name: str = ""):
+        pose = np.asarray(cam_to_world, dtype=np.float64)
+        return cls(intrinsics, pose[:3, :3].T, pose[:3, 3].copy(), name)
+
+    @classmethod
+    def from_K(cls, K: np.ndarray, world_to_cam: np.ndarray, width: int, height: int, name: str = ""):
+        """From a calibration matrix and a (3, 4) [R | t] world-to-camera transform."""
+        w2c = np.asarray(world_to_cam, dtype=np.float64)
+        return cls(intrinsics_from_K(K, width, height), w2c[:, :3], -w2c[:, :3].T @ w2c[:, 3], name)
+
+    @classmethod
+    def from_colmap(cls, rec, image):
+        """A registered pycolmap image of `rec` (its camera's pinhole part: distortion ignored),
+        in the reconstruction's frame. COLMAP puts pixel centres at +0.5, as we do."""
+        cam = rec.cameras[image.camera_id]
+        K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
+        return cls(
+            intrinsics_from_K(K, cam.width, cam.height),
+            np.asarray(image.cam_from_world().rotation.matrix()),
+            np.asarray(image.projection_center()),
+            image.name,
+        )
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.intrinsics.K
+
+    @property
+    def width(self) -> int:
+        return self.intrinsics.width
+
+    @property
+    def height(self) -> int:
+        return self.intrinsics.height
+
+    @property
+    def axis(self) -> np.ndarray:
+        """(3,) the optical axis (viewing direction)"""
+        return self.R[2]
+
+    @property
+    def world_to_cam(self) -> np.ndarray:
+        """(3, 4) [R | t]"""
+        return np.column_stack([self.R, -self.R @ self.centre])
+
+    @property
+    def cam_to_world(self) -> np.ndarray:
+        """(4, 4) OpenCV cam_to_world"""
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = self.R.T, self.centre
+        return pose
+
+    def project(self, point: np.ndarray) -> np.ndarray:
+        """(2,) continuous pixel coordinates of one point."""
+        p = self.K @ (self.R @ (np.asarray(point, dtype=np.float64) - self.centre))
+        return p[:2] / p[2]
+
+    def transformed(self, similarity: np.ndarray) -> PosedCamera:
+        """The same camera in the frame a 4x4 similarity (scale * rotation, translation) maps to."""
+        m = np.asarray(similarity, dtype=np.float64)
+        scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
+        return PosedCamera(
+            self.intrinsics, self.R @ (m[:3, :3] / scale).T, m[:3, :3] @ self.centre + m[:3, 3], self.name
+        )
+
+
+def intrinsics_from_K(K: np.ndarray, width: int, height: int) -> Intrinsics:
+    """Intrinsics of a calibration matrix (no skew) and an image size."""
+    K = np.asarray(K, dtype=np.float64)
+    return Intrinsics(int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+
+
 def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """(H, W, 3) camera-frame directions K^-1 (u + 0.5, v + 0.5, 1) of every pixel centre (z = 1)."""
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)

@@ -19,7 +19,7 @@ from ..city import City
 from ..dataset.shards import check_key_part
 from ..errors import FarsightError
 from ..fileio import sha256_file
-from .camera import Intrinsics
+from .camera import Intrinsics, intrinsics_from_K
 
 SOURCE_FRAMES = "frames"
 POSES = "poses"
@@ -52,10 +52,6 @@ def trajectory_set(name: str, poses: np.ndarray, identity: dict[str, Any]) -> Po
     )
 
 
-def intrinsics_from_K(K: np.ndarray, width: int, height: int) -> Intrinsics:
-    return Intrinsics(int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
-
-
 def source_frame_set(city: City) -> PoseSet:
     """Every registered camera of the city's undistorted reconstruction (sfm/undistorted), in world
     metres, with its own K; RGB from the undistorted frame."""
@@ -67,26 +63,18 @@ def source_frame_set(city: City) -> PoseSet:
             f"city {city.directory} has no reconstruction (no sfm/undistorted): --source-frames needs a "
             "city built from a video or images"
         )
-    rec = pycolmap.Reconstruction(str(workspace / "sparse"))
-    m2w = np.asarray(city.model_to_world, dtype=np.float64)
-    scale = float(np.cbrt(np.linalg.det(m2w[:3, :3])))
-    rotation = m2w[:3, :3] / scale
-    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    from ..reconstruct.colmap_io import registered_cameras
+
+    registered = registered_cameras(pycolmap.Reconstruction(str(workspace / "sparse")))
+    images = sorted(registered)
     if not images:
         raise FarsightError(f"city {city.directory}: the reconstruction has no registered frames")
     poses, cameras, photos = [], [], []
-    for image in images:
-        cam = rec.cameras[image.camera_id]
-        pose = image.cam_from_world()
-        R = np.asarray(pose.rotation.matrix())
-        centre = np.asarray(image.projection_center())
-        c2w = np.eye(4)
-        c2w[:3, :3] = rotation @ R.T
-        c2w[:3, 3] = m2w[:3, :3] @ centre + m2w[:3, 3]
-        poses.append(c2w)
-        # COLMAP's camera model puts pixel centres at +0.5, as we do
-        cameras.append(intrinsics_from_K(np.asarray(cam.calibration_matrix()), cam.width, cam.height))
-        photo = workspace / "images" / image.name
+    for name in images:
+        camera = registered[name].transformed(city.model_to_world)  # model frame -> world metres
+        poses.append(camera.cam_to_world)
+        cameras.append(camera.intrinsics)
+        photo = workspace / "images" / name
         if not photo.exists():
             raise FarsightError(f"{photo}: undistorted frame missing from the city's reconstruction")
         photos.append(str(photo))

@@ -61,7 +61,7 @@ class PosedFrames:
 
     frame_set: FrameSet
     views: dict
-    """{image name: geo.locate.CameraView} of the registered frames"""
+    """{image name: render.camera.PosedCamera} of the registered frames"""
     rec: Any
     """the pycolmap.Reconstruction"""
     sfm_dir: Path
