@@ -343,7 +343,7 @@ def sweep_depth(
     if not sources:
         return np.zeros((H, W), np.float32), np.zeros((H, W), np.float32)
     best_of = min(config.best_of, len(sources))
-    near, far = depth_range
+    far = depth_range[1]
     cw, ch = max(8, int(round(W * config.coarse_scale))), max(8, int(round(H * config.coarse_scale)))
     rel = [_relative(ref, v) for v, _ in sources]
     agg = (config.aggregate, config.aggregate)
@@ -373,10 +373,45 @@ def sweep_depth(
     # 1. coarse sweeps, one per plane family; per pixel the best plane of the best family
     Kr, Ks, imgs, ref_grid = level(cw, ch)
     zncc = _Zncc(ref_grid, config.window)
+    points_cam = np.zeros((0, 3)) if points is None else (points - ref.centre) @ ref.R.T
+    best, rho0, drho0, nearest = _coarse_sweep(
+        ref, (Kr, Ks, imgs), (cw, ch), rel, lambda w: score(w, zncc), points_cam, up, depth_range, config
+    )
+    # 2. refinement up the pyramid (each level twice the last, the working size last): per-pixel
+    # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
+    ok0 = drho0 > 0
+    best_score = best  # the coarse score, where the coarse level is the working size itself
+    size = (cw, ch)
+    while size != (W, H):
+        size = (W, H) if size[0] * 2 >= W else (size[0] * 2, int(round(size[1] * 2)))
+        ok0 = cv2.resize(ok0.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+        rho0 = cv2.resize(rho0, size, interpolation=cv2.INTER_NEAREST)
+        drho0 = cv2.resize(drho0, size, interpolation=cv2.INTER_NEAREST)
+        rho0, best_score, drho0 = _refine(level(*size), rel, rho0, drho0, score, config)
+    image = (
+        ref_image
+        if (W, H) == (ref.width, ref.height)
+        else cv2.resize(ref_image, (W, H), interpolation=cv2.INTER_AREA)
+    )
+    keep = ok0 & (best_score >= config.min_score) & (rho0 > 0) & (texture(image) >= config.min_texture)
+    with np.errstate(divide="ignore"):
+        depth = np.where(keep, 1.0 / rho0, 0.0).astype(np.float32)
+    depth[(depth < nearest) | (depth > far)] = 0.0
+    return depth, best_score.astype(np.float32)
+
+
+def _coarse_sweep(ref, level, size, rel, score, points_cam, up, depth_range, config: SweepConfig):
+    """(best score, inverse depth, its step, the nearest depth swept) per pixel of the coarse
+    level: every plane family swept (fronto, and the ground and sides where they reach nearer),
+    each pixel taking the best plane of the best family, strictly inside that family's range."""
+    import cv2
+
+    Kr, Ks, imgs = level
+    near, far = depth_range
+    cw, ch = size
     Kr_inv = np.linalg.inv(Kr)
     u, v = np.meshgrid(np.arange(cw, dtype=np.float64), np.arange(ch, dtype=np.float64))
     rays = np.stack([u, v, np.ones_like(u)], -1) @ Kr_inv.T
-    points_cam = np.zeros((0, 3)) if points is None else (points - ref.centre) @ ref.R.T
     best = np.full((ch, cw), -np.inf, np.float32)
     rho0 = np.zeros((ch, cw), np.float32)
     drho0 = np.zeros((ch, cw), np.float32)
@@ -404,7 +439,7 @@ def sweep_depth(
                 )
                 for (R, t), Ks_, img in zip(rel, Ks, imgs, strict=True)
             ]
-            s = score(warped, zncc)
+            s = score(warped)
             better = s > fam_best
             fam_best[better] = s[better]
             fam_k[better] = k
@@ -417,27 +452,7 @@ def sweep_depth(
         best[take] = fam_best[take]
         rho0[take] = fam_rho[take]
         drho0[take] = (abs(sigmas[1] - sigmas[0]) * np.abs(nr))[take]
-    # 2. refinement up the pyramid (each level twice the last, the working size last): per-pixel
-    # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
-    ok0 = drho0 > 0
-    best_score = best  # the coarse score, where the coarse level is the working size itself
-    size = (cw, ch)
-    while size != (W, H):
-        size = (W, H) if size[0] * 2 >= W else (size[0] * 2, int(round(size[1] * 2)))
-        ok0 = cv2.resize(ok0.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-        rho0 = cv2.resize(rho0, size, interpolation=cv2.INTER_NEAREST)
-        drho0 = cv2.resize(drho0, size, interpolation=cv2.INTER_NEAREST)
-        rho0, best_score, drho0 = _refine(level(*size), rel, rho0, drho0, score, config)
-    image = (
-        ref_image
-        if (W, H) == (ref.width, ref.height)
-        else cv2.resize(ref_image, (W, H), interpolation=cv2.INTER_AREA)
-    )
-    keep = ok0 & (best_score >= config.min_score) & (rho0 > 0) & (texture(image) >= config.min_texture)
-    with np.errstate(divide="ignore"):
-        depth = np.where(keep, 1.0 / rho0, 0.0).astype(np.float32)
-    depth[(depth < nearest) | (depth > far)] = 0.0
-    return depth, best_score.astype(np.float32)
+    return best, rho0, drho0, nearest
 
 
 FAMILY_REACH = 0.5

@@ -222,24 +222,7 @@ def texture_mesh(
         best_colour = best_colour / gains[np.maximum(best_view, 0)]
     chosen = choose_views(best_view, best_score, best_colour, config.consistency)
     F, s = len(mesh.faces), config.texels_per_face
-    # a power-of-two square of cells in Morton order; the first half of the indices fills its top
-    # half, so a face count under half the square needs only half the rows
-    side_cells = 1 << int(np.ceil(np.log2(max(1.0, np.sqrt(F)))))
-    rows_cells = side_cells // 2 if F <= side_cells * side_cells // 2 else side_cells
-    if side_cells * s > config.max_atlas_px:
-        raise FarsightError(
-            f"{F} faces need a {side_cells * s} px atlas, over max_atlas_px {config.max_atlas_px}; "
-            "lower texels_per_face"
-        )
-    bits = int(np.log2(side_cells))
-    # spatially coherent order: faces by 3D Morton code of their centres, cells by 2D Morton index
-    c = mesh.triangles_center
-    q = ((c - c.min(0)) / max(float(np.ptp(c, axis=0).max()), 1e-9) * ((1 << 20) - 1)).astype(np.int64)
-    order = np.argsort(_morton(q, 20), kind="stable")
-    rank = np.empty(F, np.uint64)
-    rank[order] = np.arange(F, dtype=np.uint64)
-    cell_x, cell_y = _demorton2(rank, bits)  # faces keep their order (labels index them)
-    W, H = side_cells * s, rows_cells * s
+    cell_x, cell_y, W, H = _atlas_cells(mesh, config)
     atlas = np.zeros((H, W, 3), np.uint8)
     # texel grid of a cell: parameters (a, b) of the face plane, V0 + a (V1 - V0) + b (V2 - V0)
     ta, tb = np.meshgrid(np.arange(s), np.arange(s), indexing="xy")
@@ -293,6 +276,32 @@ def texture_mesh(
         "views": len(names),
         "exposure_spread": spread,
     }
+
+
+def _atlas_cells(mesh, config: TextureConfig):
+    """(cell x, cell y per face, atlas width, height in texels): one square cell of
+    texels_per_face per face, faces in 3D Morton order of their centres laid out in 2D Morton order
+    of the cells (neighbours in space stay neighbours in the atlas)."""
+    F, s = len(mesh.faces), config.texels_per_face
+    # a power-of-two square of cells in Morton order; the first half of the indices fills its top
+    # half, so a face count under half the square needs only half the rows
+    side_cells = 1 << int(np.ceil(np.log2(max(1.0, np.sqrt(F)))))
+    rows_cells = side_cells // 2 if F <= side_cells * side_cells // 2 else side_cells
+    if side_cells * s > config.max_atlas_px:
+        raise FarsightError(
+            f"{F} faces need a {side_cells * s} px atlas, over max_atlas_px {config.max_atlas_px}; "
+            "lower texels_per_face"
+        )
+    bits = int(np.log2(side_cells))
+    # spatially coherent order: faces by 3D Morton code of their centres, cells by 2D Morton index
+    c = mesh.triangles_center
+    q = ((c - c.min(0)) / max(float(np.ptp(c, axis=0).max()), 1e-9) * ((1 << 20) - 1)).astype(np.int64)
+    order = np.argsort(_morton(q, 20), kind="stable")
+    rank = np.empty(F, np.uint64)
+    rank[order] = np.arange(F, dtype=np.uint64)
+    cell_x, cell_y = _demorton2(rank, bits)  # faces keep their order (labels index them)
+    W, H = side_cells * s, rows_cells * s
+    return cell_x, cell_y, W, H
 
 
 def view_gains(best_view: np.ndarray, best_colour: np.ndarray, n_views: int, iterations: int = 10):

@@ -262,99 +262,9 @@ def plan_tileset(
 ) -> TilesetPlan:
     """Walk the tileset from `path`: the contents to load, in tree order."""
     path = Path(path)
-    frame = _Frame(config.crs)
-    plan = TilesetPlan()
-    views = np.asarray(viewpoints_enu, dtype=np.float64).reshape(-1, 3)
-    docs: dict[Path, dict] = {}
-
-    def needs_refinement(error: float, sphere) -> bool:
-        if config.max_error_m is not None:
-            return error > config.max_error_m
-        c = ecef_to_enu(sphere[0][None], origin)[0]
-        distance = max(float(np.min(np.linalg.norm(views[:, :2] - c[:2], axis=1))) - sphere[1], 1e-3)
-        return error > distance / config.fy_px  # the error would span more than one pixel
-
-    def visible(sphere) -> bool:
-        """within the vertical cylinder of radius_m around the centre (heights do not cull)"""
-        c = ecef_to_enu(sphere[0][None], origin)[0]
-        return float(np.hypot(c[0], c[1])) - sphere[1] <= config.radius_m
-
-    def walk_tileset(
-        ts_path: Path, parent: np.ndarray, refine: str, chain: tuple[Path, ...], where: str, depth: int = 0
-    ):
-        real = ts_path.resolve()
-        if real in chain:
-            raise FarsightError(
-                f"{ts_path}: external tilesets form a cycle ({' -> '.join(p.name for p in chain)})"
-            )
-        if real not in docs:  # a file named many times over is read once
-            docs[real] = _read_tileset(ts_path, where)
-        doc = docs[real]
-        plan.tilesets += 1
-        asset = doc.get("asset") or {}
-        if asset.get("copyright"):
-            plan.copyright.append(str(asset["copyright"]))
-        up = text(str(asset.get("gltfUpAxis", "Y")), f"{ts_path}: asset.gltfUpAxis", 8).upper()
-        if len(chain) == 0:
-            _check_surface(doc["root"], frame, ts_path)
-        return walk(doc["root"], ts_path.parent, parent, refine, up, (*chain, real), "root", ts_path, depth)
-
-    def walk(tile, base, parent, refine, up, chain, tid, ts_path, depth=0):
-        """(content refs of this subtree, whether every file it needs exists)"""
-        if depth > MAX_TILESET_DEPTH:
-            raise FarsightError(
-                f"{ts_path}: tile tree deeper than {MAX_TILESET_DEPTH} (external tilesets included)"
-            )
-        where = f"{ts_path}: tile {tid}"
-        plan.tiles_visited += 1
-        if plan.tiles_visited > config.max_tiles:
-            raise FarsightError(
-                f"{path}: more than {config.max_tiles:,} tiles to visit (external tilesets that name "
-                "the same files many times over?); give a smaller --radius-m or a coarser --max-error-m"
-            )
-        transform = parent @ (_matrix(tile["transform"], where) if "transform" in tile else np.eye(4))
-        if "implicitTiling" in tile or "3DTILES_implicit_tiling" in (tile.get("extensions") or {}):
-            raise FarsightError(f"{where}: {REFUSED_EXTENSIONS['3DTILES_implicit_tiling']}")
-        sphere = _sphere_ecef(tile.get("boundingVolume") or {}, transform, frame, where)
-        if not visible(sphere):
-            return [], True
-        refine = str(tile.get("refine", refine)).upper()
-        if refine not in ("ADD", "REPLACE"):
-            raise FarsightError(f"{where}: refine must be ADD or REPLACE, got {refine!r}")
-        own, complete = [], True
-        for k, content in enumerate(_contents(tile)):
-            uri = _uri(content, where)
-            target = resolve_inside(base, uri.split("?")[0], f"{where}: content uri")
-            if target.suffix.lower() == ".json":
-                sub, ok = walk_tileset(target, transform, refine, chain, where, depth + 1)
-                own += sub
-                complete &= ok
-            elif not target.is_file():
-                complete = False
-                plan.warnings.append(f"{where}: content {uri} is missing")
-            elif target.suffix.lower() == ".pnts":
-                plan.skipped_point_clouds += 1
-            else:
-                own.append(ContentRef(target, transform, up, f"{tid}" + (f"#{k}" if k else "")))
-        children = [
-            c for c in array(tile.get("children") or [], f"{where}: children", 100_000) if isinstance(c, dict)
-        ]
-        error = number(tile.get("geometricError", 0.0), f"{where}: geometricError", 0.0, 1e12)
-        if not children or not needs_refinement(error, sphere):
-            return own, complete
-        below, below_complete = [], True
-        for i, child in enumerate(children):
-            sub, ok = walk(child, base, transform, refine, up, chain, f"{tid}/{i}", ts_path, depth + 1)
-            below += sub
-            below_complete &= ok
-        if refine == "ADD":
-            return own + below, complete and below_complete
-        if below_complete or not own:  # REPLACE: all children, or none
-            return below, below_complete
-        plan.warnings.append(f"{where}: a finer level is missing; kept this level (REPLACE all or none)")
-        return own, complete
-
-    contents, complete = walk_tileset(path, np.eye(4), "REPLACE", (), "--tiles")
+    walk = _Walk(path, config, origin, viewpoints_enu)
+    plan = walk.plan
+    contents, complete = walk.tileset(path, np.eye(4), "REPLACE", (), "--tiles")
     if not complete:  # a missing file that no coarser REPLACE level stands in for (walk absorbs those)
         missing = [w for w in plan.warnings if w.endswith("is missing")]
         raise FarsightError(missing[0] if missing else f"{path}: content files are missing")
@@ -365,6 +275,113 @@ def plan_tileset(
             f"{origin.lat:.6f},{origin.lon:.6f} (the centre is outside the tileset?)"
         )
     return plan
+
+
+class _Walk:
+    """One walk of a tileset tree: the plan it fills, each file read once."""
+
+    def __init__(self, path: Path, config: TilesConfig, origin: GeoPoint, viewpoints_enu: np.ndarray):
+        self.path, self.config, self.origin = path, config, origin
+        self.frame = _Frame(config.crs)
+        self.plan = TilesetPlan()
+        self.views = np.asarray(viewpoints_enu, dtype=np.float64).reshape(-1, 3)
+        self.docs: dict[Path, dict] = {}
+
+    def needs_refinement(self, error: float, sphere) -> bool:
+        if self.config.max_error_m is not None:
+            return error > self.config.max_error_m
+        c = ecef_to_enu(sphere[0][None], self.origin)[0]
+        distance = max(float(np.min(np.linalg.norm(self.views[:, :2] - c[:2], axis=1))) - sphere[1], 1e-3)
+        return error > distance / self.config.fy_px  # the error would span more than one pixel
+
+    def visible(self, sphere) -> bool:
+        """within the vertical cylinder of radius_m around the centre (heights do not cull)"""
+        c = ecef_to_enu(sphere[0][None], self.origin)[0]
+        return float(np.hypot(c[0], c[1])) - sphere[1] <= self.config.radius_m
+
+    def tileset(
+        self,
+        ts_path: Path,
+        parent: np.ndarray,
+        refine: str,
+        chain: tuple[Path, ...],
+        where: str,
+        depth: int = 0,
+    ):
+        real = ts_path.resolve()
+        if real in chain:
+            raise FarsightError(
+                f"{ts_path}: external tilesets form a cycle ({' -> '.join(p.name for p in chain)})"
+            )
+        if real not in self.docs:  # a file named many times over is read once
+            self.docs[real] = _read_tileset(ts_path, where)
+        doc = self.docs[real]
+        self.plan.tilesets += 1
+        asset = doc.get("asset") or {}
+        if asset.get("copyright"):
+            self.plan.copyright.append(str(asset["copyright"]))
+        up = text(str(asset.get("gltfUpAxis", "Y")), f"{ts_path}: asset.gltfUpAxis", 8).upper()
+        if len(chain) == 0:
+            _check_surface(doc["root"], self.frame, ts_path)
+        return self.tile(
+            doc["root"], ts_path.parent, parent, refine, up, (*chain, real), "root", ts_path, depth
+        )
+
+    def tile(self, tile, base, parent, refine, up, chain, tid, ts_path, depth=0):
+        """(content refs of this subtree, whether every file it needs exists)"""
+        if depth > MAX_TILESET_DEPTH:
+            raise FarsightError(
+                f"{ts_path}: tile tree deeper than {MAX_TILESET_DEPTH} (external tilesets included)"
+            )
+        where = f"{ts_path}: tile {tid}"
+        self.plan.tiles_visited += 1
+        if self.plan.tiles_visited > self.config.max_tiles:
+            raise FarsightError(
+                f"{self.path}: more than {self.config.max_tiles:,} tiles to visit (external tilesets "
+                "that name the same files many times over?); give a smaller --radius-m or a coarser "
+                "--max-error-m"
+            )
+        transform = parent @ (_matrix(tile["transform"], where) if "transform" in tile else np.eye(4))
+        if "implicitTiling" in tile or "3DTILES_implicit_tiling" in (tile.get("extensions") or {}):
+            raise FarsightError(f"{where}: {REFUSED_EXTENSIONS['3DTILES_implicit_tiling']}")
+        sphere = _sphere_ecef(tile.get("boundingVolume") or {}, transform, self.frame, where)
+        if not self.visible(sphere):
+            return [], True
+        refine = str(tile.get("refine", refine)).upper()
+        if refine not in ("ADD", "REPLACE"):
+            raise FarsightError(f"{where}: refine must be ADD or REPLACE, got {refine!r}")
+        own, complete = [], True
+        for k, content in enumerate(_contents(tile)):
+            uri = _uri(content, where)
+            target = resolve_inside(base, uri.split("?")[0], f"{where}: content uri")
+            if target.suffix.lower() == ".json":
+                sub, ok = self.tileset(target, transform, refine, chain, where, depth + 1)
+                own += sub
+                complete &= ok
+            elif not target.is_file():
+                complete = False
+                self.plan.warnings.append(f"{where}: content {uri} is missing")
+            elif target.suffix.lower() == ".pnts":
+                self.plan.skipped_point_clouds += 1
+            else:
+                own.append(ContentRef(target, transform, up, f"{tid}" + (f"#{k}" if k else "")))
+        children = [
+            c for c in array(tile.get("children") or [], f"{where}: children", 100_000) if isinstance(c, dict)
+        ]
+        error = number(tile.get("geometricError", 0.0), f"{where}: geometricError", 0.0, 1e12)
+        if not children or not self.needs_refinement(error, sphere):
+            return own, complete
+        below, below_complete = [], True
+        for i, child in enumerate(children):
+            sub, ok = self.tile(child, base, transform, refine, up, chain, f"{tid}/{i}", ts_path, depth + 1)
+            below += sub
+            below_complete &= ok
+        if refine == "ADD":
+            return own + below, complete and below_complete
+        if below_complete or not own:  # REPLACE: all children, or none
+            return below, below_complete
+        self.plan.warnings.append(f"{where}: a finer level is missing; kept this level (REPLACE all or none)")
+        return own, complete
 
 
 def _check_surface(root: dict, frame: _Frame, path: Path) -> None:

@@ -164,17 +164,7 @@ def write_tileset(city_dir: Path, out: Path, undo: str | None = None) -> Path:
     def transform_json(m):
         return list(m.T.ravel()) if undo != "column-major" else list(m.ravel())
 
-    quadrant = []
-    for part in parts:
-        c = part.triangles_center
-        for q in range(4):
-            keep = np.flatnonzero(((c[:, 0] >= 0) == bool(q & 1)) & ((c[:, 1] >= 0) == bool(q & 2)))
-            if len(quadrant) <= q:
-                quadrant.append([])
-            if len(keep):
-                sub = part.submesh([keep], append=True)
-                sub.metadata["name"] = part.metadata.get("name", "")  # the class is in the name
-                quadrant[q].append(sub)
+    quadrant = _quadrants(parts)
     node = np.eye(4)
     node[:3, 3] = [12.0, -7.0, 3.0]
     children = []
@@ -235,6 +225,21 @@ def write_tileset(city_dir: Path, out: Path, undo: str | None = None) -> Path:
     }
     (out / "tileset.json").write_text(json.dumps(doc))
     return out / "tileset.json"
+
+
+def _quadrants(parts) -> list[list]:
+    """The city's meshes split into the four quadrants around the origin (by face centre), each
+    piece named as its part (the class is in the name)."""
+    quadrant: list[list] = [[] for _ in range(4)]
+    for part in parts:
+        c = part.triangles_center
+        for q in range(4):
+            keep = np.flatnonzero(((c[:, 0] >= 0) == bool(q & 1)) & ((c[:, 1] >= 0) == bool(q & 2)))
+            if len(keep):
+                sub = part.submesh([keep], append=True)
+                sub.metadata["name"] = part.metadata.get("name", "")
+                quadrant[q].append(sub)
+    return quadrant
 
 
 def _unscaled(m: np.ndarray) -> np.ndarray:
