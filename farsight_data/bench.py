@@ -49,7 +49,8 @@ def _city(name: str, work: Path) -> Path:
 def _case_pipeline(name: str, work: Path) -> dict:
     """render-trajectory end to end (load, upload, ground probe, render, encode, write, hash).
     name: CASE or CASE:WORKERS (default 1: this process)."""
-    from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
+    from .executors import Execution
+    from .render.render_trajectory import RenderTrajectoryConfig, render_trajectories
 
     case, _, workers = name.partition(":")
     city_dir = _city(case, work)
@@ -78,9 +79,10 @@ def _case_pipeline(name: str, work: Path) -> dict:
 def _case_look(name: str, work: Path) -> dict:
     """render-trajectory end to end of one style's 2.4 km city (built on first use), name STYLE:
     camera heights 1.5-150 m per trajectory and a sun, sky and haze at 1/km per trajectory."""
+    from .executors import Execution
     from .render.look import LookConfig
     from .render.procedural import ProceduralCityConfig, generate_city
-    from .render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
+    from .render.render_trajectory import RenderTrajectoryConfig, render_trajectories
     from .render.trajectory import JitterConfig
 
     style = name
@@ -489,7 +491,7 @@ def _case_dense(name: str, work: Path) -> dict:
     import numpy as np
 
     from .city import load_city
-    from .reconstruct.build_city import BuildCityConfig, BuildExecution, BuildSources, build_city
+    from .reconstruct.build_city import BuildCityConfig, BuildSources, Execution, build_city
     from .reconstruct.frames import FramesConfig, encode_video
     from .reconstruct.quality import depth_agreement, source_frame_psnr
     from .reconstruct.sfm import SfmConfig
@@ -510,7 +512,7 @@ def _case_dense(name: str, work: Path) -> dict:
     config = BuildCityConfig(frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), up=up)
     t0 = time.perf_counter()
     summary = build_city(
-        root / "city", BuildSources(seeds, video=video), config, execution=BuildExecution(workers=1)
+        root / "city", BuildSources(seeds, video=video), config, execution=Execution(workers=1)
     )
     seconds = time.perf_counter() - t0
     city = load_city(root / "city")
@@ -663,7 +665,7 @@ def _tileset(name: str, work: Path) -> Path:
 def _case_tiles(name: str, work: Path) -> dict:
     """build-city --tiles on the round-trip tileset: walk, decode (b3dm, glb, Draco), place in ENU,
     label, write the city."""
-    from .executors import BuildExecution
+    from .executors import Execution
     from .reconstruct.build_city import BuildCityConfig, BuildSources, build_city
     from .reconstruct.tiles import TilesConfig
 
@@ -675,7 +677,7 @@ def _case_tiles(name: str, work: Path) -> dict:
         BuildSources(tiles=tileset),
         BuildCityConfig(tiles=config),
         overwrite=True,
-        execution=BuildExecution(progress=False),
+        execution=Execution(progress=False),
     )
     seconds = time.perf_counter() - t0
     tiles = summary.city.provenance["tileset"]["contents"]

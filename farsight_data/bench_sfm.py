@@ -96,7 +96,7 @@ def case_map(name: str, work: Path) -> dict:
 
     import pycolmap
 
-    from .executors import BuildExecution
+    from .executors import Execution
     from .reconstruct import sfm_chunks
     from .reconstruct.sfm import best_model, load_views, run_sfm
 
@@ -117,7 +117,7 @@ def case_map(name: str, work: Path) -> dict:
         key = sfm_chunks.database_key(images, names, config)
         (chunks / sfm_chunks.DATABASE_MANIFEST).write_text(json.dumps({"key": key}))
         t0 = time.perf_counter()
-        result = run_sfm(images, names, out, "images", config, SIZE, BuildExecution(workers=workers))
+        result = run_sfm(images, names, out, "images", config, SIZE, Execution(workers=workers))
         report["seconds"] = time.perf_counter() - t0
         report["phases"] = result.seconds
         report["merge"] = result.chunks

@@ -93,14 +93,14 @@ _CONFIG_MODULES = {
     "ProceduralCityConfig": "render.procedural",
     "RenderConfig": "render.renderer",
     "RenderTrajectoryConfig": "render.render_trajectory",
-    "Execution": "render.render_trajectory",
+    "Partition": "render.render_trajectory",
     "JitterConfig": "render.trajectory",
     "LookConfig": "render.look",
     "VerifyDepthConfig": "render.verify_depth",
     "FramesConfig": "reconstruct.frames",
     "SfmConfig": "reconstruct.sfm",
     "BuildCityConfig": "reconstruct.build_city",
-    "BuildExecution": "executors",
+    "Execution": "executors",
     "DenseConfig": "reconstruct.dense",
     "TextureConfig": "reconstruct.texture",
     "TrainConfig": "learn.train",
@@ -392,7 +392,7 @@ def procedural_city(
     type=int,
     help="Most frames this run plans over all its trajectories: a guard before any pose is made "
     "(a city.json can ask for any number); raise it for a longer render.",
-    **_default(_RUN + "max_frames"),
+    **_default("Partition.max_frames"),
 )
 @click.option("--overwrite", is_flag=True, help="Discard an existing dataset at --out.")
 @_user_errors
@@ -437,9 +437,10 @@ def render_trajectory(
     --part/--parts), the result is byte-identical to an uninterrupted serial run.
     """
     from .city import load_city
+    from .executors import Execution
     from .render.look import LookConfig
     from .render.render_trajectory import (
-        Execution,
+        Partition,
         PoseSource,
         RenderTrajectoryConfig,
         render_trajectories,
@@ -469,9 +470,16 @@ def render_trajectory(
     )
     part = _renamed(part, old_part, "--shard-index", "--part", 0)
     parts = _renamed(parts, old_parts, "--num-shards", "--parts", 1)
-    execution = Execution(backend, workers, ray_address, part, parts, max_frames)
+    execution = Execution(backend, workers, ray_address)
     summary = render_trajectories(
-        city_dir, out_dir, specs, config, overwrite=overwrite, execution=execution, source=source
+        city_dir,
+        out_dir,
+        specs,
+        config,
+        overwrite=overwrite,
+        execution=execution,
+        source=source,
+        partition=Partition(part, parts, max_frames),
     )
     _echo(summary)
 
@@ -654,7 +662,7 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option(
     "--backend",
-    **_choice("BuildExecution.backend"),
+    **_choice("Execution.backend"),
     help="Run SfM chunks and per-view depth maps here or as Ray tasks (the city folder on a shared path).",
 )
 @click.option("--ray-address", help="Ray cluster for --backend ray (default: $RAY_ADDRESS or local).")
@@ -706,8 +714,9 @@ def build_city(
 ) -> None:
     """Build a metric city directory: from a video or image folder and seeds (or an Earth Studio
     camera export), from a mesh and seeds, or from a 3D Tiles tileset."""
+    from .executors import Execution
     from .geo.align import AlignConfig
-    from .reconstruct.build_city import BuildCityConfig, BuildExecution, BuildSources
+    from .reconstruct.build_city import BuildCityConfig, BuildSources
     from .reconstruct.build_city import build_city as run
     from .reconstruct.dense import DenseConfig
     from .reconstruct.frames import FramesConfig
@@ -756,7 +765,7 @@ def build_city(
         water_level_m=water_level_m,
         tiles=tiles_config,
     )
-    execution = BuildExecution(backend=backend, workers=workers, ray_address=ray_address)
+    execution = Execution(backend=backend, workers=workers, ray_address=ray_address)
     _echo(run(out_dir, sources, config, overwrite=not resume, execution=execution))
 
 

@@ -1,8 +1,9 @@
 """Where independent jobs run: this process, spawned worker processes, or Ray tasks.
 
-One mechanism for the stages whose work splits into independent pieces (render-trajectory's shards,
-build-city's per-view depth maps). Results come back as jobs finish, in any order; the caller
-writes and records them, so outputs never depend on the executor.
+One mechanism, and one setting (`Execution`), for the stages whose work splits into independent
+pieces (render-trajectory's shards, build-city's SfM chunks and per-view depth maps). Results come
+back as jobs finish, in any order; the caller writes and records them, so outputs never depend on
+the executor.
 """
 
 from __future__ import annotations
@@ -19,15 +20,24 @@ Backend = Literal["local", "ray"]
 
 
 @dataclass(frozen=True)
-class BuildExecution:
-    """How build-city's independent work (SfM chunks, per-view depth maps) runs; never changes the
-    output."""
+class Execution:
+    """How a stage's independent work runs (render-trajectory's shards, build-city's SfM chunks and
+    per-view depth maps): the one execution setting of the project; never changes the output."""
 
-    backend: Literal["local", "ray"] = "local"
+    backend: Backend = "local"
     workers: int | None = None
-    """local: processes (None: all cores; 1: this process); ray: one task per chunk or view"""
+    """local: processes (None: all cores; 1: this process); ray: actors or tasks (None: one per
+    cluster CPU)"""
     ray_address: str | None = None
+    """Ray cluster to connect to (None: $RAY_ADDRESS, else a new local cluster)"""
     progress: bool | None = None
+    """progress bars (None: when the output is a terminal)"""
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("local", "ray"):
+            raise FarsightError(f"unknown execution backend {self.backend!r}; use local or ray")
+        if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
+            raise FarsightError(f"--workers must be >= 1, got {self.workers}")
 
 
 def cores_available() -> int:

@@ -17,9 +17,10 @@ from typing import Any
 
 from .config import INLINE, field_default, from_mapping, to_dict
 from .errors import FarsightError
+from .executors import Execution
 from .fileio import content_key, read_json, read_toml, write_json_atomic
 from .learn.train import TrainConfig
-from .render.render_trajectory import Execution, PoseSource, RenderTrajectoryConfig
+from .render.render_trajectory import Partition, PoseSource, RenderTrajectoryConfig
 from .untrusted import check_plain_name, check_relative_name
 
 RENAMED_KEYS = {
@@ -72,17 +73,21 @@ class RecipeRender:
     """[render]: the frames per trajectory, the render stage's own config (RenderTrajectoryConfig:
     seed, samples_per_shard, write_range; the renderer's tile_m, depth, near_m, far_m, gl and
     [render.intrinsics]; [render.jitter]; [render.look]) and how it runs (Execution: backend,
-    workers, ray_address), side by side in one table: whatever render-trajectory takes."""
+    workers, ray_address; Partition: max_frames), side by side in one table: whatever
+    render-trajectory takes."""
 
     frames_per_trajectory: int = 8
     dataset: RenderTrajectoryConfig = field(default_factory=RenderTrajectoryConfig, metadata=INLINE)
     execution: Execution = field(default_factory=Execution, metadata=INLINE)
     """how, not what: not part of the task's key"""
+    partition: Partition = field(default_factory=Partition, metadata=INLINE)
+    """max_frames, the guard on what a render plans; part and parts are refused (a recipe renders
+    all); not part of the task's key"""
 
     def __post_init__(self) -> None:
         if self.frames_per_trajectory < 1:
             raise FarsightError(f"frames_per_trajectory must be >= 1, got {self.frames_per_trajectory}")
-        if self.execution.partitioned:
+        if self.partition.partitioned:
             raise FarsightError(
                 "part and parts split farsight render-trajectory into array jobs; a recipe renders all"
             )
@@ -323,10 +328,18 @@ def plan(recipe: Recipe, workdir: Path) -> list[Task]:
                     progress=False,
                     execution=r.execution,
                     source=PoseSource(source_frames=True),
+                    partition=r.partition,
                 )
             specs = _trajectories(d, r.frames_per_trajectory, frames)
             return render_trajectories(
-                d, o, specs, r.dataset, overwrite=True, progress=False, execution=r.execution
+                d,
+                o,
+                specs,
+                r.dataset,
+                overwrite=True,
+                progress=False,
+                execution=r.execution,
+                partition=r.partition,
             )
 
         tasks.append(Task(f"render {c.name}", rk, ds_dir / "dataset.json", do_render))

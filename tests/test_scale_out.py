@@ -11,8 +11,9 @@ from hypothesis import strategies as st
 
 from farsight_data.city import TrajectorySpec, load_city
 from farsight_data.errors import FarsightError
+from farsight_data.executors import Execution
 from farsight_data.render.render_trajectory import (
-    Execution,
+    Partition,
     RenderTrajectoryConfig,
     partition,
     render_trajectories,
@@ -63,7 +64,8 @@ def test_array_job_parts_share_one_output_and_the_last_writes_dataset_json(tiny_
             None,
             CONFIG,
             progress=False,
-            execution=Execution(workers=1, part=i, parts=k),
+            execution=Execution(workers=1),
+            partition=Partition(i, k),
         )
         frames += s.frames_rendered
         assert s.part == f"part-{i:05d}-of-{k:05d}"
@@ -79,7 +81,8 @@ def test_an_unfinished_part_resumes_in_a_whole_run(tiny_city, tiny_dataset, tmp_
         None,
         CONFIG,
         progress=False,
-        execution=Execution(workers=1, part=1, parts=2),
+        execution=Execution(workers=1),
+        partition=Partition(1, 2),
     )
     assert s.parts_waiting == 1 and not (out / "dataset.json").exists()
     whole = render_trajectories(tiny_city, out, None, CONFIG, progress=False, execution=Execution(workers=1))
@@ -112,8 +115,9 @@ def test_ray_local_cluster_matches_the_serial_run(tiny_city, tiny_dataset, tmp_p
     ],
 )
 def test_bad_execution_settings_cannot_be_made(settings, message):
+    kind = Partition if {"part", "parts"} & set(settings) else Execution
     with pytest.raises(FarsightError, match=message):
-        Execution(**settings)
+        kind(**settings)
 
 
 def test_overwrite_is_refused_for_one_part(tiny_city, tiny_dataset, tmp_path):
@@ -124,7 +128,8 @@ def test_overwrite_is_refused_for_one_part(tiny_city, tiny_dataset, tmp_path):
         None,
         CONFIG,
         progress=False,
-        execution=Execution(workers=1, part=0, parts=2),
+        execution=Execution(workers=1),
+        partition=Partition(0, 2),
     )
     before = json.loads(next((out / "parts").glob("*.json")).read_text())
     with pytest.raises(FarsightError, match="delete the other parts' work"):
@@ -135,7 +140,8 @@ def test_overwrite_is_refused_for_one_part(tiny_city, tiny_dataset, tmp_path):
             CONFIG,
             overwrite=True,
             progress=False,
-            execution=Execution(workers=1, part=1, parts=2),
+            execution=Execution(workers=1),
+            partition=Partition(1, 2),
         )
     assert json.loads(next((out / "parts").glob("*.json")).read_text()) == before
 

@@ -18,7 +18,7 @@ import pytest
 from click.testing import CliRunner
 
 from farsight_data.errors import FarsightError
-from farsight_data.executors import BuildExecution
+from farsight_data.executors import Execution
 from farsight_data.reconstruct import sfm_chunks
 from farsight_data.reconstruct.quality import centre_agreement
 from farsight_data.reconstruct.sfm import SfmConfig, load_views, run_sfm
@@ -108,12 +108,12 @@ def test_a_fly_over_in_three_chunks_matches_one_model_and_resumes(footage, monke
 
     monkeypatch.setattr(sfm_chunks, "map_chunk", killed_at_the_third)
     with pytest.raises(KeyboardInterrupt):
-        run_sfm(images, names, root / "one", "images", CHUNKED, (320, 240), BuildExecution(workers=1))
+        run_sfm(images, names, root / "one", "images", CHUNKED, (320, 240), Execution(workers=1))
     assert not (root / "one").exists()  # nothing that looks finished
     # the two-worker run below starts from the same database, with no chunk mapped
     shutil.copytree(root / "one.chunks", root / "two.chunks", ignore=shutil.ignore_patterns("chunk_*"))
     monkeypatch.setattr(sfm_chunks, "map_chunk", real)
-    resumed = run_sfm(images, names, root / "one", "images", CHUNKED, (320, 240), BuildExecution(workers=1))
+    resumed = run_sfm(images, names, root / "one", "images", CHUNKED, (320, 240), Execution(workers=1))
     manifest = json.loads((root / "one" / "manifest.json").read_text())
     assert manifest["chunks"]["mapped_this_run"] == 1  # only the chunk the kill cut off
     assert "extract" not in resumed.seconds  # the database was reused too
@@ -132,7 +132,7 @@ def test_a_fly_over_in_three_chunks_matches_one_model_and_resumes(footage, monke
     assert median < 0.0015 and worst < 0.004, (median, worst)
 
     # two workers: the same bytes
-    two = run_sfm(images, names, root / "two", "images", CHUNKED, (320, 240), BuildExecution(workers=2))
+    two = run_sfm(images, names, root / "two", "images", CHUNKED, (320, 240), Execution(workers=2))
     assert json.loads((root / "two" / "manifest.json").read_text())["chunks"]["mapped_this_run"] == 3
     assert "extract" not in two.seconds
     for part in ("cameras.bin", "images.bin", "points3D.bin"):

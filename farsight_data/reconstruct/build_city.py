@@ -30,7 +30,7 @@ from .. import semantics as sem
 from ..city import City, write_city
 from ..config import to_dict
 from ..errors import FarsightError
-from ..executors import BuildExecution
+from ..executors import Execution
 from ..fileio import package_versions, read_json, sha256_file, write_json_atomic
 from ..geo.align import AlignConfig
 from ..geo.geodesy import GeoPoint
@@ -42,7 +42,7 @@ from .sfm import SfmConfig
 from .texture import TextureConfig
 from .tiles import TilesConfig
 
-__all__ = ["BuildCityConfig", "BuildExecution", "BuildSources", "BuildSummary", "build_city"]
+__all__ = ["BuildCityConfig", "BuildSources", "BuildSummary", "Execution", "build_city"]
 
 
 @dataclass(frozen=True)
@@ -134,7 +134,7 @@ def build_city(
     sources: BuildSources,
     config: BuildCityConfig = BuildCityConfig(),
     overwrite: bool = False,
-    execution: BuildExecution = BuildExecution(),
+    execution: Execution = Execution(),
 ) -> BuildSummary:
     """Build the city directory `out_dir` from `sources` (stages reused while their inputs and
     settings are unchanged, unless `overwrite`)."""

@@ -165,7 +165,7 @@ def run_sfm(
 ) -> SfmResult:
     """Reconstruct `image_names` in `image_dir`; writes out_dir/{database.db, sparse/, manifest.json}.
     With config.chunk_frames and a longer sequence, as overlapping chunks run by `execution`
-    (executors.BuildExecution; None: in this process) and merged (sfm_chunks.py)."""
+    (executors.Execution; None: in this process) and merged (sfm_chunks.py)."""
     import pycolmap
 
     matcher, image_names = _matching_order(config, source, image_names)

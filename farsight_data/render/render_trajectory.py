@@ -21,7 +21,7 @@ import shutil
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from ..config import INLINE, to_dict
 from ..dataset.exr import DEPTH_CHANNEL
 from ..dataset.shards import DATASET_FORMAT, check_key_part, shard_name
 from ..errors import FarsightError
+from ..executors import Execution
 from ..fileio import (
     atomic_path,
     check_writable_dir,
@@ -80,17 +81,14 @@ class RenderTrajectoryConfig:
 
 
 @dataclass(frozen=True)
-class Execution:
-    """How the work is run; never changes the output."""
+class Partition:
+    """Which share of the render this run takes (an array job's task: the trajectories i with
+    i % parts == part) and the most frames it may plan; never changes the output."""
 
-    backend: Literal["local", "ray"] = "local"
-    workers: int | None = None
-    """local: processes (None: all cores; 1: this process); ray: actors (None: one per cluster CPU)"""
-    ray_address: str | None = None
-    """Ray cluster to connect to (None: $RAY_ADDRESS, else a new local cluster)"""
     part: int = 0
+    """this run's part, 0..parts - 1"""
     parts: int = 1
-    """render only trajectories i with i % parts == part (an array job's task)"""
+    """the number of parts sharing one output folder; the last to finish writes dataset.json"""
     max_frames: int = DEFAULT_MAX_FRAMES
     """most frames this run plans, over all its trajectories: a guard before any pose is
     allocated (raise it for a longer render)"""
@@ -100,10 +98,6 @@ class Execution:
             raise FarsightError(
                 f"--max-frames must be an integer in [1, {MAX_FRAMES}], got {self.max_frames!r}"
             )
-        if self.backend not in ("local", "ray"):
-            raise FarsightError(f"unknown execution backend {self.backend!r}; use local or ray")
-        if self.workers is not None and self.workers < 1:
-            raise FarsightError(f"--workers must be >= 1, got {self.workers}")
         if self.parts < 1:
             raise FarsightError(f"--parts must be >= 1, got {self.parts}")
         if not 0 <= self.part < self.parts:
@@ -118,6 +112,10 @@ class Execution:
     @property
     def part_name(self) -> str:
         return part_name(self.part, self.parts)
+
+    def mine(self, trajectories: tuple) -> tuple:
+        """The trajectories (or pose sets) this part renders."""
+        return partition(trajectories, self.part, self.parts)
 
 
 def part_name(index: int, count: int) -> str:
@@ -257,9 +255,9 @@ def _identity(city: City, trajectories, config: RenderTrajectoryConfig, source=N
     return identity
 
 
-def _progress_path(out_dir: Path, execution: Execution) -> Path:
-    if execution.partitioned:
-        return out_dir / PARTS / f"{execution.part_name}.progress.json"
+def _progress_path(out_dir: Path, partition: Partition) -> Path:
+    if partition.partitioned:
+        return out_dir / PARTS / f"{partition.part_name}.progress.json"
     return out_dir / PROGRESS
 
 
@@ -285,7 +283,7 @@ def _recorded_shards(out_dir: Path, identity: dict[str, Any]) -> dict[str, Any]:
 
 
 def _prepare_out_dir(
-    out_dir: Path, identity: dict[str, Any], overwrite: bool, execution: Execution
+    out_dir: Path, identity: dict[str, Any], overwrite: bool, partition: Partition
 ) -> tuple[dict[str, Any], bool]:
     """Check the output directory; returns (recorded finished shards, already complete)."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -298,7 +296,7 @@ def _prepare_out_dir(
                 f"output {out_dir} exists and is not a dataset (no dataset.json or progress.json)"
             )
         if overwrite:
-            if execution.partitioned:
+            if partition.partitioned:
                 raise FarsightError(
                     "--overwrite with --parts would delete the other parts' work; "
                     f"empty {out_dir} once, before starting the parts"
@@ -316,15 +314,15 @@ def _prepare_out_dir(
             )
         else:
             records = _recorded_shards(out_dir, identity)
-            if not _progress_path(out_dir, execution).exists():
-                write_json_atomic(_progress_path(out_dir, execution), {"identity": identity, "shards": {}})
+            if not _progress_path(out_dir, partition).exists():
+                write_json_atomic(_progress_path(out_dir, partition), {"identity": identity, "shards": {}})
             return records, False
     check_writable_dir(out_dir, "output")
     (out_dir / "shards").mkdir(exist_ok=True)
-    if execution.partitioned:
+    if partition.partitioned:
         (out_dir / PARTS).mkdir(exist_ok=True)
     # mark the directory as ours (an unfinished dataset) before any shard exists
-    write_json_atomic(_progress_path(out_dir, execution), {"identity": identity, "shards": {}})
+    write_json_atomic(_progress_path(out_dir, partition), {"identity": identity, "shards": {}})
     return {}, False
 
 
@@ -350,6 +348,7 @@ def render_trajectories(
     progress: bool | None = None,
     execution: Execution = Execution(),
     source: PoseSource | None = None,
+    partition: Partition = Partition(),
 ) -> RenderSummary:
     """Render `trajectories` (default: all of the city's), or the cameras of `source`, of the city at
     `city_dir` into `out_dir`. Plan (what to render, the shards, the identity), then execute (the
@@ -364,18 +363,18 @@ def render_trajectories(
         if pose_set is None
         else [_Unit(pose_set.name, len(pose_set))]
     )
-    mine = partition(tuple(units), execution.part, execution.parts)
+    mine = partition.mine(tuple(units))
     planned = sum(u.count for u in mine)
-    if planned > execution.max_frames:
+    if planned > partition.max_frames:
         raise FarsightError(
-            f"{planned:,} frames to render, more than --max-frames {execution.max_frames:,} (a guard "
+            f"{planned:,} frames to render, more than --max-frames {partition.max_frames:,} (a guard "
             "before any pose is made: raise --max-frames to render them, or give --frames)"
         )
     identity = _identity(city, trajectories, config, pose_set)
     all_jobs = _plan(units, config.samples_per_shard)
     jobs = _plan(mine, config.samples_per_shard)
     total = sum(len(r) for _, _, r in jobs)
-    part = execution.part_name if execution.partitioned else None
+    part = partition.part_name if partition.partitioned else None
 
     def already_complete() -> RenderSummary:
         n = sum(len(r) for _, _, r in all_jobs)
@@ -390,7 +389,7 @@ def render_trajectories(
     # everything that can fail on bad input happens before the output directory is touched
     meshes = load_city_meshes(city)
     sets = _pose_sets(city, meshes, trajectories, mine, pose_set, config, source)
-    recorded, complete = _prepare_out_dir(out_dir, identity, overwrite, execution)
+    recorded, complete = _prepare_out_dir(out_dir, identity, overwrite, partition)
     if complete:
         return already_complete()
 
@@ -414,9 +413,14 @@ def render_trajectories(
             frames_seconds=frames_seconds,
         )
 
-    progress_path = _progress_path(out_dir, execution)
+    progress_path = _progress_path(out_dir, partition)
     if todo:
-        bar = _progress_bar(todo, total, f"render {city.name}" + (f" {part}" if part else ""), progress)
+        bar = _progress_bar(
+            todo,
+            total,
+            f"render {city.name}" + (f" {part}" if part else ""),
+            execution.progress if progress is None else progress,
+        )
         t_frames = time.perf_counter()
         results, per_frame = _executor(city, Path(city_dir), meshes, config, execution, todo, bar)
         del meshes  # worker processes load their own copy
@@ -425,12 +429,12 @@ def render_trajectories(
         )
         frames_seconds = time.perf_counter() - t_frames
 
-    if execution.partitioned:
+    if partition.partitioned:
         write_json_atomic(
             _done_part_path(out_dir, part), {"identity": identity, "part": part, "shards": finished}
         )
         progress_path.unlink(missing_ok=True)
-        count = execution.parts
+        count = partition.parts
         waiting = [k for k in range(count) if not _done_part_path(out_dir, part_name(k, count)).exists()]
         if waiting:  # the last part to finish writes dataset.json
             return summary(parts_waiting=len(waiting))

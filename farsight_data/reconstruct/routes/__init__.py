@@ -29,7 +29,7 @@ from ...errors import FarsightError
 from ...geo.geodesy import GeoPoint
 
 if TYPE_CHECKING:
-    from ...executors import BuildExecution
+    from ...executors import Execution
     from ...geo.seeds import SeedsFile
     from ..build_city import BuildCityConfig, BuildSources
     from ..frames import FrameSet
@@ -103,7 +103,7 @@ class Route(Protocol):
     def check_seeds(self, seeds: SeedsFile | None) -> None: ...
 
     def run(
-        self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: BuildExecution
+        self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: Execution
     ) -> PosedFrames | PlacedMesh: ...
 
     def provenance(self) -> dict[str, Any]: ...

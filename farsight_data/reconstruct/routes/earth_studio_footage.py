@@ -15,7 +15,7 @@ from . import FixedFrame
 from .footage import FootageRoute
 
 if TYPE_CHECKING:
-    from ...executors import BuildExecution
+    from ...executors import Execution
     from ..build_city import BuildCityConfig, BuildSources
     from ..frames import FrameSet
 
@@ -62,7 +62,7 @@ class EarthStudioFootageRoute(FootageRoute):
             "origin": to_dict(self.origin),
         }
 
-    def _sfm(self, frame_set: FrameSet, sfm_dir: Path, lines: list[str], execution: BuildExecution) -> None:
+    def _sfm(self, frame_set: FrameSet, sfm_dir: Path, lines: list[str], execution: Execution) -> None:
         from ..sfm import run_sfm_fixed_poses
 
         times = [f.time_s for f in frame_set.frames] if frame_set.source == "video" else None

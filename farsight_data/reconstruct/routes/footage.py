@@ -22,7 +22,7 @@ from ...geo.align import IMAGE_AXES_MIN_SPREAD, up_from_image_axes
 from . import PosedFrames
 
 if TYPE_CHECKING:
-    from ...executors import BuildExecution
+    from ...executors import Execution
     from ...geo.seeds import SeedsFile
     from ..build_city import BuildCityConfig, BuildSources
     from ..frames import FrameSet
@@ -60,7 +60,7 @@ class FootageRoute:
     def provenance(self) -> dict[str, Any]:
         return {}
 
-    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: BuildExecution):
+    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: Execution):
         self._frames_dir = out_dir / "frames"
         frame_set = self.frames(self._frames_dir, lines)
         self._check_working_size(frame_set)
@@ -124,7 +124,7 @@ class FootageRoute:
             "config": to_dict(self.config.sfm),
         }
 
-    def _sfm(self, frame_set: FrameSet, sfm_dir: Path, lines: list[str], execution: BuildExecution) -> None:
+    def _sfm(self, frame_set: FrameSet, sfm_dir: Path, lines: list[str], execution: Execution) -> None:
         from ..sfm import run_sfm
 
         result = run_sfm(

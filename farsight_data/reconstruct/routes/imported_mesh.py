@@ -15,7 +15,7 @@ from ...fileio import sha256_file
 from . import PlacedMesh
 
 if TYPE_CHECKING:
-    from ...executors import BuildExecution
+    from ...executors import Execution
     from ...geo.seeds import SeedsFile
     from ..build_city import BuildCityConfig, BuildSources
 
@@ -53,7 +53,7 @@ class ImportedMeshRoute:
     def provenance(self) -> dict[str, Any]:
         return {}
 
-    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: BuildExecution):
+    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: Execution):
         from ..mesh import load_mesh_file
 
         frames = None if self.footage is None else self.footage.run(out_dir, seeds, lines, execution)

@@ -16,7 +16,7 @@ from ...geo.geodesy import GeoPoint, enu_to_geodetic
 from . import FixedFrame, PlacedMesh
 
 if TYPE_CHECKING:
-    from ...executors import BuildExecution
+    from ...executors import Execution
     from ...geo.seeds import SeedsFile
     from ..build_city import BuildCityConfig, BuildSources
 
@@ -72,7 +72,7 @@ class TilesetRoute:
             }
         }
 
-    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: BuildExecution):
+    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: Execution):
         import trimesh
 
         from ..tiles import load_tiles
