@@ -1,7 +1,7 @@
 """The alignment stage of build-city: the similarity from a route's model frame to the world
 (ENU metres at the seeds' origin), with its up direction and a report.
 
-- A source that carries its frame (an Earth Studio export, a tileset: routes.FixedFrame): the
+- A source that carries its frame (an Earth Studio export, a tileset: routes.FixedAlignment): the
   identity; the seeds are checks, their residuals the distances from where their lat/lon/alt put
   them.
 - Otherwise the seeds located in the model (geo.locate: model positions, a frame's centre,
@@ -36,7 +36,7 @@ from ..geo.align import (
 from ..geo.geodesy import GeoPoint, geodetic_to_enu
 from ..geo.locate import locate_seed
 from ..geo.seeds import SeedsFile
-from .routes import FixedFrame, PlacedMesh, PosedFrames
+from .routes import FixedAlignment, PlacedMesh, PosedFrames
 
 if TYPE_CHECKING:
     from .build_city import BuildCityConfig
@@ -54,7 +54,7 @@ def align_city(got: PosedFrames | PlacedMesh, seeds: SeedsFile | None, located, 
     return _align(seeds, located, views, rec, frame_set, config, mesh)
 
 
-def fixed_alignment(fixed: FixedFrame, seeds: SeedsFile | None, located):
+def fixed_alignment(fixed: FixedAlignment, seeds: SeedsFile | None, located):
     """The identity (the model is in ENU metres at the fixed origin) and a report whose residuals
     are the located seeds' distances from where their lat/lon/alt put them (checks, not the fit)."""
     residuals = {}

@@ -8,7 +8,7 @@ that shapes it."""
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,9 +44,9 @@ def reconstructed_mesh(out_dir, frames, config, execution, lines, similarity, sc
         return loaded, meta["source"], meta["shading"], int(meta.get("water_faces", 0))
     (work / "stage.json").unlink(missing_ok=True)
     workspace = out_dir / "sfm" / "undistorted"
-    dense_model, source = None, ""
+    dense_model, source, figures = None, "", None
     if method in ("sweep", "sgbm"):
-        dense_model, source = _dense_cpu(
+        dense_model, source, figures = _dense_cpu(
             workspace, work, config, method, execution, lines, up_model, scale_m_per_unit, water
         )
     elif method == "patchmatch":
@@ -78,6 +78,8 @@ def reconstructed_mesh(out_dir, frames, config, execution, lines, similarity, sc
     if water_faces:
         source += ", with a water plane"
     meta = {"key": key, "source": source, "shading": shading, "water_faces": water_faces}
+    if figures is not None:
+        meta["dense"] = figures  # what the depth maps, fusion and meshing did (views, seconds)
     write_json_atomic(work / "stage.json", meta)
     return model_mesh, source, shading, water_faces
 
@@ -129,7 +131,7 @@ def _dense_cpu(workspace, work, config, method, execution, lines, up_model, scal
     except TooLittleStereo as exc:
         lines.append(f"  warning: no dense reconstruction ({exc}); using the sparse route")
         log.warning("no dense reconstruction: %s", exc)
-        return None, ""
+        return None, "", None
     s = report.seconds
     lines.append(
         f"dense: {report.with_partner}/{report.views} views with depth maps "
@@ -154,7 +156,8 @@ def _dense_cpu(workspace, work, config, method, execution, lines, up_model, scal
             + (f" and {more} more" if more > 0 else "")
         )
     what = "plane-sweep MVS" if method == "sweep" else "SGBM"
-    return dense_model, f"dense: {what} depth maps (CPU) + COLMAP fusion + Poisson, cleaned"
+    figures = {k: v for k, v in asdict(report).items() if k != "reach"}
+    return dense_model, f"dense: {what} depth maps (CPU) + COLMAP fusion + Poisson, cleaned", figures
 
 
 def _textured(dense_model, workspace: Path, config, lines: list[str]):

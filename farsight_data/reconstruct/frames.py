@@ -34,7 +34,7 @@ class FramesConfig:
 
 
 @dataclass(frozen=True)
-class Frame:
+class FootageFrame:
     index: int
     time_s: float | None
     file: str
@@ -46,7 +46,7 @@ class Frame:
 class FrameSet:
     image_dir: Path
     """where the image files are (frames/ for a video, the folder itself for images)"""
-    frames: tuple[Frame, ...]
+    frames: tuple[FootageFrame, ...]
     source: str
     """'video' or 'images'"""
     size: tuple[int, int]
@@ -61,7 +61,7 @@ def frame_name(index: int) -> str:
     return f"frame_{index:06d}.jpg"
 
 
-def _write_csv(path: Path, frames: list[Frame]) -> None:
+def _write_csv(path: Path, frames: list[FootageFrame]) -> None:
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         gps = any(fr.gps is not None for fr in frames)
@@ -91,7 +91,7 @@ def extract_video_frames(
     except (av.error.FFmpegError, OSError) as exc:
         raise FarsightError(f"video {video} cannot be read: {exc}") from None
     out_dir = Path(out_dir)
-    frames: list[Frame] = []
+    frames: list[FootageFrame] = []
     size = None
     with atomic_dir(out_dir, overwrite=True) as tmp:
         with container:
@@ -117,7 +117,7 @@ def extract_video_frames(
                 size = size or img.size
                 name = frame_name(k)
                 img.save(tmp / name, quality=config.jpeg_quality)
-                frames.append(Frame(k, k / config.fps, name))
+                frames.append(FootageFrame(k, k / config.fps, name))
                 bar.update(1)
                 k += 1
                 if config.max_frames is not None and len(frames) >= config.max_frames:
@@ -128,7 +128,7 @@ def extract_video_frames(
         if track is not None:
             geo = interpolate_gps(track, np.array([f.time_s for f in frames]))
             frames = [
-                Frame(f.index, f.time_s, f.file, None if np.isnan(g).any() else tuple(map(float, g)))
+                FootageFrame(f.index, f.time_s, f.file, None if np.isnan(g).any() else tuple(map(float, g)))
                 for f, g in zip(frames, geo, strict=True)
             ]
         _write_csv(tmp / "frames.csv", frames)
@@ -155,7 +155,7 @@ def list_image_folder(folder: Path, out_dir: Path) -> FrameSet:
         with open_image(p, f"image {p}") as im:  # size checked before pycolmap decodes it
             sizes.setdefault(im.size, []).append(p.name)
         g = read_exif_gps(p)
-        frames.append(Frame(i, None, p.name, None if g is None else (g.lat, g.lon, g.alt)))
+        frames.append(FootageFrame(i, None, p.name, None if g is None else (g.lat, g.lon, g.alt)))
     if len(sizes) > 1:
         desc = "; ".join(f"{w}x{h}: {len(n)} (e.g. {n[0]})" for (w, h), n in sizes.items())
         raise FarsightError(

@@ -13,7 +13,7 @@ from ..errors import FarsightError
 from ..geo.align import find_ground
 from ..geo.geodesy import GeoPoint, enu_to_geodetic, geodetic_to_enu
 from ..geo.seeds import SeedsFile
-from .routes import FixedFrame, PosedFrames
+from .routes import FixedAlignment, PosedFrames
 
 ASSUMED_CAMERA_HEIGHT_M = 1.7  # eye height of street footage, when the road did not reconstruct
 
@@ -24,7 +24,7 @@ def place_seeds(
     similarity,
     probe,
     origin: GeoPoint | None,
-    fixed: FixedFrame | None,
+    fixed: FixedAlignment | None,
 ) -> tuple[dict[str, Seed], tuple[TrajectorySpec, ...]]:
     """(seeds by name, trajectories) of the city. A seed located in the model keeps that position;
     one that is not stands on the ground (`probe`: render-trajectory's GroundProbe) at its lat/lon,

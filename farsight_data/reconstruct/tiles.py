@@ -150,7 +150,7 @@ class TilesetPlan:
     skipped_point_clouds: int = 0
 
 
-class _Frame:
+class _TilesetCRS:
     """The tileset's coordinates -> ECEF (identity for ECEF tilesets, pyproj for others)."""
 
     def __init__(self, crs: str | None):
@@ -186,7 +186,7 @@ def _apply(m: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ m[:3, :3].T + m[:3, 3]
 
 
-def _sphere_ecef(volume: dict, transform: np.ndarray, frame: _Frame, where: str):
+def _sphere_ecef(volume: dict, transform: np.ndarray, frame: _TilesetCRS, where: str):
     """(centre ECEF, radius m) bounding a tile's volume (box, region or sphere)."""
     volume = table(volume, f"{where}: boundingVolume")
     if "region" in volume:
@@ -282,7 +282,7 @@ class _Walk:
 
     def __init__(self, path: Path, config: TilesConfig, origin: GeoPoint, viewpoints_enu: np.ndarray):
         self.path, self.config, self.origin = path, config, origin
-        self.frame = _Frame(config.crs)
+        self.frame = _TilesetCRS(config.crs)
         self.plan = TilesetPlan()
         self.views = np.asarray(viewpoints_enu, dtype=np.float64).reshape(-1, 3)
         self.docs: dict[Path, dict] = {}
@@ -384,7 +384,7 @@ class _Walk:
         return own, complete
 
 
-def _check_surface(root: dict, frame: _Frame, path: Path) -> None:
+def _check_surface(root: dict, frame: _TilesetCRS, path: Path) -> None:
     """Without --crs a tileset must be ECEF: its root's box or sphere near the ellipsoid."""
     volume = table(root.get("boundingVolume") or {}, f"{path}: root boundingVolume")
     if "region" in volume:
@@ -394,7 +394,7 @@ def _check_surface(root: dict, frame: _Frame, path: Path) -> None:
     _check_heights(centre[None], frame, f"{path}: root bounding volume")
 
 
-def _check_heights(points_ecef: np.ndarray, frame: _Frame, what: str) -> None:
+def _check_heights(points_ecef: np.ndarray, frame: _TilesetCRS, what: str) -> None:
     h = ecef_to_geodetic(points_ecef)[:, 2]
     lo, hi = EARTH_SURFACE_HEIGHTS_M
     if np.any(h < lo) or np.any(h > hi):
@@ -676,7 +676,7 @@ def load_tiles(
 
     view_enu = geodetic_to_enu([v[0] for v in views], [v[1] for v in views], [probe.alt] * len(views), probe)
     plan = plan_tileset(path, config, probe, view_enu)
-    frame = _Frame(config.crs)
+    frame = _TilesetCRS(config.crs)
     placed, classes = [], []
     for ref in tqdm(plan.contents, unit="tile", desc="3D Tiles", disable=progress is False or None):
         meshes, to_tileset, batch = _content_meshes(ref)

@@ -80,7 +80,7 @@ class RenderConfig:
 
 
 @dataclass
-class Frame:
+class RenderedFrame:
     rgb: np.ndarray
     """(H, W, 3) uint8"""
     depth_m: np.ndarray
@@ -286,7 +286,7 @@ class CityRenderer:
             platform.make_uncurrent()
         return {"platform": self.platform, **info}
 
-    def render(self, cam_to_world: np.ndarray) -> Frame:
+    def render(self, cam_to_world: np.ndarray) -> RenderedFrame:
         """Render one frame from an OpenCV (4, 4) `cam_to_world` in world metres."""
         flags = self._pyrender.RenderFlags
         pose_gl = self.set_camera(cam_to_world)
@@ -315,7 +315,9 @@ class CityRenderer:
         depth = np.ascontiguousarray(depth, dtype=np.float32)
         # 0 = no surface in [near, far]: the cut is made on the depth we report
         depth[(depth < self.config.near_m) | (depth > self.config.far_m)] = 0.0
-        return Frame(rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg))
+        return RenderedFrame(
+            rgb=np.ascontiguousarray(rgb), depth_m=depth, semantics=np.ascontiguousarray(seg)
+        )
 
     def _render_all(self, pose_gl: np.ndarray, colour_flags):
         """The one-pass frame, or None (and the separate passes from now on) where pyrender's

@@ -6,7 +6,7 @@ build folder, yields one of two things:
 
 - `PosedFrames`: frames with cameras and a sparse model, the footage routes (a video or an image
   folder through pycolmap SfM: footage.py; the same frames at the poses of an Earth Studio camera
-  export: earth_studio_footage.py, which also carries its world frame, a `FixedFrame`);
+  export: earth_studio_footage.py, which also carries its world frame, a `FixedAlignment`);
 - `PlacedMesh`: a mesh with what the source knows of its classes, the mesh routes (a mesh file,
   placed by the seeds: imported_mesh.py; an OGC 3D Tiles tileset, already in ENU metres at its
   origin: tileset.py).
@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class FixedFrame:
+class FixedAlignment:
     """The world frame a source carries with it: its model is already in ENU metres at `origin`
     (model_to_world is the identity; seeds are checks, not the fit)."""
 
@@ -69,7 +69,7 @@ class PosedFrames:
     """the SfM stage's key: what the mesh stage after it is keyed by"""
     report: dict
     """sfm/manifest.json"""
-    fixed: FixedFrame | None = None
+    fixed: FixedAlignment | None = None
 
 
 @dataclass
@@ -85,7 +85,7 @@ class PlacedMesh:
     (a tileset's contents, with their textures); None: one geometry per class of `mesh`"""
     labels_method: str | None = None
     """how face_classes were made, for the city's semantics record"""
-    fixed: FixedFrame | None = None
+    fixed: FixedAlignment | None = None
     describe: str = ""
     """how the city's mesh line names it"""
     frames: PosedFrames | None = None

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 from ...config import to_dict
 from ...fileio import sha256_file
 from ...geo.geodesy import ecef_to_enu
-from . import FixedFrame
+from . import FixedAlignment
 from .footage import FootageRoute
 
 if TYPE_CHECKING:
@@ -47,9 +47,9 @@ class EarthStudioFootageRoute(FootageRoute):
             }
         }
 
-    def fixed_frame(self) -> FixedFrame:
+    def fixed_frame(self) -> FixedAlignment:
         landmarks = {n: ecef_to_enu(p[None], self.origin)[0] for n, p in self.export.track_points.items()}
-        return FixedFrame(
+        return FixedAlignment(
             f"earth-studio ({self.export.kind} export: poses and intrinsics fixed)",
             self.origin,
             landmarks,

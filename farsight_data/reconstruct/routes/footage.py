@@ -199,13 +199,13 @@ def _reload_frames(frames_dir: Path):
 
     from PIL import Image
 
-    from ..frames import Frame, FrameSet
+    from ..frames import FootageFrame, FrameSet
 
     frames = []
     with open(frames_dir / "frames.csv", newline="") as f:
         for row in csv.DictReader(f):
             gps = (float(row["lat"]), float(row["lon"]), float(row["alt"])) if row.get("lat") else None
-            frames.append(Frame(int(row["index"]), float(row["time_s"]), row["file"], gps))
+            frames.append(FootageFrame(int(row["index"]), float(row["time_s"]), row["file"], gps))
     with Image.open(frames_dir / frames[0].file) as im:
         size = im.size
     return FrameSet(frames_dir, tuple(frames), "video", size)

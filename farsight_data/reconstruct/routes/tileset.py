@@ -13,7 +13,7 @@ import numpy as np
 from ...errors import FarsightError
 from ...fileio import sha256_file
 from ...geo.geodesy import GeoPoint, enu_to_geodetic
-from . import FixedFrame, PlacedMesh
+from . import FixedAlignment, PlacedMesh
 
 if TYPE_CHECKING:
     from ...executors import Execution
@@ -105,7 +105,7 @@ class TilesetRoute:
         method = self.config.labels
         if self.tiles.classes_from is not None:
             method = f"{self.tiles.classes_from} + {method}"
-        fixed = FixedFrame(
+        fixed = FixedAlignment(
             "3d-tiles",
             loaded.origin,
             default_steps=DEFAULT_TILES_STEPS,

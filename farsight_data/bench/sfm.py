@@ -1,5 +1,5 @@
 """`make bench`, group sfm: chunked structure from motion against one mapper, on fly-overs the
-bench films itself (bench.py registers these cases and rows).
+bench films itself.
 
 The footage: a flight along a circle of 800 m radius over the garden city (2.4 km), 120 m up,
 pitched 40 degrees down, looking along the flight, a frame every STEP_M metres, at 320x240 (SIFT
@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import case, group, run_one
+
 SFM_LENGTHS = (100, 300, 1000)
 INCREMENTAL_UP_TO = 300
 """the incremental mapper is measured up to this many frames (it grows worse than linearly)"""
@@ -35,7 +37,7 @@ def _circuit(n: int) -> list[np.ndarray]:
     """n cameras STEP_M metres apart along a circle of CIRCUIT_RADIUS_M, each looking along it: 100
     frames are an eighth of the circle, 1000 nearly all of it. (A tighter circle, turning 3.6
     degrees a frame, was mostly rotation: one mapper's centres came out 27% of the extent off.)"""
-    from .render.camera import look_pose
+    from ..render.camera import look_pose
 
     poses = []
     for k in range(n):
@@ -50,20 +52,21 @@ def _footage_dir(work: Path, n: int) -> Path:
 
 
 def _config(**fields):
-    from .reconstruct.sfm import SfmConfig
+    from ..reconstruct.sfm import SfmConfig
 
     return SfmConfig(**fields)
 
 
+@case("sfm-footage")
 def case_footage(name: str, work: Path) -> dict:
     """Film the circuit of `name` frames (once) and build its database: images, features, matches."""
     from PIL import Image
 
-    from .city import load_city
-    from .reconstruct.sfm import build_database
-    from .render.camera import Intrinsics
-    from .render.procedural import ProceduralCityConfig, generate_city
-    from .render.renderer import CityRenderer, RenderConfig
+    from ..city import load_city
+    from ..reconstruct.sfm import build_database
+    from ..render.camera import Intrinsics
+    from ..render.procedural import ProceduralCityConfig, generate_city
+    from ..render.renderer import CityRenderer, RenderConfig
 
     n = int(name)
     root = _footage_dir(work, n)
@@ -87,6 +90,7 @@ def case_footage(name: str, work: Path) -> dict:
     return {"frames": n, "seconds": seconds}
 
 
+@case("sfm-map")
 def case_map(name: str, work: Path) -> dict:
     """One mapping route on a prepared circuit, name N:ROUTE:WORKERS with ROUTE global,
     incremental or chunked: wall time, peak memory (with worker processes), registered frames and
@@ -96,9 +100,9 @@ def case_map(name: str, work: Path) -> dict:
 
     import pycolmap
 
-    from .executors import Execution
-    from .reconstruct import sfm_chunks
-    from .reconstruct.sfm import best_model, load_views, run_sfm
+    from ..executors import Execution
+    from ..reconstruct import sfm_chunks
+    from ..reconstruct.sfm import best_model, load_views, run_sfm
 
     n_text, route, workers = name.split(":")
     n, workers = int(n_text), int(workers)
@@ -148,13 +152,14 @@ def case_map(name: str, work: Path) -> dict:
 def agreement(a: dict, b: dict) -> float:
     """Median distance between two sets of camera centres after the best similarity, as a share of
     the second set's extent (quality.centre_agreement)."""
-    from .reconstruct.quality import centre_agreement
+    from ..reconstruct.quality import centre_agreement
 
     return centre_agreement(a, b)[0]
 
 
-def rows(work: Path, run_one, lengths=SFM_LENGTHS) -> list[dict]:
-    """The sfm group's rows (run_one(kind, name, work) runs a case in its own process)."""
+@group("sfm")
+def rows(work: Path, lengths=SFM_LENGTHS) -> list[dict]:
+    """The sfm group's rows (each case through run_one, in its own process)."""
     out = []
     for n in lengths:
         footage = run_one("sfm-footage", str(n), work)

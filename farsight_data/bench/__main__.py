@@ -1,0 +1,5 @@
+"""`python -m farsight_data.bench`: see the package docstring."""
+
+from . import main
+
+main()
