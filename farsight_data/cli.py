@@ -83,10 +83,25 @@ def _user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except FarsightError as exc:
-            click.echo(f"error: {exc}", err=True)
+            click.echo(f"error: {_as_options(str(exc), exc.settings)}", err=True)
             sys.exit(2)
 
     return wrapper
+
+
+def _as_options(message: str, settings: tuple[str, ...]) -> str:
+    """`message` with each config setting it names (FarsightError.settings) written as the option of
+    this command that sets it: a library error names "max_frames", the command line "--max-frames"."""
+    import re
+
+    ctx = click.get_current_context(silent=True)
+    if not settings or ctx is None:
+        return message
+    flags = {p.name: max(p.opts, key=len) for p in ctx.command.params if isinstance(p, click.Option)}
+    for setting in settings:
+        if setting in flags:
+            message = re.sub(rf"(?<![\w-]){re.escape(setting)}(?![\w-])", flags[setting], message)
+    return message
 
 
 _CONFIG_MODULES = {

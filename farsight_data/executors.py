@@ -37,7 +37,7 @@ class Execution:
         if self.backend not in ("local", "ray"):
             raise FarsightError(f"unknown execution backend {self.backend!r}; use local or ray")
         if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
-            raise FarsightError(f"--workers must be >= 1, got {self.workers}")
+            raise FarsightError.about("workers", f"workers must be >= 1, got {self.workers}")
 
 
 def cores_available() -> int:

@@ -215,6 +215,8 @@ def test_the_train_key_is_what_the_weights_depend_on(tmp_path):
             r"tile size \(metres, 0: no tiling\) must be a number in \[0, 1e\+06\]",
         ),
         (("samples_per_shard = 8", "samples_per_shard = 8\nparts = 2"), "a recipe renders all"),
+        # a library error names the setting as the recipe writes it, not a command-line option
+        (("samples_per_shard = 8", "samples_per_shard = 8\nworkers = 0"), r"(?<!-)workers must be >= 1"),
         (('style = "highrise"', 'style = "highrise"\nlayout = "radial"'), "city .*unknown layout 'radial'"),
         (('style = "highrise"', 'style = "highrize"'), "city .*unknown style 'highrize'"),
         (("size_m = 300.0", "size_m = 150.0"), "city .*too small"),

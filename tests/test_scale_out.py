@@ -108,9 +108,9 @@ def test_ray_local_cluster_matches_the_serial_run(tiny_city, tiny_dataset, tmp_p
 @pytest.mark.parametrize(
     "settings, message",
     [
-        ({"workers": 0}, "--workers must be >= 1"),
-        ({"part": 3, "parts": 3}, "--part must be in 0..2"),
-        ({"parts": 0}, "--parts must be >= 1"),
+        ({"workers": 0}, "^workers must be >= 1"),
+        ({"part": 3, "parts": 3}, "^part must be in 0..2"),
+        ({"parts": 0}, "^parts must be >= 1"),
         ({"backend": "spark"}, "unknown execution backend"),
     ],
 )
@@ -163,3 +163,18 @@ def test_render_trajectory_cli_rejects_a_part_out_of_range(tiny_city, tmp_path):
     result = CliRunner().invoke(main, [*args, "--backend", "spark"])
     assert result.exit_code == 2 and "spark" in result.output
     assert not (tmp_path / "o").exists()
+
+
+def test_an_error_about_a_setting_names_the_option_on_the_command_line(tiny_city, tmp_path):
+    """The library names the setting (max_frames), the command line shows the option that sets it
+    (--max-frames), and nothing else in the message is rewritten."""
+    from click.testing import CliRunner
+
+    from farsight_data.cli import main
+
+    with pytest.raises(FarsightError, match="^max_frames must be an integer"):
+        Partition(max_frames=0)
+    args = ["render-trajectory", "--city", str(tiny_city), "--all", "--out", str(tmp_path / "o")]
+    result = CliRunner().invoke(main, [*args, "--max-frames", "0"])
+    assert result.exit_code == 2 and "error: --max-frames must be an integer in [1," in result.output
+    assert "max_frames" not in result.output

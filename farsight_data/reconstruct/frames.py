@@ -81,7 +81,7 @@ def extract_video_frames(
     from tqdm import tqdm
 
     if config.fps <= 0:
-        raise FarsightError(f"--fps must be positive, got {config.fps}")
+        raise FarsightError.about("fps", f"fps must be positive, got {config.fps}")
     video = Path(video)
     if not video.is_file():
         raise FarsightError(f"video {video} does not exist or is not a file")

@@ -118,14 +118,16 @@ class TilesConfig:
         if not (isinstance(self.max_tiles, int) and self.max_tiles >= 1):
             raise FarsightError(f"max_tiles must be a positive integer, got {self.max_tiles!r}")
         if len(self.center) not in (2, 3):
-            raise FarsightError(f"--center must be LAT,LON or LAT,LON,ALT, got {self.center}")
+            raise FarsightError.about("center", f"center must be LAT,LON or LAT,LON,ALT, got {self.center}")
         lat, lon = self.center[:2]
         if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-            raise FarsightError(f"--center {lat},{lon} is not a latitude and longitude")
+            raise FarsightError.about("center", f"center {lat},{lon} is not a latitude and longitude")
         if not 0 < self.radius_m <= 1e6:
-            raise FarsightError(f"--radius-m must be > 0 and at most 1000 km, got {self.radius_m}")
+            raise FarsightError.about(
+                "radius_m", f"radius_m must be > 0 and at most 1000 km, got {self.radius_m}"
+            )
         if self.max_error_m is not None and not 0 < self.max_error_m < 1e9:
-            raise FarsightError(f"--max-error-m must be > 0, got {self.max_error_m}")
+            raise FarsightError.about("max_error_m", f"max_error_m must be > 0, got {self.max_error_m}")
 
 
 @dataclass
@@ -163,7 +165,7 @@ class _TilesetCRS:
             try:
                 source = CRS.from_user_input(crs)
             except CRSError as exc:
-                raise FarsightError(f"--crs {crs}: not a CRS pyproj knows ({exc})") from None
+                raise FarsightError.about("crs", f"crs {crs}: not a CRS pyproj knows ({exc})") from None
             self._transformer = Transformer.from_crs(source, "EPSG:4978", always_xy=True)
 
     def to_ecef(self, points: np.ndarray) -> np.ndarray:

@@ -95,14 +95,15 @@ class Partition:
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_frames, int) and 1 <= self.max_frames <= MAX_FRAMES):
-            raise FarsightError(
-                f"--max-frames must be an integer in [1, {MAX_FRAMES}], got {self.max_frames!r}"
+            raise FarsightError.about(
+                "max_frames", f"max_frames must be an integer in [1, {MAX_FRAMES}], got {self.max_frames!r}"
             )
         if self.parts < 1:
-            raise FarsightError(f"--parts must be >= 1, got {self.parts}")
+            raise FarsightError.about("parts", f"parts must be >= 1, got {self.parts}")
         if not 0 <= self.part < self.parts:
-            raise FarsightError(
-                f"--part must be in 0..{self.parts - 1} for --parts {self.parts}, got {self.part}"
+            raise FarsightError.about(
+                ("part", "parts"),
+                f"part must be in 0..{self.parts - 1} for parts {self.parts}, got {self.part}",
             )
 
     @property
@@ -366,9 +367,10 @@ def render_trajectories(
     mine = partition.mine(tuple(units))
     planned = sum(u.count for u in mine)
     if planned > partition.max_frames:
-        raise FarsightError(
-            f"{planned:,} frames to render, more than --max-frames {partition.max_frames:,} (a guard "
-            "before any pose is made: raise --max-frames to render them, or give --frames)"
+        raise FarsightError.about(
+            "max_frames",
+            f"{planned:,} frames to render, more than max_frames {partition.max_frames:,} (a guard "
+            "before any pose is made: raise max_frames to render them, or render fewer frames)",
         )
     identity = _identity(city, trajectories, config, pose_set)
     all_jobs = _plan(units, config.samples_per_shard)
