@@ -20,6 +20,7 @@ from .errors import FarsightError
 from .executors import Execution
 from .fileio import content_key, read_json, read_toml, write_json_atomic
 from .learn.train import TrainConfig
+from .reconstruct.build_city import BuildCityConfig
 from .render.render_trajectory import Partition, PoseSource, RenderTrajectoryConfig
 from .untrusted import check_plain_name, check_relative_name
 
@@ -60,6 +61,10 @@ class RecipeCity:
     with the real frames as RGB (render-trajectory --source-frames: metric depth where the city has
     a surface that agrees with the photo, 0 elsewhere) instead of along its trajectories; with
     `split = "city:NAME"` (NAME: the built city's name) the real frames are the test split"""
+    build: BuildCityConfig = field(default_factory=BuildCityConfig)
+    """[cities.build] (with video or images): build-city's own settings, as its config names them
+    ([cities.build.frames] fps, [cities.build.sfm] mapper, [cities.build.dense] method, up,
+    water_level_m, ...); a mesh or tileset of your own is for build-city itself"""
 
     @property
     def source(self) -> str:
@@ -183,6 +188,12 @@ def load_recipe(path: Path) -> Recipe:
             raise FarsightError(f"{where}: build-city needs seeds and one of video or images")
         if c.frames is not None and c.frames < 1:
             raise FarsightError(f"{where}: frames must be >= 1")
+        if c.build != BuildCityConfig() and c.source != "build":
+            raise FarsightError(f"{where}: build settings go with build-city inputs (video or images)")
+        if c.build.labels == "file" or c.build.labels_file is not None or c.build.tiles is not None:
+            raise FarsightError(
+                f"{where}: a labels file or a tileset is for farsight build-city, not a recipe city"
+            )
         if c.source_frames and c.source == "procedural":
             raise FarsightError(f"{where}: source_frames renders a city's footage: give dir, video or images")
         if c.source_frames and c.frames is not None:
@@ -301,7 +312,9 @@ def plan(recipe: Recipe, workdir: Path) -> list[Task]:
                 "city-dir", _file_key(city_dir / "city.json", f"city {c.name}: dir"), _mesh_key(city_dir)
             )
         elif c.source == "build":
-            ck = _key("build", _build_inputs_key(c))
+            # the build settings enter the key only when set: recipes without them keep their keys
+            settings = () if c.build == BuildCityConfig() else (to_dict(c.build),)
+            ck = _key("build", _build_inputs_key(c), *settings)
             tasks.append(Task(f"build {c.name}", ck, city_dir / "city.json", _builder(c, city_dir)))
         else:
             ck = _key("city", to_dict(c))
@@ -422,7 +435,7 @@ def _builder(c: RecipeCity, city_dir: Path):
             video=Path(c.video) if c.video else None,
             images=Path(c.images) if c.images else None,
         )
-        return build_city(city_dir, sources, overwrite=True)
+        return build_city(city_dir, sources, c.build, overwrite=True)
 
     return build
 

@@ -159,6 +159,35 @@ def test_build_city_inputs_plan_a_build_task_keyed_by_their_bytes(tmp_path, monk
         plan(load_recipe(recipe), tmp_path / "w")
 
 
+def test_a_recipe_city_carries_build_city_settings(tmp_path, monkeypatch):
+    """[cities.build] is build-city's own config: parsed into it, part of the build task's key
+    only when set (a recipe without it keeps its key), refused where no build runs."""
+    from farsight_data.pipeline import plan
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fly.mp4").write_bytes(b"not really a video")
+    (tmp_path / "seeds.toml").write_text('city = "c"\n')
+    city = 'name = "b"\n[[cities]]\nname = "c"\nvideo = "fly.mp4"\nseeds = "seeds.toml"\n'
+    models = '[[models]]\nmodel = "cnn"\nmax_steps = 1\n'
+    recipe = tmp_path / "build.toml"
+    recipe.write_text(city + models)
+    default = plan(load_recipe(recipe), tmp_path / "w")[0].key
+    recipe.write_text(
+        city + '[cities.build]\nup = "ground"\n[cities.build.sfm]\nmapper = "incremental"\n' + models
+    )
+    loaded = load_recipe(recipe)
+    build = loaded.cities[0].build
+    assert build.up == "ground" and build.sfm.mapper == "incremental"
+    assert plan(loaded, tmp_path / "w")[0].key != default
+    procedural = 'name = "b"\n[[cities]]\nname = "c"\n[cities.build.sfm]\nmapper = "global"\n' + models
+    recipe.write_text(procedural)
+    with pytest.raises(FarsightError, match="build settings go with build-city inputs"):
+        load_recipe(recipe)
+    recipe.write_text(city + '[cities.build]\nlabels = "file"\n' + models)
+    with pytest.raises(FarsightError, match="labels file or a tileset is for farsight build-city"):
+        load_recipe(recipe)
+
+
 def test_a_stage_the_model_lacks_is_refused_when_the_recipe_loads(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(
