@@ -236,7 +236,10 @@ def _open_build(out_dir: Path, route: str, seeds_record: str | None, overwrite: 
             f"output {out_dir} exists and is not a city build (no build.json); choose another"
         )
     if marker.exists() and not overwrite:
-        previous = read_json(marker, "build record")
+        try:
+            previous = read_json(marker, "build record")
+        except FarsightError:
+            previous = {}  # ours (its name says so), cut short: the stages' own keys decide
         overwrite = isinstance(previous, dict) and previous.get("route", route) != route
     if overwrite and out_dir.exists():
         shutil.rmtree(out_dir)
