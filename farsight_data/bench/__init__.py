@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import importlib
 import json
 import os
 from pathlib import Path
@@ -24,14 +23,11 @@ from .common import CASE_FUNCTIONS, GROUP_ROWS, machine
 GROUPS = ("render", "tiling", "other", "dense", "sfm", "tiles", "variety", "demo")
 
 
-GROUP_MODULES = ("render", "other", "dense", "sfm", "tiles", "demo")
-"""the modules whose cases and groups register themselves (a fixed list: nothing is discovered)"""
-
-
 def load_cases() -> None:
-    """Import every group module, so CASE_FUNCTIONS and GROUP_ROWS are complete."""
-    for name in GROUP_MODULES:
-        importlib.import_module(f"{__name__}.{name}")
+    """Import every group module (a fixed list: nothing is discovered), so CASE_FUNCTIONS and
+    GROUP_ROWS are complete."""
+    from . import demo, dense, other, render, sfm, tiles  # noqa: F401  (they register themselves)
+
     if set(GROUP_ROWS) != set(GROUPS):
         raise RuntimeError(f"benchmark groups registered {sorted(GROUP_ROWS)} != {sorted(GROUPS)}")
 
