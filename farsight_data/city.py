@@ -31,7 +31,7 @@ SHADINGS = ("lit", "unlit")
 
 
 @dataclass(frozen=True)
-class Seed:
+class ReferencePoint:
     """A named reference point (a street intersection)."""
 
     name: str
@@ -92,7 +92,7 @@ class City:
     """(4, 4) similarity (rotation * scale, translation) from model units to ENU metres"""
     scale_m_per_unit: float
     geo_origin: dict[str, float] | None
-    seeds: dict[str, Seed]
+    seeds: dict[str, ReferencePoint]
     trajectories: tuple[TrajectorySpec, ...]
     alignment: dict[str, Any] | None = None
     reconstruction: dict[str, Any] | None = None
@@ -150,7 +150,7 @@ def load_city(directory: Path) -> City:
         if "world" not in s:
             raise FarsightError(f"{at} has no field 'world'")
         lat, lon = s.get("lat"), s.get("lon")
-        seeds[name] = Seed(
+        seeds[name] = ReferencePoint(
             name=text(name, f"{where}: a seed's name"),
             world=vector(s["world"], 3, f"{at} field 'world'"),
             model=None if s.get("model") is None else vector(s["model"], 3, f"{at} field 'model'"),

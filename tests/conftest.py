@@ -10,7 +10,7 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from farsight_data.city import City, Seed, TrajectorySpec, write_city  # noqa: E402
+from farsight_data.city import City, ReferencePoint, TrajectorySpec, write_city  # noqa: E402
 from farsight_data.reconstruct.frames import encode_video  # noqa: E402, F401  (the tests' films)
 
 
@@ -60,7 +60,7 @@ def make_city_dir(
     seed_objs = {}
     for sname, world in seeds.items():
         model = (w2m @ np.array([*world, 1.0]))[:3]
-        seed_objs[sname] = Seed(sname, tuple(map(float, world)), tuple(map(float, model)))
+        seed_objs[sname] = ReferencePoint(sname, tuple(map(float, world)), tuple(map(float, model)))
     city = City(
         directory=directory,
         name=name,

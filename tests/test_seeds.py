@@ -10,7 +10,7 @@ import pytest
 from farsight_data.errors import FarsightError
 from farsight_data.geo.geodesy import GeoPoint, enu_to_geodetic, geodesic_distance_m, geodetic_to_enu
 from farsight_data.geo.gps import interpolate_gps, read_exif_gps, read_gps_csv
-from farsight_data.geo.locate import locate_seed, triangulate
+from farsight_data.geo.locate import locate_point, triangulate
 from farsight_data.geo.seeds import load_seeds
 from farsight_data.render.camera import PosedCamera
 from farsight_data.render.procedural import STYLES, seeds_toml
@@ -193,12 +193,12 @@ def test_triangulated_seed_and_frame_seed(tmp_path):
         f'{{ frame = "b.jpg", uv = [{u1!r}, {v1!r}] }}]',
     )
     seeds = load_seeds(_write(tmp_path, text))
-    located = locate_seed(seeds.seeds["b"], views)
+    located = locate_point(seeds.seeds["b"], views)
     assert located.method == "pixels" and np.linalg.norm(located.model - point) < 0.1
     assert 0.01 < located.reprojection_error_px < 0.3  # the 0.3 px offset shows in the report
     frame_seed = load_seeds(_write(tmp_path, GOOD)).seeds["b"]
     with pytest.raises(FarsightError, match="not registered"):
-        locate_seed(frame_seed, views)
+        locate_point(frame_seed, views)
 
 
 def test_gps_csv(tmp_path):

@@ -13,14 +13,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import FarsightError
-from .seeds import SeedSpec
+from .seeds import ReferencePointSpec
 
 if TYPE_CHECKING:
     from ..render.camera import PosedCamera
 
 
 @dataclass(frozen=True)
-class LocatedSeed:
+class LocatedPoint:
     name: str
     model: np.ndarray
     method: str
@@ -58,11 +58,11 @@ def triangulate(views: list[PosedCamera], uvs: list[tuple[float, float]]) -> tup
     return x, float(err)
 
 
-def locate_seed(seed: SeedSpec, views: Mapping[str, PosedCamera] | None) -> LocatedSeed | None:
+def locate_point(seed: ReferencePointSpec, views: Mapping[str, PosedCamera] | None) -> LocatedPoint | None:
     """The seed's model position, or None for a lat/lon-only seed (placed later from GPS)."""
     kind = seed.location
     if kind == "model":
-        return LocatedSeed(seed.name, np.asarray(seed.model, np.float64), "model")
+        return LocatedPoint(seed.name, np.asarray(seed.model, np.float64), "model")
     if kind is None:
         return None
     if views is None:
@@ -72,11 +72,11 @@ def locate_seed(seed: SeedSpec, views: Mapping[str, PosedCamera] | None) -> Loca
             raise FarsightError(
                 f"seed '{seed.name}': frame {seed.frame!r} is not registered in the reconstruction"
             )
-        return LocatedSeed(seed.name, views[seed.frame].centre, "frame")
+        return LocatedPoint(seed.name, views[seed.frame].centre, "frame")
     missing = [p.frame for p in seed.pixels if p.frame not in views]
     if missing:
         raise FarsightError(
             f"seed '{seed.name}': frame(s) {', '.join(missing)} are not registered in the reconstruction"
         )
     point, err = triangulate([views[p.frame] for p in seed.pixels], [p.uv for p in seed.pixels])
-    return LocatedSeed(seed.name, point, "pixels", err)
+    return LocatedPoint(seed.name, point, "pixels", err)

@@ -58,7 +58,7 @@ class PixelObservation:
 
 
 @dataclass(frozen=True)
-class SeedSpec:
+class ReferencePointSpec:
     name: str
     lat: float | None = None
     lon: float | None = None
@@ -80,10 +80,10 @@ class SeedSpec:
 
 
 @dataclass(frozen=True)
-class SeedsFile:
+class ReferencePoints:
     path: Path
     city: str
-    seeds: dict[str, SeedSpec]
+    seeds: dict[str, ReferencePointSpec]
     trajectories: tuple[TrajectorySpec, ...]
     origin: GeoPoint | None
     """the ENU origin; None when the seeds are given in `enu` only"""
@@ -151,7 +151,7 @@ class _Checker:
         return value
 
 
-def _seed(c: _Checker, raw: Any, index: int) -> SeedSpec:
+def _seed(c: _Checker, raw: Any, index: int) -> ReferencePointSpec:
     what = f"seed {index}"
     if not isinstance(raw, dict):
         c.fail(what, f"expected a table, got {type(raw).__name__}")
@@ -205,7 +205,7 @@ def _seed(c: _Checker, raw: Any, index: int) -> SeedSpec:
         c.fail(
             what, "has no location in the model (model, frame or pixels) and no lat/lon to place it by GPS"
         )
-    return SeedSpec(name, lat, lon, alt, enu, model, frame, pixels)
+    return ReferencePointSpec(name, lat, lon, alt, enu, model, frame, pixels)
 
 
 def _trajectory(c: _Checker, raw: Any, index: int, names: set[str]) -> TrajectorySpec:
@@ -238,7 +238,7 @@ def _trajectory(c: _Checker, raw: Any, index: int, names: set[str]) -> Trajector
     return TrajectorySpec(raw["from"], raw["to"], frames, height, tuple(via))
 
 
-def load_seeds(path: Path) -> SeedsFile:
+def load_seeds(path: Path) -> ReferencePoints:
     path = Path(path)
     c = _Checker(path)
     data = read_toml(path, "seeds file")
@@ -249,7 +249,7 @@ def load_seeds(path: Path) -> SeedsFile:
     raw_seeds = data.get("seeds", [])
     if not isinstance(raw_seeds, list) or len(raw_seeds) < 2:
         c.fail("file", "needs at least two [[seeds]]")
-    seeds: dict[str, SeedSpec] = {}
+    seeds: dict[str, ReferencePointSpec] = {}
     for i, raw in enumerate(raw_seeds):
         s = _seed(c, raw, i)
         if s.name in seeds:
@@ -278,4 +278,4 @@ def load_seeds(path: Path) -> SeedsFile:
         s.enu is not None and s.lat is None for s in seeds.values()
     ):
         c.fail("file", "mixes seeds given by lat/lon and by enu only; use one kind (or give both on each)")
-    return SeedsFile(path, city, seeds, trajectories, origin)
+    return ReferencePoints(path, city, seeds, trajectories, origin)

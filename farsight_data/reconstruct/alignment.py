@@ -34,15 +34,17 @@ from ..geo.align import (
     up_from_line_and_axes,
 )
 from ..geo.geodesy import GeoPoint, geodetic_to_enu
-from ..geo.locate import locate_seed
-from ..geo.seeds import SeedsFile
+from ..geo.locate import locate_point
+from ..geo.seeds import ReferencePoints
 from .routes import FixedAlignment, PlacedMesh, PosedFrames
 
 if TYPE_CHECKING:
     from .build_city import BuildCityConfig
 
 
-def align_city(got: PosedFrames | PlacedMesh, seeds: SeedsFile | None, located, config: BuildCityConfig):
+def align_city(
+    got: PosedFrames | PlacedMesh, seeds: ReferencePoints | None, located, config: BuildCityConfig
+):
     """(Similarity, AlignmentReport, up in the model frame) of what a route yielded."""
     frames = got if isinstance(got, PosedFrames) else got.frames
     if got.fixed is not None:
@@ -54,7 +56,7 @@ def align_city(got: PosedFrames | PlacedMesh, seeds: SeedsFile | None, located, 
     return _align(seeds, located, views, rec, frame_set, config, mesh)
 
 
-def fixed_alignment(fixed: FixedAlignment, seeds: SeedsFile | None, located):
+def fixed_alignment(fixed: FixedAlignment, seeds: ReferencePoints | None, located):
     """The identity (the model is in ENU metres at the fixed origin) and a report whose residuals
     are the located seeds' distances from where their lat/lon/alt put them (checks, not the fit)."""
     residuals = {}
@@ -117,17 +119,17 @@ def _mesh_up(mesh) -> np.ndarray:
     return normal
 
 
-def locate_seeds(seeds: SeedsFile, views) -> dict[str, object]:
+def locate_points(seeds: ReferencePoints, views) -> dict[str, object]:
     """Model positions of the seeds that can be placed in the reconstruction (by name, file order)."""
     located = {}
     for s in seeds.seeds.values():
-        loc = locate_seed(s, views)
+        loc = locate_point(s, views)
         if loc is not None:
             located[s.name] = loc
     return located
 
 
-def _align(seeds: SeedsFile, located_seeds, views, rec, frame_set, config: BuildCityConfig, mesh=None):
+def _align(seeds: ReferencePoints, located_seeds, views, rec, frame_set, config: BuildCityConfig, mesh=None):
     up_method, roll = "mesh's dominant plane", None
     if views is not None:
         up, up_method = _up(rec, views, config.up)
@@ -145,7 +147,7 @@ def _align(seeds: SeedsFile, located_seeds, views, rec, frame_set, config: Build
     return sim, report, up
 
 
-def _up_from_seed_line(seeds: SeedsFile, located_seeds, views, config: BuildCityConfig):
+def _up_from_seed_line(seeds: ReferencePoints, located_seeds, views, config: BuildCityConfig):
     """Up of a straight path (cameras facing one way: their x-axes fix only the roll) from seeds
     with heights that lie on a line, which the alignment would otherwise level with a tilted up
     (align.up_from_line_and_axes); None where it does not apply."""
@@ -162,7 +164,7 @@ def _up_from_seed_line(seeds: SeedsFile, located_seeds, views, config: BuildCity
     return up_from_line_and_axes(model, world, x_axis, up_from_cameras(rotations))
 
 
-def _fit(seeds: SeedsFile, located_seeds, views, frame_set, config: BuildCityConfig, up: np.ndarray):
+def _fit(seeds: ReferencePoints, located_seeds, views, frame_set, config: BuildCityConfig, up: np.ndarray):
     located = list(located_seeds.items())
     if len(located) >= 2:
         names = [n for n, _ in located]

@@ -139,7 +139,7 @@ def build_city(
     """Build the city directory `out_dir` from `sources` (stages reused while their inputs and
     settings are unchanged, unless `overwrite`)."""
     from ..render.trajectory import GroundProbe
-    from .alignment import align_city, locate_seeds
+    from .alignment import align_city, locate_points
     from .city_mesh import reconstructed_mesh
     from .mesh import face_labels
     from .placement import city_ground_plane, place_seeds
@@ -155,7 +155,7 @@ def build_city(
     lines: list[str] = []
     got = route.run(out_dir, seeds, lines, execution)
     frames = got if isinstance(got, PosedFrames) else got.frames
-    located = _located(seeds, frames, locate_seeds)
+    located = _located(seeds, frames, locate_points)
     similarity, report, up = align_city(got, seeds, located, config)
     lines.append(
         f"align: {report.method}; scale {report.scale_m_per_unit:.6g} m/unit, "
@@ -248,7 +248,7 @@ def _open_build(out_dir: Path, route: str, seeds_record: str | None, overwrite: 
     (out_dir / "city.json").unlink(missing_ok=True)  # rebuilt last: never a stale "finished" city
 
 
-def _located(seeds, frames, locate_seeds) -> dict:
+def _located(seeds, frames, locate_points) -> dict:
     """The seeds that can be placed in the model, by name; a seed in a frame that chunked SfM left
     out is one error naming the gap."""
     from .routes.footage import chunk_gaps
@@ -256,7 +256,7 @@ def _located(seeds, frames, locate_seeds) -> dict:
     if seeds is None:
         return {}
     try:
-        return locate_seeds(seeds, None if frames is None else frames.views)
+        return locate_points(seeds, None if frames is None else frames.views)
     except FarsightError as exc:
         gaps = chunk_gaps(None if frames is None else frames.report)
         if gaps:

@@ -8,29 +8,29 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..city import Seed, TrajectorySpec
+from ..city import ReferencePoint, TrajectorySpec
 from ..errors import FarsightError
 from ..geo.align import find_ground
 from ..geo.geodesy import GeoPoint, enu_to_geodetic, geodetic_to_enu
-from ..geo.seeds import SeedsFile
+from ..geo.seeds import ReferencePoints
 from .routes import FixedAlignment, PosedFrames
 
 ASSUMED_CAMERA_HEIGHT_M = 1.7  # eye height of street footage, when the road did not reconstruct
 
 
 def place_seeds(
-    seeds: SeedsFile | None,
+    seeds: ReferencePoints | None,
     located: dict,
     similarity,
     probe,
     origin: GeoPoint | None,
     fixed: FixedAlignment | None,
-) -> tuple[dict[str, Seed], tuple[TrajectorySpec, ...]]:
+) -> tuple[dict[str, ReferencePoint], tuple[TrajectorySpec, ...]]:
     """(seeds by name, trajectories) of the city. A seed located in the model keeps that position;
     one that is not stands on the ground (`probe`: render-trajectory's GroundProbe) at its lat/lon,
     or, in a source's fixed frame, at its alt where it has one. Trajectories: the seeds file's, else
     between the source's first two landmarks, else between its default pair."""
-    out: dict[str, Seed] = {}
+    out: dict[str, ReferencePoint] = {}
     inv = np.linalg.inv(similarity.matrix)
     for name, world in (fixed.landmarks if fixed is not None else {}).items():
         out[name] = _seed(name, np.asarray(world, np.float64), inv, None, None, origin)
@@ -61,13 +61,15 @@ def place_seeds(
     return out, seeds.trajectories if seeds is not None else ()
 
 
-def _seed(name: str, world: np.ndarray, inv: np.ndarray, model, latlon, origin: GeoPoint | None) -> Seed:
+def _seed(
+    name: str, world: np.ndarray, inv: np.ndarray, model, latlon, origin: GeoPoint | None
+) -> ReferencePoint:
     if model is None:
         model = (inv @ np.append(world, 1.0))[:3]
     lat, lon = latlon if latlon is not None else (None, None)
     if lat is None and origin is not None:
         lat, lon, _ = enu_to_geodetic(world[None], origin)[0]
-    return Seed(
+    return ReferencePoint(
         name,
         tuple(map(float, world)),
         tuple(map(float, model)),

@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 
 from .. import semantics as sem
-from ..city import City, Seed, TrajectorySpec, write_city
+from ..city import City, ReferencePoint, TrajectorySpec, write_city
 from ..config import to_dict
 from ..errors import FarsightError
 from ..fileio import atomic_dir, package_versions
@@ -1036,7 +1036,7 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
         world[:, 2] = terrain.at(world[:, :2])
     geo = enu_to_geodetic(world, origin)
     seeds = {
-        n: Seed(
+        n: ReferencePoint(
             n, tuple(map(float, world[i])), tuple(map(float, world[i])), float(geo[i, 0]), float(geo[i, 1])
         )
         for i, n in enumerate(names)

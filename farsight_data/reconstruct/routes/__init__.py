@@ -30,7 +30,7 @@ from ...geo.geodesy import GeoPoint
 
 if TYPE_CHECKING:
     from ...executors import Execution
-    from ...geo.seeds import SeedsFile
+    from ...geo.seeds import ReferencePoints
     from ..build_city import BuildCityConfig, BuildSources
     from ..frames import FrameSet
 
@@ -100,10 +100,10 @@ class Route(Protocol):
 
     def inputs(self) -> dict[str, str | None]: ...
 
-    def check_seeds(self, seeds: SeedsFile | None) -> None: ...
+    def check_seeds(self, seeds: ReferencePoints | None) -> None: ...
 
     def run(
-        self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: Execution
+        self, out_dir: Path, seeds: ReferencePoints | None, lines: list[str], execution: Execution
     ) -> PosedFrames | PlacedMesh: ...
 
     def provenance(self) -> dict[str, Any]: ...

@@ -23,7 +23,7 @@ from . import PosedFrames
 
 if TYPE_CHECKING:
     from ...executors import Execution
-    from ...geo.seeds import SeedsFile
+    from ...geo.seeds import ReferencePoints
     from ..build_city import BuildCityConfig, BuildSources
     from ..frames import FrameSet
 
@@ -54,13 +54,13 @@ class FootageRoute:
     def inputs(self) -> dict[str, str | None]:
         return dict(self._inputs)
 
-    def check_seeds(self, seeds: SeedsFile | None) -> None:
+    def check_seeds(self, seeds: ReferencePoints | None) -> None:
         """Nothing before the frames exist (their names are checked once listed)."""
 
     def provenance(self) -> dict[str, Any]:
         return {}
 
-    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: Execution):
+    def run(self, out_dir: Path, seeds: ReferencePoints | None, lines: list[str], execution: Execution):
         self._frames_dir = out_dir / "frames"
         frame_set = self.frames(self._frames_dir, lines)
         self._check_working_size(frame_set)
@@ -156,7 +156,7 @@ class FootageRoute:
             )
 
 
-def _check_seed_frames(seeds: SeedsFile | None, frame_set: FrameSet) -> None:
+def _check_seed_frames(seeds: ReferencePoints | None, frame_set: FrameSet) -> None:
     """Every frame a seed names is one of the footage's."""
     names = set(frame_set.names)
     for s in seeds.seeds.values() if seeds is not None else ():

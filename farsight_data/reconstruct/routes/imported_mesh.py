@@ -16,7 +16,7 @@ from . import PlacedMesh
 
 if TYPE_CHECKING:
     from ...executors import Execution
-    from ...geo.seeds import SeedsFile
+    from ...geo.seeds import ReferencePoints
     from ..build_city import BuildCityConfig, BuildSources
 
 
@@ -47,13 +47,13 @@ class ImportedMeshRoute:
             out["labels"] = sha256_file(self.config.labels_file)
         return out
 
-    def check_seeds(self, seeds: SeedsFile | None) -> None:
+    def check_seeds(self, seeds: ReferencePoints | None) -> None:
         """Any seed kind: model positions, or frames and pixels with footage."""
 
     def provenance(self) -> dict[str, Any]:
         return {}
 
-    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: Execution):
+    def run(self, out_dir: Path, seeds: ReferencePoints | None, lines: list[str], execution: Execution):
         from ..mesh import load_mesh_file
 
         frames = None if self.footage is None else self.footage.run(out_dir, seeds, lines, execution)

@@ -17,7 +17,7 @@ from . import FixedAlignment, PlacedMesh
 
 if TYPE_CHECKING:
     from ...executors import Execution
-    from ...geo.seeds import SeedsFile
+    from ...geo.seeds import ReferencePoints
     from ..build_city import BuildCityConfig, BuildSources
 
 DEFAULT_TILES_STEPS = 20
@@ -48,7 +48,7 @@ class TilesetRoute:
     def inputs(self) -> dict[str, str | None]:
         return {"tileset": sha256_file(self.path)}
 
-    def check_seeds(self, seeds: SeedsFile | None) -> None:
+    def check_seeds(self, seeds: ReferencePoints | None) -> None:
         if seeds is None:
             return
         placed = [n for n, s in seeds.seeds.items() if s.lat is None or s.location is not None]
@@ -72,7 +72,7 @@ class TilesetRoute:
             }
         }
 
-    def run(self, out_dir: Path, seeds: SeedsFile | None, lines: list[str], execution: Execution):
+    def run(self, out_dir: Path, seeds: ReferencePoints | None, lines: list[str], execution: Execution):
         import trimesh
 
         from ..tiles import load_tiles
@@ -121,7 +121,7 @@ class TilesetRoute:
             part_meshes=meshes,
         )
 
-    def _viewpoints(self, seeds: SeedsFile | None) -> list[tuple[float, float]]:
+    def _viewpoints(self, seeds: ReferencePoints | None) -> list[tuple[float, float]]:
         if seeds is not None:
             return [(s.lat, s.lon) for s in seeds.seeds.values()]
         radius = self.tiles.radius_m
