@@ -534,7 +534,7 @@ def _record_shards(results, per_frame: bool, todo, out_dir: Path, progress_path,
     """Execute: write each shard as it arrives (under a temporary name, then renamed) and record it
     in `finished` and the progress file at once, so an interruption loses only the shards in
     flight. Returns (frames rendered, the processes that rendered them)."""
-    spec_of = {j.name: j.trajectory for j in todo}
+    spec_of = {j.name: j.pose_set for j in todo}
     rendered, pids = 0, set()
     for result in results:
         final = out_dir / "shards" / result.name

@@ -50,8 +50,9 @@ class ShardJob:
 
     name: str
     """shard file name (`<city>-<set>-<index>.tar`)"""
-    trajectory: str
-    """the pose set's name (the sample keys' middle part)"""
+    pose_set: str
+    """the pose set's name (a trajectory's `<from>-<to>`, `frames`, `poses`: the sample keys'
+    middle part, and the samples' "trajectory" field)"""
     frames: tuple[int, ...]
     """each sample's index in its trajectory or pose set"""
     poses: tuple[np.ndarray, ...]
@@ -167,7 +168,7 @@ class ShardRenderer:
             else:
                 renderer.set_sun(look.sun_azimuth_deg, look.sun_elevation_deg, look.sun_rgb)
             frame = renderer.render(pose)
-            meta = sample_meta(self.city, job.trajectory, index, pose, rc)
+            meta = sample_meta(self.city, job.pose_set, index, pose, rc)
             rgb, depth, sem = frame.rgb, frame.depth_m, frame.semantics
             if photo is None:
                 meta["rgb_source"] = "render"
@@ -194,7 +195,7 @@ class ShardRenderer:
                 in_flight.pop(0).result()
             if on_frame is not None:
                 on_frame()
-        samples = [(f"{self.city.name}-{job.trajectory}-{labels[i]}", futures[i].result()) for i in range(n)]
+        samples = [(f"{self.city.name}-{job.pose_set}-{labels[i]}", futures[i].result()) for i in range(n)]
         return ShardResult(job.name, shard_bytes(samples), len(samples), gl_info, os.getpid())
 
     def close(self) -> None:
