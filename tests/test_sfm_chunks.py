@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,9 +141,11 @@ def test_a_fly_over_in_three_chunks_matches_one_model_and_resumes(footage, monke
 
 
 @pytest.mark.slow
-def test_a_blank_stretch_is_a_gap_and_a_seed_in_it_names_the_gap(footage, tmp_path):
+def test_a_blank_stretch_is_a_gap_and_a_seed_in_it_names_the_gap(footage, tmp_path, monkeypatch):
     from farsight_data.cli import main
     from farsight_data.geo.geodesy import GeoPoint, enu_to_geodetic
+    from farsight_data.reconstruct import sfm_chunks
+    from farsight_data.reconstruct.routes import footage as footage_route
 
     root, images, names, truth = footage
     names = names[:45]  # a sequence still (more than 40 numbered frames), in 4 chunks of 16
@@ -165,6 +168,14 @@ def test_a_blank_stretch_is_a_gap_and_a_seed_in_it_names_the_gap(footage, tmp_pa
     seeds.write_text("\n".join(lines) + "\n")
     args = ["build-city", "--images", str(blanked), "--seeds", str(seeds), "--out", str(tmp_path / "city")]
     args += ["--chunk-frames", "16", "--chunk-overlap", "4", "--reproducible", "--workers", "1"]
+    hashed = []  # every frame is read once for its sha256: the route's SfM key hands them on
+
+    def counted(path, _real=footage_route.sha256_file):
+        hashed.append(Path(path).name)
+        return _real(path)
+
+    for module in (footage_route, sfm_chunks):
+        monkeypatch.setattr(module, "sha256_file", counted)
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 2, result.output
     error = [line for line in result.output.splitlines() if line.startswith("error")]
@@ -176,3 +187,5 @@ def test_a_blank_stretch_is_a_gap_and_a_seed_in_it_names_the_gap(footage, tmp_pa
     assert manifest["chunks"]["merged"] == [0, 1, 2]
     assert manifest["registered"] == 31
     assert not (tmp_path / "city" / "city.json").exists()
+    frames = [n for n in hashed if n.endswith(".jpg")]
+    assert sorted(frames) == sorted(names), sorted(set(frames) ^ set(names))

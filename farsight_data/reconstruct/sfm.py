@@ -162,10 +162,13 @@ def run_sfm(
     config: SfmConfig,
     image_size: tuple[int, int] | None = None,
     execution=None,
+    image_hashes: dict[str, str] | None = None,
 ) -> SfmResult:
     """Reconstruct `image_names` in `image_dir`; writes out_dir/{database.db, sparse/, manifest.json}.
     With config.chunk_frames and a longer sequence, as overlapping chunks run by `execution`
-    (executors.Execution; None: in this process) and merged (sfm_chunks.py)."""
+    (executors.Execution; None: in this process) and merged (sfm_chunks.py). image_hashes: each
+    image's sha256 by name, where the caller has them (chunked SfM keys its database on them;
+    None: it hashes the images itself)."""
     import pycolmap
 
     matcher, image_names = _matching_order(config, source, image_names)
@@ -184,7 +187,7 @@ def run_sfm(
                 f"{len(image_names)} images (unordered sets are not chunked: leave chunk_frames unset)"
             )
         return _run_chunked(
-            image_dir, image_names, Path(out_dir), matcher, config, prepare_database, execution
+            image_dir, image_names, Path(out_dir), matcher, config, prepare_database, execution, image_hashes
         )
     with atomic_dir(Path(out_dir), overwrite=True) as tmp:
         db = tmp / "database.db"
@@ -283,14 +286,16 @@ def _check_registered(best, total: int, matcher: str, config: SfmConfig, where: 
         )
 
 
-def _run_chunked(image_dir, image_names, out_dir: Path, matcher, config, prepare_database, execution):
+def _run_chunked(
+    image_dir, image_names, out_dir: Path, matcher, config, prepare_database, execution, image_hashes
+):
     import pycolmap
 
     from .sfm_chunks import merge_chunks, run_chunks
 
     work = out_dir.parent / f"{out_dir.name}.chunks"
     database, chunks, reports, mapped, seconds = run_chunks(
-        image_dir, image_names, work, config, prepare_database, execution
+        image_dir, image_names, work, config, prepare_database, execution, image_hashes
     )
     with atomic_dir(out_dir, overwrite=True) as tmp:
         t0 = time.perf_counter()

@@ -151,9 +151,11 @@ def run_chunks(
     config,
     prepare_database,
     execution,
+    image_hashes: dict[str, str] | None = None,
 ) -> tuple[Path, list[Chunk], dict[int, ChunkReport], int, dict[str, float]]:
     """The database (prepare_database(path) writes it; reused while its key holds) and every
-    chunk's model under `work`: (database, chunks, reports by chunk, chunks mapped now, seconds)."""
+    chunk's model under `work`: (database, chunks, reports by chunk, chunks mapped now, seconds).
+    image_hashes: each image's sha256 by name, if the caller has them (database_key)."""
     from tqdm import tqdm
 
     from ..executors import cores_available, map_jobs
@@ -161,7 +163,7 @@ def run_chunks(
     work.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
     features = _unchunked(config)
-    db_key = database_key(image_dir, image_names, config)
+    db_key = database_key(image_dir, image_names, config, image_hashes)
     database = work / DATABASE
     db_manifest = work / DATABASE_MANIFEST
     if not (database.exists() and _key(db_manifest) == db_key):
@@ -214,10 +216,14 @@ def _unchunked(config) -> dict:
     return {k: v for k, v in to_dict(config).items() if k not in ("chunk_frames", "chunk_overlap")}
 
 
-def database_key(image_dir: Path, image_names: list[str], config) -> str:
+def database_key(
+    image_dir: Path, image_names: list[str], config, image_hashes: dict[str, str] | None = None
+) -> str:
     """What the features and matches depend on: every image's bytes (new pixels under an old name
-    are new work) and the SfM settings other than the chunking."""
-    images = [(n, sha256_file(Path(image_dir) / n)) for n in image_names]
+    are new work; their sha256 from image_hashes where given, else read here) and the SfM
+    settings other than the chunking."""
+    hashes = image_hashes or {}
+    images = [(n, hashes.get(n) or sha256_file(Path(image_dir) / n)) for n in image_names]
     return content_key({"images": images, "config": _unchunked(config)})
 
 

@@ -66,11 +66,15 @@ class FootageRoute:
         self._check_working_size(frame_set)
         _check_seed_frames(seeds, frame_set)
         sfm_dir = out_dir / "sfm"
-        key = content_key(self._sfm_identity(frame_set))
+        identity = self._sfm_identity(frame_set)
+        if self.images is not None:
+            self._inputs["images"] = content_key(identity["images"])
+        key = content_key(identity)
         if stage_done(sfm_dir / "stage.json", key):
             lines.append("sfm: unchanged, reused")
         else:
-            self._sfm(frame_set, sfm_dir, lines, execution)
+            hashes = dict(zip(frame_set.names, identity["images"], strict=True))
+            self._sfm(frame_set, sfm_dir, lines, execution, hashes)
             write_json_atomic(sfm_dir / "stage.json", {"key": key})
         from ..sfm import load_views
 
@@ -113,9 +117,9 @@ class FootageRoute:
         return frame_set
 
     def _sfm_identity(self, frame_set: FrameSet) -> dict[str, Any]:
+        """What the SfM stage depends on: the frames (names, times, every one's sha256 in
+        "images", in frame order), their folder and sizes, and the SfM settings."""
         images = [sha256_file(frame_set.image_dir / f.file) for f in frame_set.frames]
-        if self.images is not None:
-            self._inputs["images"] = content_key(images)
         return {
             "frames": [(f.file, f.time_s) for f in frame_set.frames],
             "images": images,
@@ -124,7 +128,14 @@ class FootageRoute:
             "config": to_dict(self.config.sfm),
         }
 
-    def _sfm(self, frame_set: FrameSet, sfm_dir: Path, lines: list[str], execution: Execution) -> None:
+    def _sfm(
+        self,
+        frame_set: FrameSet,
+        sfm_dir: Path,
+        lines: list[str],
+        execution: Execution,
+        image_hashes: dict[str, str],
+    ) -> None:
         from ..sfm import run_sfm
 
         result = run_sfm(
@@ -135,6 +146,7 @@ class FootageRoute:
             self.config.sfm,
             frame_set.size,
             execution,
+            image_hashes,
         )
         lines.append(
             f"sfm: {result.registered}/{result.total} frames registered, {result.points} points, "
