@@ -10,11 +10,15 @@ For a reference view and its source views (`choose_sources`):
 1. coarse sweep at `coarse_scale` of the working size, one per plane family (`families`): planes
    n.X = 1 / sigma of the reference camera, fronto-parallel by default (sigma = inverse depth),
    evenly spaced in sigma over the range its sparse points give, so that no source moves a pixel
-   by more than `plane_step_px` from one plane to the next. Each source is warped by the plane's
-   homography H = K_s (R + sigma t n^T) K_r^-1 and compared with the reference by windowed ZNCC; a
-   pixel's score at a plane is the mean of its best `best_of` sources (a surface occluded in one
-   source still matches in the others), box-filtered over `aggregate` pixels. The best plane of the
-   best family wins.
+   by more than `plane_step_px` from one plane to the next (where the plane lands inside that
+   source). Each source is warped by the plane's homography H = K_s (R + sigma t n^T) K_r^-1 and
+   compared with the reference by windowed ZNCC; a pixel's score at a plane is the mean of its
+   best `best_of` sources (a surface occluded in one source still matches in the others),
+   box-filtered over `aggregate` pixels. The best plane of the best family wins. A view that
+   sweeps the ground or side family (the road under a car-height camera) matches with wider
+   windows (`plane_view_window`, `plane_view_aggregate`, and `plane_aggregate` over the pixels a
+   ground or side plane holds): weakly textured asphalt at a grazing angle needs them, and one
+   plane of those families is exact over a whole road.
 2. refinement up a pyramid, each level twice the last and the working size last: per pixel,
    `refine_samples` inverse depths spanning the level below's uncertainty either side of its answer
    (per-pixel hypotheses: each source is sampled by `cv2.remap` at the pixel's own projection, so
@@ -68,6 +72,15 @@ class SweepConfig:
     """ZNCC window, pixels (odd), at each scale"""
     aggregate: int = 5
     """box filter over the score at each depth, pixels (odd; 1 = none)"""
+    plane_view_window: int = 7
+    plane_view_aggregate: int = 9
+    """ZNCC window and score box filter, at each scale (odd), of a view that sweeps a ground or
+    side family (a road under a car-height camera): weakly textured asphalt seen at a grazing
+    angle needs wider ones than `window` and `aggregate` (which keep the edges of an aerial view
+    sharp)"""
+    plane_aggregate: int = 15
+    """box filter over the score of the pixels a ground or side plane holds (odd; 1 = none): one
+    plane of those families is exact over a whole road, so a wide filter costs no detail there"""
     refine_samples: int = 7
     """per-pixel depth samples of the refinement (odd), over one coarse plane step either side"""
     min_score: float = 0.3
@@ -83,7 +96,8 @@ class SweepConfig:
     def __post_init__(self):
         from ..errors import FarsightError
 
-        for name in ("window", "aggregate", "refine_samples"):
+        odd = ("window", "aggregate", "plane_view_window", "plane_view_aggregate", "plane_aggregate")
+        for name in (*odd, "refine_samples"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1 and v % 2 == 1):
                 raise FarsightError(f"sweep {name} must be an odd positive integer (got {v!r})")
@@ -225,6 +239,32 @@ class _Zncc:
         return cov
 
 
+class _Scorer:
+    """A pixel's matching score at one level: the mean of its best `best_of` source ZNCCs over a
+    window, box-filtered (over plane_aggregate where a ground or side plane holds the pixel)."""
+
+    def __init__(self, ref_grid: np.ndarray, plane_view: bool, best_of: int, config: SweepConfig):
+        """plane_view: the view sweeps a ground or side family (its wider window and filter)."""
+        self.zncc = _Zncc(ref_grid, config.plane_view_window if plane_view else config.window)
+        self.best_of = best_of
+        self.aggregate = config.plane_view_aggregate if plane_view else config.aggregate
+        self.plane_aggregate = config.plane_aggregate
+
+    def __call__(self, warped: list[np.ndarray], planar: bool | np.ndarray = False) -> np.ndarray:
+        """planar: whether (per pixel, or for all) a ground or side plane holds the pixel."""
+        import cv2
+
+        s = _best_of([self.zncc(w) for w in warped], self.best_of)
+
+        def box(k: int) -> np.ndarray:
+            return cv2.blur(s, (k, k)) if k > 1 else s
+
+        if isinstance(planar, bool):
+            return box(self.plane_aggregate if planar else self.aggregate)
+        narrow = box(self.aggregate)
+        return np.where(planar, box(self.plane_aggregate), narrow) if planar.any() else narrow
+
+
 def _best_of(scores: list[np.ndarray], k: int) -> np.ndarray:
     """Per pixel, the mean of the k largest of the arrays (a running top-k by min/max: a sort or
     np.partition of the stack costs more than the matching)."""
@@ -298,15 +338,18 @@ def _sigmas(
     size: tuple[int, int],
     near: float,
     config: SweepConfig,
+    source_sizes: list[tuple[int, int]],
 ) -> np.ndarray:
     """The family's planes, evenly spaced in sigma from lo to hi so that no source pixel moves by
-    more than plane_step_px from one plane to the next (checked on a 5x5 grid of pixels)."""
+    more than plane_step_px from one plane to the next (checked on a 5x5 grid of pixels, where the
+    plane's point lands inside the source image: the road under a car-height camera leaves the
+    frames ahead of it, and its motion there, out of sight, asks for thousands of planes)."""
     w, h = size
     gu, gv = np.meshgrid(np.linspace(0, w, 5), np.linspace(0, h, 5))
     rays = np.column_stack([gu.ravel(), gv.ravel(), np.ones(gu.size)]) @ np.linalg.inv(Kr).T
     nr = rays @ n
     motion = 0.0
-    for (R, t), Ks_ in zip(rel, Ks, strict=True):
+    for (R, t), Ks_, (sw, sh) in zip(rel, Ks, source_sizes, strict=True):
         a = rays @ R.T @ Ks_.T
         b = Ks_ @ t
         for sigma in (lo, hi):
@@ -314,6 +357,8 @@ def _sigmas(
             p = a + rho[:, None] * b
             z = p[:, 2:3]
             ok = (z[:, 0] > 1e-9) & (rho > 0) & (rho <= 1.0 / near)
+            xy = p[:, :2] / np.where(z > 1e-9, z, 1.0)
+            ok &= (xy[:, 0] >= 0) & (xy[:, 0] <= sw) & (xy[:, 1] >= 0) & (xy[:, 1] <= sh)
             if not ok.any():
                 continue
             # source pixel motion per unit rho: d(p_xy / z)/d rho = (b_xy z - p_xy b_z) / z^2
@@ -346,7 +391,6 @@ def sweep_depth(
     far = depth_range[1]
     cw, ch = max(8, int(round(W * config.coarse_scale))), max(8, int(round(H * config.coarse_scale)))
     rel = [_relative(ref, v) for v, _ in sources]
-    agg = (config.aggregate, config.aggregate)
 
     def level(width: int, height: int):
         """K of the reference and of each source, the sources' grey images and the reference's
@@ -366,16 +410,11 @@ def sweep_depth(
         )
         return _scaled_K(ref.K, width / ref.width, height / ref.height), Ks, imgs, on_grid
 
-    def score(warped: list[np.ndarray], zncc: _Zncc) -> np.ndarray:
-        s = _best_of([zncc(w) for w in warped], best_of)
-        return cv2.blur(s, agg) if config.aggregate > 1 else s
-
     # 1. coarse sweeps, one per plane family; per pixel the best plane of the best family
     Kr, Ks, imgs, ref_grid = level(cw, ch)
-    zncc = _Zncc(ref_grid, config.window)
     points_cam = np.zeros((0, 3)) if points is None else (points - ref.centre) @ ref.R.T
-    best, rho0, drho0, nearest = _coarse_sweep(
-        ref, (Kr, Ks, imgs), (cw, ch), rel, lambda w: score(w, zncc), points_cam, up, depth_range, config
+    best, rho0, drho0, planar, plane_view, nearest = _coarse_sweep(
+        ref, (Kr, Ks, imgs, ref_grid), (cw, ch), rel, best_of, points_cam, up, depth_range, config
     )
     # 2. refinement up the pyramid (each level twice the last, the working size last): per-pixel
     # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
@@ -387,7 +426,8 @@ def sweep_depth(
         ok0 = cv2.resize(ok0.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
         rho0 = cv2.resize(rho0, size, interpolation=cv2.INTER_NEAREST)
         drho0 = cv2.resize(drho0, size, interpolation=cv2.INTER_NEAREST)
-        rho0, best_score, drho0 = _refine(level(*size), rel, rho0, drho0, score, config)
+        planar = cv2.resize(planar.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+        rho0, best_score, drho0 = _refine(level(*size), rel, rho0, drho0, planar, plane_view, best_of, config)
     image = (
         ref_image
         if (W, H) == (ref.width, ref.height)
@@ -400,13 +440,17 @@ def sweep_depth(
     return depth, best_score.astype(np.float32)
 
 
-def _coarse_sweep(ref, level, size, rel, score, points_cam, up, depth_range, config: SweepConfig):
-    """(best score, inverse depth, its step, the nearest depth swept) per pixel of the coarse
-    level: every plane family swept (fronto, and the ground and sides where they reach nearer),
-    each pixel taking the best plane of the best family, strictly inside that family's range."""
+def _coarse_sweep(ref, level, size, rel, best_of, points_cam, up, depth_range, config: SweepConfig):
+    """(best score, inverse depth, its step, whether a ground or side plane won: per pixel of the
+    coarse level; whether the view sweeps a ground or side family; the nearest depth swept).
+    Every plane family is swept (fronto, and the ground and sides where they reach nearer), each
+    pixel taking the best plane of the best family, strictly inside that family's range. A view
+    that sweeps a ground or side family (a road under a car-height camera) is matched with the
+    wider plane_view_window and plane_view_aggregate throughout: its families' scores are
+    compared with one another, so they share one window."""
     import cv2
 
-    Kr, Ks, imgs = level
+    Kr, Ks, imgs, ref_grid = level
     near, far = depth_range
     cw, ch = size
     Kr_inv = np.linalg.inv(Kr)
@@ -415,7 +459,8 @@ def _coarse_sweep(ref, level, size, rel, score, points_cam, up, depth_range, con
     best = np.full((ch, cw), -np.inf, np.float32)
     rho0 = np.zeros((ch, cw), np.float32)
     drho0 = np.zeros((ch, cw), np.float32)
-    nearest = near
+    planar = np.zeros((ch, cw), bool)
+    families = []
     for name, n, lo, hi in _plane_families(ref, points_cam, up, depth_range, config):
         nr = (rays @ n).astype(np.float32)
         # a ground or side family reaches as near as its planes come inside the image: the road
@@ -423,8 +468,14 @@ def _coarse_sweep(ref, level, size, rel, score, points_cam, up, depth_range, con
         fam_near = near if name == "fronto" else _family_near(nr, lo, hi, near)
         if name != "fronto" and fam_near > FAMILY_REACH * near:
             continue  # the fronto planes already reach all it would: sweeping it costs and gains little
-        nearest = min(nearest, fam_near)
-        sigmas = _sigmas(n, lo, hi, rel, Kr, Ks, (cw, ch), fam_near, config)
+        families.append((name, n, lo, hi, nr, fam_near))
+    plane_view = len(families) > 1
+    scorer = _Scorer(ref_grid, plane_view, best_of, config)
+    nearest = min(f[-1] for f in families)
+    for name, n, lo, hi, nr, fam_near in families:
+        sigmas = _sigmas(
+            n, lo, hi, rel, Kr, Ks, (cw, ch), fam_near, config, [(i.shape[1], i.shape[0]) for i in imgs]
+        )
         fam_best = np.full((ch, cw), -np.inf, np.float32)
         fam_k = np.zeros((ch, cw), np.int32)
         for k, sigma in enumerate(sigmas):
@@ -439,7 +490,7 @@ def _coarse_sweep(ref, level, size, rel, score, points_cam, up, depth_range, con
                 )
                 for (R, t), Ks_, img in zip(rel, Ks, imgs, strict=True)
             ]
-            s = score(warped)
+            s = scorer(warped, name != "fronto")
             better = s > fam_best
             fam_best[better] = s[better]
             fam_k[better] = k
@@ -452,7 +503,8 @@ def _coarse_sweep(ref, level, size, rel, score, points_cam, up, depth_range, con
         best[take] = fam_best[take]
         rho0[take] = fam_rho[take]
         drho0[take] = (abs(sigmas[1] - sigmas[0]) * np.abs(nr))[take]
-    return best, rho0, drho0, nearest
+        planar[take] = name != "fronto"
+    return best, rho0, drho0, planar, plane_view, nearest
 
 
 FAMILY_REACH = 0.5
@@ -473,16 +525,17 @@ def _family_near(nr: np.ndarray, lo: float, hi: float, near: float) -> float:
     return float(np.clip(1.0 / top, near * FAMILY_NEAR_FLOOR, near))
 
 
-def _refine(level, rel, rho0, drho0, score, config: SweepConfig):
+def _refine(level, rel, rho0, drho0, planar, plane_view: bool, best_of: int, config: SweepConfig):
     """One refinement level: `refine_samples` inverse depths per pixel over rho0 +- drho0 (each
-    source sampled by cv2.remap at the pixel's own projection), the best by score, a parabola
-    through it and its neighbours. Returns (rho, its score, the next level's half-range: two sample
-    spacings)."""
+    source sampled by cv2.remap at the pixel's own projection), the best by score (with the coarse
+    sweep's window, `plane_view`, aggregated over plane_aggregate where `planar`: a ground or side
+    plane won there), a parabola through it and its neighbours. Returns (rho, its score, the next
+    level's half-range: two sample spacings)."""
     import cv2
 
     Kr, Ks, imgs, ref_grid = level
     H, W = rho0.shape
-    zncc = _Zncc(ref_grid, config.window)
+    scorer = _Scorer(ref_grid, plane_view, best_of, config)
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(Kr).T
     proj = []
@@ -512,7 +565,7 @@ def _refine(level, rel, rho0, drho0, score, config: SweepConfig):
                     borderValue=-1.0,
                 )
             )
-        samples[j] = score(warped, zncc)
+        samples[j] = scorer(warped, planar)
     j = np.argmax(samples, axis=0)
     jj = np.clip(j, 1, m - 2)
     rows, cols = np.indices((H, W))
