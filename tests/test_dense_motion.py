@@ -241,10 +241,13 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     frame every 2 m. The road runs from under the camera to the far end of the street: nearer than
     every sparse point (those lie on the facades, 20 m and more away), so the fronto planes, ranged
     by the sparse points, never reach it; the ground family is swept in such a view
-    (sweep.FAMILY_REACH) and carries the road. Measured at 320x240, 24 frames: coverage 0.936,
-    median 3.3%, 0.59 within 5% (the issue's 0.90 is not met: near the end of the street, at the
-    epipole, there is no parallax), texture 26.8 dB; the road's median error 5.1% (157% with the
-    fronto planes only, when the road was a Poisson surface far under the street)."""
+    (sweep.FAMILY_REACH) and carries the road, with the wider windows of such a view
+    (plane_view_window, plane_aggregate). Measured at 320x240, 24 frames: coverage 0.933, median
+    2.7%, 0.71 within 5% (the issue's 0.90 is not met: near the end of the street, at the epipole,
+    there is little parallax, and the road under the first frames is seen by no earlier one),
+    texture 26.5 dB; the road's median error 3.3%, 0.72 within 5% (with the aerial view's 5-pixel
+    windows: median 3.3%, 0.59 within 5%, the road 5.1%, 0.50; with the fronto planes only the
+    road was a Poisson surface far under the street, 157%)."""
     from farsight_data.city import TrajectorySpec
     from farsight_data.reconstruct.frames import encode_video
     from farsight_data.render.procedural import ProceduralCityConfig, generate_city
@@ -277,14 +280,14 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     agreement = depth_agreement([f.depth_m for f in frames], built)
     print("source cameras:", agreement.line())
     assert agreement.coverage.mean() >= 0.9
-    assert agreement.median_rel <= 0.04
-    assert agreement.within5 >= 0.55
+    assert agreement.median_rel <= 0.032
+    assert agreement.within5 >= 0.66
     road = [(f.semantics == 1) & (f.depth_m > 0) & (d > 0) for f, d in zip(frames, built, strict=True)]
     rel = np.concatenate(
         [np.abs(d[m] - f.depth_m[m]) / f.depth_m[m] for f, d, m in zip(frames, built, road, strict=True)]
     )
     print(f"road: median {np.median(rel):.4f}, within 5% {np.mean(rel < 0.05):.3f}")
-    assert np.median(rel) <= 0.07
+    assert np.median(rel) <= 0.045
     psnr = source_frame_psnr(built_city)
     print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
     assert np.mean(psnr) >= 24.0

@@ -138,10 +138,12 @@ def build_city(
 ) -> BuildSummary:
     """Build the city directory `out_dir` from `sources` (stages reused while their inputs and
     settings are unchanged, unless `overwrite`)."""
+    import trimesh
+
     from ..render.trajectory import GroundProbe
     from .alignment import align_city, locate_points
     from .city_mesh import reconstructed_mesh
-    from .mesh import face_labels
+    from .mesh import face_colours, face_labels
     from .placement import city_ground_plane, place_seeds
 
     out_dir = Path(out_dir)
@@ -171,10 +173,18 @@ def build_city(
         model_mesh, source, shading, water_faces = reconstructed_mesh(
             out_dir, got, config, execution, lines, similarity, report.scale_m_per_unit, origin
         )
-    world_mesh = model_mesh.copy()
-    world_mesh.apply_transform(similarity.matrix)
+    # the geometry in world metres (labels, the ground probe); the texture stays with model_mesh
+    world_mesh = trimesh.Trimesh(
+        trimesh.transform_points(model_mesh.vertices, similarity.matrix),
+        model_mesh.faces,
+        process=False,
+        metadata=dict(model_mesh.metadata),
+    )
     given = got.face_classes if isinstance(got, PlacedMesh) else None
-    labels = face_labels(world_mesh, config.labels) if given is None else given
+    if given is None:
+        labels = face_labels(world_mesh, config.labels, colours=face_colours(model_mesh))
+    else:
+        labels = given
     if water_faces:
         labels[len(labels) - water_faces :] = sem.GROUND  # the water plane, appended last
     parts = got.part_meshes if isinstance(got, PlacedMesh) else None
@@ -280,9 +290,8 @@ def _write_mesh(path: Path, model_mesh, labels: np.ndarray, parts=None) -> dict[
             start += len(mesh.faces)
             for c in sorted(set(part.tolist())):
                 geom = f"t{i:05d}-{CLASS_GEOMETRY.get(c, 'mesh')}"
-                scene.add_geometry(
-                    mesh.submesh([np.flatnonzero(part == c)], append=True), geom_name=geom, node_name=geom
-                )
+                piece = mesh.submesh([np.flatnonzero(part == c)], append=True, copy_material=False)
+                scene.add_geometry(piece, geom_name=geom, node_name=geom)
                 classes[geom] = int(c)
     tmp = path.with_name(f".{path.name}.tmp")
     scene.export(tmp, file_type="glb")

@@ -163,9 +163,11 @@ def dense_mesh(workspace: Path, work_dir: Path):
     return load_mesh_ply(meshed, "dense Poisson meshing (give --mesh)")
 
 
-def face_labels(mesh_world, method: str = "heuristic", user=None) -> np.ndarray:
+def face_labels(mesh_world, method: str = "heuristic", user=None, colours=None) -> np.ndarray:
     """(F,) uint8 class per face of a mesh in world metres (z up): the per-surface heuristic of
-    labels.py, none (255), or the user's labels (per face, or per mesh part: labels.user_labels)."""
+    labels.py, none (255), or the user's labels (per face, or per mesh part: labels.user_labels).
+    colours: (F, 3) the faces' colours where the caller has them (face_colours of the textured
+    mesh this one is the geometry of); None: read from mesh_world's own visuals."""
     from .labels import heuristic_labels
 
     n = len(mesh_world.faces)
@@ -181,7 +183,7 @@ def face_labels(mesh_world, method: str = "heuristic", user=None) -> np.ndarray:
         return np.asarray(user, np.uint8)
     if method == "none":
         return np.full(n, sem.UNKNOWN, np.uint8)
-    return heuristic_labels(mesh_world, face_colours(mesh_world))
+    return heuristic_labels(mesh_world, face_colours(mesh_world) if colours is None else colours)
 
 
 def face_colours(mesh) -> np.ndarray:
@@ -214,7 +216,8 @@ def labelled_scene(mesh_model, labels: np.ndarray):
     classes = {}
     for c in sorted(set(labels.tolist())):
         name = CLASS_GEOMETRY.get(c, "mesh")
-        part = mesh_model.submesh([np.flatnonzero(labels == c)], append=True)
+        # the classes share the mesh's texture (one image in the GLB, not a copy per class)
+        part = mesh_model.submesh([np.flatnonzero(labels == c)], append=True, copy_material=False)
         scene.add_geometry(part, geom_name=name, node_name=name)
         classes[name] = int(c)
     return scene, classes
