@@ -62,7 +62,16 @@ class EarthStudioFootageRoute(FootageRoute):
             "origin": to_dict(self.origin),
         }
 
-    def _sfm(self, frame_set: FrameSet, sfm_dir: Path, lines: list[str], execution: Execution) -> None:
+    def _sfm(
+        self,
+        frame_set: FrameSet,
+        sfm_dir: Path,
+        lines: list[str],
+        execution: Execution,
+        image_hashes: dict[str, str],
+    ) -> None:
+        """Points triangulated at the export's poses (one process: no chunks, so the frames'
+        hashes are not needed here)."""
         from ..sfm import run_sfm_fixed_poses
 
         times = [f.time_s for f in frame_set.frames] if frame_set.source == "video" else None
