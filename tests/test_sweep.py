@@ -170,6 +170,30 @@ def test_sources_need_parallax():
     assert all(v == [] for v in choose_neighbours(ahead, points, in_view(ahead), StereoConfig()).values())
 
 
+def test_the_last_frames_of_an_approach_get_sources_at_a_larger_scale_change():
+    """An approach closing in on a block at 100 m a frame: the last views see the block much nearer
+    than the view before them (1.5x at the end), so within the 1.3 scale ratio they have no source;
+    such a view takes its sources up to max_scale_change_alone (2) instead of getting no map."""
+    from farsight_data.reconstruct.sweep import SweepConfig, choose_sources
+
+    rng = np.random.default_rng(1)
+    points = rng.uniform([-80, -80, 0], [80, 80, 60], (4000, 3))
+    # 45 degrees down towards the block, from 1.3 km out to 300 m
+    poses = [
+        look_pose(np.array([-d / np.sqrt(2), 0.0, d / np.sqrt(2)]), 0.0, np.radians(-45))
+        for d in range(1300, 299, -100)
+    ]
+    views = _views(poses)
+    seen = {n: np.arange(len(points)) for n in views}  # the block fills every frame
+    last = f"v{len(poses) - 1:02d}"
+    strict = choose_sources(views, points, seen, SweepConfig(max_scale_change_alone=1.3))
+    assert strict[last] == []
+    picked = choose_sources(views, points, seen, SweepConfig())
+    assert picked[last], picked
+    # a view with sources within the strict ratio keeps exactly those
+    assert all(picked[n] == strict[n] for n in views if strict[n])
+
+
 def test_up_of_a_straight_pitched_flight_comes_from_the_seed_line():
     """Cameras pitched 35 degrees down on a straight, level or climbing path: their mean up is 35
     degrees off; the image x-axes and the seeds' line with its heights give the true up."""

@@ -60,6 +60,10 @@ class SweepConfig:
     max_scale_change: float = 1.3
     """a source's median distance to the shared points at most this many times the reference's,
     and at least its inverse (forward motion: a frame far behind sees the surface much smaller)"""
+    max_scale_change_alone: float = 2.0
+    """a view with no source within max_scale_change takes its sources up to this ratio instead:
+    the last frames of an approach close in faster than their spacing (the homography warp maps
+    the scale; the match is softer, but the view gets a map)"""
     max_view_angle_deg: float = 60.0
     """a source's optical axis at most this far from the reference's"""
     coarse_scale: float = 0.5
@@ -115,6 +119,8 @@ class SweepConfig:
             raise FarsightError(
                 f"stereo working size must be an integer of at least 64 px (got {self.max_size!r})"
             )
+        if not (self.max_scale_change >= 1.0 and self.max_scale_change_alone >= 1.0):
+            raise FarsightError("sweep scale changes must be at least 1 (a ratio of distances)")
         if not (0 <= self.min_triangulation_deg < self.max_triangulation_deg <= 90):
             raise FarsightError("sweep triangulation angles: need 0 <= min < max <= 90 degrees")
         if "fronto" not in self.families or not set(self.families) <= {"fronto", "ground", "side"}:
@@ -148,7 +154,8 @@ def choose_sources(
     """For every view, up to `config.sources` source views, any direction of motion: the views
     sharing the most sparse points at a useful triangulation angle (median over the shared points
     in [min, max]_triangulation_deg, the score highest at good_triangulation_deg), at a similar distance
-    from them (max_scale_change) and facing roughly the same way. A view with none gets an empty list.
+    from them (max_scale_change; max_scale_change_alone for a view with none within that) and
+    facing roughly the same way. A view with none gets an empty list.
 
     points: (P, 3) sparse points (model frame); visible: view name -> indices of the points it sees."""
     out: dict[str, list[str]] = {}
@@ -159,6 +166,7 @@ def choose_sources(
         view = views[name]
         seen = sets[name]
         ranked: list[tuple[float, str]] = []
+        farther: list[tuple[float, str]] = []  # within max_scale_change_alone only
         for other in names:
             if other == name:
                 continue
@@ -178,10 +186,13 @@ def choose_sources(
                 continue
             # a source much nearer or farther sees the surface at another scale (forward motion)
             scale = float(np.median(np.linalg.norm(b, axis=1) / np.maximum(np.linalg.norm(a, axis=1), 1e-12)))
-            if not 1.0 / config.max_scale_change <= scale <= config.max_scale_change:
+            change = max(scale, 1.0 / max(scale, 1e-12))
+            if change > max(config.max_scale_change, config.max_scale_change_alone):
                 continue
             good = config.good_triangulation_deg
-            ranked.append((len(shared) * min(angle / good, good / angle), other))
+            scored = (len(shared) * min(angle / good, good / angle), other)
+            (ranked if change <= config.max_scale_change else farther).append(scored)
+        ranked = ranked or farther
         ranked.sort(key=lambda t: (-t[0], t[1]))
         out[name] = [o for _, o in ranked[: config.sources]]
     return out
