@@ -290,3 +290,21 @@ def test_exposure_gains_of_the_views_are_recovered_and_levelled():
     assert np.median(spread) < 0.1 * np.median(raw)
     # one view only: nothing to level against
     assert np.allclose(view_gains(np.zeros((5, 1), int), np.full((5, 1, 3), 90.0), 1), 1.0)
+
+
+def test_exposure_gains_from_a_subsample_of_many_faces(monkeypatch):
+    """Above GAIN_FACES faces the gains come from a regular subsample of them: still recovered."""
+    from farsight_data.reconstruct import texture
+
+    rng = np.random.default_rng(4)
+    true_gain = np.array([[1.0, 1.0, 1.0], [1.4, 1.3, 1.2], [0.7, 0.75, 0.8], [1.1, 1.0, 0.9]])
+    F, k = 3000, 3
+    albedo = rng.uniform(30, 160, (F, 3))
+    views = np.stack([rng.choice(4, k, replace=False) for _ in range(F)])
+    colour = albedo[:, None, :] * true_gain[views] + rng.normal(0, 0.5, (F, k, 3))
+    whole = texture.view_gains(views, colour, 4)
+    monkeypatch.setattr(texture, "GAIN_FACES", 400)  # every 8th face
+    sampled = texture.view_gains(views, colour, 4)
+    assert not np.array_equal(sampled, whole)  # a subsample was taken
+    ratio = sampled / true_gain
+    assert np.allclose(ratio / ratio.mean(0), 1.0, atol=0.01)

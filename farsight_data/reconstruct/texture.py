@@ -304,6 +304,12 @@ def _atlas_cells(mesh, config: TextureConfig):
     return cell_x, cell_y, W, H
 
 
+GAIN_FACES = 200_000
+"""the exposure gains (three numbers a view) are solved over at most this many of the faces seen
+by two or more views, a regular subsample (every n-th): on millions of faces the medians over all
+of them held more memory than the rest of the texture stage"""
+
+
 def view_gains(best_view: np.ndarray, best_colour: np.ndarray, n_views: int, iterations: int = 10):
     """(V, 3) exposure gain of each view and channel, from the faces seen by two or more of their
     candidate views: log c_fv = log a_f + log g_v (a_f the face's levelled colour), solved in log
@@ -314,12 +320,14 @@ def view_gains(best_view: np.ndarray, best_colour: np.ndarray, n_views: int, ite
     (2014) also level seams locally with per-vertex offsets, which is not done here.
 
     best_view: (F, k) view index per candidate (-1 none); best_colour: (F, k, 3) the face's colour
-    in that view."""
+    in that view. Over at most GAIN_FACES faces."""
     valid = best_view >= 0
-    multi = valid.sum(1) >= 2
+    multi = np.flatnonzero(valid.sum(1) >= 2)
     gains = np.zeros((n_views, 3))
-    if not multi.any():
+    if not len(multi):
         return np.ones((n_views, 3), np.float32)
+    if len(multi) > GAIN_FACES:
+        multi = multi[:: -(-len(multi) // GAIN_FACES)]
     ok = valid[multi]
     vi = np.where(ok, best_view[multi], 0)
     logc = np.log(np.maximum(best_colour[multi], 1.0))  # (F', k, 3); 1 grey level floor
