@@ -150,8 +150,9 @@ def _dense_cpu(workspace, work, config, method, execution, lines, up_model, scal
     if report.without_partner:
         shown = ", ".join(report.without_partner[:8])
         more = len(report.without_partner) - 8
+        n = len(report.without_partner)
         lines.append(
-            f"  note: no depth map for {len(report.without_partner)} views without a stereo partner: "
+            f"  note: no depth map for {n} {'view' if n == 1 else 'views'} without a stereo partner: "
             + shown
             + (f" and {more} more" if more > 0 else "")
         )
