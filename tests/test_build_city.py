@@ -145,6 +145,35 @@ def test_closed_loop_on_a_rendered_video(tiny_city, fly_through):
         ]
     )
     assert code == 0 and "frames: unchanged, reused" in lines and "sfm: unchanged, reused" in lines
+    # the same footage with a mesh beside it, into the same folder: the mesh route keeps the footage
+    # route's frames and SfM (their keys are the same) and clears the rest, and the seeds, located
+    # in the same frames, place the mesh (in the footage's model frame) where the first city was
+    mesh = shutil.copy(out / "mesh.glb", root / "footage_mesh.glb")
+    code, lines = _run(
+        [
+            "build-city",
+            "--video",
+            str(video),
+            "--fps",
+            str(FLY_FPS),
+            "--focal-px",
+            str(FOCAL_PX),
+            "--mesh",
+            str(mesh),
+            "--seeds",
+            str(seeds),
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0, lines
+    assert "frames: unchanged, reused" in lines and "sfm: unchanged, reused" in lines, lines
+    assert not (out / "mesh_work").exists()  # the footage route's mesh stage was cleared
+    with_mesh = load_city(out)
+    assert with_mesh.provenance["route"] == "mesh"
+    assert with_mesh.reconstruction["registered"] == FLY_FRAMES
+    np.testing.assert_allclose(with_mesh.model_to_world, city.model_to_world, atol=1e-6)
+    assert any(line.startswith("mesh: imported footage_mesh.glb") for line in lines), lines
 
 
 @pytest.mark.slow

@@ -235,9 +235,16 @@ def build_city(
     return BuildSummary(city, lines)
 
 
+REUSABLE_STAGES = ("frames", "sfm", "sfm.chunks")
+"""stage folders whose own keys decide their reuse whatever the route that made them (frames/ and
+sfm/ by stage.json, sfm.chunks/ chunk by chunk): a build folder of another route keeps them and
+clears the rest, so footage mapped once is not mapped again when a mesh joins it"""
+
+
 def _open_build(out_dir: Path, route: str, seeds_record: str | None, overwrite: bool) -> None:
     """Make `out_dir` a build folder of `route` marked unfinished, with no city.json: an empty or
-    new folder, or one of our own builds (build.json), cleared when `overwrite` or of another route."""
+    new folder, or one of our own builds (build.json), cleared when `overwrite`; a build of another
+    route keeps only its REUSABLE_STAGES."""
     if out_dir.exists() and not out_dir.is_dir():
         raise FarsightError(f"output {out_dir} exists and is not a directory")
     marker = out_dir / "build.json"
@@ -250,7 +257,14 @@ def _open_build(out_dir: Path, route: str, seeds_record: str | None, overwrite: 
             previous = read_json(marker, "build record")
         except FarsightError:
             previous = {}  # ours (its name says so), cut short: the stages' own keys decide
-        overwrite = isinstance(previous, dict) and previous.get("route", route) != route
+        if isinstance(previous, dict) and previous.get("route", route) != route:
+            for entry in out_dir.iterdir():
+                if entry.name in REUSABLE_STAGES:
+                    continue
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
     if overwrite and out_dir.exists():
         shutil.rmtree(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
