@@ -308,3 +308,86 @@ def test_exposure_gains_from_a_subsample_of_many_faces(monkeypatch):
     assert not np.array_equal(sampled, whole)  # a subsample was taken
     ratio = sampled / true_gain
     assert np.allclose(ratio / ratio.mean(0), 1.0, atol=0.01)
+
+
+def test_what_the_depth_maps_see_through_is_removed(tmp_path):
+    """Three views look down at a wall 10 m away. Their maps put the wall at 10 m, except a pole
+    (one map pixel wide, 6 m) in front of it. A point at 5 m on the wall's rays is free space; the
+    wall, the pole and a point behind the wall (hidden, not seen through) stay; a floater that only
+    one map sees through, or that more maps confirm than see through, stays too."""
+    from farsight_data.reconstruct.colmap_io import write_map
+    from farsight_data.reconstruct.free_space import (
+        FreeSpaceConfig,
+        carve_mesh,
+        consistent_maps,
+        free_space_votes,
+        seen_through,
+    )
+    from farsight_data.render.camera import Intrinsics, PosedCamera
+
+    intr = Intrinsics(64, 48, 50.0, 50.0, 32.0, 24.0)
+    maps = []
+    for k, y in enumerate((-0.5, 0.0, 0.5)):  # side by side, looking along +x
+        view = PosedCamera.from_cam_to_world(intr, look_pose(np.array([0.0, y, 0.0]), 0.0), f"v{k}")
+        depth = np.full((24, 32), 10.0, np.float32)  # a working size of half the frame
+        u, _, w = view.K @ view.R @ (np.array([6.0, 0.0, 0.0]) - view.centre)
+        depth[:, int(np.rint(u / w / 2))] = 6.0  # the pole at (6, 0), one map column
+        if k == 2:
+            depth[:4, :4] = 30.0  # a wrong match in one map: no other map agrees, so it cannot vote
+        write_map(tmp_path / f"v{k}.bin", depth)
+        maps.append((view, tmp_path / f"v{k}.bin"))
+    maps = consistent_maps(maps, 0.02, 0.5)
+    assert (maps[2][1][:4, :4] == 0).all() and (maps[2][1][4:, 4:] > 0).mean() > 0.9
+    points = np.array(
+        [
+            [5.0, -1.0, 0.2],  # free space in front of the wall: every map sees past it
+            [10.0, -1.0, 0.2],  # on the wall
+            [6.0, 0.0, 0.0],  # the pole
+            [14.0, -1.0, 0.2],  # behind the wall: hidden, not seen through
+        ]
+    )
+    through, confirmed = free_space_votes(points, maps, 0.05)
+    assert through.tolist() == [3, 0, 0, 0]
+    assert confirmed.tolist() == [0, 3, 3, 0]
+    # where the maps have no depth (a hole, the sky) they say nothing
+    holes = [(view, np.zeros_like(depth)) for view, depth in maps]
+    assert free_space_votes(points, holes, 0.05)[0].tolist() == [0, 0, 0, 0]
+    config = FreeSpaceConfig()
+    assert seen_through(points, maps, config).tolist() == [True, False, False, False]
+    # one map alone does not remove a point (min_views 2) ...
+    assert not seen_through(points[:1], maps[:1], config).any()
+    # ... nor do maps that confirm it more often than they see through it
+    maps_wall_at_5 = [(view, np.full((24, 32), 5.0, np.float32)) for view, _ in maps]
+    assert not seen_through(points[:1], maps[:2] + maps_wall_at_5, config).any()
+    assert not seen_through(points, maps, FreeSpaceConfig(tolerance=0.0)).any()  # off
+    # the mesh: a triangle at the floater goes, one on the wall stays
+    import trimesh
+
+    tri = np.array([[0, 0.2, -0.2], [0, -0.2, -0.2], [0, 0.0, 0.3]])
+    mesh = trimesh.Trimesh(
+        np.concatenate([tri + [5, -1.0, 0.2], tri + [10, -1.0, 0.2]]), [[0, 1, 2], [3, 4, 5]]
+    )
+    carved, removed = carve_mesh(mesh, maps, config)
+    assert removed == 1 and np.allclose(carved.triangles_center, [[10.0, -1.0, 0.2 - 0.1 / 3]])
+
+
+def test_the_depth_range_reaches_sparse_points_other_views_found_in_the_frustum():
+    """A view's range comes from its own sparse points (half the 1st percentile to twice the
+    99th), and reaches nearer where points that only other views saw lie in its frustum nearer
+    still (a glass tower SIFT found nothing on in this frame); points outside the frustum or
+    behind the camera do not count."""
+    from farsight_data.reconstruct.dense import _depth_range
+    from farsight_data.render.camera import Intrinsics, PosedCamera
+
+    view = PosedCamera.from_cam_to_world(Intrinsics(), look_pose(np.zeros(3), 0.0), "v")
+    rng = np.random.default_rng(0)
+    own = np.column_stack([rng.uniform(100, 200, 200), rng.uniform(-20, 20, 200), rng.uniform(-20, 20, 200)])
+    others = np.array([[20.0, 0.0, 0.0]] * 10 + [[5.0, 50.0, 0.0]] * 10 + [[-10.0, 0.0, 0.0]] * 10)
+    points = np.concatenate([own, others])
+    seen = np.arange(len(own))
+    near, far = _depth_range(view, own, seen)
+    assert 50 <= near <= 51 and 390 <= far <= 400
+    near_all, far_all = _depth_range(view, points, seen)
+    assert far_all == far
+    assert near_all == pytest.approx(10.0)  # the points at 20 m ahead; not those beside or behind
+    assert _depth_range(view, np.concatenate([own, others[10:]]), seen) == (near, far)

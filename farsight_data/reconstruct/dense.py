@@ -36,6 +36,7 @@ from ..errors import FarsightError
 from ..fileio import atomic_path, content_key, read_json, write_json_atomic
 from ..render.camera import PosedCamera
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
+from .free_space import FreeSpaceConfig, carve_mesh, consistent_maps, seen_through
 from .stereo import StereoConfig, choose_neighbours, depth_normals, view_depth
 from .sweep import SweepConfig, choose_sources, sweep_depth
 
@@ -66,6 +67,9 @@ class DenseConfig:
     """faces farther than this many local point spacings from every fused point are removed"""
     min_component_faces: int = 200
     """connected pieces with fewer faces are removed (floaters)"""
+    free_space: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
+    """the visibility filter (free_space.py): fused points and mesh faces that the depth maps see
+    through are removed (floaters, and surfaces Poisson closes across gaps and around cameras)"""
     max_range_m: float = 1100.0
     """fused points farther than this from every camera are dropped before meshing: past the
     1000 m the renders reach, the horizon (Earth Studio frames see 5 km and more) only turns into
@@ -91,6 +95,10 @@ class DenseReport:
     """fused points dropped beyond max_range_m"""
     under_water: int = 0
     """fused points dropped under the water plane"""
+    seen_through_points: int = 0
+    """fused points dropped because the depth maps see past them (free_space.py)"""
+    seen_through_faces: int = 0
+    """mesh faces removed because the depth maps see past them"""
 
 
 @dataclass
@@ -144,9 +152,22 @@ def load_workspace(workspace: Path):
 
 
 def _depth_range(view: PosedCamera, points: np.ndarray, seen: np.ndarray) -> tuple[float, float]:
+    """(near, far) of a view: half the 1st percentile and twice the 99th of its sparse points'
+    depths; the near bound comes in further to half the 1st percentile of every sparse point in
+    its frustum (seen by other views), where those lie nearer: a surface SIFT found little on in
+    this view (a glass tower passed close by) is still in range if the other views have points
+    on it."""
     z = (points[seen] - view.centre) @ view.axis
     z = z[z > 0]
-    return float(np.percentile(z, 1)) * 0.5, float(np.percentile(z, 99)) * 2.0
+    near, far = float(np.percentile(z, 1)) * 0.5, float(np.percentile(z, 99)) * 2.0
+    p = (points - view.centre) @ view.R.T
+    ahead = p[p[:, 2] > 0]
+    uv = ahead @ view.K.T
+    u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+    framed = ahead[(u >= 0) & (u < view.width) & (v >= 0) & (v < view.height), 2]
+    if len(framed):
+        near = min(near, float(np.percentile(framed, 1)) * 0.5)
+    return near, far
 
 
 def plan_views(
@@ -170,7 +191,9 @@ def plan_views(
             alone.append(name)
             continue
         view = views[name]
+        depth_range = _depth_range(view, points, visible[name])
         identity = {method: to_dict(settings), "view": name, "neighbours": nbrs}
+        identity["depth_range"] = [round(x, 9) for x in depth_range]
         if method == "sweep" and set(settings.families) != {"fronto"}:
             identity["up"] = up_t
         jobs.append(
@@ -178,7 +201,7 @@ def plan_views(
                 str(workspace),
                 view,
                 tuple(views[n] for n in nbrs),
-                _depth_range(view, points, visible[name]),
+                depth_range,
                 settings,
                 content_key(identity),
                 points[visible[name]] if method == "sweep" else None,
@@ -325,6 +348,25 @@ def drop_far_points(ply: Path, centres: np.ndarray, max_range: float, below=None
     closes into a bubble whose top hangs over the water); returns how many of each were dropped."""
     from scipy.spatial import cKDTree
 
+    header, points, xyz = _read_points_ply(ply)
+    near = cKDTree(centres).query(xyz, k=1)[0] <= max_range
+    above = np.ones(len(xyz), bool) if below is None else below.height(xyz) >= 0
+    _keep_points(ply, header, points, near & above)
+    return int((~near).sum()), int((near & ~above).sum())
+
+
+def drop_seen_through_points(
+    ply: Path, maps: list[tuple[PosedCamera, np.ndarray]], config: FreeSpaceConfig
+) -> int:
+    """Rewrite the fused point cloud without the points the depth maps see through; how many."""
+    header, points, xyz = _read_points_ply(ply)
+    gone = seen_through(xyz, maps, config)
+    _keep_points(ply, header, points, ~gone)
+    return int(gone.sum())
+
+
+def _read_points_ply(ply: Path):
+    """(header lines, structured vertex array, (N, 3) float64 positions) of a binary PLY."""
     data = Path(ply).read_bytes()
     end = data.index(b"end_header\n") + len(b"end_header\n")
     header = data[:end].decode("ascii").splitlines()
@@ -340,15 +382,17 @@ def drop_far_points(ply: Path, centres: np.ndarray, max_range: float, below=None
             fields.append((words[2], types[words[1]]))
     points = np.frombuffer(data, np.dtype(fields), count=count, offset=end)
     xyz = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64)
-    near = cKDTree(centres).query(xyz, k=1)[0] <= max_range
-    above = np.ones(len(xyz), bool) if below is None else below.height(xyz) >= 0
-    keep = near & above
-    if not keep.all():
-        kept = points[keep]
-        lines = [f"element vertex {len(kept)}" if ln.startswith("element vertex") else ln for ln in header]
-        with atomic_path(Path(ply)) as tmp:
-            tmp.write_bytes(("\n".join(lines) + "\n").encode("ascii") + kept.tobytes())
-    return int((~near).sum()), int((near & ~above).sum())
+    return header, points, xyz
+
+
+def _keep_points(ply: Path, header: list[str], points: np.ndarray, keep: np.ndarray) -> None:
+    """Rewrite `ply` (atomically) with only the points where `keep`; untouched when all are kept."""
+    if keep.all():
+        return
+    kept = points[keep]
+    lines = [f"element vertex {len(kept)}" if ln.startswith("element vertex") else ln for ln in header]
+    with atomic_path(Path(ply)) as tmp:
+        tmp.write_bytes(("\n".join(lines) + "\n").encode("ascii") + kept.tobytes())
 
 
 def fused_points(path: Path) -> np.ndarray:
@@ -391,7 +435,6 @@ def load_mesh_ply(path: Path, what: str):
 def clean_mesh(mesh, points: np.ndarray, spacing_factor: float, min_component_faces: int):
     """Remove faces farther than `spacing_factor` local point spacings from every point (the
     surfaces Poisson invents into the sky and across holes), then pieces of few faces."""
-    import trimesh
     from scipy.spatial import cKDTree
 
     tree = cKDTree(points)
@@ -400,9 +443,15 @@ def clean_mesh(mesh, points: np.ndarray, spacing_factor: float, min_component_fa
     dist, nearest = tree.query(mesh.triangles_center, k=1)
     keep = dist <= spacing_factor * np.maximum(spacing[nearest], 1e-9)
     mesh = mesh.submesh([np.flatnonzero(keep)], append=True, repair=False)
+    return drop_small_pieces(mesh, min_component_faces)
+
+
+def drop_small_pieces(mesh, min_faces: int):
+    """`mesh` without its connected pieces of fewer than `min_faces` faces."""
+    import trimesh
+
     labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
-    counts = np.bincount(labels)
-    big = counts[labels] >= min_component_faces
+    big = np.bincount(labels)[labels] >= min_faces
     mesh = mesh.submesh([np.flatnonzero(big)], append=True, repair=False)
     mesh.remove_unreferenced_vertices()
     return mesh
@@ -437,6 +486,11 @@ def dense_mesh_cpu(
         centres = np.array([views[n].centre for n in maps.names])
         max_range = np.inf if scale_m_per_unit is None else config.max_range_m / scale_m_per_unit
         beyond, under_water = drop_far_points(fused, centres, max_range, water)
+    seen_maps = []
+    if config.free_space.tolerance > 0:
+        files = [(views[n], Path(workspace) / DEPTH_DIR / map_name(n)) for n in maps.names]
+        seen_maps = consistent_maps(files, config.fusion_max_depth_error, config.free_space.min_angle_deg)
+    through_points = drop_seen_through_points(fused, seen_maps, config.free_space)
     xyz = fused_points(fused)
     seconds["fusion"] = time.perf_counter() - t0
     if len(xyz) < 100:
@@ -450,6 +504,9 @@ def dense_mesh_cpu(
     except FarsightError as exc:  # too few or too scattered points for a surface: the sparse route
         raise TooLittleStereo(str(exc)) from None
     mesh = clean_mesh(mesh, xyz, config.clean_spacing, config.min_component_faces)
+    mesh, through_faces = carve_mesh(mesh, seen_maps, config.free_space)
+    if through_faces:
+        mesh = drop_small_pieces(mesh, config.min_component_faces)
     seconds["mesh"] = time.perf_counter() - t0
     if len(mesh.faces) == 0:
         raise TooLittleStereo("the dense mesh is empty after removing floaters")
@@ -465,5 +522,7 @@ def dense_mesh_cpu(
         maps.reach,
         beyond,
         under_water,
+        through_points,
+        through_faces,
     )
     return mesh, report

@@ -564,13 +564,16 @@ def _refine(level, rel, rho0, drho0, planar, plane_view: bool, best_of: int, con
         for (ax, ay, az, b), img in zip(proj, imgs, strict=True):
             z = az + rho * b[2]
             behind = z <= 1e-6
-            mx = (ax + rho * b[0]) / z - 0.5
+            with np.errstate(divide="ignore", invalid="ignore"):  # z = 0: behind, set below
+                mx = (ax + rho * b[0]) / z - 0.5
+                my = (ay + rho * b[1]) / z - 0.5
             mx[behind] = -1e4  # behind the source camera: outside
+            my[behind] = -1e4
             warped.append(
                 cv2.remap(
                     img,
                     mx,
-                    (ay + rho * b[1]) / z - 0.5,
+                    my,
                     interpolation=cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_CONSTANT,
                     borderValue=-1.0,
