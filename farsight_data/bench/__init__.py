@@ -20,7 +20,7 @@ from pathlib import Path
 
 from .common import CASE_FUNCTIONS, GROUP_ROWS, machine
 
-GROUPS = ("render", "tiling", "other", "dense", "sfm", "tiles", "variety", "demo")
+GROUPS = ("render", "tiling", "other", "dense", "dense-earth-studio", "sfm", "tiles", "variety", "demo")
 
 
 def load_cases() -> None:

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from .common import case, group, peak_rss_mb, run_one
+from .tiles import ES_ORIGIN
 
 DENSE_FRAMES = 60
 
@@ -102,6 +103,108 @@ def _case_dense(name: str, work: Path) -> dict:
         "within5": agreement.within5,
         "spurious": agreement.spurious,
         "psnr_db": float(np.mean(psnr)),
+        "peak_rss_mb": peak_rss_mb(),
+    }
+
+
+ES_APPROACH_FRAMES = 61
+"""the Earth Studio-like approach: as many frames as the real export issue 28 was measured on"""
+ES_APPROACH_SIZE = (1920, 1080)
+ES_APPROACH_FOV_DEG = 35.0
+"""vertical field of view of the approach's export (Earth Studio's default lens is close)"""
+ES_APPROACH_FAR_M = 5000.0
+"""the frames see the whole city to its far edge, as Earth Studio's do (and the truth's depth)"""
+
+
+def earth_studio_approach_poses(n: int):
+    """(n, 4, 4) cameras of an Earth Studio-style tour of a 1.6 km city centred on the origin: it
+    starts 1.5 km out at 400 m, descends to 200 m as it approaches, and flies past the centre 300 m
+    to its side, always looking at the centre (so the view turns by about 150 degrees near the end,
+    the way a tour's camera follows its target)."""
+    import numpy as np
+
+    from ..render.camera import look_pose
+
+    out = []
+    for t in np.linspace(0.0, 1.0, n):
+        centre = np.array([-1500.0 + 1700.0 * t, -300.0, 400.0 - 200.0 * t])
+        look = np.array([0.0, 0.0, 20.0]) - centre
+        yaw = float(np.arctan2(look[1], look[0]))
+        pitch = float(np.arctan2(look[2], np.linalg.norm(look[:2])))
+        out.append(look_pose(centre, yaw, pitch))
+    return np.array(out)
+
+
+@case("dense-earth-studio")
+def _case_dense_earth_studio(name: str, work: Path) -> dict:
+    """build-city --images --earth-studio (dense route) on an Earth Studio-style approach and fly-by
+    of the highrise city (earth_studio_approach_poses), ES_APPROACH_FRAMES JPEG frames at
+    1920x1080 and the export `earth_studio.write_export` writes for them: end to end time, peak
+    memory, the built city against the true one and against the frames at the export's cameras."""
+    import math
+    import shutil
+
+    import numpy as np
+    from PIL import Image
+
+    from ..city import load_city
+    from ..geo.geodesy import GeoPoint
+    from ..reconstruct.build_city import BuildCityConfig, BuildSources, Execution, build_city
+    from ..reconstruct.earth_studio import write_export
+    from ..reconstruct.quality import depth_agreement, source_frame_psnr
+    from ..render.camera import Intrinsics
+    from ..render.procedural import ProceduralCityConfig, generate_city
+    from ..render.renderer import CityRenderer, RenderConfig
+
+    root = work / "dense-earth-studio"
+    shutil.rmtree(root, ignore_errors=True)
+    (root / "images").mkdir(parents=True)
+    generate_city(ProceduralCityConfig(style="highrise", size_m=1600.0, seed=3, frames=4), root / "truth")
+    truth = load_city(root / "truth")
+    w, h = ES_APPROACH_SIZE
+    f = (h / 2) / math.tan(math.radians(ES_APPROACH_FOV_DEG) / 2)
+    render = RenderConfig(Intrinsics(w, h, f, f, w / 2, h / 2), far_m=ES_APPROACH_FAR_M)
+    poses = earth_studio_approach_poses(ES_APPROACH_FRAMES)
+    checked = range(0, ES_APPROACH_FRAMES, 3)
+    true_depths = []
+    with CityRenderer(truth, render) as r:
+        for k, pose in enumerate(poses):
+            frame = r.render(pose)
+            Image.fromarray(frame.rgb).save(root / "images" / f"tour_{k:04d}.jpeg", quality=95)
+            if k in checked:
+                true_depths.append(frame.depth_m.copy())
+    tracks = {s: np.asarray(truth.seeds[s].world) for s in sorted(truth.seeds)[:2]}
+    export = write_export(
+        root / "export.json", poses, GeoPoint(*ES_ORIGIN), ES_APPROACH_FOV_DEG, (w, h), track_points=tracks
+    )
+    t0 = time.perf_counter()
+    summary = build_city(
+        root / "city",
+        BuildSources(images=root / "images", earth_studio=export),
+        BuildCityConfig(),
+        execution=Execution(workers=1),
+    )
+    seconds = time.perf_counter() - t0
+    city = load_city(root / "city")
+    with CityRenderer(city, render) as r:
+        built = [r.render(poses[k]).depth_m for k in checked]
+    agreement = depth_agreement(true_depths, built)
+    psnr = source_frame_psnr(city, every=3)
+    dense_line = next((line for line in summary.notes if line.startswith("dense:")), "")
+    mesh_stage = json.loads((root / "city" / "mesh_work" / "stage.json").read_text())
+    return {
+        "seconds": seconds,
+        "frames": ES_APPROACH_FRAMES,
+        "lines": summary.notes,
+        "dense": dense_line,
+        "dense_figures": mesh_stage.get("dense"),
+        "coverage": float(agreement.coverage.mean()),
+        "coverage_min": float(agreement.coverage.min()),
+        "median_rel": agreement.median_rel,
+        "within5": agreement.within5,
+        "spurious": agreement.spurious,
+        "psnr_db": float(np.mean(psnr)),
+        "psnr_min_db": float(np.min(psnr)),
         "peak_rss_mb": peak_rss_mb(),
     }
 
@@ -228,6 +331,41 @@ def _dense_rows(work: Path) -> list[dict]:
             f"{d['median_rel'] * 100:.2f}%, within 5% {d['within5']:.3f}, depth where the truth is sky "
             f"{d['spurious'] * 100:.1f}% of pixels, texture PSNR {d['psnr_db']:.1f} dB",
             "reference": "targets: coverage 0.90, median 2%, within 5% 0.90, PSNR 24 dB",
+            "ratio": d["coverage"] / 0.90,
+            "target": ">= 1 (coverage); see the figure for the others",
+            "pipeline": d,
+            "bare": {},
+        },
+    ]
+
+
+@group("dense-earth-studio")
+def _dense_earth_studio_rows(work: Path) -> list[dict]:
+    d = run_one("dense-earth-studio", "highrise", work)
+    w, h = ES_APPROACH_SIZE
+    scene = (
+        f"Earth Studio-style approach and fly-by ({d['frames']} frames, {w}x{h}, highrise city 1.6 km, "
+        "from 1.5 km out at 400 m down to 200 m)"
+    )
+    return [
+        {
+            "what": f"build-city --images --earth-studio, {scene}, end to end (frames, SIFT, fixed-pose "
+            "triangulation, plane-sweep depth maps, texture, city), one worker",
+            "figure": f"{d['seconds']:.0f} s, peak RSS {d['peak_rss_mb']:.0f} MB ({d['dense']})",
+            "reference": "the target: 61 frames at 1920x1080 in 15 minutes",
+            "ratio": d["seconds"] / 900.0,
+            "target": "<= 1",
+            "pipeline": d,
+            "bare": {},
+        },
+        {
+            "what": "Earth Studio-style approach: built city at the export's cameras vs the true city (every "
+            "3rd frame, true depth to 5 km)",
+            "figure": f"coverage {d['coverage']:.3f} (min {d['coverage_min']:.3f}), median rel. error "
+            f"{d['median_rel'] * 100:.2f}%, within 5% {d['within5']:.3f}, depth where the truth is sky "
+            f"{d['spurious'] * 100:.1f}% of pixels, texture {d['psnr_db']:.1f} dB "
+            f"(min {d['psnr_min_db']:.1f})",
+            "reference": "targets: coverage 0.90, median 2%, within 5% 0.90, 24 dB",
             "ratio": d["coverage"] / 0.90,
             "target": ">= 1 (coverage); see the figure for the others",
             "pipeline": d,
