@@ -9,6 +9,9 @@ STAMP := $(VENV)/.installed
 DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1 libosmesa6 libx11-6 libglu1-mesa
 DEMO_DIR ?= out/demo
 PYTEST_ARGS ?=
+# pytest-xdist processes for `make test`: each test file runs whole in one of them (its module
+# fixtures built once); 2 fits the 2-core CI machine
+TEST_WORKERS ?= 2
 
 .PHONY: help setup system-deps demo test lint bench clean
 
@@ -38,8 +41,8 @@ demo: setup  ## the demo recipe: four varied procedural cities rendered, cnn/cga
 	$(VENV)/bin/farsight inspect $(DEMO_DIR)/datasets/highrise --out $(DEMO_DIR)/contact_sheet.png
 	@echo "demo: report $(DEMO_DIR)/reports/summary/report.md, contact sheet $(DEMO_DIR)/contact_sheet.png"
 
-test: setup  ## run the test suite (CPU only)
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+test: setup  ## run the test suite (CPU only; test files spread over TEST_WORKERS processes)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 lint: setup  ## ruff
 	$(VENV)/bin/ruff check farsight_data tests
