@@ -13,10 +13,12 @@ every intermediate is readable by COLMAP and pycolmap:
    each view's key: its partners and the settings).
 2. fusion: pycolmap's `stereo_fusion` on those maps (a point needs `fusion_min_pixels` views that
    agree on it: the cross-view consistency filter), `stereo/fused.ply` with normals and colours;
-   points farther than `max_range_m` from every camera are dropped (the horizon of aerial footage).
+   points farther than `max_range_m` from every camera are dropped (the horizon of aerial footage),
+   and so are the points the depth maps see through (free_space.py).
 3. meshing: pycolmap's Poisson reconstruction (an adaptive octree: fine where points are dense
    near the cameras, coarse far out, which is how the mesh spans 1000 m), then cleaning: faces far
-   from every fused point (relative to the local point spacing) and small components removed.
+   from every fused point (relative to the local point spacing), faces the depth maps see
+   through and small components removed.
 
 On CUDA builds of pycolmap, `method="auto"` uses COLMAP's PatchMatch stereo for step 1 instead.
 """

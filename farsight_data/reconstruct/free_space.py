@@ -4,13 +4,18 @@ A depth map that records a surface at depth d along a pixel's ray says the ray i
 A fused point, or a mesh face, that sits on that ray well in front of d contradicts the map: it
 is a floater that fusion kept (several maps wrong the same way: a repeated window grid, the
 sky's edge) or a surface Poisson invented across a gap (the bulge past a building's silhouette,
-a hull closed around the cameras of a close fly-by). Each map votes for every point it sees:
-"seen through" where the nearest depth over the 3x3 map pixels around the point's projection is
-beyond the point by more than `tolerance` of its depth (the 3x3 minimum keeps edges and thin
-things, a pole or a tree, from being voted away by the background beside them), "confirmed"
-where the map's depth is within the tolerance. An item seen through by at least `min_views` maps
-and by more maps than confirm it is removed. (The visibility rule of volumetric fusion, e.g.
-Merrell et al. 2007, "Real-time visibility-based fusion of depth maps", applied as a filter.)
+a hull closed around the cameras of a close fly-by).
+
+Only map pixels that another view's map agrees with, from a direction at least `min_angle_deg`
+away, vote (consistent_maps): a wrong match, or a depth that forward motion leaves unconstrained,
+would carve real surfaces. A map votes for every point that lands on it: "seen through" where the
+nearest depth over the 3x3 map pixels around the point's projection is beyond the point by more
+than `tolerance` of its depth (the 3x3 minimum keeps edges and thin things, a pole or a tree,
+from being voted away by the background beside them), "confirmed" where the map's depth is within
+the tolerance; a pixel without depth (a hole: no match, not necessarily empty) says nothing. An
+item seen through by at least `min_views` maps and by more maps than confirm it is removed. (The
+visibility rule of volumetric fusion, e.g. Merrell et al. 2007, "Real-time visibility-based
+fusion of depth maps", applied as a filter.)
 """
 
 from __future__ import annotations
@@ -126,7 +131,7 @@ def free_space_votes(
 
 
 def seen_through(
-    points: np.ndarray, maps: list[tuple[PosedCamera, Path]], config: FreeSpaceConfig
+    points: np.ndarray, maps: list[tuple[PosedCamera, np.ndarray]], config: FreeSpaceConfig
 ) -> np.ndarray:
     """(N,) bool: the points the maps see through (removed by the dense stage)."""
     if config.tolerance <= 0 or not len(points):
