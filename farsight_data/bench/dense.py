@@ -50,14 +50,35 @@ def _dense_poses(motion: str, truth_dir: Path):
     return orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0), "cameras"
 
 
+def _built_city_figures(city_dir: Path, summary, seconds: float, frames: int, agreement, psnr) -> dict:
+    """The figures a dense closed-loop case reports: build time, the summary's lines, the mesh
+    stage's dense record, depth agreement with the truth, texture PSNR, peak memory."""
+    import numpy as np
+
+    mesh_stage = json.loads((city_dir / "mesh_work" / "stage.json").read_text())
+    return {
+        "seconds": seconds,
+        "frames": frames,
+        "lines": summary.notes,
+        "dense": next((line for line in summary.notes if line.startswith("dense:")), ""),
+        "dense_figures": mesh_stage.get("dense"),
+        "coverage": float(agreement.coverage.mean()),
+        "coverage_min": float(agreement.coverage.min()),
+        "median_rel": agreement.median_rel,
+        "within5": agreement.within5,
+        "spurious": agreement.spurious,
+        "psnr_db": float(np.mean(psnr)),
+        "psnr_min_db": float(np.min(psnr)),
+        "peak_rss_mb": peak_rss_mb(),
+    }
+
+
 @case("dense")
 def _case_dense(name: str, work: Path) -> dict:
     """build-city, dense route, on a filmed closed loop (`name`: aerial orbit, forward flight or
     street drive, _dense_poses): stage times, peak memory, and the built city's depth and colour
     against the truth."""
     import shutil
-
-    import numpy as np
 
     from ..city import load_city
     from ..reconstruct.build_city import BuildCityConfig, BuildSources, Execution, build_city
@@ -89,22 +110,7 @@ def _case_dense(name: str, work: Path) -> dict:
         built = [r.render(poses[k]).depth_m for k in range(0, DENSE_FRAMES, 3)]
     agreement = depth_agreement([frames[k].depth_m for k in range(0, DENSE_FRAMES, 3)], built)
     psnr = source_frame_psnr(city, every=3)
-    dense_line = next((line for line in summary.notes if line.startswith("dense:")), "")
-    mesh_stage = json.loads((root / "city" / "mesh_work" / "stage.json").read_text())
-    return {
-        "seconds": seconds,
-        "frames": DENSE_FRAMES,
-        "lines": summary.notes,
-        "dense": dense_line,
-        "dense_figures": mesh_stage.get("dense"),
-        "coverage": float(agreement.coverage.mean()),
-        "coverage_min": float(agreement.coverage.min()),
-        "median_rel": agreement.median_rel,
-        "within5": agreement.within5,
-        "spurious": agreement.spurious,
-        "psnr_db": float(np.mean(psnr)),
-        "peak_rss_mb": peak_rss_mb(),
-    }
+    return _built_city_figures(root / "city", summary, seconds, DENSE_FRAMES, agreement, psnr)
 
 
 ES_APPROACH_FRAMES = 61
@@ -190,23 +196,7 @@ def _case_dense_earth_studio(name: str, work: Path) -> dict:
         built = [r.render(poses[k]).depth_m for k in checked]
     agreement = depth_agreement(true_depths, built)
     psnr = source_frame_psnr(city, every=3)
-    dense_line = next((line for line in summary.notes if line.startswith("dense:")), "")
-    mesh_stage = json.loads((root / "city" / "mesh_work" / "stage.json").read_text())
-    return {
-        "seconds": seconds,
-        "frames": ES_APPROACH_FRAMES,
-        "lines": summary.notes,
-        "dense": dense_line,
-        "dense_figures": mesh_stage.get("dense"),
-        "coverage": float(agreement.coverage.mean()),
-        "coverage_min": float(agreement.coverage.min()),
-        "median_rel": agreement.median_rel,
-        "within5": agreement.within5,
-        "spurious": agreement.spurious,
-        "psnr_db": float(np.mean(psnr)),
-        "psnr_min_db": float(np.min(psnr)),
-        "peak_rss_mb": peak_rss_mb(),
-    }
+    return _built_city_figures(root / "city", summary, seconds, ES_APPROACH_FRAMES, agreement, psnr)
 
 
 @case("bare-sgbm")
