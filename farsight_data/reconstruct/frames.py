@@ -166,15 +166,24 @@ def list_image_folder(folder: Path, out_dir: Path) -> FrameSet:
     return FrameSet(folder, tuple(frames), "images", next(iter(sizes)))
 
 
+ENCODE_X264_PARAMS = "threads=1:mbtree=0"
+"""libx264 settings of encode_video: one thread (the same bytes on any number of cores) and no
+macroblock-tree rate control. With mbtree on, the same 24 frames (a 320x240 street drive) encoded
+in one process came out differently from one encoding to the next, decoding up to 36 levels
+apart, so two runs of a closed-loop test filmed two videos and their SfM and dense results
+differed (1062 or 1125 sparse points; within 5% 0.62 to 0.73). Measured: 18 encodings in three
+processes, one decoded result with these settings."""
+
+
 def encode_video(frames: list[np.ndarray], path: Path, fps: int, crf: int = 18) -> Path:
     """Write (H, W, 3) uint8 RGB frames as an H.264 video (for films of our own scenes: closed-loop
-    tests and benchmarks)."""
+    tests and benchmarks); the same frames give the same bytes (ENCODE_X264_PARAMS)."""
     import av
 
     with av.open(str(path), "w") as container:
         stream = container.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
-        stream.options = {"crf": str(crf)}
+        stream.options = {"crf": str(crf), "x264-params": ENCODE_X264_PARAMS}
         for rgb in frames:
             for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
                 container.mux(packet)
