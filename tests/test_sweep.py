@@ -170,6 +170,44 @@ def test_sources_need_parallax():
     assert all(v == [] for v in choose_neighbours(ahead, points, in_view(ahead), StereoConfig()).values())
 
 
+def test_a_view_moving_forward_takes_sources_from_behind():
+    """Forward motion: what is nearest the camera (the road under a car) has left the frames ahead,
+    so a view takes at least two of its four sources from behind where there are two (on the
+    street drive of test_dense_motion the ranking alone gave 4 of the 21 views that have two behind
+    fewer than two, and
+    their near road matched the far planes)."""
+    from farsight_data.reconstruct import sweep
+    from farsight_data.reconstruct.sweep import SweepConfig, choose_sources, shared_ground_heights
+
+    rng = np.random.default_rng(2)
+    points = rng.uniform([-40, 20, 0], [40, 400, 30], (6000, 3))
+    views = _views([look_pose(np.array([0.0, 4.0 * k, 2.0]), np.radians(90)) for k in range(12)])
+    seen = {}
+    for n, v in views.items():
+        x = (points - v.centre) @ v.R.T
+        uv = x @ v.K.T
+        with np.errstate(all="ignore"):
+            u, w = uv[:, 0] / x[:, 2], uv[:, 1] / x[:, 2]
+        framed = (x[:, 2] > 1) & (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height)
+        seen[n] = np.flatnonzero(framed & (np.linalg.norm(points - v.centre, axis=1) < 150))
+
+    def behind(picked, k):
+        return [n for n in picked[f"v{k:02d}"] if int(n[1:]) < k]
+
+    picked = choose_sources(views, points, seen, SweepConfig())
+    assert all(len(behind(picked, k)) >= 2 for k in range(3, 12)), picked  # v02: one is far enough
+    assert len(picked["v00"]) >= 2 and not behind(picked, 0)  # the first frame has none behind
+    # the rule itself: the best four, at least two of them from behind where two are
+    ranked = [(9.0, "a", False), (8.0, "b", False), (7.0, "c", False), (6.0, "d", True), (5.0, "e", False)]
+    ranked += [(4.0, "f", True), (3.0, "g", True)]
+    assert sweep._with_views_behind(ranked, SweepConfig()) == ["a", "b", "d", "f"]
+    sideways = [(t[0], t[1], False) for t in ranked]  # an orbit: the ranking alone
+    assert sweep._with_views_behind(sideways, SweepConfig()) == ["a", "b", "c", "d"]
+    # the ground band of a view spans its sources' (cameras at about its height)
+    assert shared_ground_heights((0.55, 1.8), [(0.43, 1.1), None, (0.6, 2.2)]) == (0.43, 2.2)
+    assert shared_ground_heights(None, [(0.43, 1.1)]) is None
+
+
 def test_the_last_frames_of_an_approach_get_sources_at_a_larger_scale_change():
     """An approach closing in on a block at 100 m a frame: the last views see the block much nearer
     than the view before them (1.5x at the end), so within the 1.3 scale ratio they have no source;

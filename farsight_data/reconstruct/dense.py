@@ -40,7 +40,7 @@ from ..render.camera import PosedCamera
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
 from .free_space import FreeSpaceConfig, carve_mesh, consistent_maps, seen_through
 from .stereo import StereoConfig, choose_neighbours, depth_normals, view_depth
-from .sweep import SweepConfig, choose_sources, sweep_depth
+from .sweep import SweepConfig, choose_sources, ground_heights, shared_ground_heights, sweep_depth
 
 log = logging.getLogger(__name__)
 
@@ -132,6 +132,8 @@ class ViewJob:
     """(P, 3) the sparse points the view sees (sweep: where its plane families lie)"""
     up: tuple[float, float, float] | None = None
     """the reconstruction's up in the model frame (sweep's ground and side planes)"""
+    ground: tuple[float, float] | None = None
+    """the heights under the view its ground planes span (sweep.shared_ground_heights)"""
 
 
 def load_workspace(workspace: Path):
@@ -186,6 +188,10 @@ def plan_views(
         settings = config.sweep
         partners = choose_sources(views, points, visible, settings)
     up_t = None if up is None else tuple(float(x) for x in np.asarray(up) / np.linalg.norm(up))
+    heights = {}
+    if method == "sweep" and "ground" in settings.families and up_t is not None:
+        down = -np.asarray(up_t)
+        heights = {n: ground_heights(points[visible[n]] - v.centre, down) for n, v in views.items()}
     jobs, alone = [], []
     for name in sorted(views):
         nbrs = partners.get(name, [])
@@ -196,8 +202,12 @@ def plan_views(
         depth_range = _depth_range(view, points, visible[name])
         identity = {method: to_dict(settings), "view": name, "neighbours": nbrs}
         identity["depth_range"] = [round(x, 9) for x in depth_range]
+        ground = None
+        if heights:
+            ground = shared_ground_heights(heights[name], [heights[n] for n in nbrs])
         if method == "sweep" and set(settings.families) != {"fronto"}:
             identity["up"] = up_t
+            identity["ground"] = None if ground is None else [round(x, 9) for x in ground]
         jobs.append(
             ViewJob(
                 str(workspace),
@@ -208,6 +218,7 @@ def plan_views(
                 content_key(identity),
                 points[visible[name]] if method == "sweep" else None,
                 up_t,
+                ground,
             )
         )
     return jobs, alone
@@ -227,7 +238,7 @@ def compute_view(job: ViewJob) -> tuple[str, np.ndarray, np.ndarray]:
     neighbours = [(v, _read_rgb(images / v.name)) for v in job.neighbours]
     if isinstance(job.config, SweepConfig):
         depth, _ = sweep_depth(
-            job.view, ref_image, neighbours, job.depth_range, job.config, job.points, job.up
+            job.view, ref_image, neighbours, job.depth_range, job.config, job.points, job.up, job.ground
         )
     else:
         depth = view_depth(job.view, ref_image, neighbours, job.depth_range, job.config)

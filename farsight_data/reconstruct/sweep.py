@@ -190,12 +190,27 @@ def choose_sources(
             if change > max(config.max_scale_change, config.max_scale_change_alone):
                 continue
             good = config.good_triangulation_deg
-            scored = (len(shared) * min(angle / good, good / angle), other)
+            baseline = ov.centre - view.centre
+            behind = float(baseline @ view.axis) < -0.5 * float(np.linalg.norm(baseline))
+            scored = (len(shared) * min(angle / good, good / angle), other, behind)
             (ranked if change <= config.max_scale_change else farther).append(scored)
         ranked = ranked or farther
         ranked.sort(key=lambda t: (-t[0], t[1]))
-        out[name] = [o for _, o in ranked[: config.sources]]
+        out[name] = _with_views_behind(ranked, config)
     return out
+
+
+def _with_views_behind(ranked: list[tuple[float, str, bool]], config: SweepConfig) -> list[str]:
+    """The best `config.sources` of the ranked (score, name, behind) candidates, at least
+    max(best_of, sources // 2) of them from behind the view (moved back along its axis) where
+    there are that many: in forward motion what is nearest the camera (the road under a car, the
+    ground under a drone's lower edge) has left the frames ahead, and a pixel's score is the mean
+    of its best `best_of` sources, so a view with fewer sources behind matches it against sources
+    that cannot see it. Sideways motion (an orbit) has no view behind and keeps the ranking."""
+    want = min(sum(b for _, _, b in ranked), max(config.best_of, config.sources // 2), config.sources)
+    chosen = [o for _, o, b in ranked if b][:want]
+    chosen += [o for _, o, _ in ranked if o not in chosen][: config.sources - len(chosen)]
+    return [o for _, o, _ in ranked if o in chosen]
 
 
 def _grey(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -303,29 +318,60 @@ GROUND_BAND_PERCENTILE = 90.0
 sparse points' to 1.3 x their 99.5th"""
 
 
+def ground_heights(points_rel: np.ndarray, down: np.ndarray) -> tuple[float, float] | None:
+    """(lo, hi): the heights under a camera (along the unit vector `down`, units of points_rel)
+    that its ground family spans, from the sparse points it sees relative to its centre (any
+    frame, `down` in the same): GROUND_BAND_PERCENTILE's of those below it x 0.7 to the 99.5th x
+    1.3; None with fewer than 10 below the camera. The ground is the lowest of what lies below the
+    camera (facade points between it and the camera are the fronto family's)."""
+    delta = np.asarray(points_rel, np.float64) @ np.asarray(down, np.float64)
+    below = delta[delta > 0]
+    if len(below) < 10:
+        return None
+    lo, hi = np.percentile(below, [GROUND_BAND_PERCENTILE, 99.5])
+    return float(lo * 0.7), float(hi * 1.3)
+
+
+def shared_ground_heights(own: tuple[float, float] | None, others) -> tuple[float, float] | None:
+    """A view's ground heights widened to span its sources' too (cameras at about its height: a
+    car, a drone at one altitude). A view sees 10-20 sparse points below it, and one or two of
+    them lower than the road (a point misplaced, the street falling away far ahead) or none as low
+    put its band's near end below the road or its far end above it: the road plane is then
+    never swept (or only at the band's edge, where no minimum counts) and the view's near road
+    matches the far planes (measured on a street drive: 7 of 24 views). None where the view has
+    no band of its own (too few points below it: no ground to look for)."""
+    if own is None:
+        return None
+    bands = [own] + [o for o in others if o is not None]
+    return min(b[0] for b in bands), max(b[1] for b in bands)
+
+
 def _plane_families(
-    ref: PosedCamera, points_cam: np.ndarray, up: np.ndarray | None, depth_range, config: SweepConfig
+    ref: PosedCamera,
+    points_cam: np.ndarray,
+    up: np.ndarray | None,
+    depth_range,
+    config: SweepConfig,
+    ground: tuple[float, float] | None = None,
 ) -> list[tuple[str, np.ndarray, float, float]]:
     """(name, unit normal n in the reference camera frame, sigma_lo, sigma_hi) of each plane family
     to sweep: planes n.X = 1 / sigma (X in the camera frame), so a pixel with ray r (z = 1) has
     inverse depth rho = sigma (n . r) on the plane sigma. fronto: n = the optical axis, sigma the
     inverse depth itself; ground: n = down (the reconstruction's up, turned into the camera),
-    sigma = 1 / height of the plane under the camera; side: n = the camera's x axis made level
-    (facades along a street seen from it), sigma of either sign (both sides of the street)."""
+    sigma = 1 / height of the plane under the camera, over `ground` (heights under the camera;
+    None: ground_heights of points_cam); side: n = the camera's x axis made level (facades along
+    a street seen from it), sigma of either sign (both sides of the street)."""
     near, far = depth_range
     out = [("fronto", np.array([0.0, 0.0, 1.0]), 1.0 / far, 1.0 / near)]
     if up is None or len(points_cam) < 10:
         return out
     up_cam = ref.R @ (np.asarray(up, np.float64) / np.linalg.norm(up))
     if "ground" in config.families:
-        n = -up_cam
-        delta = points_cam @ n
-        below = delta[delta > 0]
-        if len(below) >= 10:
-            # the ground is the lowest of what lies below the camera (facade points between it
-            # and the camera are the fronto family's): a narrow band of heights around it
-            lo, hi = np.percentile(below, [GROUND_BAND_PERCENTILE, 99.5])
-            out.append(("ground", n, 1.0 / (hi * 1.3), 1.0 / max(lo * 0.7, 1e-9)))
+        if ground is None:
+            ground = ground_heights(points_cam, -up_cam)
+        if ground is not None:
+            lo, hi = ground
+            out.append(("ground", -up_cam, 1.0 / hi, 1.0 / max(lo, 1e-9)))
     if "side" in config.families:
         x = ref.R[0] - (ref.R[0] @ up) * np.asarray(up) / (np.linalg.norm(up) ** 2)
         if np.linalg.norm(x) > 0.5:
@@ -387,12 +433,15 @@ def sweep_depth(
     config: SweepConfig,
     points: np.ndarray | None = None,
     up: np.ndarray | None = None,
+    ground: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(depth (h, w) float32 at the working size, model units, 0 = none; score (h, w) float32).
 
     depth_range: (near, far) scene depth of `ref` (its sparse points'); images (H, W[, 3]) uint8;
     points: (P, 3) the sparse points `ref` sees (model frame) and up: (3,) the reconstruction's up
-    (model frame), which place the ground and side plane families (fronto only without them)."""
+    (model frame), which place the ground and side plane families (fronto only without them);
+    ground: the heights under `ref` its ground family spans (shared_ground_heights; None: from
+    `points`)."""
     import cv2
 
     W, H = working_size(ref, config.max_size)
@@ -425,7 +474,7 @@ def sweep_depth(
     Kr, Ks, imgs, ref_grid = level(cw, ch)
     points_cam = np.zeros((0, 3)) if points is None else (points - ref.centre) @ ref.R.T
     best, rho0, drho0, planar, plane_view, nearest = _coarse_sweep(
-        ref, (Kr, Ks, imgs, ref_grid), (cw, ch), rel, best_of, points_cam, up, depth_range, config
+        ref, (Kr, Ks, imgs, ref_grid), (cw, ch), rel, best_of, points_cam, up, depth_range, config, ground
     )
     # 2. refinement up the pyramid (each level twice the last, the working size last): per-pixel
     # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
@@ -451,7 +500,9 @@ def sweep_depth(
     return depth, best_score.astype(np.float32)
 
 
-def _coarse_sweep(ref, level, size, rel, best_of, points_cam, up, depth_range, config: SweepConfig):
+def _coarse_sweep(
+    ref, level, size, rel, best_of, points_cam, up, depth_range, config: SweepConfig, ground=None
+):
     """(best score, inverse depth, its step, whether a ground or side plane won: per pixel of the
     coarse level; whether the view sweeps a ground or side family; the nearest depth swept).
     Every plane family is swept (fronto, and the ground and sides where they reach nearer), each
@@ -472,7 +523,7 @@ def _coarse_sweep(ref, level, size, rel, best_of, points_cam, up, depth_range, c
     drho0 = np.zeros((ch, cw), np.float32)
     planar = np.zeros((ch, cw), bool)
     families = []
-    for name, n, lo, hi in _plane_families(ref, points_cam, up, depth_range, config):
+    for name, n, lo, hi in _plane_families(ref, points_cam, up, depth_range, config, ground):
         nr = (rays @ n).astype(np.float32)
         # a ground or side family reaches as near as its planes come inside the image: the road
         # under a car-height camera is nearer than any sparse point (those lie on the facades)
