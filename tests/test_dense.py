@@ -69,7 +69,7 @@ def aerial(tmp_path_factory):
     seeds = seeds_file(root / "seeds.toml", poses, (0, 6, 13, 19))
     out = root / "city"
     args = ["build-city", "--video", str(video), "--fps", str(FPS), "--focal-px", "420"]
-    args += ["--up", "cameras", "--seeds", str(seeds), "--out", str(out), "--workers", "2"]
+    args += ["--up", "cameras", "--seeds", str(seeds), "--out", str(out), "--workers", "2", "--reproducible"]
     code, lines = _run(args)
     assert code == 0, lines
     return root, truth, poses, [f.depth_m for f in frames], out, lines
@@ -182,7 +182,7 @@ def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
     seeds = root / "seeds.toml"
     code, again = _run(
         ["build-city", "--video", str(root / "orbit.mp4"), "--fps", str(FPS), "--focal-px", "420"]
-        + ["--up", "cameras", "--seeds", str(seeds), "--out", str(out)]
+        + ["--up", "cameras", "--seeds", str(seeds), "--out", str(out), "--reproducible"]
     )
     assert code == 0, again
     assert "mesh: unchanged, reused" in again and "sfm: unchanged, reused" in again

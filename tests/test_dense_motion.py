@@ -72,7 +72,7 @@ def test_dense_city_from_a_forward_drone_flight(flight):
     out = root / "city"
     # the lens given as a field of view: 2 atan(160 / 210) = 74.6079 degrees
     args = ["build-city", "--video", str(video), "--fps", str(FPS), "--fov-deg", "74.6079"]
-    args += ["--seeds", str(seeds), "--out", str(out), "--workers", "2"]
+    args += ["--seeds", str(seeds), "--out", str(out), "--workers", "2", "--reproducible"]
     code, lines = _run(args)
     assert code == 0, lines
     print("\n".join(lines))
@@ -148,7 +148,7 @@ def coast(flight):
     seeds = _seeds_file(root / "coast.toml", "coast", COAST, "c")
     out = root / "coast_city"
     args = ["build-city", "--video", str(video), "--fps", str(FPS), "--fov-deg", "74.6079"]
-    args += ["--seeds", str(seeds), "--out", str(out), "--workers", "2"]
+    args += ["--seeds", str(seeds), "--out", str(out), "--workers", "2", "--reproducible"]
     # the water's height in the seeds' datum: the origin's alt + 2 m
     code, lines = _run(args + ["--water-level-m", str(ORIGIN.alt + SEA_Z)])
     assert code == 0, lines
@@ -267,10 +267,13 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     with CityRenderer(city, RenderConfig(SMALL), meshes) as r:
         frames = [r.render(p) for p in poses]
     video = encode_video([f.rgb for f in frames], root / "drive.mp4", FPS)
+    # the film is the input: the same frames film the same bytes (with libx264's macroblock-tree
+    # rate control these frames encoded differently from one encoding to the next)
+    assert encode_video([f.rgb for f in frames], root / "again.mp4", FPS).read_bytes() == video.read_bytes()
     seeds = _seeds_file(root / "seeds.toml", "drive", poses, "d")
     out = root / "city"
     args = ["build-city", "--video", str(video), "--fps", str(FPS), "--fov-deg", "74.6079"]
-    code, lines = _run(args + ["--seeds", str(seeds), "--out", str(out), "--workers", "2"])
+    code, lines = _run(args + ["--seeds", str(seeds), "--out", str(out), "--workers", "2", "--reproducible"])
     assert code == 0, lines
     print("\n".join(lines))
     assert any(line.startswith("dense: 24/24 views with depth maps") for line in lines), lines
