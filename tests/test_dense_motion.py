@@ -90,8 +90,8 @@ def test_dense_city_from_a_forward_drone_flight(flight):
         built = [r.render(FLIGHT[k]).depth_m for k in keys]
     agreement = depth_agreement([frames[k].depth_m for k in keys], built)
     print("source cameras:", agreement.line())
-    # measured at 320x240: coverage 0.95 (0.74 at the first frame, the edge of what the flight saw),
-    # median 1.6%, 0.75 within 5% (the issue's target 0.90 is not met: beyond 200 m one pixel of
+    # measured at 320x240 (reproducible): coverage 0.914 (0.70 at the first frame, the edge of what
+    # the flight saw), median 1.40%, 0.765 within 5% (the issue's 0.90 is not met: beyond 200 m one pixel of
     # parallax over these 5-15 m baselines is 5-10% of the depth; at 640x480 the same flight gives
     # 0.98 / 0.40% / 0.85)
     assert agreement.coverage.mean() >= 0.88
@@ -100,7 +100,7 @@ def test_dense_city_from_a_forward_drone_flight(flight):
     assert agreement.spurious < 0.03
     psnr = source_frame_psnr(city)
     print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
-    assert np.mean(psnr) >= 23.0  # measured 25.2 dB (target 24)
+    assert np.mean(psnr) >= 23.0  # measured 25.35 dB (target 24)
 
 
 # A coast: the same city with the sea south of y = -40 at z = 2 m (what the city has there is under
@@ -242,12 +242,15 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     every sparse point (those lie on the facades, 20 m and more away), so the fronto planes, ranged
     by the sparse points, never reach it; the ground family is swept in such a view
     (sweep.FAMILY_REACH) and carries the road, with the wider windows of such a view
-    (plane_view_window, plane_aggregate). Measured at 320x240, 24 frames: coverage 0.933, median
-    2.7%, 0.71 within 5% (the issue's 0.90 is not met: near the end of the street, at the epipole,
-    there is little parallax, and the road under the first frames is seen by no earlier one),
-    texture 26.5 dB; the road's median error 3.3%, 0.72 within 5% (with the aerial view's 5-pixel
-    windows: median 3.3%, 0.59 within 5%, the road 5.1%, 0.50; with the fronto planes only the
-    road was a Poisson surface far under the street, 157%)."""
+    (plane_view_window, plane_aggregate), from at least two sources behind the view, over a
+    ground band its sources share (sweep._with_views_behind, shared_ground_heights). Measured at
+    320x240, 24 frames (a reproducible build: the same figures every run): coverage 0.916 (0.58 at
+    the first frame), median 2.13%, 0.752 within 5% (the issue's 0.90 is not met: near the end of
+    the street, at the epipole, there is little parallax, and the road under the first frames is
+    seen by no earlier one), texture 27.4 dB; the road's median error 2.86%, 0.736 within 5%
+    (before the sources behind and the shared band, on the old encoder's film: 2.60% / 0.621, the
+    road 5.9% / 0.45; with the aerial view's 5-pixel windows the road was at 5.1%, with the
+    fronto planes only a Poisson surface far under the street, 157%)."""
     from farsight_data.city import TrajectorySpec
     from farsight_data.reconstruct.frames import encode_video
     from farsight_data.render.procedural import ProceduralCityConfig, generate_city
