@@ -20,6 +20,22 @@ def _views(poses, intrinsics=SMALL):
     return out
 
 
+def _in_view(views, points, reach=None):
+    """Per view the indices of the points inside its frame, ahead of it (and nearer than each
+    point's `reach`, if given: detail a camera finds only so far away)."""
+    out = {}
+    for n, v in views.items():
+        x = (points - v.centre) @ v.R.T
+        uv = x @ v.K.T
+        with np.errstate(all="ignore"):
+            u, w = uv[:, 0] / x[:, 2], uv[:, 1] / x[:, 2]
+        framed = (x[:, 2] > 1) & (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height)
+        if reach is not None:
+            framed &= np.linalg.norm(points - v.centre, axis=1) < reach
+        out[n] = np.flatnonzero(framed)
+    return out
+
+
 def _sparse(views, depths, step=12):
     """(P, 3) points sampled from each view's true depth, and per view the points it sees (its own
     depth agrees within 1%): a stand-in for SfM's tracks."""
@@ -149,47 +165,36 @@ def test_sources_need_parallax():
     rng = np.random.default_rng(0)
     points = rng.uniform([-150, 20, 0], [150, 400, 30], (5000, 3))
 
-    def in_view(views):
-        out = {}
-        for n, v in views.items():
-            x = (points - v.centre) @ v.R.T
-            uv = x @ v.K.T
-            with np.errstate(all="ignore"):
-                u, w = uv[:, 0] / x[:, 2], uv[:, 1] / x[:, 2]
-            out[n] = np.flatnonzero((x[:, 2] > 1) & (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height))
-        return out
-
     turning = _views([look_pose(np.array([0.0, 0.0, 10.0]), np.radians(80 + 2 * k)) for k in range(6)])
-    assert all(v == [] for v in choose_sources(turning, points, in_view(turning), SweepConfig()).values())
+    assert all(
+        v == [] for v in choose_sources(turning, points, _in_view(turning, points), SweepConfig()).values()
+    )
     ahead = _views([look_pose(np.array([0.0, 4.0 * k, 10.0]), np.radians(90)) for k in range(12)])
-    picked = choose_sources(ahead, points, in_view(ahead), SweepConfig())
+    picked = choose_sources(ahead, points, _in_view(ahead, points), SweepConfig())
     assert all(len(picked[f"v{k:02d}"]) >= 2 for k in range(12))
     # where the rectified-pair rule finds no partner at all
     from farsight_data.reconstruct.stereo import StereoConfig, choose_neighbours
 
-    assert all(v == [] for v in choose_neighbours(ahead, points, in_view(ahead), StereoConfig()).values())
+    assert all(
+        v == [] for v in choose_neighbours(ahead, points, _in_view(ahead, points), StereoConfig()).values()
+    )
 
 
 def test_a_view_moving_forward_takes_sources_from_behind():
     """Forward motion: what is nearest the camera (the road under a car) has left the frames ahead,
     so a view takes at least two of its four sources from behind where there are two (on the
     street drive of test_dense_motion the ranking alone gave 4 of the 21 views that have two behind
-    fewer than two, and
-    their near road matched the far planes)."""
+    fewer than two, and their near road matched the far planes). This synthetic sequence (each
+    point found only from nearer than its own reach) does not reproduce that bias: the ranking
+    alone gives it two behind of four as well, so the sequence checks which way "behind" points
+    (with two sources) and the rule itself is checked on a ranked list."""
     from farsight_data.reconstruct import sweep
     from farsight_data.reconstruct.sweep import SweepConfig, choose_sources, shared_ground_heights
 
     rng = np.random.default_rng(2)
     points = rng.uniform([-40, 20, 0], [40, 400, 30], (6000, 3))
     views = _views([look_pose(np.array([0.0, 4.0 * k, 2.0]), np.radians(90)) for k in range(12)])
-    seen = {}
-    for n, v in views.items():
-        x = (points - v.centre) @ v.R.T
-        uv = x @ v.K.T
-        with np.errstate(all="ignore"):
-            u, w = uv[:, 0] / x[:, 2], uv[:, 1] / x[:, 2]
-        framed = (x[:, 2] > 1) & (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height)
-        seen[n] = np.flatnonzero(framed & (np.linalg.norm(points - v.centre, axis=1) < 150))
+    seen = _in_view(views, points, reach=rng.uniform(20, 200, len(points)))
 
     def behind(picked, k):
         return [n for n in picked[f"v{k:02d}"] if int(n[1:]) < k]
@@ -197,6 +202,9 @@ def test_a_view_moving_forward_takes_sources_from_behind():
     picked = choose_sources(views, points, seen, SweepConfig())
     assert all(len(behind(picked, k)) >= 2 for k in range(3, 12)), picked  # v02: one is far enough
     assert len(picked["v00"]) >= 2 and not behind(picked, 0)  # the first frame has none behind
+    # with two sources, both from behind (where "behind" points the wrong way, both are ahead)
+    two = choose_sources(views, points, seen, SweepConfig(sources=2))
+    assert all(len(behind(two, k)) == 2 for k in range(3, 12)), two
     # the rule itself: the best four, at least two of them from behind where two are
     ranked = [(9.0, "a", False), (8.0, "b", False), (7.0, "c", False), (6.0, "d", True), (5.0, "e", False)]
     ranked += [(4.0, "f", True), (3.0, "g", True)]

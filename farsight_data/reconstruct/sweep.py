@@ -338,8 +338,8 @@ def shared_ground_heights(own: tuple[float, float] | None, others) -> tuple[floa
     them lower than the road (a point misplaced, the street falling away far ahead) or none as low
     put its band's near end below the road or its far end above it: the road plane is then
     never swept (or only at the band's edge, where no minimum counts) and the view's near road
-    matches the far planes (measured on a street drive: 7 of 24 views). None where the view has
-    no band of its own (too few points below it: no ground to look for)."""
+    matches the far planes (measured on a street drive: 5 of 24 views, 2 more at the edge). None
+    where the view has no band of its own (too few points below it: no ground to look for)."""
     if own is None:
         return None
     bands = [own] + [o for o in others if o is not None]
