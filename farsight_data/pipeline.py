@@ -11,7 +11,7 @@ everything downstream of it, so only those run again. Recipes are validated like
 from __future__ import annotations
 
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,7 @@ from .executors import Execution
 from .fileio import content_key, read_json, read_toml, write_json_atomic
 from .learn.train import TrainConfig
 from .reconstruct.build_city import BuildCityConfig
+from .render.procedural import ProceduralCityConfig
 from .render.render_trajectory import Partition, PoseSource, RenderTrajectoryConfig
 from .untrusted import check_plain_name, check_relative_name
 
@@ -31,22 +32,26 @@ RENAMED_KEYS = {
 """Recipe keys renamed this release: the old name still works, with a warning, until the next"""
 
 
+FLAT_PROCEDURAL_KEYS = ("style", "size_m", "seed", "terrain_m", "layout")
+"""A procedural city's settings as earlier recipes wrote them, beside its name: moved into
+[cities.procedural] with a warning this release (with their old default size, 300 m)"""
+FLAT_PROCEDURAL_SIZE_M = 300.0
+
+
 @dataclass(frozen=True)
 class RecipeCity:
-    """A city: procedural (style, size_m, seed), an existing city directory (dir), or build-city
-    inputs (video or images, with seeds). Paths are relative to the directory `farsight run` runs in
+    """A city: a name plus one way it comes in: the procedural generator ([cities.procedural]),
+    an existing city directory (dir), or build-city's inputs (video or images, with seeds) and its
+    own settings ([cities.build]). Paths are relative to the directory `farsight run` runs in
     and stay under it (no `..`, not absolute: a recipe from elsewhere reads nothing outside; a link
     you place there may lead anywhere)."""
 
     name: str
-    style: str = "highrise"
-    size_m: float = 300.0
-    seed: int = 0
-    terrain_m: float = 0.0
-    """procedural: relief of rolling hills under the city (0: flat)"""
-    layout: str = "grid"
-    """procedural: 'grid' (one regular grid) or 'varied' (irregular blocks, avenues, river, plazas,
-    gable roofs, corner trajectories)"""
+    procedural: ProceduralCityConfig | None = None
+    """[cities.procedural]: the generator's own config (style, size_m, seed, terrain_m, layout,
+    height_m, with its defaults: `farsight procedural-city`'s); its frames are [render]
+    frames_per_trajectory and its name the city's. A city with no dir, video or images is
+    procedural, with these defaults where the table is left out"""
     frames: int | None = None
     """frames rendered in this city, spread evenly over its trajectories (default:
     [render] frames_per_trajectory each)"""
@@ -155,11 +160,15 @@ def load_recipe(path: Path) -> Recipe:
         if not isinstance(items, list) or not items or not all(isinstance(i, dict) for i in items):
             raise FarsightError(f"{path}: needs at least one [[{key}]]")
     _rename_old_keys(data, path)
+    _move_flat_procedural_keys(data["cities"], path)
     for m in data["models"]:  # the recipe's split and seed are every model's unless it names its own
         m.setdefault("split", data.get("split", field_default(Recipe, "split")))
         m.setdefault("seed", data.get("seed", field_default(Recipe, "seed")))
         m.setdefault("checkpoint_every", m.get("max_steps") or 1000)  # once, at the end
-    recipe = from_mapping(Recipe, data, str(path))
+    cities = tuple(
+        from_mapping(RecipeCity, c, f"{path}: city {c.get('name', i)}") for i, c in enumerate(data["cities"])
+    )
+    recipe = replace(from_mapping(Recipe, data | {"cities": []}, str(path)), cities=cities)
     # names become folders under the workdir (cities/<name>, runs/<run>, reports/<run>): one plain
     # component each, so a recipe from elsewhere writes nowhere else
     check_plain_name(recipe.name, f"{path}: recipe name")
@@ -188,6 +197,11 @@ def load_recipe(path: Path) -> Recipe:
             raise FarsightError(f"{where}: build-city needs seeds and one of video or images")
         if c.frames is not None and c.frames < 1:
             raise FarsightError(f"{where}: frames must be >= 1")
+        if c.procedural is not None and c.source != "procedural":
+            raise FarsightError(
+                f"{where}: give one way for the city to come in: [cities.procedural], dir, or "
+                "video/images with seeds"
+            )
         if c.build != BuildCityConfig() and c.source != "build":
             raise FarsightError(f"{where}: build settings go with build-city inputs (video or images)")
         if c.build.labels == "file" or c.build.labels_file is not None or c.build.tiles is not None:
@@ -200,11 +214,6 @@ def load_recipe(path: Path) -> Recipe:
             raise FarsightError(
                 f"{where}: source_frames renders every registered frame; frames does not apply"
             )
-        if c.source == "procedural":
-            try:
-                _procedural_config(c, recipe.render)
-            except FarsightError as exc:
-                raise FarsightError(f"{where}: {exc}") from None
     for m in recipe.models:
         _check_model(m, path)
     return recipe
@@ -229,19 +238,42 @@ def _rename_old_keys(data: dict[str, Any], path: Path) -> None:
         warnings.warn(message, FutureWarning, stacklevel=3)
 
 
-def _procedural_config(c: RecipeCity, render: RecipeRender):
-    """The generator's config of a procedural recipe city (checked when it is made)."""
-    from .render.procedural import ProceduralCityConfig
+def _move_flat_procedural_keys(cities: list[dict[str, Any]], path: Path) -> None:
+    """A city's procedural settings written beside its name (FLAT_PROCEDURAL_KEYS, the old form) ->
+    [cities.procedural], with their old default size and a warning; both forms is an error. The
+    generator's frames and name are the recipe's: refused in the table."""
+    import warnings
 
-    return ProceduralCityConfig(
-        style=c.style,
-        size_m=c.size_m,
-        seed=c.seed,
-        frames=render.frames_per_trajectory,
-        terrain_m=c.terrain_m,
-        layout=c.layout,
-        name=c.name,
-    )
+    for i, c in enumerate(cities):
+        where = f"{path}: city {c.get('name', i)}"
+        table = c.get("procedural")
+        if isinstance(table, dict):
+            for key in ("frames", "name"):
+                if key in table:
+                    what = "[render] frames_per_trajectory" if key == "frames" else "the city's name"
+                    raise FarsightError(f"{where}: [cities.procedural] {key} is the recipe's ({what})")
+        flat = {k: c.pop(k) for k in FLAT_PROCEDURAL_KEYS if k in c}
+        if not flat:
+            continue
+        if table is not None:
+            raise FarsightError(
+                f"{where}: give the procedural settings in [cities.procedural] only "
+                f"({', '.join(flat)} beside the name is the old form)"
+            )
+        c["procedural"] = {"size_m": FLAT_PROCEDURAL_SIZE_M} | flat
+        warnings.warn(
+            f"{where}: {', '.join(flat)} beside the city's name is deprecated and goes in the next "
+            f"release; put them in [cities.procedural] (where size_m defaults to the generator's "
+            f"{field_default(ProceduralCityConfig, 'size_m'):g} m, not {FLAT_PROCEDURAL_SIZE_M:g})",
+            FutureWarning,
+            stacklevel=3,
+        )
+
+
+def _procedural_config(c: RecipeCity, render: RecipeRender) -> ProceduralCityConfig:
+    """The generator's config of a procedural recipe city: its own table, the recipe's frames and
+    the city's name."""
+    return replace(c.procedural or ProceduralCityConfig(), frames=render.frames_per_trajectory, name=c.name)
 
 
 def _check_model(m: RecipeModel, path: Path) -> None:
@@ -317,8 +349,8 @@ def plan(recipe: Recipe, workdir: Path) -> list[Task]:
             ck = _key("build", _build_inputs_key(c), *settings)
             tasks.append(Task(f"build {c.name}", ck, city_dir / "city.json", _builder(c, city_dir)))
         else:
-            ck = _key("city", to_dict(c))
             cfg = _procedural_config(c, recipe.render)
+            ck = _key("city", to_dict(cfg))  # what the generated city depends on, and only that
             tasks.append(
                 Task(
                     f"city {c.name}",

@@ -235,6 +235,7 @@ def test_a_recipe_scores_a_procedural_model_on_the_real_frames(aerial, tmp_path,
                 'split = "city:aerial"',  # the built city's name (its seeds file's)
                 "[[cities]]",
                 'name = "train"',
+                "[cities.procedural]",
                 'style = "garden"',
                 "size_m = 300.0",
                 "seed = 1",

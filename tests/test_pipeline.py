@@ -246,9 +246,15 @@ def test_the_train_key_is_what_the_weights_depend_on(tmp_path):
         (("samples_per_shard = 8", "samples_per_shard = 8\nparts = 2"), "a recipe renders all"),
         # a library error names the setting as the recipe writes it, not a command-line option
         (("samples_per_shard = 8", "samples_per_shard = 8\nworkers = 0"), r"(?<!-)workers must be >= 1"),
-        (('style = "highrise"', 'style = "highrise"\nlayout = "radial"'), "city .*unknown layout 'radial'"),
-        (('style = "highrise"', 'style = "highrize"'), "city .*unknown style 'highrize'"),
-        (("size_m = 300.0", "size_m = 150.0"), "city .*too small"),
+        (
+            ('style = "highrise"', 'style = "highrise"\nlayout = "radial"'),
+            r"city tiny: .*'layout' must be one of 'grid', 'varied', got 'radial'",
+        ),
+        (
+            ('style = "highrise"', 'style = "highrize"'),
+            r"city tiny: .*'style' must be one of .*got 'highrize'",
+        ),
+        (("size_m = 300.0", "size_m = 150.0"), "city tiny: .*too small"),
     ],
 )
 def test_a_misspelt_model_or_setting_fails_when_the_recipe_loads(tmp_path, change, message):
@@ -324,3 +330,63 @@ def test_the_old_recipe_key_names_still_load_with_a_warning(tmp_path):
     both = RECIPE.read_text().replace("frames_per_trajectory = 4", "frames_per_trajectory = 4\nsteps = 4")
     with pytest.raises(FarsightError, match=r"\[render\] give frames_per_trajectory only"):
         load_recipe(_copy(tmp_path, both))
+
+
+def test_a_procedural_city_is_the_generators_own_config(tmp_path):
+    """[cities.procedural] is ProceduralCityConfig itself, with its defaults; the recipe gives it
+    the frames and the name; the city's key is what the generated city depends on, and only that."""
+    from farsight_data.pipeline import plan
+    from farsight_data.render.procedural import ProceduralCityConfig
+
+    models = '[[models]]\nmodel = "cnn"\nmax_steps = 1\n'
+    path = tmp_path / "p.toml"
+    path.write_text(
+        'name = "p"\n[render]\nframes_per_trajectory = 5\n[[cities]]\nname = "a"\n[cities.procedural]\n'
+        'style = "garden"\nlayout = "varied"\nheight_m = 30.0\n[[cities]]\nname = "b"\n' + models
+    )
+    recipe = load_recipe(path)
+    a, b = recipe.cities
+    assert a.procedural == ProceduralCityConfig(style="garden", layout="varied", height_m=30.0)
+    assert b.procedural is None and b.source == "procedural"
+    from farsight_data.pipeline import _procedural_config
+
+    assert _procedural_config(b, recipe.render) == ProceduralCityConfig(frames=5, name="b")  # size 2400
+    keys = {t.name: t.key for t in plan(recipe, tmp_path / "w")}
+    path.write_text(path.read_text().replace('name = "b"\n', 'name = "b"\nframes = 3\n'))
+    more = {t.name: t.key for t in plan(load_recipe(path), tmp_path / "w")}
+    assert more["city b"] == keys["city b"] and more["render b"] != keys["render b"]
+    path.write_text(path.read_text().replace("height_m = 30.0", "height_m = 40.0"))
+    higher = {t.name: t.key for t in plan(load_recipe(path), tmp_path / "w")}
+    assert higher["city a"] != keys["city a"] and higher["city b"] == keys["city b"]
+
+
+@pytest.mark.parametrize(
+    "city, message",
+    [
+        ("[cities.procedural]\nframes = 3", r"city c: \[cities.procedural\] frames is the recipe's"),
+        ('[cities.procedural]\nname = "x"', r"city c: \[cities.procedural\] name is the recipe's"),
+        ('dir = "x"\n[cities.procedural]\nstyle = "garden"', "give one way for the city to come in"),
+        ('style = "garden"\n[cities.procedural]\nsize_m = 400.0', r"in \[cities.procedural\] only"),
+        ("[cities.procedural]\nsize_m = 150.0", "city c: .*too small"),
+        ('[cities.procedural]\nstyle = "gardn"', "city c: .*'style' must be one of .*got 'gardn'"),
+    ],
+)
+def test_bad_procedural_cities_are_refused_naming_the_city(tmp_path, city, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f'name = "b"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nmodel = "cnn"\n')
+    with pytest.raises(FarsightError, match=message):
+        load_recipe(bad)
+
+
+def test_the_old_flat_procedural_keys_still_load_with_a_warning(tmp_path):
+    """style, size_m, seed, terrain_m, layout beside the city's name (the old form) load into
+    [cities.procedural] with their old default size (300 m, not the generator's 2400)."""
+    table = RECIPE.read_text()
+    assert "[cities.procedural]\nstyle" in table
+    flat = table.replace("[cities.procedural]\n", "", 1)
+    with pytest.warns(FutureWarning, match=r"city tiny: style, size_m, seed beside the city's name"):
+        assert load_recipe(_copy(tmp_path, flat)) == load_recipe(_copy(tmp_path, table))
+    short = 'name = "b"\n[[cities]]\nname = "c"\nstyle = "garden"\n[[models]]\nmodel = "cnn"\n'
+    with pytest.warns(FutureWarning, match="defaults to the generator's 2400 m, not 300"):
+        old = load_recipe(_copy(tmp_path, short))
+    assert (old.cities[0].procedural.style, old.cities[0].procedural.size_m) == ("garden", 300.0)

@@ -263,7 +263,8 @@ def test_recipe_names_stay_under_the_workdir(tmp_path, field, value):
     name = value if field == "name" else "r"
     path = tmp_path / "r.toml"
     path.write_text(
-        f'name = "{name}"\n[[cities]]\nname = "{city}"\nstyle = "highrise"\n[[models]]\nmodel = "cnn"\n{run}'
+        f'name = "{name}"\n[[cities]]\nname = "{city}"\n[cities.procedural]\nstyle = "highrise"\n'
+        f'[[models]]\nmodel = "cnn"\n{run}'
     )
     with pytest.raises(FarsightError, match="a plain name"):
         load_recipe(path)

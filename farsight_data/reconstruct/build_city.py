@@ -143,7 +143,6 @@ def build_city(
     from ..render.trajectory import GroundProbe
     from .alignment import align_city, locate_points
     from .city_mesh import reconstructed_mesh
-    from .mesh import face_colours, face_labels
     from .placement import city_ground_plane, place_seeds
 
     out_dir = Path(out_dir)
@@ -159,13 +158,7 @@ def build_city(
     frames = got if isinstance(got, PosedFrames) else got.frames
     located = _located(seeds, frames, locate_points)
     similarity, report, up = align_city(got, seeds, located, config)
-    lines.append(
-        f"align: {report.method}; scale {report.scale_m_per_unit:.6g} m/unit, "
-        f"residual RMS {report.residual_rms_m:.3f} m over {report.n_points} points"
-    )
-    if report.up_roll_deg is not None:
-        lines.append(f"  up: {report.up_method}; median camera roll {report.up_roll_deg:.2f} degrees")
-    lines += [f"  warning: {w}" for w in report.warnings]
+    lines += _alignment_lines(report)
     origin = got.fixed.origin if got.fixed is not None else seeds.origin
     if isinstance(got, PlacedMesh):
         model_mesh, source, shading, water_faces = got.mesh, got.describe, "lit", 0
@@ -180,13 +173,7 @@ def build_city(
         process=False,
         metadata=dict(model_mesh.metadata),
     )
-    given = got.face_classes if isinstance(got, PlacedMesh) else None
-    if given is None:
-        labels = face_labels(world_mesh, config.labels, colours=face_colours(model_mesh))
-    else:
-        labels = given
-    if water_faces:
-        labels[len(labels) - water_faces :] = sem.GROUND  # the water plane, appended last
+    labels = _face_classes(got, world_mesh, model_mesh, config.labels, water_faces)
     parts = got.part_meshes if isinstance(got, PlacedMesh) else None
     classes = _write_mesh(out_dir / "mesh.glb", model_mesh, labels, parts)
     lines.append(
@@ -233,6 +220,30 @@ def build_city(
     write_city(city)
     write_json_atomic(out_dir / "build.json", {"seeds": seeds_record, "route": route.name, "complete": True})
     return BuildSummary(city, lines)
+
+
+def _alignment_lines(report) -> list[str]:
+    """build-city's summary lines of the alignment report."""
+    lines = [
+        f"align: {report.method}; scale {report.scale_m_per_unit:.6g} m/unit, "
+        f"residual RMS {report.residual_rms_m:.3f} m over {report.n_points} points"
+    ]
+    if report.up_roll_deg is not None:
+        lines.append(f"  up: {report.up_method}; median camera roll {report.up_roll_deg:.2f} degrees")
+    return lines + [f"  warning: {w}" for w in report.warnings]
+
+
+def _face_classes(got, world_mesh, model_mesh, labels: str, water_faces: int) -> np.ndarray:
+    """(F,) uint8 class per face: the source's own where it gives them, else the `labels` method on
+    the world mesh (with the textured mesh's face colours); the water plane, appended last, ground."""
+    from .mesh import face_colours, face_labels
+
+    given = got.face_classes if isinstance(got, PlacedMesh) else None
+    if given is None:
+        given = face_labels(world_mesh, labels, colours=face_colours(model_mesh))
+    if water_faces:
+        given[len(given) - water_faces :] = sem.GROUND
+    return given
 
 
 REUSABLE_STAGES = ("frames", "sfm", "sfm.chunks")
