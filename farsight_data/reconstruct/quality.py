@@ -57,17 +57,16 @@ def source_frame_psnr(city, every: int = 1, skip: tuple[str, ...] = ()) -> list[
 
     frames = source_frame_set(city)
     picked = [
-        (pose, photo, camera)
-        for pose, photo, camera in zip(frames.poses, frames.photos, frames.cameras, strict=True)
+        (camera, photo)
+        for camera, photo in zip(frames.cameras, frames.photos, strict=True)
         if Path(photo).name not in skip
     ][::every]
     out = []
     # each frame at its own camera (its size and K): one renderer per run of frames sharing one
-    for camera, group in itertools.groupby(picked, key=lambda t: t[2]):
-        config = RenderConfig() if camera is None else RenderConfig(camera)
-        with CityRenderer(city, config) as r:
-            for pose, photo, _ in group:
-                built = r.render(pose)
+    for intrinsics, group in itertools.groupby(picked, key=lambda t: t[0].intrinsics):
+        with CityRenderer(city, RenderConfig(intrinsics)) as r:
+            for camera, photo in group:
+                built = r.render(camera.cam_to_world)
                 with Image.open(photo) as im:
                     real = np.asarray(im.convert("RGB")).astype(np.float64)
                 covered = built.depth_m > 0

@@ -9,6 +9,8 @@ import numpy as np
 
 # OpenCV camera axes expressed in OpenGL camera axes: y and z flip.
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+ROTATION_TOLERANCE = 1e-5
+"""largest |R R^T - I| entry of a rotation a camera takes (a poses file's 4x4s in JSON decimals)"""
 
 
 @dataclass(frozen=True)
@@ -57,7 +59,7 @@ class PosedCamera:
             raise FarsightError(f"{where}: rotation must be 3x3 and centre 3 numbers")
         if not (np.isfinite(R).all() and np.isfinite(centre).all()):
             raise FarsightError(f"{where}: pose is not finite")
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) <= 0:
+        if np.abs(R @ R.T - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(R) <= 0:
             raise FarsightError(f"{where}: rotation is not a proper rotation")
         if not (i.width > 0 and i.height > 0 and i.fx > 0 and i.fy > 0):
             raise FarsightError(f"{where}: size and focal lengths must be positive, got {i}")

@@ -19,7 +19,7 @@ from ..city import City
 from ..dataset.shards import check_key_part
 from ..errors import FarsightError
 from ..fileio import sha256_file
-from .camera import Intrinsics, intrinsics_from_K
+from .camera import Intrinsics, PosedCamera, intrinsics_from_K
 
 SOURCE_FRAMES = "frames"
 POSES = "poses"
@@ -30,26 +30,27 @@ OUTSIDE_MARGIN_M = 100.0  # a pose may stand this far beyond the mesh's footprin
 class PoseSet:
     name: str
     """the sample keys' middle part and the shards' name (a trajectory `<from>-<to>`, `frames`, `poses`)"""
-    poses: tuple[np.ndarray, ...]
-    """OpenCV cam_to_world (4, 4) in world metres"""
+    cameras: tuple[PosedCamera, ...]
+    """one per sample, in world metres: its pose and its intrinsics (its own, or the render
+    config's where the source gives none)"""
     labels: tuple[str, ...]
     """each sample key's last part"""
-    cameras: tuple[Intrinsics | None, ...]
-    """per sample: its own intrinsics, or None for the render config's"""
     photos: tuple[str | None, ...]
     """per sample: the image whose pixels are the sample's RGB (source frames), or None (render)"""
     identity: dict[str, Any]
     """what these poses depend on (for the dataset's identity)"""
 
     def __len__(self) -> int:
-        return len(self.poses)
+        return len(self.cameras)
 
 
-def trajectory_set(name: str, poses: np.ndarray, identity: dict[str, Any]) -> PoseSet:
+def trajectory_set(name: str, poses: np.ndarray, intrinsics: Intrinsics, identity: dict[str, Any]) -> PoseSet:
+    """Cameras at `poses` (OpenCV cam_to_world, world metres), all with `intrinsics`."""
     n = len(poses)
-    return PoseSet(
-        name, tuple(poses), tuple(f"{i:05d}" for i in range(n)), (None,) * n, (None,) * n, identity
+    cameras = tuple(
+        PosedCamera.from_cam_to_world(intrinsics, p, f"{name} {i:05d}") for i, p in enumerate(poses)
     )
+    return PoseSet(name, cameras, tuple(f"{i:05d}" for i in range(n)), (None,) * n, identity)
 
 
 def source_frame_set(city: City) -> PoseSet:
@@ -69,11 +70,9 @@ def source_frame_set(city: City) -> PoseSet:
     images = sorted(registered)
     if not images:
         raise FarsightError(f"city {city.directory}: the reconstruction has no registered frames")
-    poses, cameras, photos = [], [], []
+    cameras, photos = [], []
     for name in images:
-        camera = registered[name].transformed(city.model_to_world)  # model frame -> world metres
-        poses.append(camera.cam_to_world)
-        cameras.append(camera.intrinsics)
+        cameras.append(registered[name].transformed(city.model_to_world))  # model frame -> world metres
         photo = workspace / "images" / name
         if not photo.exists():
             raise FarsightError(f"{photo}: undistorted frame missing from the city's reconstruction")
@@ -85,7 +84,7 @@ def source_frame_set(city: City) -> PoseSet:
         "frames": [Path(p).name for p in photos],
     }
     labels = tuple(f"{i:05d}" for i in range(len(images)))
-    return PoseSet(SOURCE_FRAMES, tuple(poses), labels, tuple(cameras), tuple(photos), identity)
+    return PoseSet(SOURCE_FRAMES, tuple(cameras), labels, tuple(photos), identity)
 
 
 def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
@@ -107,7 +106,7 @@ def poses_file_set(path: Path, default: Intrinsics) -> PoseSet:
     entries = data.get("poses") if isinstance(data, dict) else None
     if not isinstance(entries, list) or not entries:
         raise FarsightError(f"{path}: needs a non-empty list 'poses'")
-    poses, labels, cameras = [], [], []
+    labels, cameras = [], []
     for i, e in enumerate(entries):
         where = f"{path}: pose {i}"
         if not isinstance(e, dict) or "cam_to_world" not in e:
@@ -123,7 +122,7 @@ def poses_file_set(path: Path, default: Intrinsics) -> PoseSet:
             )
         if np.linalg.det(R) < 0:
             raise FarsightError(f"{where}: cam_to_world has a reflection (determinant -1)")
-        camera = None
+        camera = default
         if "K" in e or "width" in e or "height" in e:
             K = _matrix(e["K"], (3, 3), f"{where} K") if "K" in e else default.K
             if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[0, 1] != 0:
@@ -134,32 +133,29 @@ def poses_file_set(path: Path, default: Intrinsics) -> PoseSet:
             if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
                 raise FarsightError(f"{where}: width and height must be positive integers")
             camera = intrinsics_from_K(K, w, h)
-            if camera == default:
-                camera = None
-        poses.append(c2w)
         labels.append(name)
-        cameras.append(camera)
+        cameras.append(PosedCamera.from_cam_to_world(camera, c2w, name))
     if len(set(labels)) != len(labels):
         raise FarsightError(f"{path}: pose names must be unique")
     identity = {"source": "poses", "file": path.name, "sha256": sha256_file(path)}
-    n = len(poses)
-    return PoseSet(POSES, tuple(poses), tuple(labels), tuple(cameras), (None,) * n, identity)
+    return PoseSet(POSES, tuple(cameras), tuple(labels), (None,) * len(cameras), identity)
 
 
 def check_inside(poses: PoseSet, bounds_xy: tuple[np.ndarray, np.ndarray], path: Path) -> None:
     """Refuse a camera farther than OUTSIDE_MARGIN_M beyond the mesh's world footprint (min, max x, y)."""
     lo, hi = bounds_xy[0] - OUTSIDE_MARGIN_M, bounds_xy[1] + OUTSIDE_MARGIN_M
-    for name, c2w in zip(poses.labels, poses.poses, strict=True):
-        if not ((c2w[:2, 3] >= lo) & (c2w[:2, 3] <= hi)).all():
+    for name, camera in zip(poses.labels, poses.cameras, strict=True):
+        x, y = camera.centre[:2]
+        if not ((camera.centre[:2] >= lo) & (camera.centre[:2] <= hi)).all():
             raise FarsightError(
-                f"{path}: pose {name!r}: camera at ({c2w[0, 3]:.1f}, {c2w[1, 3]:.1f}) is outside the city "
+                f"{path}: pose {name!r}: camera at ({x:.1f}, {y:.1f}) is outside the city "
                 f"(its mesh spans x {bounds_xy[0][0]:.0f}..{bounds_xy[1][0]:.0f}, "
                 f"y {bounds_xy[0][1]:.0f}..{bounds_xy[1][1]:.0f} m)"
             )
 
 
-def camera_config(render, camera: Intrinsics | None):
+def camera_config(render, intrinsics: Intrinsics):
     """The render config for one sample's camera."""
-    if camera is None:
+    if intrinsics == render.intrinsics:
         return render
-    return replace(render, intrinsics=camera)
+    return replace(render, intrinsics=intrinsics)

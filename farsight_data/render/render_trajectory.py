@@ -484,7 +484,10 @@ def _pose_sets(city: City, meshes, trajectories, mine, pose_set, config, source)
     specs = {t.name: t for t in trajectories}
     return {
         u.name: trajectory_set(
-            u.name, trajectory_poses(city, specs[u.name], probe, config.seed, config.jitter), {}
+            u.name,
+            trajectory_poses(city, specs[u.name], probe, config.seed, config.jitter),
+            config.render.intrinsics,
+            {},
         )
         for u in mine
     }
@@ -508,9 +511,8 @@ def _shard_jobs(city: City, out_dir: Path, jobs, recorded, sets, config) -> tupl
                 name,
                 spec.name,
                 tuple(frames),
-                tuple(ps.poses[f] for f in frames),
-                tuple(ps.labels[f] for f in frames),
                 tuple(ps.cameras[f] for f in frames),
+                tuple(ps.labels[f] for f in frames),
                 tuple(ps.photos[f] for f in frames),
                 draw_look(config.look, look_rng),
             )

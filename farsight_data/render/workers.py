@@ -23,7 +23,7 @@ from ..dataset.shards import encode_sample, shard_bytes
 from ..errors import FarsightError
 from ..executors import cores_available, map_processes, ray_session
 from ..semantics import CLASS_NAMES, SKY, UNKNOWN
-from .camera import Intrinsics
+from .camera import Intrinsics, PosedCamera
 from .look import (
     DEFAULT_SUN_AZIMUTH_DEG,
     DEFAULT_SUN_ELEVATION_DEG,
@@ -55,12 +55,10 @@ class ShardJob:
     middle part, and the samples' "trajectory" field)"""
     frames: tuple[int, ...]
     """each sample's index in its trajectory or pose set"""
-    poses: tuple[np.ndarray, ...]
-    """OpenCV cam_to_world (4, 4) in world metres, one per frame"""
+    cameras: tuple[PosedCamera, ...]
+    """one per frame, in world metres: its pose and intrinsics"""
     labels: tuple[str, ...] = ()
     """each sample key's last part (default: the frame index, 5 digits)"""
-    cameras: tuple[Intrinsics | None, ...] = ()
-    """per sample: its own intrinsics (None or empty: the render config's)"""
     photos: tuple[str | None, ...] = ()
     """per sample: the image whose pixels become the RGB (source frames); None: the render"""
     look: Look | None = None
@@ -137,10 +135,10 @@ class ShardRenderer:
             self._look_cache[intrinsics] = ray_geometry(self._rays(intrinsics))
         return self._look_cache[intrinsics]
 
-    def _renderer(self, camera: Intrinsics | None) -> tuple[CityRenderer, RenderConfig]:
+    def _renderer(self, intrinsics: Intrinsics) -> tuple[CityRenderer, RenderConfig]:
         """The renderer of one camera. One at a time: two pyrender EGL contexts in one process break
         each other when one is deleted (EGL_BAD_DISPLAY), so a new camera replaces the last one."""
-        rc = camera_config(self.render_config, camera)
+        rc = camera_config(self.render_config, intrinsics)
         now = self._renderer_now
         if now is None or now.config != rc:
             if now is not None:
@@ -151,16 +149,15 @@ class ShardRenderer:
     def render(self, job: ShardJob, on_frame=None) -> ShardResult:
         n = len(job.frames)
         labels = job.labels or tuple(f"{f:05d}" for f in job.frames)
-        cameras = job.cameras or (None,) * n
         photos = job.photos or (None,) * n
-        # samples grouped by camera (one scene upload per camera), written in their own order
-        order = sorted(range(n), key=lambda i: () if cameras[i] is None else astuple(cameras[i]))
+        # samples grouped by intrinsics (one scene upload each), written in their own order
+        order = sorted(range(n), key=lambda i: astuple(job.cameras[i].intrinsics))
         futures: dict[int, Any] = {}
         in_flight: list[Any] = []
         gl_info: dict[str, str] = {}
         for i in order:
-            index, pose, photo = job.frames[i], job.poses[i], photos[i]
-            renderer, rc = self._renderer(cameras[i])
+            index, pose, photo = job.frames[i], job.cameras[i].cam_to_world, photos[i]
+            renderer, rc = self._renderer(job.cameras[i].intrinsics)
             gl_info = renderer.gl_info
             look = job.look
             if look is None:
