@@ -18,9 +18,11 @@ from PIL import Image
 
 from farsight_data.city import load_city
 from farsight_data.cli import main
+from farsight_data.errors import FarsightError
 from farsight_data.geo.geodesy import GeoPoint, enu_rotation
 from farsight_data.reconstruct import earth_studio
 from farsight_data.reconstruct.earth_studio import degrees_from_rotation, load_export, rotation_from_degrees
+from farsight_data.render.camera import Intrinsics, PosedCamera
 from farsight_data.render.trajectory import orbit_poses
 
 ORIGIN = GeoPoint(47.3769, 8.5417, 408.0)
@@ -33,9 +35,14 @@ def _run(args):
     return result.exit_code, [line for line in result.output.splitlines() if line.strip()]
 
 
+def cameras(poses_enu: np.ndarray) -> list[PosedCamera]:
+    """The renderer's cameras (fy 420 at 480 rows: FOV_DEG) at `poses_enu`."""
+    return [PosedCamera.from_cam_to_world(Intrinsics(), p) for p in poses_enu]
+
+
 def write_export(path: Path, poses_enu: np.ndarray, local: bool, tracks: dict[str, np.ndarray]) -> Path:
     """The export Earth Studio would have written for cameras at `poses_enu` (ENU at ORIGIN)."""
-    return earth_studio.write_export(path, poses_enu, ORIGIN, FOV_DEG, local=local, track_points=tracks)
+    return earth_studio.write_export(path, cameras(poses_enu), ORIGIN, local=local, track_points=tracks)
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +81,32 @@ def test_rotation_convention_nadir_and_heading():
 
 def test_full_vertical_field_of_view(tmp_path, filmed):
     _, _, poses, _ = filmed
-    export = load_export(write_export(tmp_path / "e.json", poses, False, {}))
+    path = write_export(tmp_path / "e.json", poses, False, {})
+    assert json.loads(path.read_text())["cameraFrames"][0]["fovVertical"] == pytest.approx(FOV_DEG, abs=1e-12)
+    export = load_export(path)
     assert np.isclose(export.fy, 420.0) and (export.intrinsics().cx, export.intrinsics().cy) == (320.0, 240.0)
+    back = export.cameras(ORIGIN)
+    assert [c.intrinsics for c in back] == [Intrinsics()] * len(poses)
+    np.testing.assert_allclose([c.cam_to_world for c in back], poses, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "camera, message",
+    [
+        (Intrinsics(640, 480, 420.0, 400.0, 320.0, 240.0), "square pixels"),
+        (Intrinsics(640, 480, 420.0, 420.0, 300.0, 240.0), "principal point at the centre"),
+        (Intrinsics(320, 240, 210.0, 210.0, 160.0, 120.0), "640x480 like the first"),
+    ],
+)
+def test_an_export_holds_only_cameras_earth_studio_has(tmp_path, camera, message):
+    poses = orbit_poses(2, radius_m=160.0, height_m=90.0, arc_deg=20.0)
+    mixed = [
+        PosedCamera.from_cam_to_world(Intrinsics(), poses[0]),
+        PosedCamera.from_cam_to_world(camera, poses[1]),
+    ]
+    with pytest.raises(FarsightError, match=message):
+        earth_studio.write_export(tmp_path / "e.json", mixed, ORIGIN)
+    assert not (tmp_path / "e.json").exists()
 
 
 @pytest.mark.slow
@@ -160,7 +191,7 @@ def test_video_frames_match_camera_frames_by_timestamp(filmed, tmp_path):
     root, images, poses, _ = filmed
     frames = [np.asarray(Image.open(images / f"tour_{k:04d}.jpeg")) for k in range(N_FRAMES)]
     video = encode_video(frames, tmp_path / "tour.mp4", 10)
-    export = earth_studio.write_export(tmp_path / "export.json", poses, ORIGIN, FOV_DEG, frame_rate=10.0)
+    export = earth_studio.write_export(tmp_path / "export.json", cameras(poses), ORIGIN, frame_rate=10.0)
     out = tmp_path / "city"
     args = [
         "build-city",
@@ -179,7 +210,7 @@ def test_video_frames_match_camera_frames_by_timestamp(filmed, tmp_path):
     for name, view in views.items():
         k = int(name.split("_")[-1].split(".")[0])  # frame_000003.jpg: decoded frame 3, at t = 0.3 s
         assert np.linalg.norm(view.centre - poses[k][:3, 3]) < 0.01, name
-    few = earth_studio.write_export(tmp_path / "few.json", poses[:4], ORIGIN, FOV_DEG, frame_rate=10.0)
+    few = earth_studio.write_export(tmp_path / "few.json", cameras(poses[:4]), ORIGIN, frame_rate=10.0)
     code, lines = _run(args[:-1] + [str(few), "--dense", "sparse", "--out", str(tmp_path / "c2")])
     assert code == 2 and "camera frames 0..3" in lines[-1], lines
 
@@ -187,7 +218,7 @@ def test_video_frames_match_camera_frames_by_timestamp(filmed, tmp_path):
 def test_timestamps_pick_camera_frames(tmp_path, filmed):
     _, _, poses, _ = filmed
     export = load_export(
-        earth_studio.write_export(tmp_path / "e.json", poses, ORIGIN, FOV_DEG, frame_rate=24.0)
+        earth_studio.write_export(tmp_path / "e.json", cameras(poses), ORIGIN, frame_rate=24.0)
     )
     names = [f"frame_{k:06d}.jpg" for k in range(4)]
     assert export.frame_for(names, [0.0, 0.125, 0.25, 0.4583], "video") == [0, 3, 6, 11]

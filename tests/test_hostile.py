@@ -508,12 +508,14 @@ def test_mutated_earth_studio_exports(tmp_path, data):
     from farsight_data.errors import FarsightError
     from farsight_data.geo.geodesy import GeoPoint
     from farsight_data.reconstruct import earth_studio
-    from farsight_data.render.camera import look_pose
+    from farsight_data.render.camera import Intrinsics, PosedCamera, look_pose
 
     origin = GeoPoint(47.6, -122.3, 50.0)
     valid = tmp_path / "valid.json"
     poses = [look_pose(np.array([10.0 * k, 0.0, 300.0]), 0.0, -0.5) for k in range(3)]
-    earth_studio.write_export(valid, np.array(poses), origin, 60.0)
+    fy = 240 / math.tan(math.radians(30.0))  # a 60 degree vertical field of view at 480 rows
+    camera = Intrinsics(640, 480, fy, fy, 320.0, 240.0)
+    earth_studio.write_export(valid, [PosedCamera.from_cam_to_world(camera, p) for p in poses], origin)
     doc = json.loads(valid.read_text())
     path = tmp_path / "export.json"
     _write(path, *data.draw(mutated(doc)), False, valid.read_text())

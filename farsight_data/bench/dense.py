@@ -158,7 +158,7 @@ def _case_dense_earth_studio(name: str, work: Path) -> dict:
     from ..reconstruct.build_city import BuildCityConfig, BuildSources, Execution, build_city
     from ..reconstruct.earth_studio import write_export
     from ..reconstruct.quality import depth_agreement, source_frame_psnr
-    from ..render.camera import Intrinsics
+    from ..render.camera import Intrinsics, PosedCamera
     from ..render.procedural import ProceduralCityConfig, generate_city
     from ..render.renderer import CityRenderer, RenderConfig
 
@@ -180,9 +180,8 @@ def _case_dense_earth_studio(name: str, work: Path) -> dict:
             if k in checked:
                 true_depths.append(frame.depth_m.copy())
     tracks = {s: np.asarray(truth.seeds[s].world) for s in sorted(truth.seeds)[:2]}
-    export = write_export(
-        root / "export.json", poses, GeoPoint(*ES_ORIGIN), ES_APPROACH_FOV_DEG, (w, h), track_points=tracks
-    )
+    cameras = [PosedCamera.from_cam_to_world(render.intrinsics, p) for p in poses]
+    export = write_export(root / "export.json", cameras, GeoPoint(*ES_ORIGIN), track_points=tracks)
     t0 = time.perf_counter()
     summary = build_city(
         root / "city",

@@ -94,13 +94,13 @@ ES_FRAMES = 60  # over SEQUENCE_MIN_IMAGES: matched sequentially, as the bare re
 
 def _earth_studio_footage(work: Path) -> tuple[Path, Path]:
     """(images, export): an aerial orbit of the tiny city (ES_FRAMES frames) and its export."""
-    import math
 
     from PIL import Image
 
     from ..city import load_city
     from ..geo.geodesy import GeoPoint
     from ..reconstruct.earth_studio import write_export
+    from ..render.camera import Intrinsics, PosedCamera
     from ..render.renderer import CityRenderer, RenderConfig
     from ..render.trajectory import orbit_poses
 
@@ -113,8 +113,9 @@ def _earth_studio_footage(work: Path) -> tuple[Path, Path]:
     with CityRenderer(load_city(bench_city("tiny", work)), RenderConfig()) as r:
         for k, pose in enumerate(poses):
             Image.fromarray(r.render(pose).rgb).save(images / f"tour_{k:04d}.jpeg", quality=95)
-    fov = 2 * math.degrees(math.atan(240 / 420))
-    write_export(export, poses, GeoPoint(*ES_ORIGIN), fov)
+    write_export(
+        export, [PosedCamera.from_cam_to_world(Intrinsics(), p) for p in poses], GeoPoint(*ES_ORIGIN)
+    )
     return images, export
 
 
@@ -150,7 +151,7 @@ def _case_bare_earth_studio(name: str, work: Path) -> dict:
 
     images, export_path = _earth_studio_footage(work)
     export = load_export(export_path)
-    poses = export.cam_to_world(GeoPoint(*ES_ORIGIN))
+    cameras = export.cameras(GeoPoint(*ES_ORIGIN))
     names = sorted(p.name for p in images.iterdir())
     root = work / "earth-studio-bare"
     shutil.rmtree(root, ignore_errors=True)
@@ -177,7 +178,7 @@ def _case_bare_earth_studio(name: str, work: Path) -> dict:
     pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
     from ..reconstruct.sfm import reconstruction_at_poses  # pycolmap's own objects, posed
 
-    rec = reconstruction_at_poses(db, {n: poses[k] for k, n in enumerate(names)})
+    rec = reconstruction_at_poses(db, {n: cameras[k] for k, n in enumerate(names)})
     (root / "tri").mkdir()
     rec = pycolmap.triangulate_points(rec, db, images, root / "tri")
     return {"seconds": time.perf_counter() - t0, "points": rec.num_points3D()}

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,7 +40,7 @@ from ..geo.geodesy import (
     enu_to_ecef,
     geodetic_to_ecef,
 )
-from ..render.camera import Intrinsics
+from ..render.camera import Intrinsics, PosedCamera
 
 LOCAL_EXPORT_MAX_M = 1.0e6
 """positions all nearer the origin than this: a "local" export (the Earth's radius is 6.37e6 m)"""
@@ -108,6 +109,14 @@ class EarthStudioExport:
         out[:, :3, :3] = r @ self.cam_to_ecef[:, :3, :3]
         out[:, :3, 3] = ecef_to_enu(self.cam_to_ecef[:, :3, 3], origin)
         return out
+
+    def cameras(self, origin: GeoPoint) -> tuple[PosedCamera, ...]:
+        """Every camera frame as a camera in the ENU frame at `origin`, with the frames' intrinsics."""
+        intrinsics = self.intrinsics()
+        return tuple(
+            PosedCamera.from_cam_to_world(intrinsics, pose, f"cameraFrames[{k}]")
+            for k, pose in enumerate(self.cam_to_world(origin))
+        )
 
     def frame_for(self, names: list[str], times_s: list[float | None] | None, what: str) -> list[int]:
         """The camera frame index of each of the footage's frames: by timestamp at frameRate
@@ -233,31 +242,41 @@ def load_export(path: Path, origin: GeoPoint | None = None) -> EarthStudioExport
 
 def write_export(
     path: Path,
-    cam_to_world: np.ndarray,
+    cameras: Sequence[PosedCamera],
     origin: GeoPoint,
-    fov_vertical_deg: float,
-    size: tuple[int, int] = (640, 480),
     local: bool = False,
     track_points: dict[str, np.ndarray] | None = None,
     frame_rate: float = 30.0,
 ) -> Path:
-    """Write cameras (OpenCV cam_to_world in the ENU frame at `origin`) as an Earth Studio camera
-    export, the exact inverse of load_export: ECEF positions (minus the origin's ECEF when `local`),
-    rotations in degrees, the full vertical field of view. Used by the tests and `make bench` to
-    film exports of their own, and to take our camera paths into Earth Studio."""
+    """Write cameras (in the ENU frame at `origin`) as an Earth Studio camera export, the exact
+    inverse of load_export: ECEF positions (minus the origin's ECEF when `local`), rotations in
+    degrees, each camera's full vertical field of view. Earth Studio's cameras share one image size
+    and have square pixels and the principal point at the centre; other cameras are refused. Used
+    by the tests and `make bench` to film exports of their own, and to take our camera paths into
+    Earth Studio."""
+    if not cameras:
+        raise FarsightError("an Earth Studio export needs at least one camera")
+    size = (cameras[0].width, cameras[0].height)
+    for c in cameras:
+        i = c.intrinsics
+        if (i.width, i.height) != size or i.fx != i.fy or (i.cx, i.cy) != (i.width / 2, i.height / 2):
+            raise FarsightError(
+                f"camera {c.name!r}: an Earth Studio camera is {size[0]}x{size[1]} like the first, with "
+                f"square pixels and the principal point at the centre; got {i}"
+            )
+    fov_vertical_deg = [2 * math.degrees(math.atan((c.height / 2) / c.intrinsics.fy)) for c in cameras]
     r = enu_rotation(origin).T  # ENU axes -> ECEF
     shift = geodetic_to_ecef(origin.lat, origin.lon, origin.alt)[0] if local else np.zeros(3)
-    poses = np.asarray(cam_to_world, dtype=np.float64)
-    centres = enu_to_ecef(poses[:, :3, 3], origin)
+    centres = enu_to_ecef(np.array([c.centre for c in cameras]), origin)
     geo = ecef_to_geodetic(centres)
     frames = []
-    for pose, centre, (lat, lon, alt) in zip(poses, centres, geo, strict=True):
-        x, y, z = degrees_from_rotation(r @ pose[:3, :3])
+    for camera, fov, centre, (lat, lon, alt) in zip(cameras, fov_vertical_deg, centres, geo, strict=True):
+        x, y, z = degrees_from_rotation(r @ camera.R.T)
         frames.append(
             {
                 "position": dict(zip("xyz", map(float, centre - shift), strict=True)),
                 "rotation": {"x": x, "y": y, "z": z},
-                "fovVertical": float(fov_vertical_deg),
+                "fovVertical": float(fov),
                 "coordinate": {"latitude": float(lat), "longitude": float(lon), "altitude": float(alt)},
             }
         )

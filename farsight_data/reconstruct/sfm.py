@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import atomic_dir, write_json_atomic
-from ..render.camera import Intrinsics
+from ..render.camera import PosedCamera
 
 log = logging.getLogger(__name__)
 
@@ -389,27 +389,32 @@ def run_sfm_fixed_poses(
     out_dir: Path,
     source: str,
     config: SfmConfig,
-    intrinsics: Intrinsics,
-    cam_to_world: dict[str, np.ndarray],
+    cameras: dict[str, PosedCamera],
 ) -> SfmResult:
     """Features and matches as in run_sfm, then points triangulated with every camera held at its
-    known pose and pinhole intrinsics (an Earth Studio export): the model is in
-    the poses' own frame, metric, with no mapping and no scale to fix."""
+    known pose and pinhole intrinsics (an Earth Studio export; by image name, all with one
+    camera's intrinsics): the model is in the poses' own frame, metric, with no mapping and no
+    scale to fix."""
     import pycolmap
 
+    intrinsics = {c.intrinsics for c in cameras.values()}
+    if len(intrinsics) != 1:
+        raise FarsightError(
+            f"fixed-pose triangulation takes frames of one camera; got {len(intrinsics)} intrinsics"
+        )
     matcher, image_names = _matching_order(config, source, image_names)
     seconds: dict[str, float] = {}
     with atomic_dir(Path(out_dir), overwrite=True) as tmp:
         db = tmp / "database.db"
         extraction, reader = _options(pycolmap, config)
         reader.camera_model = "PINHOLE"  # the database's model must be the reconstruction's
-        i = intrinsics
+        i = next(iter(intrinsics))
         reader.camera_params = ",".join(repr(float(v)) for v in (i.fx, i.fy, i.cx, i.cy))
         _features_and_matches(
             pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds
         )
         t0 = time.perf_counter()
-        rec = reconstruction_at_poses(db, cam_to_world)
+        rec = reconstruction_at_poses(db, cameras)
         (tmp / "triangulated").mkdir()
         rec = pycolmap.triangulate_points(rec, db, image_dir, tmp / "triangulated")
         shutil.rmtree(tmp / "triangulated")
@@ -442,9 +447,10 @@ def run_sfm_fixed_poses(
     return result
 
 
-def reconstruction_at_poses(db: Path, cam_to_world: dict[str, np.ndarray]):
-    """A pycolmap Reconstruction of the database's cameras and images, each image at its known
-    pose (OpenCV cam_to_world by image name), with no points: ready for triangulate_points."""
+def reconstruction_at_poses(db: Path, cameras: dict[str, PosedCamera]):
+    """A pycolmap Reconstruction of the database's cameras and images, each image at the pose of
+    its camera (by image name; the database holds the intrinsics), with no points: ready for
+    triangulate_points."""
     import pycolmap
 
     rec = pycolmap.Reconstruction()
@@ -456,14 +462,13 @@ def reconstruction_at_poses(db: Path, cam_to_world: dict[str, np.ndarray]):
             rec.add_rig(rig)
         frames = database.read_all_frames()
         for image in database.read_all_images():
-            if image.name not in cam_to_world:
+            if image.name not in cameras:
                 continue  # not posed (a frame a chunked run could not register)
-            pose = np.asarray(cam_to_world[image.name], dtype=np.float64)
-            rotation = pose[:3, :3].T
+            camera = cameras[image.name]
             frame = next(f for f in frames if any(d.id == image.image_id for d in f.data_ids))
             # pycolmap 4.2: one Frame per image, its rig_from_world the world-to-camera pose, and
             # the Rig in the reconstruction before add_image
-            frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), -rotation @ pose[:3, 3])
+            frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(camera.R), -camera.R @ camera.centre)
             rec.add_frame(frame)
             rec.add_image(image)
     finally:

@@ -279,6 +279,7 @@ def merge_chunks(database: Path, image_dir: Path, work: Path, chunks, reports, c
     """The chunks' models as one pycolmap Reconstruction (see the module's docstring) and the Merge."""
     import pycolmap
 
+    from ..render.camera import PosedCamera
     from .sfm import reconstruction_at_poses
 
     t0 = time.perf_counter()
@@ -319,11 +320,13 @@ def merge_chunks(database: Path, image_dir: Path, work: Path, chunks, reports, c
                 f"chunks {run[0]}-{run[-1]} (frames {chunks[run[0]].first}-"
                 f"{chunks[run[-1]].first + len(chunks[run[-1]].names) - 1}) not linked to the merged model"
             )
-    poses: dict[str, np.ndarray] = {}
+    poses: dict[str, PosedCamera] = {}
     for i in merged:
         for image in models[i].images.values():
             if image.has_pose and image.name not in poses:
-                poses[image.name] = np.vstack([image.cam_from_world().inverse().matrix(), [0, 0, 0, 1]])
+                pose = np.vstack([image.cam_from_world().inverse().matrix(), [0, 0, 0, 1]])
+                own = PosedCamera.from_colmap(models[i], image).intrinsics
+                poses[image.name] = PosedCamera.from_cam_to_world(own, pose, image.name)
     rec = reconstruction_at_poses(database, poses)
     camera_id = next(iter(rec.cameras))
     rec.cameras[camera_id].params = np.median([models[i].cameras[camera_id].params for i in merged], axis=0)

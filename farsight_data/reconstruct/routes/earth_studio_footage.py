@@ -76,16 +76,10 @@ class EarthStudioFootageRoute(FootageRoute):
 
         times = [f.time_s for f in frame_set.frames] if frame_set.source == "video" else None
         index = self.export.frame_for(frame_set.names, times, f"{frame_set.source} {frame_set.image_dir}")
-        poses = self.export.cam_to_world(self.origin)
-        by_name = {n: poses[i] for n, i in zip(frame_set.names, index, strict=True)}
+        cameras = self.export.cameras(self.origin)
+        by_name = {n: cameras[i] for n, i in zip(frame_set.names, index, strict=True)}
         result = run_sfm_fixed_poses(
-            frame_set.image_dir,
-            frame_set.names,
-            sfm_dir,
-            frame_set.source,
-            self.config.sfm,
-            self.export.intrinsics(),
-            by_name,
+            frame_set.image_dir, frame_set.names, sfm_dir, frame_set.source, self.config.sfm, by_name
         )
         lines.append(
             f"sfm: {result.registered}/{result.total} frames at the Earth Studio export's poses "
