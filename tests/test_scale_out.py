@@ -178,3 +178,20 @@ def test_an_error_about_a_setting_names_the_option_on_the_command_line(tiny_city
     result = CliRunner().invoke(main, [*args, "--max-frames", "0"])
     assert result.exit_code == 2 and "error: --max-frames must be an integer in [1," in result.output
     assert "max_frames" not in result.output
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
+def test_a_setting_a_recipe_can_give_is_named_as_a_setting(tiny_dataset, tmp_path):
+    """device comes from a recipe's [[models]] as well as from --device: the library's message
+    names the setting, the command line's the option."""
+    from click.testing import CliRunner
+
+    from farsight_data.cli import main
+    from farsight_data.learn.train import TrainConfig, train
+
+    config = TrainConfig(model="cnn", max_steps=1, device="cuda")
+    with pytest.raises(FarsightError, match="^device cuda: torch sees no CUDA GPU"):
+        train([tiny_dataset], tmp_path / "lib", config)
+    args = ["train", "--model", "cnn", "--data", str(tiny_dataset), "--out", str(tmp_path / "cli")]
+    result = CliRunner().invoke(main, [*args, "--max-steps", "1", "--device", "cuda"])
+    assert result.exit_code == 2 and "error: --device cuda: torch sees no CUDA GPU" in result.output

@@ -38,9 +38,11 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
         from ..models.mae import INPUT_SETS
 
         if inputs not in INPUT_SETS:
-            raise FarsightError(f"--inputs {inputs!r}: choose one of {', '.join(INPUT_SETS)}")
+            raise FarsightError.about("inputs", f"inputs {inputs!r}: choose one of {', '.join(INPUT_SETS)}")
         if not model.takes_partial_inputs:
-            raise FarsightError(f"--inputs: model {info.model} takes RGB only (use an mae-* run)")
+            raise FarsightError.about(
+                "inputs", f"inputs: model {info.model} takes RGB only (use an mae-* run)"
+            )
 
     def predict(item) -> dict[str, np.ndarray]:
         out = {}
@@ -207,7 +209,9 @@ def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSu
             described["note"] = "all frames scored; baselines fitted on the same frames"
         size = None
     if not test_keys:
-        raise FarsightError("the split leaves no test frames (a run trained with split 'all': give --split)")
+        raise FarsightError.about(
+            "split", "no test frames: the run was trained with split 'all'; give split"
+        )
     if size is None:
         from ..dataset.shards import DatasetReader
 

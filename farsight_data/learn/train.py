@@ -98,7 +98,9 @@ def _device(name: str):
     import torch
 
     if name == "cuda" and not torch.cuda.is_available():
-        raise FarsightError("--device cuda: no CUDA device is available (torch is the CPU build here)")
+        raise FarsightError.about(
+            "device", "device cuda: torch sees no CUDA GPU here (is it the CPU build?)"
+        )
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)

@@ -64,7 +64,7 @@ def evaluation_batch(item: dict, inputs: str) -> tuple[dict[str, torch.Tensor], 
     import zlib
 
     if inputs not in INPUT_SETS:
-        raise FarsightError(f"--inputs {inputs!r}: choose one of {', '.join(INPUT_SETS)}")
+        raise FarsightError.about("inputs", f"inputs {inputs!r}: choose one of {', '.join(INPUT_SETS)}")
     batch = {k: item[k][None] for k in ("rgb", "depth", "valid", "semantics")}
     given = INPUT_SETS[inputs]
     if {"sparse-depth", "noisy-sparse-depth"} & set(given):

@@ -103,7 +103,9 @@ def _up(rec, views, mode: str) -> tuple[np.ndarray, str]:
     if found is not None and found[2] > 1.5 * plane_support(points, centres, cams, tol, radius):
         return found[0], "ground plane under the cameras"
     if mode == "ground":
-        raise FarsightError("--up ground: no ground plane found under the cameras; use --up cameras")
+        raise FarsightError.about(
+            "up", 'up "ground": no ground plane found under the cameras; use up "cameras"'
+        )
     return cams, f"image x-axes, cameras' mean up in their plane (spread {spread:.2f})"
 
 

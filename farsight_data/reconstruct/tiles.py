@@ -338,10 +338,11 @@ class _Walk:
         where = f"{ts_path}: tile {tid}"
         self.plan.tiles_visited += 1
         if self.plan.tiles_visited > self.config.max_tiles:
-            raise FarsightError(
+            raise FarsightError.about(
+                ("radius_m", "max_error_m"),
                 f"{self.path}: more than {self.config.max_tiles:,} tiles to visit (external tilesets "
-                "that name the same files many times over?); give a smaller --radius-m or a coarser "
-                "--max-error-m"
+                "that name the same files many times over?); give a smaller radius_m or a coarser "
+                "max_error_m",
             )
         transform = parent @ (_matrix(tile["transform"], where) if "transform" in tile else np.eye(4))
         if "implicitTiling" in tile or "3DTILES_implicit_tiling" in (tile.get("extensions") or {}):
@@ -401,10 +402,11 @@ def _check_heights(points_ecef: np.ndarray, frame: _TilesetCRS, what: str) -> No
     lo, hi = EARTH_SURFACE_HEIGHTS_M
     if np.any(h < lo) or np.any(h > hi):
         where = "in ECEF (EPSG:4978)" if frame.crs is None else f"in {frame.crs}"
-        raise FarsightError(
+        raise FarsightError.about(
+            "crs",
             f"{what}: coordinates {where} lie {float(np.median(h)) / 1000:.1f} km from the WGS84 "
             f"ellipsoid, not on the Earth's surface"
-            + ("; if the tileset is in another CRS, give --crs EPSG:N" if frame.crs is None else "")
+            + ("; if the tileset is in another CRS, give crs EPSG:N" if frame.crs is None else ""),
         )
 
 
