@@ -209,9 +209,7 @@ def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSu
             described["note"] = "all frames scored; baselines fitted on the same frames"
         size = None
     if not test_keys:
-        raise FarsightError.about(
-            "split", "no test frames: the run was trained with split 'all'; give split"
-        )
+        raise FarsightError.about("split", "no test frames: the run was trained with split 'all'; give split")
     if size is None:
         from ..dataset.shards import DatasetReader
 

@@ -98,9 +98,7 @@ def _device(name: str):
     import torch
 
     if name == "cuda" and not torch.cuda.is_available():
-        raise FarsightError.about(
-            "device", "device cuda: torch sees no CUDA GPU here (is it the CPU build?)"
-        )
+        raise FarsightError.about("device", "device cuda: torch sees no CUDA GPU here (is it the CPU build?)")
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)

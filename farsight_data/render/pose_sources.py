@@ -1,6 +1,6 @@
 """Where render-trajectory's cameras come from: trajectories between seeds, the registered cameras of
 a reconstructed city (source frames), or a poses file made elsewhere. Each gives a `PoseSet`: the
-cameras of one run of sample keys `<city>-<set name>-<label>`, rendered by the one render stage.
+cameras of one run of sample keys `<city>-<set name>-<key part>`, rendered by the one render stage.
 
 Poses file (JSON): {"poses": [{"name": "p000", "cam_to_world": 4x4 (OpenCV, world ENU metres),
 "K": 3x3 (optional), "width": W, "height": H (optional)}, ...]}; a name becomes its sample key's last
@@ -33,7 +33,7 @@ class PoseSet:
     cameras: tuple[PosedCamera, ...]
     """one per sample, in world metres: its pose and its intrinsics (its own, or the render
     config's where the source gives none)"""
-    labels: tuple[str, ...]
+    key_parts: tuple[str, ...]
     """each sample key's last part"""
     photos: tuple[str | None, ...]
     """per sample: the image whose pixels are the sample's RGB (source frames), or None (render)"""
@@ -83,8 +83,8 @@ def source_frame_set(city: City) -> PoseSet:
         "sparse": {p.name: sha256_file(p) for p in files if p.is_file()},
         "frames": [Path(p).name for p in photos],
     }
-    labels = tuple(f"{i:05d}" for i in range(len(images)))
-    return PoseSet(SOURCE_FRAMES, tuple(cameras), labels, tuple(photos), identity)
+    key_parts = tuple(f"{i:05d}" for i in range(len(images)))
+    return PoseSet(SOURCE_FRAMES, tuple(cameras), key_parts, tuple(photos), identity)
 
 
 def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
@@ -106,7 +106,7 @@ def poses_file_set(path: Path, default: Intrinsics) -> PoseSet:
     entries = data.get("poses") if isinstance(data, dict) else None
     if not isinstance(entries, list) or not entries:
         raise FarsightError(f"{path}: needs a non-empty list 'poses'")
-    labels, cameras = [], []
+    key_parts, cameras = [], []
     for i, e in enumerate(entries):
         where = f"{path}: pose {i}"
         if not isinstance(e, dict) or "cam_to_world" not in e:
@@ -133,18 +133,18 @@ def poses_file_set(path: Path, default: Intrinsics) -> PoseSet:
             if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
                 raise FarsightError(f"{where}: width and height must be positive integers")
             camera = intrinsics_from_K(K, w, h)
-        labels.append(name)
+        key_parts.append(name)
         cameras.append(PosedCamera.from_cam_to_world(camera, c2w, name))
-    if len(set(labels)) != len(labels):
+    if len(set(key_parts)) != len(key_parts):
         raise FarsightError(f"{path}: pose names must be unique")
     identity = {"source": "poses", "file": path.name, "sha256": sha256_file(path)}
-    return PoseSet(POSES, tuple(cameras), tuple(labels), (None,) * len(cameras), identity)
+    return PoseSet(POSES, tuple(cameras), tuple(key_parts), (None,) * len(cameras), identity)
 
 
 def check_inside(poses: PoseSet, bounds_xy: tuple[np.ndarray, np.ndarray], path: Path) -> None:
     """Refuse a camera farther than OUTSIDE_MARGIN_M beyond the mesh's world footprint (min, max x, y)."""
     lo, hi = bounds_xy[0] - OUTSIDE_MARGIN_M, bounds_xy[1] + OUTSIDE_MARGIN_M
-    for name, camera in zip(poses.labels, poses.cameras, strict=True):
+    for name, camera in zip(poses.key_parts, poses.cameras, strict=True):
         x, y = camera.centre[:2]
         if not ((camera.centre[:2] >= lo) & (camera.centre[:2] <= hi)).all():
             raise FarsightError(

@@ -512,7 +512,7 @@ def _shard_jobs(city: City, out_dir: Path, jobs, recorded, sets, config) -> tupl
                 spec.name,
                 tuple(frames),
                 tuple(ps.cameras[f] for f in frames),
-                tuple(ps.labels[f] for f in frames),
+                tuple(ps.key_parts[f] for f in frames),
                 tuple(ps.photos[f] for f in frames),
                 draw_look(config.look, look_rng),
             )

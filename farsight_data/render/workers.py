@@ -57,7 +57,7 @@ class ShardJob:
     """each sample's index in its trajectory or pose set"""
     cameras: tuple[PosedCamera, ...]
     """one per frame, in world metres: its pose and intrinsics"""
-    labels: tuple[str, ...] = ()
+    key_parts: tuple[str, ...] = ()
     """each sample key's last part (default: the frame index, 5 digits)"""
     photos: tuple[str | None, ...] = ()
     """per sample: the image whose pixels become the RGB (source frames); None: the render"""
@@ -148,7 +148,7 @@ class ShardRenderer:
 
     def render(self, job: ShardJob, on_frame=None) -> ShardResult:
         n = len(job.frames)
-        labels = job.labels or tuple(f"{f:05d}" for f in job.frames)
+        key_parts = job.key_parts or tuple(f"{f:05d}" for f in job.frames)
         photos = job.photos or (None,) * n
         # samples grouped by intrinsics (one scene upload each), written in their own order
         order = sorted(range(n), key=lambda i: astuple(job.cameras[i].intrinsics))
@@ -192,7 +192,7 @@ class ShardRenderer:
                 in_flight.pop(0).result()
             if on_frame is not None:
                 on_frame()
-        samples = [(f"{self.city.name}-{job.pose_set}-{labels[i]}", futures[i].result()) for i in range(n)]
+        samples = [(f"{self.city.name}-{job.pose_set}-{key_parts[i]}", futures[i].result()) for i in range(n)]
         return ShardResult(job.name, shard_bytes(samples), len(samples), gl_info, os.getpid())
 
     def close(self) -> None:
