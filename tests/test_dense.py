@@ -149,6 +149,7 @@ def test_built_city_files_open_in_colmap_readers_and_open3d(aerial):
 
 @pytest.mark.slow
 def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
+    from farsight_data.executors import Execution
     from farsight_data.reconstruct.colmap_io import DEPTH_DIR, map_name
     from farsight_data.reconstruct.dense import DenseConfig, depth_maps
 
@@ -161,7 +162,7 @@ def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
     # the reconstruction's up, as build-city handed it over (the sweep's ground family uses it)
     up = np.linalg.inv(load_city(out).model_to_world[:3, :3]) @ np.array([0.0, 0.0, 1.0])
     up /= np.linalg.norm(up)
-    maps = depth_maps(workspace, DenseConfig(), workers=1, progress=False, up=up)
+    maps = depth_maps(workspace, DenseConfig(), Execution(workers=1, progress=False), up=up)
     assert (maps.computed, maps.reused) == (1, N_FRAMES - 1)  # a rerun recomputes only the missing view
     # one process gives the bytes that two worker processes gave
     assert target.read_bytes() == by_two[target.name]
@@ -173,7 +174,7 @@ def test_dense_depth_maps_resume_per_view_and_match_one_process(aerial):
         path.unlink()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        maps = depth_maps(workspace, DenseConfig(), backend="ray", progress=False, up=up)
+        maps = depth_maps(workspace, DenseConfig(), Execution(backend="ray", progress=False), up=up)
     finally:
         ray.shutdown()
     assert maps.computed == 2

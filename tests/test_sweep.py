@@ -264,39 +264,90 @@ def test_up_of_a_straight_pitched_flight_comes_from_the_seed_line():
     assert up_from_line_and_axes(side, side, rot[0, 0], up_from_cameras(rot)) is None
 
 
-def test_far_points_are_dropped_from_the_fused_cloud(tmp_path):
-    import trimesh
-
-    from farsight_data.reconstruct.dense import drop_far_points
-
-    rng = np.random.default_rng(2)
-    near = rng.uniform(-50, 50, (500, 3))
-    far = rng.uniform(-50, 50, (40, 3)) + [3000.0, 0, 0]
-    xyz = np.concatenate([near, far]).astype(np.float32)
+def _fused_ply(path, xyz: np.ndarray):
+    """A binary PLY point cloud as stereo fusion writes it (positions, normals, colours)."""
     dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     dtype += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     rec = np.zeros(len(xyz), dtype)
-    rec["x"], rec["y"], rec["z"] = xyz.T
+    rec["x"], rec["y"], rec["z"] = np.asarray(xyz, np.float32).T
     rec["nz"] = 1.0
     rec["red"] = 200
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(rec)}"]
     header += [f"property {'float' if t == '<f4' else 'uchar'} {n}" for n, t in dtype] + ["end_header"]
-    ply = tmp_path / "fused.ply"
-    ply.write_bytes(("\n".join(header) + "\n").encode() + rec.tobytes())
-    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0) == (40, 0)
+    path.write_bytes(("\n".join(header) + "\n").encode() + rec.tobytes())
+    return path
+
+
+def _dropped(*args) -> tuple[int, int]:
+    from farsight_data.reconstruct.dense import filter_fused_points
+
+    kept = filter_fused_points(*args)
+    return kept.beyond, kept.under_water
+
+
+def test_far_points_are_dropped_from_the_fused_cloud(tmp_path):
+    import trimesh
+
+    rng = np.random.default_rng(2)
+    near = rng.uniform(-50, 50, (500, 3))
+    far = rng.uniform(-50, 50, (40, 3)) + [3000.0, 0, 0]
+    ply = _fused_ply(tmp_path / "fused.ply", np.concatenate([near, far]))
+    assert _dropped(ply, np.zeros((1, 3)), 1100.0) == (40, 0)
     cloud = trimesh.load(ply, process=False)
     assert len(cloud.vertices) == 500 and np.abs(cloud.vertices).max() <= 50
-    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0) == (0, 0)
+    assert _dropped(ply, np.zeros((1, 3)), 1100.0) == (0, 0)
     # under a water plane at z = -10 (model frame, up +z): the points below it go too
     from farsight_data.reconstruct.water import WaterPlane
 
     under = int((cloud.vertices[:, 2] < -10).sum())
     assert 0 < under < 500
-    assert drop_far_points(ply, np.zeros((1, 3)), 1100.0, WaterPlane(np.array([0.0, 0, 1]), -10.0)) == (
-        0,
-        under,
-    )
+    assert _dropped(ply, np.zeros((1, 3)), 1100.0, WaterPlane(np.array([0.0, 0, 1]), -10.0)) == (0, under)
     assert trimesh.load(ply, process=False).vertices[:, 2].min() >= -10
+
+
+def test_the_fused_cloud_is_filtered_in_one_pass(tmp_path, monkeypatch):
+    """Far points, points under the water and points the maps see through go in one read and one
+    write; a far point the maps also see through counts once, as far; the positions returned are
+    the file's."""
+    import trimesh
+
+    from farsight_data import fileio
+    from farsight_data.reconstruct import dense
+    from farsight_data.reconstruct.free_space import FreeSpaceConfig
+    from farsight_data.reconstruct.water import WaterPlane
+    from farsight_data.render.camera import Intrinsics, PosedCamera
+
+    # two cameras near the origin looking along +z at a surface 100 m away
+    intr = Intrinsics(64, 48, 40.0, 40.0, 32.0, 24.0)
+    maps = [
+        (PosedCamera(intr, np.eye(3), np.array([x, 0.0, 0.0])), np.full((48, 64), 100.0)) for x in (-1, 1)
+    ]
+    rng = np.random.default_rng(3)
+
+    def at(z: float, n: int) -> np.ndarray:
+        return np.column_stack([rng.uniform(-5, 5, (n, 2)), np.full(n, z)])
+
+    # on the surface, in the air in front of it, under the water (z < -10), dry behind the cameras,
+    # and one point in the air 70 m out
+    xyz = np.concatenate([at(100, 200), at(50, 30), at(-20, 20), at(-5, 10), [[0.0, 0.0, 70.0]]])
+    xyz = xyz.astype(np.float32).astype(np.float64)
+    water, centre = WaterPlane(np.array([0.0, 0, 1]), -10.0), np.zeros((1, 3))
+    writes = []
+    real = fileio.atomic_path
+    monkeypatch.setattr(dense, "atomic_path", lambda path: (writes.append(path), real(path))[1])
+    ply = _fused_ply(tmp_path / "a.ply", xyz)
+    kept = dense.filter_fused_points(ply, centre, 60.0, water, maps, FreeSpaceConfig())
+    assert (kept.beyond, kept.under_water, kept.seen_through) == (200 + 1, 20, 30)
+    assert writes == [ply] and len(kept.xyz) == 10
+    np.testing.assert_array_equal(kept.xyz, trimesh.load(ply, process=False).vertices)
+    kept = dense.filter_fused_points(
+        _fused_ply(tmp_path / "b.ply", xyz), centre, 1100.0, None, maps, FreeSpaceConfig()
+    )
+    assert (kept.beyond, kept.under_water, kept.seen_through) == (0, 0, 30 + 1)
+    assert len(kept.xyz) == 200 + 20 + 10 and len(writes) == 2
+    ply = _fused_ply(tmp_path / "c.ply", xyz[:200])
+    assert dense.filter_fused_points(ply, centre, 1100.0, None, maps, FreeSpaceConfig()).seen_through == 0
+    assert len(writes) == 2  # every point stays: the file is not rewritten
 
 
 def test_focal_and_field_of_view_are_checked():

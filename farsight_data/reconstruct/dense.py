@@ -35,6 +35,7 @@ import numpy as np
 
 from ..config import to_dict
 from ..errors import FarsightError
+from ..executors import Execution
 from ..fileio import atomic_path, content_key, read_json, write_json_atomic
 from ..render.camera import PosedCamera
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
@@ -251,13 +252,11 @@ def compute_view(job: ViewJob) -> tuple[str, np.ndarray, np.ndarray]:
 def depth_maps(
     workspace: Path,
     config: DenseConfig,
-    backend: str = "local",
-    workers: int | None = None,
-    ray_address: str | None = None,
-    progress: bool | None = None,
+    execution: Execution = Execution(),
     up: np.ndarray | None = None,
 ) -> DepthMaps:
-    """Write the depth and normal map of every view that has a stereo partner. Raises
+    """Write the depth and normal map of every view that has a stereo partner, the views as
+    `execution`'s jobs (the same maps however they run). Raises
     TooLittleStereo when fewer than two views have one (no parallax: a camera that only turns, or
     frames too close together)."""
     from tqdm import tqdm
@@ -305,10 +304,13 @@ def depth_maps(
         initial=len(jobs) - len(todo),
         unit="view",
         desc="dense depth",
-        disable=progress is False if progress is not None else None,
+        disable=execution.progress is False if execution.progress is not None else None,
     )
     keys = {j.view.name: j.key for j in todo}
-    for name, depth, normals in map_jobs(compute_view, todo, backend, workers, ray_address, "dense depth"):
+    e = execution
+    for name, depth, normals in map_jobs(
+        compute_view, todo, e.backend, e.workers, e.ray_address, "dense depth"
+    ):
         write_map(workspace / DEPTH_DIR / map_name(name), depth)
         write_map(workspace / NORMAL_DIR / map_name(name), normals)
         kept[name] = keys[name]
@@ -354,28 +356,46 @@ def _reach(view: PosedCamera, sources: list[PosedCamera]) -> float:
     return 0.05 * float(view.K[0, 0]) * b
 
 
-def drop_far_points(ply: Path, centres: np.ndarray, max_range: float, below=None) -> tuple[int, int]:
-    """Rewrite a binary PLY point cloud (stereo fusion's) without the points farther than
-    `max_range` (model units) from every camera centre, and without those under the plane `below`
-    (water.WaterPlane: moving water matched by chance puts points deep under it, which Poisson
-    closes into a bubble whose top hangs over the water); returns how many of each were dropped."""
+@dataclass(frozen=True)
+class FusedPoints:
+    """What `filter_fused_points` kept of the fused cloud, and what it dropped."""
+
+    xyz: np.ndarray
+    """(N, 3) float64 positions of the points kept"""
+    beyond: int
+    """farther than the range from every camera"""
+    under_water: int
+    seen_through: int
+    """of the points left after the first two, those the depth maps see through"""
+
+
+def filter_fused_points(
+    ply: Path,
+    centres: np.ndarray,
+    max_range: float = np.inf,
+    below=None,
+    maps: list[tuple[PosedCamera, np.ndarray]] = (),
+    free_space: FreeSpaceConfig | None = None,
+) -> FusedPoints:
+    """Rewrite a binary PLY point cloud (stereo fusion's), read once and written once (atomically;
+    untouched when every point stays), without: the points farther than `max_range` (model units)
+    from every camera centre; those under the plane `below` (water.WaterPlane: moving water
+    matched by chance puts points deep under it, which Poisson closes into a bubble whose top
+    hangs over the water); and of the rest, those the depth `maps` see through (`free_space`)."""
     from scipy.spatial import cKDTree
 
     header, points, xyz = _read_points_ply(ply)
-    near = cKDTree(centres).query(xyz, k=1)[0] <= max_range
+    near = np.ones(len(xyz), bool)
+    if np.isfinite(max_range):
+        near = cKDTree(centres).query(xyz, k=1)[0] <= max_range
     above = np.ones(len(xyz), bool) if below is None else below.height(xyz) >= 0
-    _keep_points(ply, header, points, near & above)
-    return int((~near).sum()), int((near & ~above).sum())
-
-
-def drop_seen_through_points(
-    ply: Path, maps: list[tuple[PosedCamera, np.ndarray]], config: FreeSpaceConfig
-) -> int:
-    """Rewrite the fused point cloud without the points the depth maps see through; how many."""
-    header, points, xyz = _read_points_ply(ply)
-    gone = seen_through(xyz, maps, config)
-    _keep_points(ply, header, points, ~gone)
-    return int(gone.sum())
+    left = near & above
+    through = np.zeros(len(xyz), bool)
+    if free_space is not None and len(maps):
+        through[left] = seen_through(xyz[left], list(maps), free_space)
+    keep = left & ~through
+    _keep_points(ply, header, points, keep)
+    return FusedPoints(xyz[keep], int((~near).sum()), int((near & ~above).sum()), int(through.sum()))
 
 
 def _read_points_ply(ply: Path):
@@ -406,13 +426,6 @@ def _keep_points(ply: Path, header: list[str], points: np.ndarray, keep: np.ndar
     lines = [f"element vertex {len(kept)}" if ln.startswith("element vertex") else ln for ln in header]
     with atomic_path(Path(ply)) as tmp:
         tmp.write_bytes(("\n".join(lines) + "\n").encode("ascii") + kept.tobytes())
-
-
-def fused_points(path: Path) -> np.ndarray:
-    """(N, 3) positions of a point-cloud PLY (fused.ply)."""
-    import trimesh
-
-    return np.asarray(trimesh.load(path, process=False).vertices, dtype=np.float64).reshape(-1, 3)
 
 
 def poisson_mesh(points_ply: Path, out_ply: Path, depth: int, trim: float, reproducible: bool = True):
@@ -474,10 +487,7 @@ def dense_mesh_cpu(
     workspace: Path,
     work_dir: Path,
     config: DenseConfig,
-    backend: str = "local",
-    workers: int | None = None,
-    ray_address: str | None = None,
-    progress: bool | None = None,
+    execution: Execution = Execution(),
     reproducible: bool = True,
     up: np.ndarray | None = None,
     scale_m_per_unit: float | None = None,
@@ -489,22 +499,19 @@ def dense_mesh_cpu(
     water.WaterPlane the user gave, under which no fused point is kept."""
     seconds = {}
     t0 = time.perf_counter()
-    maps = depth_maps(workspace, config, backend, workers, ray_address, progress, up)
+    maps = depth_maps(workspace, config, execution, up)
     seconds["depth"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     fused = fuse(workspace, config, reproducible)
     views = load_workspace(workspace)[0]
-    beyond = under_water = 0
-    if scale_m_per_unit is not None or water is not None:
-        centres = np.array([views[n].centre for n in maps.names])
-        max_range = np.inf if scale_m_per_unit is None else config.max_range_m / scale_m_per_unit
-        beyond, under_water = drop_far_points(fused, centres, max_range, water)
+    centres = np.array([views[n].centre for n in maps.names])
+    max_range = np.inf if scale_m_per_unit is None else config.max_range_m / scale_m_per_unit
     seen_maps = []
     if config.free_space.tolerance > 0:
         files = [(views[n], Path(workspace) / DEPTH_DIR / map_name(n)) for n in maps.names]
         seen_maps = consistent_maps(files, config.fusion_max_depth_error, config.free_space.min_angle_deg)
-    through_points = drop_seen_through_points(fused, seen_maps, config.free_space)
-    xyz = fused_points(fused)
+    kept = filter_fused_points(fused, centres, max_range, water, seen_maps, config.free_space)
+    xyz = kept.xyz
     seconds["fusion"] = time.perf_counter() - t0
     if len(xyz) < 100:
         raise TooLittleStereo(f"stereo fusion kept only {len(xyz)} points")
@@ -533,9 +540,9 @@ def dense_mesh_cpu(
         seconds,
         maps.without_partner,
         maps.reach,
-        beyond,
-        under_water,
-        through_points,
+        kept.beyond,
+        kept.under_water,
+        kept.seen_through,
         through_faces,
     )
     return mesh, report
