@@ -922,11 +922,7 @@ def train_cmd(
             raise FarsightError(
                 f"--depth-source and --depth-run are seg settings; model {model_name} has none"
             )
-        if depth_run is not None and depth_source == "gt":
-            raise FarsightError("--depth-run goes with --depth-source run, not gt")
-        if depth_run is not None and not (Path(depth_run) / "checkpoint.pt").is_file():
-            raise FarsightError(f"--depth-run {depth_run}: not a training run (no checkpoint.pt)")
-        model_config["depth_source"] = depth_source or "run"
+        model_config["depth_source"] = depth_source or "run"  # SegConfig checks the pair
         if depth_run is not None:
             model_config["depth_run"] = str(depth_run)
     if nproc < 1:

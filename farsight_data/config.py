@@ -59,7 +59,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], where: str) -> T:
     try:
         return cls(**kwargs)
     except FarsightError as exc:  # a config checks itself when made: say where it came from
-        raise FarsightError(f"{where}: {exc}") from None
+        raise FarsightError.about(exc.settings, f"{where}: {exc}") from None
 
 
 def _table_keys(cls: type) -> dict[str, str]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 from click.testing import CliRunner
 
@@ -132,3 +133,24 @@ def test_consistency_against_the_plain_baseline_in_one_report(tiny_dataset, tmp_
     section = report.split("## Semantics")[1]
     assert "rep_with_lh: seg (with_lh)" in section and "rep_baseline: seg (baseline)" in section
     assert "IoU building" in section
+
+
+def test_seg_checks_its_depth_settings_wherever_they_come_from(tiny_dataset, tmp_path):
+    """SegConfig itself refuses a depth run without depth_source run, and a folder that is no run:
+    a recipe's model_config meets the same checks as --depth-run (which names the options)."""
+    from farsight_data.errors import FarsightError
+    from farsight_data.models.seg import SegConfig
+
+    run = tmp_path / "run"
+    run.mkdir()
+    with pytest.raises(FarsightError, match="^depth_run .*: not a training run"):
+        SegConfig(depth_source="run", depth_run=str(run))
+    (run / "checkpoint.pt").write_bytes(b"")
+    assert SegConfig(depth_source="run", depth_run=str(run)).depth_run == str(run)
+    with pytest.raises(FarsightError, match="^depth_run goes with depth_source run, not gt"):
+        SegConfig(depth_run=str(run))
+    with pytest.raises(FarsightError, match="^depth_source run needs depth_run"):
+        SegConfig(depth_source="run")
+    args = ["train", "--model", "seg", "--data", str(tiny_dataset), "--out", str(tmp_path / "x")]
+    result = CliRunner().invoke(main, [*args, "--depth-source", "gt", "--depth-run", str(run)])
+    assert result.exit_code == 2 and "--depth-run goes with --depth-source run, not gt" in result.output

@@ -32,10 +32,28 @@ class SegConfig:
     lam: float = 0.1
     """weight of the consistency loss (0: the plain segmentation baseline)"""
     depth_source: Literal["gt", "run"] = "gt"
+    """the depth the consistency loss follows: the ground truth, or depth_run's predictions"""
     depth_run: str | None = None
     """a training run of a depth model (frozen) when depth_source = "run" """
     width: int = 32
     lr: float = 1e-3
+
+    def __post_init__(self) -> None:
+        from pathlib import Path
+
+        from ..errors import FarsightError
+
+        settings = ("depth_source", "depth_run")
+        if self.depth_source == "run" and not self.depth_run:
+            raise FarsightError.about(
+                settings, "depth_source run needs depth_run (a depth model's run directory)"
+            )
+        if self.depth_run and self.depth_source != "run":
+            raise FarsightError.about(settings, "depth_run goes with depth_source run, not gt")
+        if self.depth_run and not (Path(self.depth_run) / "checkpoint.pt").is_file():
+            raise FarsightError.about(
+                "depth_run", f"depth_run {self.depth_run}: not a training run (no checkpoint.pt)"
+            )
 
 
 def log_depth(depth: torch.Tensor) -> torch.Tensor:
@@ -70,13 +88,7 @@ class ConsistentSegmentation(DepthModel):
         self.out = nn.Conv2d(c + 3, N_CLASSES, 3, 1, 1)
         self._opt = torch.optim.Adam(self.parameters(), lr=lr if lr is not None else config.lr)
         self._depth_model = None
-        if config.depth_source == "run":
-            if not config.depth_run:
-                from ..errors import FarsightError
-
-                raise FarsightError(
-                    'seg with depth_source="run" needs depth_run (a depth model\'s run directory)'
-                )
+        if config.depth_source == "run":  # with its depth_run (SegConfig checks)
             self._depth_model = _frozen_depth(config.depth_run)
 
     def logits(self, rgb):
