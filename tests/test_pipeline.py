@@ -117,6 +117,13 @@ baselines = ["median"]
         ('video = "v.mp4"', "needs seeds and one of video or images"),
         ('video = "v.mp4"\nimages = "i"\nseeds = "s.toml"', "one of video and images"),
         ("frames = 0", "frames must be >= 1"),
+        # a procedural city's table is the generator's own: the errors name the city
+        ("[cities.procedural]\nframes = 3", r"city c: \[cities.procedural\] frames is the recipe's"),
+        ('[cities.procedural]\nname = "x"', r"city c: \[cities.procedural\] name is the recipe's"),
+        ('dir = "x"\n[cities.procedural]\nstyle = "garden"', "give one way for the city to come in"),
+        ('style = "garden"\n[cities.procedural]\nsize_m = 400.0', r"in \[cities.procedural\] only"),
+        ("[cities.procedural]\nsize_m = 150.0", "city c: .*too small"),
+        ('[cities.procedural]\nstyle = "gardn"', "city c: .*'style' must be one of .*got 'gardn'"),
     ],
 )
 def test_bad_city_sources_are_refused(tmp_path, city, message):
@@ -358,24 +365,6 @@ def test_a_procedural_city_is_the_generators_own_config(tmp_path):
     path.write_text(path.read_text().replace("height_m = 30.0", "height_m = 40.0"))
     higher = {t.name: t.key for t in plan(load_recipe(path), tmp_path / "w")}
     assert higher["city a"] != keys["city a"] and higher["city b"] == keys["city b"]
-
-
-@pytest.mark.parametrize(
-    "city, message",
-    [
-        ("[cities.procedural]\nframes = 3", r"city c: \[cities.procedural\] frames is the recipe's"),
-        ('[cities.procedural]\nname = "x"', r"city c: \[cities.procedural\] name is the recipe's"),
-        ('dir = "x"\n[cities.procedural]\nstyle = "garden"', "give one way for the city to come in"),
-        ('style = "garden"\n[cities.procedural]\nsize_m = 400.0', r"in \[cities.procedural\] only"),
-        ("[cities.procedural]\nsize_m = 150.0", "city c: .*too small"),
-        ('[cities.procedural]\nstyle = "gardn"', "city c: .*'style' must be one of .*got 'gardn'"),
-    ],
-)
-def test_bad_procedural_cities_are_refused_naming_the_city(tmp_path, city, message):
-    bad = tmp_path / "bad.toml"
-    bad.write_text(f'name = "b"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nmodel = "cnn"\n')
-    with pytest.raises(FarsightError, match=message):
-        load_recipe(bad)
 
 
 def test_the_old_flat_procedural_keys_still_load_with_a_warning(tmp_path):
