@@ -331,63 +331,18 @@ class Task:
 def plan(recipe: Recipe, workdir: Path) -> list[Task]:
     from .learn.evaluate import EvalConfig, evaluate
     from .learn.train import train
-    from .render.procedural import generate_city
-    from .render.render_trajectory import render_trajectories
 
     tasks: list[Task] = []
     datasets, data_keys = [], []
     for c in recipe.cities:
         city_dir, ds_dir = workdir / "cities" / c.name, workdir / "datasets" / c.name
-        if c.source == "dir":
-            city_dir = Path(c.dir)
-            ck = _key(
-                "city-dir", _file_key(city_dir / "city.json", f"city {c.name}: dir"), _mesh_key(city_dir)
-            )
-        elif c.source == "build":
-            # the build settings enter the key only when set: recipes without them keep their keys
-            settings = () if c.build == BuildCityConfig() else (to_dict(c.build),)
-            ck = _key("build", _build_inputs_key(c), *settings)
-            tasks.append(Task(f"build {c.name}", ck, city_dir / "city.json", _builder(c, city_dir)))
-        else:
-            cfg = _procedural_config(c, recipe.render)
-            ck = _key("city", to_dict(cfg))  # what the generated city depends on, and only that
-            tasks.append(
-                Task(
-                    f"city {c.name}",
-                    ck,
-                    city_dir / "city.json",
-                    lambda cfg=cfg, d=city_dir: generate_city(cfg, d, overwrite=True),
-                )
-            )
+        city_task, ck, city_dir = _city_task(c, recipe, city_dir)
+        tasks += [city_task] if city_task is not None else []
         real = ("source frames",) if c.source_frames else ()  # trajectory renders keep their keys
         rk = _key("render", ck, recipe.render.key_settings(), c.frames, *real)
-
-        def do_render(d=city_dir, o=ds_dir, frames=c.frames, r=recipe.render, real=c.source_frames):
-            if real:
-                return render_trajectories(
-                    d,
-                    o,
-                    None,
-                    r.dataset,
-                    overwrite=True,
-                    progress=False,
-                    execution=r.execution,
-                    source=PoseSource(source_frames=True),
-                    partition=r.partition,
-                )
-            specs = _trajectories(d, r.frames_per_trajectory, frames)
-            return render_trajectories(
-                d,
-                o,
-                specs,
-                r.dataset,
-                overwrite=True,
-                progress=False,
-                execution=r.execution,
-                partition=r.partition,
-            )
-
-        tasks.append(Task(f"render {c.name}", rk, ds_dir / "dataset.json", do_render))
+        tasks.append(
+            Task(f"render {c.name}", rk, ds_dir / "dataset.json", _renderer(c, recipe, city_dir, ds_dir))
+        )
         datasets.append(ds_dir)
         data_keys.append(rk)
     eval_keys = []
@@ -429,6 +384,42 @@ def plan(recipe: Recipe, workdir: Path) -> list[Task]:
         )
     )
     return tasks
+
+
+def _city_task(c: RecipeCity, recipe: Recipe, city_dir: Path) -> tuple[Task | None, str, Path]:
+    """(the task that makes city `c`, none for a city dir; the city's key; its directory)."""
+    from .render.procedural import generate_city
+
+    if c.source == "dir":
+        city_dir = Path(c.dir)
+        key = _key("city-dir", _file_key(city_dir / "city.json", f"city {c.name}: dir"), _mesh_key(city_dir))
+        return None, key, city_dir
+    if c.source == "build":
+        # the build settings enter the key only when set: recipes without them keep their keys
+        settings = () if c.build == BuildCityConfig() else (to_dict(c.build),)
+        key = _key("build", _build_inputs_key(c), *settings)
+        return Task(f"build {c.name}", key, city_dir / "city.json", _builder(c, city_dir)), key, city_dir
+    cfg = _procedural_config(c, recipe.render)
+    key = _key("city", to_dict(cfg))  # what the generated city depends on, and only that
+    run = lambda: generate_city(cfg, city_dir, overwrite=True)
+    return Task(f"city {c.name}", key, city_dir / "city.json", run), key, city_dir
+
+
+def _renderer(c: RecipeCity, recipe: Recipe, city_dir: Path, ds_dir: Path):
+    """The render task's work: city `c` along its trajectories, or at its footage's own cameras."""
+    from .render.render_trajectory import render_trajectories
+
+    r = recipe.render
+    common = dict(overwrite=True, progress=False, execution=r.execution, partition=r.partition)
+
+    def do_render():
+        if c.source_frames:
+            source = PoseSource(source_frames=True)
+            return render_trajectories(city_dir, ds_dir, None, r.dataset, source=source, **common)
+        specs = _trajectories(city_dir, r.frames_per_trajectory, c.frames)
+        return render_trajectories(city_dir, ds_dir, specs, r.dataset, **common)
+
+    return do_render
 
 
 def _report_name(m: RecipeModel, inputs: str | None) -> str:
