@@ -178,6 +178,14 @@ def test_an_error_about_a_setting_names_the_option_on_the_command_line(tiny_city
     result = CliRunner().invoke(main, [*args, "--max-frames", "0"])
     assert result.exit_code == 2 and "error: --max-frames must be an integer in [1," in result.output
     assert "max_frames" not in result.output
+    # the guard itself: more frames planned for this part than max_frames, before anything is written
+    frames = sum(t.frames for t in load_city(tiny_city).trajectories)
+    result = CliRunner().invoke(main, [*args, "--max-frames", str(frames - 1)])
+    assert result.exit_code == 2, result.output
+    assert f"{frames:,} frames to render, more than --max-frames {frames - 1:,}" in result.output
+    assert not (tmp_path / "o").exists()
+    result = CliRunner().invoke(main, [*args, "--max-frames", str(frames), "--workers", "1"])
+    assert result.exit_code == 0, result.output
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")

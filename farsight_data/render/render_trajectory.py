@@ -114,9 +114,18 @@ class Partition:
     def part_name(self) -> str:
         return part_name(self.part, self.parts)
 
-    def mine(self, trajectories: tuple) -> tuple:
-        """The trajectories (or pose sets) this part renders."""
-        return partition(trajectories, self.part, self.parts)
+    def mine(self, units: tuple) -> tuple:
+        """The units (trajectories or pose sets: each with a frame `count`) this part renders,
+        refused where they are more than max_frames."""
+        mine = partition(units, self.part, self.parts)
+        planned = sum(u.count for u in mine)
+        if planned > self.max_frames:
+            raise FarsightError.about(
+                "max_frames",
+                f"{planned:,} frames to render, more than max_frames {self.max_frames:,} (a guard "
+                "before any pose is made: raise max_frames to render them, or render fewer frames)",
+            )
+        return mine
 
 
 def part_name(index: int, count: int) -> str:
@@ -365,13 +374,6 @@ def render_trajectories(
         else [_Unit(pose_set.name, len(pose_set))]
     )
     mine = partition.mine(tuple(units))
-    planned = sum(u.count for u in mine)
-    if planned > partition.max_frames:
-        raise FarsightError.about(
-            "max_frames",
-            f"{planned:,} frames to render, more than max_frames {partition.max_frames:,} (a guard "
-            "before any pose is made: raise max_frames to render them, or render fewer frames)",
-        )
     identity = _identity(city, trajectories, config, pose_set)
     all_jobs = _plan(units, config.samples_per_shard)
     jobs = _plan(mine, config.samples_per_shard)
