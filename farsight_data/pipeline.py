@@ -60,7 +60,12 @@ class RecipeCity:
     video: str | None = None
     images: str | None = None
     seeds: str | None = None
-    """city_seeds/<city>.toml for build-city (with video or images)"""
+    """city_seeds/<city>.toml for build-city (with video or images; optional with earth_studio)"""
+    earth_studio: str | None = None
+    """a Google Earth Studio camera export of the video or images (build-city --earth-studio): the
+    frames' cameras, exact and metric, so seeds are optional (given, they are checks)"""
+    origin: tuple[float, float, float] | None = None
+    """[LAT, LON, ALT] of a local Earth Studio export's origin track point (build-city --origin)"""
     source_frames: bool = False
     """a city from footage (dir or video/images): render it at the footage's own registered cameras
     with the real frames as RGB (render-trajectory --source-frames: metric depth where the city has
@@ -186,14 +191,25 @@ def load_recipe(path: Path) -> Recipe:
         raise FarsightError(f"{path}: run names must be unique (give two runs of one model a run = name)")
     for c in recipe.cities:
         where = f"{path}: city {c.name}"
-        for key in ("dir", "video", "images", "seeds"):
+        for key in ("dir", "video", "images", "seeds", "earth_studio"):
             if getattr(c, key) is not None:
                 check_relative_name(getattr(c, key), f"{where}: {key}")
-        if c.dir is not None and (c.video or c.images or c.seeds):
+        if c.dir is not None and (c.video or c.images or c.seeds or c.earth_studio):
             raise FarsightError(f"{where}: give dir, or build-city inputs (video/images and seeds), not both")
         if c.video and c.images:
             raise FarsightError(f"{where}: give one of video and images")
-        if bool(c.video or c.images) != bool(c.seeds):
+        if c.earth_studio and not (c.video or c.images):
+            raise FarsightError(f"{where}: earth_studio gives the cameras of video or images footage")
+        if c.origin is not None and not c.earth_studio:
+            raise FarsightError(f"{where}: origin goes with earth_studio (the origin of a local export)")
+        if c.origin is not None:
+            from .geo.geodesy import GeoPoint
+
+            try:
+                GeoPoint(*c.origin)
+            except FarsightError as exc:
+                raise FarsightError(f"{where}: origin: {exc}") from None
+        if bool(c.video or c.images) != bool(c.seeds or c.earth_studio):
             raise FarsightError(f"{where}: build-city needs seeds and one of video or images")
         if c.frames is not None and c.frames < 1:
             raise FarsightError(f"{where}: frames must be >= 1")
@@ -441,22 +457,27 @@ def _trajectories(city_dir: Path, per_trajectory: int, frames: int | None):
     return tuple(replace(t, frames=n) for t, n in zip(city.trajectories, counts, strict=True))
 
 
-def _build_inputs_key(c: RecipeCity) -> list[str]:
-    source = Path(c.video or c.images)
-    return [
-        _file_key(source, f"city {c.name}: video/images"),
-        _file_key(Path(c.seeds), f"city {c.name}: seeds"),
-    ]
+def _build_inputs_key(c: RecipeCity) -> list:
+    """The content of build-city's inputs (an Earth Studio export and its origin only where given:
+    recipes without one keep their keys)."""
+    key = [_file_key(Path(c.video or c.images), f"city {c.name}: video/images")]
+    key.append(None if c.seeds is None else _file_key(Path(c.seeds), f"city {c.name}: seeds"))
+    if c.earth_studio is not None:
+        key += [_file_key(Path(c.earth_studio), f"city {c.name}: earth_studio"), c.origin]
+    return key
 
 
 def _builder(c: RecipeCity, city_dir: Path):
     def build():
+        from .geo.geodesy import GeoPoint
         from .reconstruct.build_city import BuildSources, build_city
 
         sources = BuildSources(
-            seeds=Path(c.seeds),
+            seeds=Path(c.seeds) if c.seeds else None,
             video=Path(c.video) if c.video else None,
             images=Path(c.images) if c.images else None,
+            earth_studio=Path(c.earth_studio) if c.earth_studio else None,
+            origin=GeoPoint(*c.origin) if c.origin else None,
         )
         return build_city(city_dir, sources, c.build, overwrite=True)
 

@@ -285,3 +285,35 @@ def test_seeds_on_a_smooth_path_align_by_the_image_axes(tmp_path):
     median = float(np.median(centre_err))
     print(f"centres {median:.3f} m ({median / range_m:.4%}), {np.median(angle_err):.3f} deg")
     assert np.median(centre_err) <= 0.001 * range_m and np.median(angle_err) < 0.5
+
+
+@pytest.mark.slow
+def test_a_recipe_city_from_earth_studio_footage(filmed, tmp_path, monkeypatch):
+    """A recipe city of images and their (local) export, with build settings: built at the export's
+    cameras, its source frames rendered as a dataset (issue 32's recipe source for real frames)."""
+    from farsight_data.dataset.shards import DatasetReader
+    from farsight_data.pipeline import run_recipe
+    from farsight_data.reconstruct.sfm import load_views
+
+    _, images, poses, _ = filmed
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "frames").symlink_to(images, target_is_directory=True)
+    write_export(tmp_path / "tour.json", poses, True, {})
+    (tmp_path / "es.toml").write_text(
+        'name = "es"\nsplit = "random:0.5"\n[[cities]]\nname = "tour"\nimages = "frames"\n'
+        f'earth_studio = "tour.json"\norigin = [{ORIGIN.lat}, {ORIGIN.lon}, {ORIGIN.alt}]\n'
+        'source_frames = true\n[cities.build.dense]\nmethod = "sparse"\n'
+        '[[models]]\nmodel = "cnn"\nmax_steps = 1\nwidth = 64\nheight = 48\n[eval]\nbaselines = ["median"]\n'
+    )
+    said = []
+    run_recipe(Path("es.toml"), echo=said.append)
+    work = tmp_path / "out" / "es"
+    city = load_city(work / "cities" / "tour")
+    assert city.alignment["method"].startswith("earth-studio (local export"), city.alignment["method"]
+    views, _ = load_views(work / "cities" / "tour" / "sfm" / "sparse")
+    assert len(views) == N_FRAMES
+    for name, view in views.items():
+        assert np.linalg.norm(view.centre - poses[int(name.split("_")[1].split(".")[0])][:3, 3]) < 0.01
+    real = list(DatasetReader(work / "datasets" / "tour"))
+    assert len(real) == N_FRAMES and all(s.meta["rgb_source"] == "frame" for s in real)
+    assert (work / "reports" / "cnn" / "metrics.json").exists()

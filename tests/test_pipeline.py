@@ -379,3 +379,58 @@ def test_the_old_flat_procedural_keys_still_load_with_a_warning(tmp_path):
     with pytest.warns(FutureWarning, match="defaults to the generator's 2400 m, not 300"):
         old = load_recipe(_copy(tmp_path, short))
     assert (old.cities[0].procedural.style, old.cities[0].procedural.size_m) == ("garden", 300.0)
+
+
+def test_a_recipe_city_from_earth_studio_footage_is_keyed_by_its_export(tmp_path, monkeypatch):
+    """video or images with an Earth Studio export: seeds optional, the export (and a local one's
+    origin) in the build task's key; a city without one keeps the key it had."""
+    from farsight_data.pipeline import plan
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "tour_0000.jpeg").write_bytes(b"not really a frame")
+    (tmp_path / "tour.json").write_text("{}")
+    (tmp_path / "seeds.toml").write_text('city = "c"\n')
+    models = '[[models]]\nmodel = "cnn"\nmax_steps = 1\n'
+    recipe = tmp_path / "es.toml"
+
+    def key(city: str) -> str:
+        recipe.write_text(f'name = "b"\n[[cities]]\nname = "c"\nimages = "frames"\n{city}\n' + models)
+        return plan(load_recipe(recipe), tmp_path / "w")[0].key
+
+    tour = key('earth_studio = "tour.json"')
+    (tmp_path / "tour.json").write_text('{"edited": true}')
+    assert key('earth_studio = "tour.json"') != tour
+    local = key('earth_studio = "tour.json"\norigin = [47.3769, 8.5417, 408.0]')
+    assert local != key('earth_studio = "tour.json"\norigin = [47.3769, 8.5417, 409.0]')
+    checked = key('earth_studio = "tour.json"\nseeds = "seeds.toml"')
+    assert checked != key('earth_studio = "tour.json"')
+    from farsight_data.pipeline import _build_inputs_key, _file_key, _key
+
+    recipe.write_text(
+        'name = "b"\n[[cities]]\nname = "c"\nimages = "frames"\nseeds = "seeds.toml"\n' + models
+    )
+    footage = load_recipe(recipe).cities[0]  # the key of a city without an export, as before it had one
+    assert _build_inputs_key(footage) == [_file_key(Path("frames"), ""), _file_key(Path("seeds.toml"), "")]
+    assert plan(load_recipe(recipe), tmp_path / "w")[0].key == _key("build", _build_inputs_key(footage))
+
+
+@pytest.mark.parametrize(
+    "city, message",
+    [
+        ('earth_studio = "tour.json"', "earth_studio gives the cameras of video or images footage"),
+        ('images = "frames"', "build-city needs seeds"),  # neither seeds nor an export
+        ('images = "frames"\nseeds = "s.toml"\norigin = [47.0, 8.0, 400.0]', "origin goes with earth_studio"),
+        (
+            'images = "frames"\nearth_studio = "tour.json"\norigin = [147.0, 8.0, 400.0]',
+            "city c: origin: .*not on Earth",
+        ),
+        ('dir = "x"\nearth_studio = "tour.json"', "not both"),
+        ('images = "frames"\nearth_studio = "../tour.json"', "earth_studio"),
+    ],
+)
+def test_bad_earth_studio_cities_are_refused(tmp_path, city, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f'name = "b"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nmodel = "cnn"\n')
+    with pytest.raises(FarsightError, match=message):
+        load_recipe(bad)
