@@ -77,7 +77,8 @@ class RecipeCity:
     water_level_m, ...); a mesh or tileset of your own is for build-city itself"""
 
     @property
-    def source(self) -> str:
+    def kind(self) -> str:
+        """How the city comes in: "procedural", "dir" or "build" (build-city's inputs)."""
         if self.dir is not None:
             return "dir"
         return "build" if (self.video or self.images) else "procedural"
@@ -213,18 +214,18 @@ def load_recipe(path: Path) -> Recipe:
             raise FarsightError(f"{where}: build-city needs seeds and one of video or images")
         if c.frames is not None and c.frames < 1:
             raise FarsightError(f"{where}: frames must be >= 1")
-        if c.procedural is not None and c.source != "procedural":
+        if c.procedural is not None and c.kind != "procedural":
             raise FarsightError(
                 f"{where}: give one way for the city to come in: [cities.procedural], dir, or "
                 "video/images with seeds"
             )
-        if c.build != BuildCityConfig() and c.source != "build":
+        if c.build != BuildCityConfig() and c.kind != "build":
             raise FarsightError(f"{where}: build settings go with build-city inputs (video or images)")
         if c.build.labels == "file" or c.build.labels_file is not None or c.build.tiles is not None:
             raise FarsightError(
                 f"{where}: a labels file or a tileset is for farsight build-city, not a recipe city"
             )
-        if c.source_frames and c.source == "procedural":
+        if c.source_frames and c.kind == "procedural":
             raise FarsightError(f"{where}: source_frames renders a city's footage: give dir, video or images")
         if c.source_frames and c.frames is not None:
             raise FarsightError(
@@ -406,11 +407,11 @@ def _city_task(c: RecipeCity, recipe: Recipe, city_dir: Path) -> tuple[Task | No
     """(the task that makes city `c`, none for a city dir; the city's key; its directory)."""
     from .render.procedural import generate_city
 
-    if c.source == "dir":
+    if c.kind == "dir":
         city_dir = Path(c.dir)
         key = _key("city-dir", _file_key(city_dir / "city.json", f"city {c.name}: dir"), _mesh_key(city_dir))
         return None, key, city_dir
-    if c.source == "build":
+    if c.kind == "build":
         # the build settings enter the key only when set: recipes without them keep their keys
         settings = () if c.build == BuildCityConfig() else (to_dict(c.build),)
         key = _key("build", _build_inputs_key(c), *settings)

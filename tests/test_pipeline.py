@@ -74,7 +74,7 @@ def test_every_shipped_recipe_loads_and_plans(recipe, tmp_path):
     r = load_recipe(recipe)
     tasks = plan(r, tmp_path)
     assert [t.name for t in tasks][-1] == "report summary"
-    made = sum(c.source != "dir" for c in r.cities)  # procedural or built cities have a task of their own
+    made = sum(c.kind != "dir" for c in r.cities)  # procedural or built cities have a task of their own
     evals = sum(max(1, len(m.eval_inputs)) for m in r.models)
     assert len(tasks) == made + len(r.cities) + len(r.models) + evals + 1
 
@@ -354,7 +354,7 @@ def test_a_procedural_city_is_the_generators_own_config(tmp_path):
     recipe = load_recipe(path)
     a, b = recipe.cities
     assert a.procedural == ProceduralCityConfig(style="garden", layout="varied", height_m=30.0)
-    assert b.procedural is None and b.source == "procedural"
+    assert b.procedural is None and b.kind == "procedural"
     from farsight_data.pipeline import _procedural_config
 
     assert _procedural_config(b, recipe.render) == ProceduralCityConfig(frames=5, name="b")  # size 2400
