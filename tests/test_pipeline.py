@@ -124,6 +124,16 @@ baselines = ["median"]
         ('style = "garden"\n[cities.procedural]\nsize_m = 400.0', r"in \[cities.procedural\] only"),
         ("[cities.procedural]\nsize_m = 150.0", "city c: .*too small"),
         ('[cities.procedural]\nstyle = "gardn"', "city c: .*'style' must be one of .*got 'gardn'"),
+        # Earth Studio footage: the export needs the frames; origin goes with an export
+        ('earth_studio = "tour.json"', "earth_studio gives the cameras of video or images footage"),
+        ('images = "frames"', "build-city needs seeds"),  # neither seeds nor an export
+        ('images = "frames"\nseeds = "s.toml"\norigin = [47.0, 8.0, 400.0]', "origin goes with earth_studio"),
+        (
+            'images = "frames"\nearth_studio = "tour.json"\norigin = [147.0, 8.0, 400.0]',
+            "city c: origin: .*not on Earth",
+        ),
+        ('dir = "x"\nearth_studio = "tour.json"', "not both"),
+        ('images = "frames"\nearth_studio = "../tour.json"', "earth_studio"),
     ],
 )
 def test_bad_city_sources_are_refused(tmp_path, city, message):
@@ -413,24 +423,3 @@ def test_a_recipe_city_from_earth_studio_footage_is_keyed_by_its_export(tmp_path
     footage = load_recipe(recipe).cities[0]  # the key of a city without an export, as before it had one
     assert _build_inputs_key(footage) == [_file_key(Path("frames"), ""), _file_key(Path("seeds.toml"), "")]
     assert plan(load_recipe(recipe), tmp_path / "w")[0].key == _key("build", _build_inputs_key(footage))
-
-
-@pytest.mark.parametrize(
-    "city, message",
-    [
-        ('earth_studio = "tour.json"', "earth_studio gives the cameras of video or images footage"),
-        ('images = "frames"', "build-city needs seeds"),  # neither seeds nor an export
-        ('images = "frames"\nseeds = "s.toml"\norigin = [47.0, 8.0, 400.0]', "origin goes with earth_studio"),
-        (
-            'images = "frames"\nearth_studio = "tour.json"\norigin = [147.0, 8.0, 400.0]',
-            "city c: origin: .*not on Earth",
-        ),
-        ('dir = "x"\nearth_studio = "tour.json"', "not both"),
-        ('images = "frames"\nearth_studio = "../tour.json"', "earth_studio"),
-    ],
-)
-def test_bad_earth_studio_cities_are_refused(tmp_path, city, message):
-    bad = tmp_path / "bad.toml"
-    bad.write_text(f'name = "b"\n[[cities]]\nname = "c"\n{city}\n[[models]]\nmodel = "cnn"\n')
-    with pytest.raises(FarsightError, match=message):
-        load_recipe(bad)
