@@ -157,6 +157,52 @@ def test_cameras_come_back_exactly(filmed, tiny_city, tmp_path, local):
             assert np.max(np.abs(depth[valid] - depths[k][valid]) / depths[k][valid]) < 1e-3
 
 
+def test_a_tour_that_zooms_keeps_each_frames_lens(filmed, tiny_city, tmp_path):
+    """Earth Studio animates the field of view: frames 6-11 filmed at fy 560 (the first six at 420)
+    come back from the export with their own lens, and fixed-pose triangulation holds each image at
+    its own: the points reproject within a pixel and the model's depth is the true depth."""
+    from farsight_data.reconstruct.sfm import SfmConfig, load_views, run_sfm_fixed_poses
+    from farsight_data.render.renderer import CityRenderer, RenderConfig
+
+    _, images, poses, _ = filmed
+    zoomed = Intrinsics(640, 480, 560.0, 560.0, 320.0, 240.0)
+    lenses = [Intrinsics()] * 6 + [zoomed] * (N_FRAMES - 6)
+    frames, depths = tmp_path / "frames", []
+    frames.mkdir()
+    for lens in (Intrinsics(), zoomed):
+        with CityRenderer(load_city(tiny_city), RenderConfig(intrinsics=lens)) as r:
+            for k in [k for k in range(N_FRAMES) if lenses[k] == lens]:
+                frame = r.render(poses[k])
+                Image.fromarray(frame.rgb).save(frames / f"tour_{k:04d}.jpeg", quality=95)
+                depths.append((k, frame.depth_m.copy()))
+    tour = [PosedCamera.from_cam_to_world(lens, p) for lens, p in zip(lenses, poses, strict=True)]
+    export = load_export(earth_studio.write_export(tmp_path / "zoom.json", tour, ORIGIN))
+    back = export.cameras(ORIGIN)
+    assert [c.intrinsics.fy for c in back] == pytest.approx([lens.fy for lens in lenses], abs=1e-9)
+    names = sorted(p.name for p in frames.iterdir())
+    result = run_sfm_fixed_poses(
+        frames, names, tmp_path / "sfm", "images", SfmConfig(), dict(zip(names, back, strict=True))
+    )
+    assert result.registered == N_FRAMES and result.mean_reprojection_error_px < 1.0, result
+    views, rec = load_views(tmp_path / "sfm" / "sparse")
+    assert rec.num_cameras() == N_FRAMES and rec.num_points3D() > 500
+    for k, true_depth in depths:
+        view = views[f"tour_{k:04d}.jpeg"]
+        assert view.intrinsics.fy == pytest.approx(lenses[k].fy, abs=1e-9)
+        # every point this image sees reprojects where it was found, at this image's own focal length
+        image = rec.images[next(i for i, im in rec.images.items() if im.name == f"tour_{k:04d}.jpeg")]
+        seen = [p for p in image.points2D if p.has_point3D()]
+        pixels = np.array([p.xy for p in seen])
+        world = np.array([rec.points3D[p.point3D_id].xyz for p in seen])
+        cam = world @ view.world_to_cam[:, :3].T + view.world_to_cam[:, 3]
+        projected = cam[:, :2] / cam[:, 2:] * view.intrinsics.fy + [320.0, 240.0]
+        assert np.median(np.linalg.norm(projected - pixels, axis=1)) < 1.0, k
+        rows, cols = (pixels[:, 1]).astype(int), (pixels[:, 0]).astype(int)
+        truth = true_depth[rows, cols]
+        ok = truth > 0
+        assert np.median(np.abs(cam[ok, 2] - truth[ok]) / truth[ok]) < 0.01, k
+
+
 def test_bad_exports(filmed, tmp_path):
     root, images, poses, _ = filmed
     base = ["build-city", "--images", str(images), "--dense", "sparse", "--out", str(tmp_path / "c")]

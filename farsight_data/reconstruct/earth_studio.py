@@ -82,14 +82,17 @@ class EarthStudioExport:
 
     @property
     def fy(self) -> float:
-        fov = float(np.median(self.fov_vertical_deg))
-        return (self.height / 2.0) / math.tan(math.radians(fov) / 2.0)
+        """The focal length in pixels of the median field of view (the lens of a tour without zoom)."""
+        return self._fy(float(np.median(self.fov_vertical_deg)))
 
-    def intrinsics(self) -> Intrinsics:
-        """The frames' pinhole intrinsics: square pixels, principal point at the centre."""
-        return Intrinsics(
-            int(self.width), int(self.height), self.fy, self.fy, self.width / 2.0, self.height / 2.0
-        )
+    def _fy(self, fov_deg: float) -> float:
+        return (self.height / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
+
+    def intrinsics(self, frame: int | None = None) -> Intrinsics:
+        """Camera frame `frame`'s pinhole intrinsics (its own fovVertical), or the median field of
+        view's where no frame is named: square pixels, principal point at the centre."""
+        fy = self.fy if frame is None else self._fy(float(self.fov_vertical_deg[frame]))
+        return Intrinsics(int(self.width), int(self.height), fy, fy, self.width / 2.0, self.height / 2.0)
 
     def enu_origin(self) -> GeoPoint:
         """The city's ENU origin: the local export's origin, else the first track point, else the
@@ -111,10 +114,10 @@ class EarthStudioExport:
         return out
 
     def cameras(self, origin: GeoPoint) -> tuple[PosedCamera, ...]:
-        """Every camera frame as a camera in the ENU frame at `origin`, with the frames' intrinsics."""
-        intrinsics = self.intrinsics()
+        """Every camera frame as a camera in the ENU frame at `origin`, each with its own field of
+        view (a tour that zooms has as many lenses as fields of view)."""
         return tuple(
-            PosedCamera.from_cam_to_world(intrinsics, pose, f"cameraFrames[{k}]")
+            PosedCamera.from_cam_to_world(self.intrinsics(k), pose, f"cameraFrames[{k}]")
             for k, pose in enumerate(self.cam_to_world(origin))
         )
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import atomic_dir, write_json_atomic
-from ..render.camera import PosedCamera
+from ..render.camera import Intrinsics, PosedCamera
 
 log = logging.getLogger(__name__)
 
@@ -338,19 +338,37 @@ def _run_chunked(
     return result
 
 
-def _features_and_matches(pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds):
+def _pinhole_params(i: Intrinsics) -> str:
+    return ",".join(repr(float(v)) for v in (i.fx, i.fy, i.cx, i.cy))
+
+
+def _features_and_matches(
+    pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds, mode=None, lens=None
+):
+    """Images, SIFT features and verified matches into the database `db`. `mode`: pycolmap's
+    CameraMode (one camera for all frames unless told); with CameraMode.PER_IMAGE, `lens(name)`
+    gives each image's PINHOLE intrinsics, written before extraction."""
     t0 = time.perf_counter()
+    mode = pycolmap.CameraMode.SINGLE if mode is None else mode
     # image ids in name order before the (multi-threaded) extraction, which would otherwise number
     # the images in the order their features finish: the mapper's order, and so its result, varied
     pycolmap.Database.open(str(db)).close()  # import_images needs the file
-    pycolmap.import_images(
-        db, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=image_names, options=reader
-    )
+    pycolmap.import_images(db, image_dir, camera_mode=mode, image_names=image_names, options=reader)
+    if lens is not None and mode == pycolmap.CameraMode.PER_IMAGE:
+        database = pycolmap.Database.open(str(db))
+        try:
+            for image in database.read_all_images():
+                camera = database.read_camera(image.camera_id)
+                own = lens(image.name)
+                camera.params = [own.fx, own.fy, own.cx, own.cy]
+                database.update_camera(camera)
+        finally:
+            database.close()
     pycolmap.extract_features(
         db,
         image_dir,
         image_names=image_names,
-        camera_mode=pycolmap.CameraMode.SINGLE,
+        camera_mode=mode,
         reader_options=reader,
         extraction_options=extraction,
         device=pycolmap.Device.cpu,
@@ -392,26 +410,38 @@ def run_sfm_fixed_poses(
     cameras: dict[str, PosedCamera],
 ) -> SfmResult:
     """Features and matches as in run_sfm, then points triangulated with every camera held at its
-    known pose and pinhole intrinsics (an Earth Studio export; by image name, all with one
-    camera's intrinsics): the model is in the poses' own frame, metric, with no mapping and no
-    scale to fix."""
+    known pose and pinhole intrinsics (an Earth Studio export; by image name): the model is in the
+    poses' own frame, metric, with no mapping and no scale to fix. Frames of one lens share one
+    database camera; where the lens changes (a tour that zooms) every image has its own."""
     import pycolmap
 
-    intrinsics = {c.intrinsics for c in cameras.values()}
-    if len(intrinsics) != 1:
+    missing = sorted(set(image_names) - set(cameras))
+    if missing:
         raise FarsightError(
-            f"fixed-pose triangulation takes frames of one camera; got {len(intrinsics)} intrinsics"
+            f"fixed-pose triangulation: no camera for {len(missing)} frames ({missing[0]}, ...)"
         )
+    lenses = {cameras[n].intrinsics for n in image_names}
     matcher, image_names = _matching_order(config, source, image_names)
     seconds: dict[str, float] = {}
     with atomic_dir(Path(out_dir), overwrite=True) as tmp:
         db = tmp / "database.db"
         extraction, reader = _options(pycolmap, config)
         reader.camera_model = "PINHOLE"  # the database's model must be the reconstruction's
-        i = next(iter(intrinsics))
-        reader.camera_params = ",".join(repr(float(v)) for v in (i.fx, i.fy, i.cx, i.cy))
+        i = cameras[image_names[0]].intrinsics
+        reader.camera_params = _pinhole_params(i)
+        mode = pycolmap.CameraMode.SINGLE if len(lenses) == 1 else pycolmap.CameraMode.PER_IMAGE
         _features_and_matches(
-            pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds
+            pycolmap,
+            db,
+            image_dir,
+            image_names,
+            matcher,
+            reader,
+            extraction,
+            config,
+            seconds,
+            mode,
+            lambda name: cameras[name].intrinsics,
         )
         t0 = time.perf_counter()
         rec = reconstruction_at_poses(db, cameras)

@@ -279,7 +279,7 @@ def merge_chunks(database: Path, image_dir: Path, work: Path, chunks, reports, c
     """The chunks' models as one pycolmap Reconstruction (see the module's docstring) and the Merge."""
     import pycolmap
 
-    from ..render.camera import PosedCamera
+    from ..render.camera import PosedCamera, intrinsics_from_K
     from .sfm import reconstruction_at_poses
 
     t0 = time.perf_counter()
@@ -325,7 +325,8 @@ def merge_chunks(database: Path, image_dir: Path, work: Path, chunks, reports, c
         for image in models[i].images.values():
             if image.has_pose and image.name not in poses:
                 pose = np.vstack([image.cam_from_world().inverse().matrix(), [0, 0, 0, 1]])
-                own = PosedCamera.from_colmap(models[i], image).intrinsics
+                camera = models[i].cameras[image.camera_id]
+                own = intrinsics_from_K(camera.calibration_matrix(), camera.width, camera.height)
                 poses[image.name] = PosedCamera.from_cam_to_world(own, pose, image.name)
     rec = reconstruction_at_poses(database, poses)
     camera_id = next(iter(rec.cameras))

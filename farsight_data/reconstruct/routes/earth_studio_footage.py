@@ -81,9 +81,11 @@ class EarthStudioFootageRoute(FootageRoute):
         result = run_sfm_fixed_poses(
             frame_set.image_dir, frame_set.names, sfm_dir, frame_set.source, self.config.sfm, by_name
         )
+        fys = sorted({c.intrinsics.fy for c in by_name.values()})
+        lens = f"fy {fys[0]:.1f} px" if len(fys) == 1 else f"a zoom: fy {fys[0]:.1f}-{fys[-1]:.1f} px"
         lines.append(
             f"sfm: {result.registered}/{result.total} frames at the Earth Studio export's poses "
-            f"({self.export.kind} export, fy {self.export.fy:.1f} px), {result.points} points "
+            f"({self.export.kind} export, {lens}), {result.points} points "
             f"triangulated, reprojection error {result.mean_reprojection_error_px:.2f} px "
             f"({', '.join(f'{k} {v:.1f} s' for k, v in result.seconds.items())})"
         )
