@@ -47,8 +47,8 @@ class FrameSet:
     image_dir: Path
     """where the image files are (frames/ for a video, the folder itself for images)"""
     frames: tuple[FootageFrame, ...]
-    source: str
-    """'video' or 'images'"""
+    footage: str
+    """what the frames came from: 'video' (decoded into image_dir) or 'images' (a folder)"""
     size: tuple[int, int]
     """(width, height)"""
 

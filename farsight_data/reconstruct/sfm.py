@@ -123,10 +123,10 @@ def looks_like_sequence(names: list[str]) -> bool:
     return bool(np.mean(steps == np.median(steps)) >= 0.95)
 
 
-def choose_matcher(config_matcher: str, source: str, names: list[str]) -> str:
+def choose_matcher(config_matcher: str, footage: str, names: list[str]) -> str:
     if config_matcher != "auto":
         return config_matcher
-    if source == "video":
+    if footage == "video":
         return "sequential"
     if len(names) > SEQUENCE_MIN_IMAGES and looks_like_sequence(names):
         return "sequential"
@@ -158,7 +158,7 @@ def run_sfm(
     image_dir: Path,
     image_names: list[str],
     out_dir: Path,
-    source: str,
+    footage: str,
     config: SfmConfig,
     image_size: tuple[int, int] | None = None,
     execution=None,
@@ -171,7 +171,7 @@ def run_sfm(
     None: it hashes the images itself)."""
     import pycolmap
 
-    matcher, image_names = _matching_order(config, source, image_names)
+    matcher, image_names = _matching_order(config, footage, image_names)
     if config.known_focal and image_size is None:
         raise FarsightError("a known focal length needs the image size")
     seconds: dict[str, float] = {}
@@ -405,7 +405,7 @@ def run_sfm_fixed_poses(
     image_dir: Path,
     image_names: list[str],
     out_dir: Path,
-    source: str,
+    footage: str,
     config: SfmConfig,
     cameras: dict[str, PosedCamera],
 ) -> SfmResult:
@@ -421,7 +421,7 @@ def run_sfm_fixed_poses(
             f"fixed-pose triangulation: no camera for {len(missing)} frames ({missing[0]}, ...)"
         )
     lenses = {cameras[n].intrinsics for n in image_names}
-    matcher, image_names = _matching_order(config, source, image_names)
+    matcher, image_names = _matching_order(config, footage, image_names)
     seconds: dict[str, float] = {}
     with atomic_dir(Path(out_dir), overwrite=True) as tmp:
         db = tmp / "database.db"
@@ -506,10 +506,10 @@ def reconstruction_at_poses(db: Path, cameras: dict[str, PosedCamera]):
     return rec
 
 
-def _matching_order(config: SfmConfig, source: str, image_names: list[str]) -> tuple[str, list[str]]:
+def _matching_order(config: SfmConfig, footage: str, image_names: list[str]) -> tuple[str, list[str]]:
     """(matcher, names in the order it pairs them): sequential pairs follow the frames' numbered
     order, not the listing's."""
-    matcher = choose_matcher(config.matcher, source, list(image_names))
+    matcher = choose_matcher(config.matcher, footage, list(image_names))
     if matcher == "sequential":
         image_names = sorted(image_names, key=_natural_key)
     return matcher, list(image_names)

@@ -74,12 +74,12 @@ class EarthStudioFootageRoute(FootageRoute):
         hashes are not needed here)."""
         from ..sfm import run_sfm_fixed_poses
 
-        times = [f.time_s for f in frame_set.frames] if frame_set.source == "video" else None
-        index = self.export.frame_for(frame_set.names, times, f"{frame_set.source} {frame_set.image_dir}")
+        times = [f.time_s for f in frame_set.frames] if frame_set.footage == "video" else None
+        index = self.export.frame_for(frame_set.names, times, f"{frame_set.footage} {frame_set.image_dir}")
         cameras = self.export.cameras(self.origin)
         by_name = {n: cameras[i] for n, i in zip(frame_set.names, index, strict=True)}
         result = run_sfm_fixed_poses(
-            frame_set.image_dir, frame_set.names, sfm_dir, frame_set.source, self.config.sfm, by_name
+            frame_set.image_dir, frame_set.names, sfm_dir, frame_set.footage, self.config.sfm, by_name
         )
         fys = sorted({c.intrinsics.fy for c in by_name.values()})
         lens = f"fy {fys[0]:.1f} px" if len(fys) == 1 else f"a zoom: fy {fys[0]:.1f}-{fys[-1]:.1f} px"

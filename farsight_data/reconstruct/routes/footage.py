@@ -113,7 +113,7 @@ class FootageRoute:
         else:
             frame_set = list_image_folder(self.images, frames_dir)
         width, height = frame_set.size
-        lines.append(f"frames: {len(frame_set.frames)} ({frame_set.source}, {width}x{height})")
+        lines.append(f"frames: {len(frame_set.frames)} ({frame_set.footage}, {width}x{height})")
         return frame_set
 
     def _sfm_identity(self, frame_set: FrameSet) -> dict[str, Any]:
@@ -142,7 +142,7 @@ class FootageRoute:
             frame_set.image_dir,
             frame_set.names,
             sfm_dir,
-            frame_set.source,
+            frame_set.footage,
             self.config.sfm,
             frame_set.size,
             execution,
@@ -177,7 +177,7 @@ def _check_seed_frames(seeds: ReferencePoints | None, frame_set: FrameSet) -> No
         if missing:
             raise FarsightError(
                 f"{seeds.path}: seed '{s.name}' names frame(s) {', '.join(missing)} that "
-                f"the {frame_set.source} does not have (frames: {frame_set.names[0]} ...)"
+                f"the {frame_set.footage} does not have (frames: {frame_set.names[0]} ...)"
             )
 
 
