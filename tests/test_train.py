@@ -157,6 +157,37 @@ def test_scale_invariant_loss_by_hand():
     assert float(scale_invariant_log_loss(3 * target + (~valid), target, valid, 1.0)) < 1e-10
 
 
+def test_range_balance_levels_the_evaluations_depth_bands():
+    from farsight_data.learn.metrics import RANGES_M
+    from farsight_data.models.losses import RANGE_EDGES_M, range_balance_weights
+
+    assert RANGE_EDGES_M == tuple(hi for _, hi in RANGES_M[:-1])
+    # one pixel at 5 m, three at 50 m, one at 300 m, one at 800 m, two without depth
+    target = torch.tensor([[[[5.0, 50.0, 50.0, 50.0], [300.0, 800.0, 0.0, 0.0]]]])
+    valid = target > 0
+    w = range_balance_weights(target, valid, 1.0)
+    assert torch.allclose(w, torch.tensor([[[[1.5, 0.5, 0.5, 0.5], [1.5, 1.5, 0.0, 0.0]]]]))
+    half = range_balance_weights(
+        target, valid, 0.5
+    )  # share^-0.5: the 50 m band's pixels at 3^-0.5 of the others
+    assert np.isclose(float(half[0, 0, 0, 1] / half[0, 0, 0, 0]), 3**-0.5) and np.isclose(
+        float(half.sum()), 6.0
+    )
+    assert torch.equal(range_balance_weights(target, valid, 0.0), valid.float())
+    # the weighted loss: the far pixel's error now counts as much as the three 50 m pixels' together
+    pred = target.clone()
+    pred[0, 0, 1, 1] = 400.0  # the 800 m pixel at half its depth
+    d2 = float(np.log(2.0) ** 2)
+    assert np.isclose(float(scale_invariant_log_loss(pred, target, valid, 0.0)), d2 / 6)
+    assert np.isclose(float(scale_invariant_log_loss(pred, target, valid, 0.0, weight=w)), 1.5 * d2 / 6)
+    from farsight_data.models.cgan import CganConfig
+    from farsight_data.models.cnn import CnnConfig
+
+    for config in (CnnConfig, CganConfig):
+        with pytest.raises(FarsightError, match=r"range_balance must be a number in \[0, 2\]"):
+            config(range_balance=-1.0)
+
+
 def test_expected_depth_from_bins_by_hand():
     from farsight_data.models.cnn import CnnConfig, bin_centres
 

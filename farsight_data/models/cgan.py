@@ -23,7 +23,7 @@ from torch import nn
 
 from . import register
 from .base import DepthModel
-from .losses import masked_l1
+from .losses import masked_l1, range_balance_weights
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,9 @@ class CganConfig:
     """weight of the adversarial term (pix2pix: 1; 0: the U-Net trained on L1 alone). At 1 the
     discriminator wins outright (its loss falls to 0.001) and the generator's far-field depth follows
     it: rmse 44 m against 21 m at 0.05 on the demo (docs/results.md)"""
+    range_balance: float = 0.0
+    """level the L1 term over the depth bands (as the cnn's range_balance): a pixel weighs (its
+    band's share of the batch's pixels)^-range_balance; 0: every pixel alike"""
     dropout: float = 0.5
     """dropout in the three innermost decoder stages (pix2pix: 0.5)"""
     tanh_output: bool = True
@@ -49,6 +52,11 @@ class CganConfig:
     lr: float = 1e-3
     """pix2pix: 2e-4, which at a CPU run's length (a few hundred steps) leaves the U-Net far from fit"""
     beta1: float = 0.5
+
+    def __post_init__(self) -> None:
+        from ..config import check_range
+
+        check_range("range_balance", self.range_balance, 0.0, 2.0)
 
 
 def _down(cin, cout, norm=True):
@@ -176,7 +184,9 @@ class DepthPix2Pix(DepthModel):
         # generator: fool the discriminator and stay close to the truth where it exists
         d_fake = self.discriminator(rgb, fake)
         loss_gan = F.binary_cross_entropy_with_logits(d_fake, torch.ones_like(d_fake))
-        loss_l1 = masked_l1(fake, real, valid)
+        balance = self.config.range_balance
+        weight = range_balance_weights(batch["depth"], valid, balance) if balance else None
+        loss_l1 = masked_l1(fake, real, valid, weight)
         loss_g = self.config.gan_weight * loss_gan + self.config.l1_weight * loss_l1
         self._g.zero_grad(set_to_none=True)
         self.optimize(self._g, loss_g)

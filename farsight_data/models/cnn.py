@@ -20,7 +20,7 @@ from torch import nn
 
 from . import register
 from .base import DepthModel
-from .losses import expected_depth, scale_invariant_log_loss
+from .losses import expected_depth, range_balance_weights, scale_invariant_log_loss
 
 
 @dataclass(frozen=True)
@@ -34,12 +34,21 @@ class CnnConfig:
     lam: float = 0.0
     """scale-invariant loss weight (0: plain log L2, the default by measurement; Eigen's 0.5 leaves
     the scale half free, which costs abs_rel and rmse on metric data: docs/results.md)"""
+    range_balance: float = 0.0
+    """level the loss over the depth bands 0-10, 10-100, 100-250, 250-500 and 500-1000 m: a pixel
+    weighs (its band's share of the batch's pixels)^-range_balance; 0: every pixel alike, 1: every
+    band alike (losses.range_balance_weights)"""
     width: int = 32
     """channels of the first layer (doubles with depth)"""
     optimizer: Literal["adam", "sgd"] = "adam"
     lr: float = 1e-3
     momentum: float = 0.99
     """SGD momentum (the paper: 0.99 with lr 1e-4)"""
+
+    def __post_init__(self) -> None:
+        from ..config import check_range
+
+        check_range("range_balance", self.range_balance, 0.0, 2.0)
 
 
 def bin_centres(config: CnnConfig) -> torch.Tensor:
@@ -101,7 +110,9 @@ class BinnedMultiScaleCNN(DepthModel):
     def train_step(self, batch):
         self.train()
         pred = self(batch["rgb"])
-        loss = scale_invariant_log_loss(pred, batch["depth"], batch["valid"], self.config.lam)
+        balance = self.config.range_balance
+        weight = range_balance_weights(batch["depth"], batch["valid"], balance) if balance else None
+        loss = scale_invariant_log_loss(pred, batch["depth"], batch["valid"], self.config.lam, weight=weight)
         self._opt.zero_grad(set_to_none=True)
         self.optimize(self._opt, loss)
         return {"loss": float(loss.detach()), "si_log": float(loss.detach())}

@@ -4,16 +4,43 @@ from __future__ import annotations
 
 import torch
 
+RANGE_EDGES_M = (10.0, 100.0, 250.0, 500.0)
+"""edges of the depth bands 0-10, 10-100, 100-250, 250-500 and 500-1000 m: the evaluation's bands
+(learn.metrics.RANGES_M; a test holds them equal)"""
+
+
+def range_balance_weights(target: torch.Tensor, valid: torch.Tensor, power: float) -> torch.Tensor:
+    """Per-pixel loss weights that level the depth bands of a batch: a valid pixel whose band holds
+    the share s of the batch's valid pixels weighs s^-power, scaled to mean 1 over the valid
+    pixels (0 elsewhere). power 0: every pixel alike; 1: every band present weighs the same in all.
+    The shares are the batch's own (in data-parallel training, each process's)."""
+    valid = valid.to(target.dtype)
+    if power == 0:
+        return valid
+    band = torch.bucketize(target, torch.tensor(RANGE_EDGES_M, dtype=target.dtype, device=target.device))
+    counts = torch.zeros(len(RANGE_EDGES_M) + 1, dtype=target.dtype, device=target.device)
+    counts.scatter_add_(0, band.flatten(), valid.flatten())
+    share = counts / counts.sum().clamp_min(1)
+    w = share.clamp_min(1e-12).pow(-power)[band] * valid
+    return (w * valid.sum() / w.sum().clamp_min(1e-12)).detach()
+
 
 def scale_invariant_log_loss(
-    pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, lam: float = 0.5, eps: float = 1e-6
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    valid: torch.Tensor,
+    lam: float = 0.5,
+    eps: float = 1e-6,
+    weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Eigen et al.'s scale-invariant log loss, mean over images of
-    (1/n) sum d_i^2 - (lam / n^2) (sum d_i)^2 with d = log pred - log target on valid pixels."""
-    d = (torch.log(pred.clamp_min(eps)) - torch.log(target.clamp_min(eps))) * valid
-    n = valid.flatten(1).sum(1).clamp_min(1)
-    s1 = (d**2).flatten(1).sum(1) / n
-    s2 = d.flatten(1).sum(1) ** 2 / n**2
+    (1/n) sum d_i^2 - (lam / n^2) (sum d_i)^2 with d = log pred - log target on valid pixels;
+    with `weight` (per pixel, e.g. range_balance_weights), the weighted sums and n = sum w_i."""
+    w = valid if weight is None else weight * valid
+    d = torch.log(pred.clamp_min(eps)) - torch.log(target.clamp_min(eps))
+    n = w.flatten(1).sum(1).clamp_min(1e-12 if weight is not None else 1)
+    s1 = (w * d**2).flatten(1).sum(1) / n
+    s2 = (w * d).flatten(1).sum(1) ** 2 / n**2
     return (s1 - lam * s2).mean()
 
 
@@ -42,5 +69,10 @@ def _count_over_processes(count: torch.Tensor) -> torch.Tensor:
     return (total / dist.get_world_size()).to(count.dtype if count.is_floating_point() else torch.float32)
 
 
-def masked_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    return masked_mean(torch.abs(pred - target), valid)
+def masked_l1(
+    pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Mean |pred - target| over the valid pixels; with `weight` (mean 1 over them, e.g.
+    range_balance_weights), the weighted mean."""
+    error = torch.abs(pred - target)
+    return masked_mean(error if weight is None else error * weight, valid)
