@@ -50,9 +50,13 @@ def _dense_poses(motion: str, truth_dir: Path):
     return orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0), "cameras"
 
 
-def _built_city_figures(city_dir: Path, summary, seconds: float, frames: int, agreement, psnr) -> dict:
+def _built_city_figures(
+    city_dir: Path, summary, seconds: float, build_peak_mb: float, frames: int, agreement, psnr
+) -> dict:
     """The figures a dense closed-loop case reports: build time, the summary's lines, the mesh
-    stage's dense record, depth agreement with the truth, texture PSNR, peak memory."""
+    stage's dense record, depth agreement with the truth, texture PSNR, peak memory (the build's:
+    this process's peak when build_city returned, which the filming before it stays far below;
+    the checks after it render the built city and peak higher on their own)."""
     import numpy as np
 
     mesh_stage = json.loads((city_dir / "mesh_work" / "stage.json").read_text())
@@ -69,7 +73,8 @@ def _built_city_figures(city_dir: Path, summary, seconds: float, frames: int, ag
         "spurious": agreement.spurious,
         "psnr_db": float(np.mean(psnr)),
         "psnr_min_db": float(np.min(psnr)),
-        "peak_rss_mb": peak_rss_mb(),
+        "peak_rss_mb": build_peak_mb,
+        "peak_rss_with_checks_mb": peak_rss_mb(),
     }
 
 
@@ -104,13 +109,13 @@ def _case_dense(name: str, work: Path) -> dict:
     summary = build_city(
         root / "city", BuildSources(seeds, video=video), config, execution=Execution(workers=1)
     )
-    seconds = time.perf_counter() - t0
+    seconds, build_peak_mb = time.perf_counter() - t0, peak_rss_mb()
     city = load_city(root / "city")
     with CityRenderer(city, RenderConfig()) as r:
         built = [r.render(poses[k]).depth_m for k in range(0, DENSE_FRAMES, 3)]
     agreement = depth_agreement([frames[k].depth_m for k in range(0, DENSE_FRAMES, 3)], built)
     psnr = source_frame_psnr(city, every=3)
-    return _built_city_figures(root / "city", summary, seconds, DENSE_FRAMES, agreement, psnr)
+    return _built_city_figures(root / "city", summary, seconds, build_peak_mb, DENSE_FRAMES, agreement, psnr)
 
 
 ES_APPROACH_FRAMES = 61
@@ -189,13 +194,15 @@ def _case_dense_earth_studio(name: str, work: Path) -> dict:
         BuildCityConfig(),
         execution=Execution(workers=1),
     )
-    seconds = time.perf_counter() - t0
+    seconds, build_peak_mb = time.perf_counter() - t0, peak_rss_mb()
     city = load_city(root / "city")
     with CityRenderer(city, render) as r:
         built = [r.render(poses[k]).depth_m for k in checked]
     agreement = depth_agreement(true_depths, built)
     psnr = source_frame_psnr(city, every=3)
-    return _built_city_figures(root / "city", summary, seconds, ES_APPROACH_FRAMES, agreement, psnr)
+    return _built_city_figures(
+        root / "city", summary, seconds, build_peak_mb, ES_APPROACH_FRAMES, agreement, psnr
+    )
 
 
 @case("bare-sgbm")

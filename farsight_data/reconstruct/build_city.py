@@ -35,6 +35,7 @@ from ..fileio import package_versions, read_json, sha256_file, write_json_atomic
 from ..geo.align import AlignConfig
 from ..geo.geodesy import GeoPoint
 from ..geo.seeds import load_seeds
+from ..memory import release
 from .dense import DenseConfig
 from .frames import FramesConfig
 from .routes import PlacedMesh, PosedFrames, route_for
@@ -166,6 +167,7 @@ def build_city(
         model_mesh, source, shading, water_faces = reconstructed_mesh(
             out_dir, got, config, execution, lines, similarity, report.scale_m_per_unit, origin
         )
+    release()  # the mesh stage's freed arrays (memory.py)
     # the geometry in world metres (labels, the ground probe); the texture stays with model_mesh
     world_mesh = trimesh.Trimesh(
         trimesh.transform_points(model_mesh.vertices, similarity.matrix),
@@ -176,6 +178,7 @@ def build_city(
     labels = _face_classes(got, world_mesh, model_mesh, config.labels, water_faces)
     parts = got.part_meshes if isinstance(got, PlacedMesh) else None
     classes = _write_mesh(out_dir / "mesh.glb", model_mesh, labels, parts)
+    release()
     lines.append(
         f"mesh: {source}, {len(model_mesh.faces)} triangles, classes "
         + ", ".join(f"{k} {int((labels == v).sum())}" for k, v in classes.items())

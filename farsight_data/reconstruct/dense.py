@@ -37,6 +37,7 @@ from ..config import to_dict
 from ..errors import FarsightError
 from ..executors import Execution
 from ..fileio import atomic_path, content_key, read_json, write_json_atomic
+from ..memory import release
 from ..render.camera import PosedCamera
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
 from .free_space import FreeSpaceConfig, carve_mesh, consistent_maps, seen_through
@@ -503,6 +504,7 @@ def dense_mesh_cpu(
     seconds["depth"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     fused = fuse(workspace, config, reproducible)
+    release()  # each step below starts without the last one's freed arrays (memory.py)
     views = load_workspace(workspace)[0]
     centres = np.array([views[n].centre for n in maps.names])
     max_range = np.inf if scale_m_per_unit is None else config.max_range_m / scale_m_per_unit
@@ -510,8 +512,10 @@ def dense_mesh_cpu(
     if config.free_space.tolerance > 0:
         files = [(views[n], Path(workspace) / DEPTH_DIR / map_name(n)) for n in maps.names]
         seen_maps = consistent_maps(files, config.fusion_max_depth_error, config.free_space.min_angle_deg)
+        release()
     kept = filter_fused_points(fused, centres, max_range, water, seen_maps, config.free_space)
     xyz = kept.xyz
+    release()
     seconds["fusion"] = time.perf_counter() - t0
     if len(xyz) < 100:
         raise TooLittleStereo(f"stereo fusion kept only {len(xyz)} points")
@@ -523,10 +527,14 @@ def dense_mesh_cpu(
         )
     except FarsightError as exc:  # too few or too scattered points for a surface: the sparse route
         raise TooLittleStereo(str(exc)) from None
+    release()
     mesh = clean_mesh(mesh, xyz, config.clean_spacing, config.min_component_faces)
+    release()
     mesh, through_faces = carve_mesh(mesh, seen_maps, config.free_space)
     if through_faces:
         mesh = drop_small_pieces(mesh, config.min_component_faces)
+    del seen_maps
+    release()
     seconds["mesh"] = time.perf_counter() - t0
     if len(mesh.faces) == 0:
         raise TooLittleStereo("the dense mesh is empty after removing floaters")

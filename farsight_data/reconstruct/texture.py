@@ -28,6 +28,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import FarsightError
+from ..memory import release
 from ..render.camera import PosedCamera, pixel_rays
 from .mesh import face_colours
 
@@ -119,44 +120,12 @@ def face_visibility(
     for vi, (view, image) in enumerate(
         tqdm(list(zip(views, images, strict=True)), desc="texture views", unit="view", disable=None)
     ):
-        # one ray per pixel centre: the hit distance along each ray, in model units
-        rays_cam = pixel_rays(view.K, view.width, view.height).reshape(-1, 3)
-        dirs = rays_cam @ view.R  # camera -> model frame
-        origins = np.broadcast_to(view.centre, dirs.shape)
-        hit_face = intersector.intersects_first(origins, dirs)
-        hit_z = np.zeros(len(dirs))
-        ok = hit_face >= 0
-        # z-depth of the hit: intersect the ray with the hit face's plane
-        n = mesh.face_normals[hit_face[ok]]
-        p0 = tri[hit_face[ok], 0]
-        t = np.einsum("ij,ij->i", p0 - view.centre, n) / np.einsum("ij,ij->i", dirs[ok], n)
-        hit_z[ok] = t  # rays_cam has z = 1, so the ray parameter is the z-depth
-        depth = hit_z.reshape(view.height, view.width)
-        uvf, z = _project(view, centres)
-        col = np.floor(uvf[:, 0])
-        row = np.floor(uvf[:, 1])
-        inside = (z > 0) & (col >= 0) & (col < view.width) & (row >= 0) & (row < view.height)
-        idx = np.flatnonzero(inside)
-        d = depth[row[idx].astype(np.int64), col[idx].astype(np.int64)]
-        vis = (d > 0) & (np.abs(d - z[idx]) <= config.visibility_tol * z[idx])
-        idx = idx[vis]
-        if not len(idx):
+        own_map = depth_maps[vi] if depth_maps is not None else None
+        seen = _faces_seen(mesh, intersector, centres, tri, view, image, config, own_map)
+        release()  # one view's ray and projection arrays (hundreds of MB at 1920x1080) before the next
+        if seen is None:
             continue
-        # projected area in pixels
-        puv = np.stack([_project(view, tri[idx, j])[0] for j in range(3)], 1)
-        e1, e2 = puv[:, 1] - puv[:, 0], puv[:, 2] - puv[:, 0]
-        area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-        if depth_maps is not None and depth_maps[vi] is not None:
-            # COLMAP's map grid: map[r, c] is the depth at the image point (c, r) (colmap_io)
-            # (a map at a working size smaller than the frame: K scaled to it, as COLMAP's fusion does)
-            dm = depth_maps[vi]
-            sy, sx = dm.shape[0] / view.height, dm.shape[1] / view.width
-            mr = np.clip(np.rint(uvf[idx, 1] * sy).astype(np.int64), 0, dm.shape[0] - 1)
-            mc = np.clip(np.rint(uvf[idx, 0] * sx).astype(np.int64), 0, dm.shape[1] - 1)
-            own = dm[mr, mc]
-            confirmed = (own > 0) & (np.abs(own - z[idx]) <= 0.05 * z[idx])
-            area = np.where(confirmed, area, 0.01 * area)
-        colour = _bilinear(image, uvf[idx, 0], uvf[idx, 1])
+        idx, area, colour = seen
         # insert into the face's top-k by score
         worst = np.argmin(best_score[idx], axis=1)
         better = area > best_score[idx, worst]
@@ -165,6 +134,50 @@ def face_visibility(
         best_score[sel, w] = area[better]
         best_colour[sel, w] = colour[better]
     return best_view, best_score, best_colour
+
+
+def _faces_seen(mesh, intersector, centres, tri, view: PosedCamera, image, config, own_map):
+    """The faces `view` sees (their centres land on a pixel whose ray hits them): (face indices,
+    projected area in pixels, x 0.01 where the view's own depth map disagrees, colour), or None."""
+    # one ray per pixel centre: the hit distance along each ray, in model units
+    rays_cam = pixel_rays(view.K, view.width, view.height).reshape(-1, 3)
+    dirs = rays_cam @ view.R  # camera -> model frame
+    origins = np.broadcast_to(view.centre, dirs.shape)
+    hit_face = intersector.intersects_first(origins, dirs)
+    hit_z = np.zeros(len(dirs))
+    ok = hit_face >= 0
+    # z-depth of the hit: intersect the ray with the hit face's plane
+    n = mesh.face_normals[hit_face[ok]]
+    p0 = tri[hit_face[ok], 0]
+    t = np.einsum("ij,ij->i", p0 - view.centre, n) / np.einsum("ij,ij->i", dirs[ok], n)
+    hit_z[ok] = t  # rays_cam has z = 1, so the ray parameter is the z-depth
+    depth = hit_z.reshape(view.height, view.width)
+    uvf, z = _project(view, centres)
+    col = np.floor(uvf[:, 0])
+    row = np.floor(uvf[:, 1])
+    inside = (z > 0) & (col >= 0) & (col < view.width) & (row >= 0) & (row < view.height)
+    idx = np.flatnonzero(inside)
+    d = depth[row[idx].astype(np.int64), col[idx].astype(np.int64)]
+    vis = (d > 0) & (np.abs(d - z[idx]) <= config.visibility_tol * z[idx])
+    idx = idx[vis]
+    if not len(idx):
+        return None
+    # projected area in pixels
+    puv = np.stack([_project(view, tri[idx, j])[0] for j in range(3)], 1)
+    e1, e2 = puv[:, 1] - puv[:, 0], puv[:, 2] - puv[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    if own_map is not None:
+        # COLMAP's map grid: map[r, c] is the depth at the image point (c, r) (colmap_io)
+        # (a map at a working size smaller than the frame: K scaled to it, as COLMAP's fusion does)
+        dm = own_map
+        sy, sx = dm.shape[0] / view.height, dm.shape[1] / view.width
+        mr = np.clip(np.rint(uvf[idx, 1] * sy).astype(np.int64), 0, dm.shape[0] - 1)
+        mc = np.clip(np.rint(uvf[idx, 0] * sx).astype(np.int64), 0, dm.shape[1] - 1)
+        own = dm[mr, mc]
+        confirmed = (own > 0) & (np.abs(own - z[idx]) <= 0.05 * z[idx])
+        area = np.where(confirmed, area, 0.01 * area)
+    colour = _bilinear(image, uvf[idx, 0], uvf[idx, 1])
+    return idx, area, colour
 
 
 def choose_views(best_view, best_score, best_colour, consistency: float) -> np.ndarray:
@@ -216,6 +229,8 @@ def texture_mesh(
             for n in names
         ]
     best_view, best_score, best_colour = face_visibility(mesh, view_list, images, config, depth_maps)
+    del depth_maps
+    release()
     gains = np.ones((len(names), 3), np.float32)
     if config.level_exposure:
         gains = view_gains(best_view, best_colour, len(names))
