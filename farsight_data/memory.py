@@ -32,15 +32,3 @@ def release() -> None:
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
-
-
-def resident_mb() -> float:
-    """This process's resident memory now (Linux; 0 where /proc is missing)."""
-    try:
-        with open("/proc/self/status") as status:
-            for line in status:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return 0.0

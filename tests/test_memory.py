@@ -10,6 +10,12 @@ import pytest
 from farsight_data import memory
 
 
+def resident_mb() -> float:
+    """This process's resident memory now (Linux)."""
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) / 1024.0 for line in status if line.startswith("VmRSS:"))
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's heap and /proc/self/status")
 def test_release_returns_the_freed_heap_to_the_system():
     if memory._malloc_trim() is None:
@@ -21,11 +27,11 @@ def test_release_returns_the_freed_heap_to_the_system():
     del big
     arrays = [np.ones(8 * 2**20 // 8) for _ in range(40)]
     keep = arrays.pop()
-    held = memory.resident_mb()
+    held = resident_mb()
     del arrays
-    freed = memory.resident_mb()
+    freed = resident_mb()
     memory.release()
-    released = memory.resident_mb()
+    released = resident_mb()
     assert held - freed < 100, (held, freed)  # still resident: the situation release() is for
     assert freed - released > 250, (held, freed, released)  # about 312 MB handed back
     assert keep[0] == 1.0

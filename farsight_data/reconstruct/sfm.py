@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import FarsightError
 from ..fileio import atomic_dir, write_json_atomic
-from ..render.camera import Intrinsics, PosedCamera
+from ..render.camera import PosedCamera
 
 log = logging.getLogger(__name__)
 
@@ -338,23 +338,19 @@ def _run_chunked(
     return result
 
 
-def _pinhole_params(i: Intrinsics) -> str:
-    return ",".join(repr(float(v)) for v in (i.fx, i.fy, i.cx, i.cy))
-
-
 def _features_and_matches(
-    pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds, mode=None, lens=None
+    pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds, lens=None
 ):
-    """Images, SIFT features and verified matches into the database `db`. `mode`: pycolmap's
-    CameraMode (one camera for all frames unless told); with CameraMode.PER_IMAGE, `lens(name)`
-    gives each image's PINHOLE intrinsics, written before extraction."""
+    """Images, SIFT features and verified matches into the database `db`: one camera for all
+    frames (the reader's), or with `lens` one per image, `lens(name)` its PINHOLE intrinsics,
+    written before extraction."""
     t0 = time.perf_counter()
-    mode = pycolmap.CameraMode.SINGLE if mode is None else mode
+    mode = pycolmap.CameraMode.SINGLE if lens is None else pycolmap.CameraMode.PER_IMAGE
     # image ids in name order before the (multi-threaded) extraction, which would otherwise number
     # the images in the order their features finish: the mapper's order, and so its result, varied
     pycolmap.Database.open(str(db)).close()  # import_images needs the file
     pycolmap.import_images(db, image_dir, camera_mode=mode, image_names=image_names, options=reader)
-    if lens is not None and mode == pycolmap.CameraMode.PER_IMAGE:
+    if lens is not None:
         database = pycolmap.Database.open(str(db))
         try:
             for image in database.read_all_images():
@@ -428,20 +424,10 @@ def run_sfm_fixed_poses(
         extraction, reader = _options(pycolmap, config)
         reader.camera_model = "PINHOLE"  # the database's model must be the reconstruction's
         i = cameras[image_names[0]].intrinsics
-        reader.camera_params = _pinhole_params(i)
-        mode = pycolmap.CameraMode.SINGLE if len(lenses) == 1 else pycolmap.CameraMode.PER_IMAGE
+        reader.camera_params = ",".join(repr(float(v)) for v in (i.fx, i.fy, i.cx, i.cy))
+        lens = None if len(lenses) == 1 else (lambda name: cameras[name].intrinsics)
         _features_and_matches(
-            pycolmap,
-            db,
-            image_dir,
-            image_names,
-            matcher,
-            reader,
-            extraction,
-            config,
-            seconds,
-            mode,
-            lambda name: cameras[name].intrinsics,
+            pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds, lens
         )
         t0 = time.perf_counter()
         rec = reconstruction_at_poses(db, cameras)
