@@ -350,6 +350,55 @@ def test_the_fused_cloud_is_filtered_in_one_pass(tmp_path, monkeypatch):
     assert len(writes) == 2  # every point stays: the file is not rewritten
 
 
+def test_points_measured_from_afar_go_where_a_camera_passes_near_them(tmp_path):
+    """A point is dropped where a camera centre is nearer to it than camera_clearance times its
+    depth uncertainty at one pixel of parallax, 0.05 z^2 / reach, in the most precise map that
+    measured it (its depth there within `agree`), counting the cameras at least CLOSER times
+    nearer than that map's view: a tower filmed from 1 km and then flown past."""
+    from farsight_data.reconstruct import dense
+    from farsight_data.reconstruct.colmap_io import write_map
+    from farsight_data.render.camera import Intrinsics, PosedCamera
+
+    intr = Intrinsics(64, 48, 400.0, 400.0, 32.0, 24.0)
+    far_view = PosedCamera(intr, np.eye(3), np.array([0.0, 0.0, -1000.0]))
+    near_view = PosedCamera(intr, np.eye(3), np.array([0.0, 0.0, -200.0]))
+    write_map(tmp_path / "far.bin", np.full((48, 64), 1000.0, np.float32))
+    near_depth = np.full((48, 64), 200.0, np.float32)
+    near_depth[:, 32:] = 150.0  # the right half: another surface, 25% off (it did not measure those)
+    write_map(tmp_path / "near.bin", near_depth)
+    # reach 0.05 f b with a 50 m baseline: 1000 m, so the far map's uncertainty at 1000 m is 50 m,
+    # the near map's at 200 m 2 m
+    far, near = (far_view, tmp_path / "far.bin", 1000.0), (near_view, tmp_path / "near.bin", 1000.0)
+    rng = np.random.default_rng(5)
+    x = np.concatenate([rng.uniform(-4.9, -0.5, 100), rng.uniform(0.5, 4.9, 100)])  # map columns <= 31, >= 33
+    xyz = np.column_stack([x, rng.uniform(-4.9, 4.9, 200), np.zeros(200)]).astype(np.float32)
+    xyz = xyz.astype(np.float64)
+    left = xyz[:, 0] < 0  # the near map measured these; only the far map the others
+    sigma, depth = dense.point_uncertainty(xyz, [far, near], 0.02)
+    np.testing.assert_allclose(sigma[left], 0.05 * 200.0**2 / 1000.0, rtol=1e-6)
+    np.testing.assert_allclose(sigma[~left], 0.05 * 1000.0**2 / 1000.0, rtol=1e-6)
+    np.testing.assert_allclose(depth, np.where(left, 200.0, 1000.0), rtol=1e-6)
+    alone = dense.point_uncertainty(xyz, [near], 0.02)[0]
+    assert np.isinf(alone[~left]).all() and np.isfinite(alone[left]).all()  # no map measured those
+
+    def kept(measured, clearance, passing, name):
+        """the points kept with the maps' cameras and one passing `passing` m from the patch"""
+        centres = np.array([m[0].centre for m in measured] + [[passing, 0.0, 0.0]])
+        ply = _fused_ply(tmp_path / name, xyz)
+        out = dense.filter_fused_points(ply, centres, np.inf, None, (), None, measured, clearance, 0.02)
+        assert len(out.xyz) == len(xyz) - out.imprecise
+        return out.xyz
+
+    # 300 m: nearer than 10 x 50 m to what only the far map measured, and 3x nearer than it
+    np.testing.assert_array_equal(kept([far, near], 10.0, 300.0, "a.ply"), xyz[left])
+    assert len(kept([far], 10.0, 300.0, "b.ply")) == 0  # the far map alone: every point
+    assert len(kept([far, near], 3.0, 300.0, "c.ply")) == len(xyz)  # the near view (200 m): beyond 3 x 50 m
+    assert len(kept([far, near], 0.0, 300.0, "d.ply")) == len(xyz)  # 0: the rule off
+    # within 20 x 50 m but not twice nearer than the far view: as good as its map makes it
+    assert len(kept([far], 20.0, 450.0, "e.ply")) == 0
+    assert len(kept([far], 20.0, 700.0, "f.ply")) == len(xyz)
+
+
 def test_focal_and_field_of_view_are_checked():
     from farsight_data.errors import FarsightError
     from farsight_data.reconstruct.sfm import SfmConfig

@@ -143,6 +143,12 @@ def _dense_cpu(workspace, work, config, method, execution, lines, up_model, scal
             f"(median over views; {reach.min():.0f}-{reach.max():.0f} m); "
             f"{report.beyond_range} fused points beyond {config.dense.max_range_m:g} m dropped"
             + (f", {report.under_water} under the water" if water is not None else "")
+            + (
+                f", {report.imprecise_points} nearer to a camera than "
+                f"{config.dense.camera_clearance:g}x their depth uncertainty"
+                if config.dense.camera_clearance > 0
+                else ""
+            )
         )
     if report.without_partner:
         shown = ", ".join(report.without_partner[:8])

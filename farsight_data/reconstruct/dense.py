@@ -14,7 +14,9 @@ every intermediate is readable by COLMAP and pycolmap:
 2. fusion: pycolmap's `stereo_fusion` on those maps (a point needs `fusion_min_pixels` views that
    agree on it: the cross-view consistency filter), `stereo/fused.ply` with normals and colours;
    points farther than `max_range_m` from every camera are dropped (the horizon of aerial footage),
-   and so are the points the depth maps see through (free_space.py).
+   so are those a much nearer camera passes within `camera_clearance` times their depth
+   uncertainty (a tower filmed from 1 km and then flown past), and the points the depth maps see through
+   (free_space.py).
 3. meshing: pycolmap's Poisson reconstruction (an adaptive octree: fine where points are dense
    near the cameras, coarse far out, which is how the mesh spans 1000 m), then cleaning: faces far
    from every fused point (relative to the local point spacing), faces the depth maps see
@@ -42,7 +44,14 @@ from ..render.camera import PosedCamera
 from .colmap_io import DEPTH_DIR, NORMAL_DIR, map_name, write_fusion_cfg, write_map
 from .free_space import FreeSpaceConfig, carve_mesh, consistent_maps, seen_through
 from .stereo import StereoConfig, choose_neighbours, depth_normals, view_depth
-from .sweep import SweepConfig, choose_sources, ground_heights, shared_ground_heights, sweep_depth
+from .sweep import (
+    SweepConfig,
+    choose_sources,
+    ground_heights,
+    shared_ground_heights,
+    sweep_depth,
+    working_scale,
+)
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +87,18 @@ class DenseConfig:
     """fused points farther than this from every camera are dropped before meshing: past the
     1000 m the renders reach, the horizon (Earth Studio frames see 5 km and more) only turns into
     floaters and walls that Poisson closes around the city"""
+    camera_clearance: float = 10.0
+    """a fused point is dropped where a camera at least CLOSER times nearer to it than the view
+    that measured it passes nearer than this many times its depth uncertainty (one pixel of
+    parallax in the most precise map that measured it: z^2 / (f b)): seen from that camera, a
+    point measured only from far away is off by more than a tenth of its distance, and a tour
+    that flies past what it filmed from afar gets Poisson's surface closed around its cameras
+    from such points; 0 keeps every point"""
+
+    def __post_init__(self) -> None:
+        from ..config import check_range
+
+        check_range("dense.camera_clearance", self.camera_clearance, 0.0, 1000.0)
 
 
 @dataclass
@@ -103,6 +124,8 @@ class DenseReport:
     """fused points dropped because the depth maps see past them (free_space.py)"""
     seen_through_faces: int = 0
     """mesh faces removed because the depth maps see past them"""
+    imprecise_points: int = 0
+    """fused points dropped as measured too coarsely for a camera that near (camera_clearance)"""
 
 
 @dataclass
@@ -320,7 +343,7 @@ def depth_maps(
     bar.close()
     names = sorted(kept)
     write_fusion_cfg(workspace, names)
-    reach = {j.view.name: _reach(j.view, list(j.neighbours)) for j in jobs}
+    reach = {j.view.name: _reach(j.view, list(j.neighbours), _map_scale(j)) for j in jobs}
     return DepthMaps(names, alone, len(todo), len(jobs) - len(todo), reach)
 
 
@@ -348,13 +371,54 @@ def fuse(workspace: Path, config: DenseConfig, reproducible: bool = True) -> Pat
     return out
 
 
-def _reach(view: PosedCamera, sources: list[PosedCamera]) -> float:
+def _map_scale(job: ViewJob) -> float:
+    """The factor from a view's frame size to its depth map's (the sweep's working size; SGBM
+    maps are at the frame's size)."""
+    return working_scale(job.view, job.config.max_size) if isinstance(job.config, SweepConfig) else 1.0
+
+
+def _reach(view: PosedCamera, sources: list[PosedCamera], map_scale: float = 1.0) -> float:
     """0.05 f b: the depth (model units) where one pixel of parallax over the widest baseline b is
-    5% of the depth."""
+    5% of the depth; f in pixels of the depth map (the frame's focal length x map_scale)."""
     if not sources:
         return 0.0
     b = max(float(np.linalg.norm(s.centre - view.centre)) for s in sources)
-    return 0.05 * float(view.K[0, 0]) * b
+    return 0.05 * float(view.K[0, 0]) * map_scale * b
+
+
+def point_uncertainty(
+    points: np.ndarray, maps: list[tuple[PosedCamera, Path, float]], agree: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(sigma, depth), (N,) each, per point (model frame): the uncertainty of its depth at one
+    pixel of parallax in the most precise depth map that measured it, sigma = z^2 / (f b) =
+    0.05 z^2 / reach (f b as in DenseReport.reach), and its depth z in that map's view; both inf
+    where no map measured it. A map measured a point where its own depth at the point's pixel is
+    within `agree` (relative) of the point's depth (fusion's tolerance). maps: each map's view,
+    its file and its reach (model units)."""
+    from .colmap_io import read_map
+    from .free_space import on_map
+
+    sigma = np.full(len(points), np.inf)
+    depth_at = np.full(len(points), np.inf)
+    for view, path, reach in maps:
+        if reach <= 0:
+            continue
+        depth = read_map(path)
+        idx, r, c, z = on_map(view, points, depth.shape)
+        own = depth[r, c]
+        measured = (own > 0) & (np.abs(own - z) <= agree * z)
+        idx, z = idx[measured], z[measured]
+        s = 0.05 * z**2 / reach
+        better = s < sigma[idx]
+        # a point lands on one pixel of a map: no index repeats within one map
+        sigma[idx[better]], depth_at[idx[better]] = s[better], z[better]
+    return sigma, depth_at
+
+
+CLOSER = 2.0
+"""camera_clearance counts only the cameras this many times nearer to a point than the view whose
+map measured it: far from every camera (a street's far end that no later frame comes much nearer
+to) a point is as good as its map makes it, which the summary's reach says"""
 
 
 @dataclass(frozen=True)
@@ -368,6 +432,9 @@ class FusedPoints:
     under_water: int
     seen_through: int
     """of the points left after the first two, those the depth maps see through"""
+    imprecise: int = 0
+    """of the points left after the first two, those measured too coarsely for a camera as near
+    as one is (`camera_clearance`)"""
 
 
 def filter_fused_points(
@@ -377,26 +444,44 @@ def filter_fused_points(
     below=None,
     maps: list[tuple[PosedCamera, np.ndarray]] = (),
     free_space: FreeSpaceConfig | None = None,
+    measured: list[tuple[PosedCamera, Path, float]] = (),
+    camera_clearance: float = 0.0,
+    agree: float = 0.02,
 ) -> FusedPoints:
     """Rewrite a binary PLY point cloud (stereo fusion's), read once and written once (atomically;
     untouched when every point stays), without: the points farther than `max_range` (model units)
     from every camera centre; those under the plane `below` (water.WaterPlane: moving water
     matched by chance puts points deep under it, which Poisson closes into a bubble whose top
-    hangs over the water); and of the rest, those the depth `maps` see through (`free_space`)."""
+    hangs over the water); and of the rest, those nearer to a camera centre than
+    `camera_clearance` times their depth uncertainty in the `measured` maps (point_uncertainty,
+    with `agree`; DenseConfig.camera_clearance), and those the depth `maps` see through
+    (`free_space`)."""
     from scipy.spatial import cKDTree
 
     header, points, xyz = _read_points_ply(ply)
+    tree = cKDTree(centres)
     near = np.ones(len(xyz), bool)
     if np.isfinite(max_range):
-        near = cKDTree(centres).query(xyz, k=1)[0] <= max_range
+        near = tree.query(xyz, k=1)[0] <= max_range
     above = np.ones(len(xyz), bool) if below is None else below.height(xyz) >= 0
     left = near & above
+    imprecise = np.zeros(len(xyz), bool)
+    if camera_clearance > 0 and len(measured):
+        sigma, depth = point_uncertainty(xyz[left], list(measured), agree)
+        nearest = tree.query(xyz[left], k=1)[0]
+        imprecise[left] = (nearest < camera_clearance * sigma) & (nearest < depth / CLOSER)
     through = np.zeros(len(xyz), bool)
     if free_space is not None and len(maps):
         through[left] = seen_through(xyz[left], list(maps), free_space)
-    keep = left & ~through
+    keep = left & ~through & ~imprecise
     _keep_points(ply, header, points, keep)
-    return FusedPoints(xyz[keep], int((~near).sum()), int((near & ~above).sum()), int(through.sum()))
+    return FusedPoints(
+        xyz[keep],
+        int((~near).sum()),
+        int((near & ~above).sum()),
+        int((through & ~imprecise).sum()),
+        int(imprecise.sum()),
+    )
 
 
 def _read_points_ply(ply: Path):
@@ -513,7 +598,20 @@ def dense_mesh_cpu(
         files = [(views[n], Path(workspace) / DEPTH_DIR / map_name(n)) for n in maps.names]
         seen_maps = consistent_maps(files, config.fusion_max_depth_error, config.free_space.min_angle_deg)
         release()
-    kept = filter_fused_points(fused, centres, max_range, water, seen_maps, config.free_space)
+    measured = [
+        (views[n], Path(workspace) / DEPTH_DIR / map_name(n), maps.reach.get(n, 0.0)) for n in maps.names
+    ]
+    kept = filter_fused_points(
+        fused,
+        centres,
+        max_range,
+        water,
+        seen_maps,
+        config.free_space,
+        measured,
+        config.camera_clearance,
+        config.fusion_max_depth_error,
+    )
     xyz = kept.xyz
     release()
     seconds["fusion"] = time.perf_counter() - t0
@@ -552,5 +650,6 @@ def dense_mesh_cpu(
         kept.under_water,
         kept.seen_through,
         through_faces,
+        kept.imprecise,
     )
     return mesh, report

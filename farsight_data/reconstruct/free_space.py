@@ -57,7 +57,7 @@ def _nearest_depth(depth: np.ndarray) -> np.ndarray:
     return cv2.erode(d, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
 
 
-def _on_map(view: PosedCamera, points: np.ndarray, shape: tuple[int, int]):
+def on_map(view: PosedCamera, points: np.ndarray, shape: tuple[int, int]):
     """(index of the points in front of `view` that land on its map grid, their map rows and
     columns, their depths). COLMAP's map grid: map[r, c] is the depth at the image point (c, r),
     K scaled to the map's size."""
@@ -101,7 +101,7 @@ def consistent_maps(
         a = X - view.centre
         a /= np.linalg.norm(a, axis=1, keepdims=True)
         for j in near:
-            idx, r, c, z = _on_map(views[j], X, depths[j].shape)
+            idx, r, c, z = on_map(views[j], X, depths[j].shape)
             other = depths[j][r, c]
             b = X[idx] - views[j].centre
             wide = np.einsum("ij,ij->i", a[idx], b) <= min_cos * np.linalg.norm(b, axis=1)
@@ -122,7 +122,7 @@ def free_space_votes(
     confirmed = np.zeros(len(points), np.int32)
     for view, depth in maps:
         nearest = _nearest_depth(depth)
-        idx, r, c, z = _on_map(view, points, depth.shape)
+        idx, r, c, z = on_map(view, points, depth.shape)
         beyond = nearest[r, c]
         through[idx[np.isfinite(beyond) & (beyond > z * (1.0 + tolerance))]] += 1  # inf: no depth
         own = depth[r, c]
