@@ -144,7 +144,7 @@ def _dense_cpu(workspace, work, config, method, execution, lines, up_model, scal
             f"{report.beyond_range} fused points beyond {config.dense.max_range_m:g} m dropped"
             + (f", {report.under_water} under the water" if water is not None else "")
             + (
-                f", {report.imprecise_points} nearer to a camera than "
+                f", {report.imprecise_points} too coarse for a camera that passes within "
                 f"{config.dense.camera_clearance:g}x their depth uncertainty"
                 if config.dense.camera_clearance > 0
                 else ""
