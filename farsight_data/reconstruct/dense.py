@@ -114,8 +114,9 @@ class DenseReport:
     """views that got no depth map (no source view at a usable angle and distance)"""
     reach: dict[str, float] = field(default_factory=dict)
     """per view with a map: the depth (model units) at which one pixel of parallax over its widest
-    source baseline is 5% of the depth, 0.05 f b: how far its depth is good to 5% at pixel
-    precision (sub-pixel refinement reaches further, texture permitting)"""
+    source baseline is 5% of the depth, 0.05 f b (f in the map's pixels, at the working size):
+    how far its depth is good to 5% at pixel precision (sub-pixel refinement reaches further,
+    texture permitting)"""
     beyond_range: int = 0
     """fused points dropped beyond max_range_m"""
     under_water: int = 0
