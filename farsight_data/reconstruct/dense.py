@@ -15,8 +15,8 @@ every intermediate is readable by COLMAP and pycolmap:
    agree on it: the cross-view consistency filter), `stereo/fused.ply` with normals and colours;
    points farther than `max_range_m` from every camera are dropped (the horizon of aerial footage),
    so are those a much nearer camera passes within `camera_clearance` times their depth
-   uncertainty (a tower filmed from 1 km and then flown past), and the points the depth maps see through
-   (free_space.py).
+   uncertainty (a tower filmed from 1 km and then flown past), and the points the depth maps see
+   through (free_space.py).
 3. meshing: pycolmap's Poisson reconstruction (an adaptive octree: fine where points are dense
    near the cameras, coarse far out, which is how the mesh spans 1000 m), then cleaning: faces far
    from every fused point (relative to the local point spacing), faces the depth maps see
@@ -432,7 +432,7 @@ class FusedPoints:
     """farther than the range from every camera"""
     under_water: int
     seen_through: int
-    """of the points left after the first two, those the depth maps see through"""
+    """of the points left after the others, those the depth maps see through"""
     imprecise: int = 0
     """of the points left after the first two, those measured too coarsely for a camera as near
     as one is (`camera_clearance`)"""
@@ -453,10 +453,10 @@ def filter_fused_points(
     untouched when every point stays), without: the points farther than `max_range` (model units)
     from every camera centre; those under the plane `below` (water.WaterPlane: moving water
     matched by chance puts points deep under it, which Poisson closes into a bubble whose top
-    hangs over the water); and of the rest, those nearer to a camera centre than
-    `camera_clearance` times their depth uncertainty in the `measured` maps (point_uncertainty,
-    with `agree`; DenseConfig.camera_clearance), and those the depth `maps` see through
-    (`free_space`)."""
+    hangs over the water); and of the rest, those a camera centre at least CLOSER times nearer
+    than the view that measured them passes within `camera_clearance` times their depth
+    uncertainty in the `measured` maps (point_uncertainty, with `agree`;
+    DenseConfig.camera_clearance), then those the depth `maps` see through (`free_space`)."""
     from scipy.spatial import cKDTree
 
     header, points, xyz = _read_points_ply(ply)
@@ -473,14 +473,15 @@ def filter_fused_points(
         imprecise[left] = (nearest < camera_clearance * sigma) & (nearest < depth / CLOSER)
     through = np.zeros(len(xyz), bool)
     if free_space is not None and len(maps):
-        through[left] = seen_through(xyz[left], list(maps), free_space)
+        voted = left & ~imprecise  # each point's votes are its own: the rest need none
+        through[voted] = seen_through(xyz[voted], list(maps), free_space)
     keep = left & ~through & ~imprecise
     _keep_points(ply, header, points, keep)
     return FusedPoints(
         xyz[keep],
         int((~near).sum()),
         int((near & ~above).sum()),
-        int((through & ~imprecise).sum()),
+        int(through.sum()),
         int(imprecise.sum()),
     )
 
