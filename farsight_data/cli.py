@@ -592,8 +592,22 @@ def inspect(dataset: Path, out_png: Path | None, n_samples: int) -> None:
 )
 @click.option(
     "--matcher",
-    help="Which frame pairs SIFT features are matched between (auto: from the frame names and GPS).",
+    help="Which frame pairs SIFT features are matched between (auto: sequential for a video or a "
+    "numbered image sequence, exhaustive for other image sets up to 100 images, retrieval above: a "
+    "vocabulary tree trained on the images' own features, never downloaded).",
     **_choice(_SFM + "matcher"),
+)
+@click.option(
+    "--retrieval-images",
+    type=int,
+    help="Retrieval matching and loop detection: each image is matched with this many retrieved images.",
+    **_default(_SFM + "retrieval_images"),
+)
+@click.option(
+    "--loop-detection/--no-loop-detection",
+    help="Sequential matching also matches every 10th frame with the frames a vocabulary tree (trained "
+    "on the footage) ranks first: for a path that comes back over what it filmed.",
+    **_default(_SFM + "loop_detection"),
 )
 @click.option(
     "--mapper",
@@ -708,6 +722,8 @@ def build_city(
     max_frames,
     gps_csv,
     matcher,
+    retrieval_images,
+    loop_detection,
     mapper,
     chunk_frames,
     chunk_overlap,
@@ -762,6 +778,8 @@ def build_city(
         frames=FramesConfig(fps=fps, max_frames=max_frames),
         sfm=SfmConfig(
             matcher=matcher,
+            retrieval_images=retrieval_images,
+            loop_detection=loop_detection,
             mapper=mapper,
             chunk_frames=chunk_frames,
             chunk_overlap=chunk_overlap,

@@ -500,3 +500,7 @@ def test_image_folders_that_are_sequences_are_matched_sequentially():
     assert choose_matcher("auto", "images", [f"{i:02d}.jpg" for i in range(1, 30)]) == "exhaustive"
     assert choose_matcher("exhaustive", "images", earth_studio) == "exhaustive"
     assert choose_matcher("auto", "video", ["x.jpg"]) == "sequential"
+    # an unordered set past RETRIEVAL_MIN_IMAGES: retrieval (exhaustive pairs grow with the square)
+    unordered = [f"{h:08x}.jpg" for h in np.random.default_rng(0).integers(0, 2**32, 101)]
+    assert choose_matcher("auto", "images", unordered) == "retrieval"
+    assert choose_matcher("auto", "images", unordered[:100]) == "exhaustive"

@@ -189,3 +189,77 @@ def test_a_blank_stretch_is_a_gap_and_a_seed_in_it_names_the_gap(footage, tmp_pa
     assert not (tmp_path / "city" / "city.json").exists()
     frames = [n for n in hashed if n.endswith(".jpg")]
     assert sorted(frames) == sorted(names), sorted(set(frames) ^ set(names))
+
+
+# --- matching that scales: retrieval with a vocabulary tree trained on the footage (retrieval.py)
+
+
+def test_the_vocabulary_size_and_its_training_sample():
+    from farsight_data.reconstruct.retrieval import MAX_WORDS, MIN_WORDS, training_sample, word_count
+
+    assert word_count(0) == MIN_WORDS and word_count(10**9) == MAX_WORDS
+    assert word_count(103_244) == 1024  # the Lund photographs: 64 descriptors a word at most
+    assert word_count(2048 * 64) == 2048 and word_count(2048 * 64 - 1) == 1024
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (n, 128), dtype=np.uint8) for n in (4000, 100, 0, 900)]
+    sample = training_sample(images, limit=1000)
+    assert sample.dtype == np.float32 and len(sample) == 1000
+    # every image gives the same share: the small ones are not crowded out by the large one
+    first_rows = [img[0].astype(np.float32) for img in images if len(img)]
+    for row in first_rows:
+        assert (sample == row).all(axis=1).any()
+    assert len(training_sample(images, limit=10**6)) == 5000  # all of them when they fit
+
+
+@pytest.mark.slow
+def test_an_unordered_set_matched_by_retrieval_registers_like_the_sequence(footage, tmp_path):
+    """The fly-over's frames under names that say nothing of their order: retrieval matching (its
+    own vocabulary, never a download) registers every frame, with the cameras where they were;
+    the same database gives the same tree; loop detection adds pairs beyond the sequential window.
+    Measured: 60 / 60 registered, centres a median 0.037% (max 0.16%) of the extent from the truth
+    (the sequence matched sequentially and mapped alike: 0.057%); tree 4.6 s, matching 6.2 s."""
+    import hashlib
+
+    import pycolmap
+
+    from farsight_data.reconstruct.retrieval import build_vocabulary
+    from farsight_data.reconstruct.sfm import build_database
+
+    root, images, names, truth = footage
+    shuffled = tmp_path / "images"
+    shuffled.mkdir()
+    renamed = {}
+    for name in names:
+        new = hashlib.sha256(name.encode()).hexdigest()[:12] + ".jpg"
+        shutil.copy(images / name, shuffled / new)
+        renamed[new] = name
+    config = SfmConfig(matcher="retrieval", retrieval_images=8, reproducible=True)
+    result = run_sfm(shuffled, sorted(renamed), tmp_path / "sfm", "images", config, (320, 240))
+    assert result.registered == N_FRAMES
+    assert (tmp_path / "sfm" / "vocabulary.bin").exists() and "vocabulary" in result.seconds
+    centres = {renamed[k]: v for k, v in _centres(tmp_path / "sfm").items()}
+    median, worst = centre_agreement(centres, dict(zip(names, truth, strict=True)))
+    assert median < 0.002 and worst < 0.006, (median, worst)
+
+    again = build_vocabulary(tmp_path / "sfm" / "database.db", tmp_path / "again.bin", config.seed)
+    assert again.path.read_bytes() == (tmp_path / "sfm" / "vocabulary.bin").read_bytes()
+
+    def pair_gaps(db) -> set[int]:
+        database = pycolmap.Database.open(str(db))
+        try:
+            order = {im.image_id: names.index(im.name) for im in database.read_all_images()}
+            pair_ids, _ = database.read_two_view_geometry_num_inliers()
+        finally:
+            database.close()
+        return {abs(order[a] - order[b]) for a, b in map(pycolmap.pair_id_to_image_pair, pair_ids)}
+
+    sequence = names[:40]
+    for loop in (False, True):
+        db = tmp_path / f"loop{loop}" / "database.db"
+        db.parent.mkdir()
+        build_database(db, images, sequence, "sequential", SfmConfig(overlap=MATCHED, loop_detection=loop))
+        gaps = pair_gaps(db)
+        if loop:
+            assert max(gaps) > MATCHED and (db.parent / "vocabulary.bin").exists()
+        else:
+            assert max(gaps) == MATCHED and not (db.parent / "vocabulary.bin").exists()

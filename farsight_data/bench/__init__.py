@@ -20,7 +20,18 @@ from pathlib import Path
 
 from .common import CASE_FUNCTIONS, GROUP_ROWS, machine
 
-GROUPS = ("render", "tiling", "other", "dense", "dense-earth-studio", "sfm", "tiles", "variety", "demo")
+GROUPS = (
+    "render",
+    "tiling",
+    "other",
+    "dense",
+    "dense-earth-studio",
+    "sfm",
+    "sfm-matching",
+    "tiles",
+    "variety",
+    "demo",
+)
 
 
 def load_cases() -> None:
@@ -127,8 +138,13 @@ def write_reports(rows: list[dict], out_md: Path, out_json: Path) -> None:
         "  against 1 is its scaling; one mapper has every core. Centres: median distance to the true",
         "  cameras after the best similarity, as a share of the circuit's extent. Peak RSS: the largest",
         "  of the process and its workers.",
-        "- `python -m farsight_data.bench --only GROUP` (render, tiling, other, dense, sfm, tiles,",
-        "  variety, demo) reruns one group and keeps the",
+        "- *SfM matching* (group sfm-matching, farsight_data/bench/sfm.py): the same circuits' frames",
+        "  copied under names from a hash (an unordered set), matched by retrieval (a vocabulary tree",
+        "  trained on the set's own features; 20 retrieved images a query) and mapped by one global",
+        "  mapper; reference: exhaustive matching of the set (up to 100 frames), else the sequence's own",
+        "  sequential matching. Ratio = (vocabulary + matching) / the reference's matching.",
+        "- `python -m farsight_data.bench --only GROUP` (render, tiling, other, dense, sfm,",
+        "  sfm-matching, tiles, variety, demo) reruns one group and keeps the",
         "  other rows (with their own machine and date).",
         "",
     ]

@@ -57,18 +57,15 @@ def _config(**fields):
     return SfmConfig(**fields)
 
 
-@case("sfm-footage")
-def case_footage(name: str, work: Path) -> dict:
-    """Film the circuit of `name` frames (once) and build its database: images, features, matches."""
+def _film(work: Path, n: int) -> tuple[Path, list[str]]:
+    """The circuit of `n` frames filmed once under work/sfm/circuitN/images: (its folder, names)."""
     from PIL import Image
 
     from ..city import load_city
-    from ..reconstruct.sfm import build_database
     from ..render.camera import Intrinsics
     from ..render.procedural import ProceduralCityConfig, generate_city
     from ..render.renderer import CityRenderer, RenderConfig
 
-    n = int(name)
     root = _footage_dir(work, n)
     truth = work / "sfm" / "garden2400"
     if not (truth / "city.json").exists():
@@ -83,10 +80,19 @@ def case_footage(name: str, work: Path) -> dict:
             for k, pose in enumerate(poses):
                 Image.fromarray(r.render(pose).rgb).save(images / f"frame_{k:06d}.jpg", quality=92)
         np.save(root / "poses.npy", np.array(poses))
-    names = sorted(p.name for p in images.glob("*.jpg"))
+    return root, sorted(p.name for p in images.glob("*.jpg"))
+
+
+@case("sfm-footage")
+def case_footage(name: str, work: Path) -> dict:
+    """Film the circuit of `name` frames (once) and build its database: images, features, matches."""
+    from ..reconstruct.sfm import build_database
+
+    n = int(name)
+    root, names = _film(work, n)
     db = root / "database.db"
     db.unlink(missing_ok=True)
-    seconds = build_database(db, images, names, "sequential", _config())
+    seconds = build_database(db, root / "images", names, "sequential", _config())
     return {"frames": n, "seconds": seconds}
 
 
@@ -213,3 +219,104 @@ def _route_name(route: str) -> str:
             f"chunked ({CHUNK_FRAMES} frames, overlap {CHUNK_OVERLAP}), {workers} worker(s) on as many cores"
         )
     return f"one {kind} mapper (every core)"
+
+
+MATCHING_LENGTHS = (100, 300)
+EXHAUSTIVE_UP_TO = 100
+"""exhaustive matching is measured up to this many frames (4950 pairs; 300 frames are 44850)"""
+
+
+@case("sfm-matching")
+def case_matching(name: str, work: Path) -> dict:
+    """The circuit's frames as an unordered set (names from a hash: nothing says their order),
+    name N:MATCHER with MATCHER exhaustive or retrieval: features, the vocabulary (retrieval),
+    matches and one global mapper, each timed; the verified pairs, the registered frames and the
+    camera centres against the true ones."""
+    import hashlib
+    import resource
+
+    import pycolmap
+
+    from ..reconstruct.sfm import best_model, build_database, load_views
+
+    n_text, matcher = name.split(":")
+    n = int(n_text)
+    root, names = _film(work, n)
+    out = root / f"unordered-{matcher}"
+    shutil.rmtree(out, ignore_errors=True)
+    images = out / "images"
+    images.mkdir(parents=True)
+    renamed = {}
+    for frame in names:
+        hashed = hashlib.sha256(frame.encode()).hexdigest()[:12] + ".jpg"
+        shutil.copy2(root / "images" / frame, images / hashed)
+        renamed[hashed] = frame
+    config = _config(matcher=matcher)
+    seconds = build_database(out / "database.db", images, sorted(renamed), matcher, config)
+    db = pycolmap.Database.open(str(out / "database.db"))
+    try:
+        _, inliers = db.read_two_view_geometry_num_inliers()
+        tried = db.num_matched_image_pairs()
+    finally:
+        db.close()
+    t0 = time.perf_counter()
+    rec, _ = best_model(pycolmap, out / "database.db", images, out, config, n)
+    seconds["map"] = time.perf_counter() - t0
+    sparse = out / "sparse"
+    sparse.mkdir()
+    rec.write(sparse)
+    views, _ = load_views(sparse)
+    centres = {
+        renamed[k]: (-v.world_to_cam[:, :3].T @ v.world_to_cam[:, 3]).tolist() for k, v in views.items()
+    }
+    truth = dict(zip(names, np.load(root / "poses.npy")[:, :3, 3], strict=True))
+    return {
+        "frames": n,
+        "matcher": matcher,
+        "seconds": seconds,
+        "pairs_verified": int(sum(1 for k in inliers if k >= 15)),
+        "pairs_tried": int(tried),
+        "registered": len(views),
+        "vs_truth": agreement(centres, truth),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+
+
+@group("sfm-matching")
+def rows_matching(work: Path, lengths=MATCHING_LENGTHS) -> list[dict]:
+    """Retrieval matching of an unordered set against exhaustive matching (up to EXHAUSTIVE_UP_TO
+    frames) and against the sequence's own sequential matching (the sfm group's database)."""
+    out = []
+    for n in lengths:
+        retrieval = run_one("sfm-matching", f"{n}:retrieval", work)
+        if n <= EXHAUSTIVE_UP_TO:
+            reference = run_one("sfm-matching", f"{n}:exhaustive", work)
+            what = "exhaustive matching of the same set"
+        else:
+            reference = run_one("sfm-footage", str(n), work)
+            what = "sequential matching of the frames in order (overlap 10)"
+        s = retrieval["seconds"]
+        cost = s["vocabulary"] + s["match"]
+        ref_match = reference["seconds"]["match"]
+        ref_text = f"{what}: matching {ref_match:.0f} s"
+        if "registered" in reference:
+            ref_text += (
+                f", {reference['pairs_verified']} pairs verified, {reference['registered']}/{n} registered, "
+                f"centres {100 * reference['vs_truth']:.3f}% of the extent from the true cameras"
+            )
+        out.append(
+            {
+                "what": f"SfM matching, {n}-frame circuit as an unordered set (320x240): retrieval (a "
+                "vocabulary tree trained on the set's own features, 20 images a query), one global mapper",
+                "figure": f"vocabulary {s['vocabulary']:.0f} s + matching {s['match']:.0f} s, "
+                f"{retrieval['pairs_verified']} of {retrieval['pairs_tried']} pairs verified, "
+                f"{retrieval['registered']}/{n} registered, centres {100 * retrieval['vs_truth']:.3f}% of "
+                f"the extent from the true cameras (mapping {s['map']:.0f} s)",
+                "reference": ref_text,
+                "ratio": cost / ref_match,
+                "target": "none set (time of vocabulary + matching / the reference's matching)",
+                "pipeline": retrieval,
+                "bare": reference,
+            }
+        )
+    return out

@@ -460,17 +460,16 @@ def filter_fused_points(
     from scipy.spatial import cKDTree
 
     header, points, xyz = _read_points_ply(ply)
-    tree = cKDTree(centres)
-    near = np.ones(len(xyz), bool)
-    if np.isfinite(max_range):
-        near = tree.query(xyz, k=1)[0] <= max_range
+    clearance = camera_clearance > 0 and len(measured)
+    # one query serves both rules that need each point's nearest camera
+    nearest = cKDTree(centres).query(xyz, k=1)[0] if np.isfinite(max_range) or clearance else None
+    near = np.ones(len(xyz), bool) if not np.isfinite(max_range) else nearest <= max_range
     above = np.ones(len(xyz), bool) if below is None else below.height(xyz) >= 0
     left = near & above
     imprecise = np.zeros(len(xyz), bool)
-    if camera_clearance > 0 and len(measured):
+    if clearance:
         sigma, depth = point_uncertainty(xyz[left], list(measured), agree)
-        nearest = tree.query(xyz[left], k=1)[0]
-        imprecise[left] = (nearest < camera_clearance * sigma) & (nearest < depth / CLOSER)
+        imprecise[left] = (nearest[left] < camera_clearance * sigma) & (nearest[left] < depth / CLOSER)
     through = np.zeros(len(xyz), bool)
     if free_space is not None and len(maps):
         voted = left & ~imprecise  # each point's votes are its own: the rest need none

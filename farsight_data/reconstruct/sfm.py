@@ -1,7 +1,9 @@
 """The sfm stage: pycolmap feature extraction, matching and mapping on the CPU.
 
 Defaults measured on real footage (docs/architecture.md, "build-city") and here: a video ->
-sequential matching with linear overlap 10; an unordered image set -> exhaustive matching.
+sequential matching with linear overlap 10; an unordered image set -> exhaustive matching, or
+retrieval matching (a vocabulary tree trained on the set's own features, retrieval.py) above
+RETRIEVAL_MIN_IMAGES images.
 Mapper: global (GLOMAP) first, for both: on the 29 Lund photographs it registered 29/29 with every
 seed tried, while pycolmap 4.2.1's incremental mapper registered 2, 3, 21, 28 or 29 depending on
 the seed (its initial pair search fails on forward walking). When the global mapper registers
@@ -32,9 +34,17 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SfmConfig:
-    matcher: Literal["auto", "sequential", "exhaustive", "spatial"] = "auto"
+    matcher: Literal["auto", "sequential", "exhaustive", "retrieval", "spatial"] = "auto"
     """auto: sequential for a video and for an image folder that is a numbered sequence of more than
-    SEQUENCE_MIN_IMAGES images (see looks_like_sequence), exhaustive for other image folders"""
+    SEQUENCE_MIN_IMAGES images (see looks_like_sequence), exhaustive for other image folders of up
+    to RETRIEVAL_MIN_IMAGES images and retrieval above (each image matched with the
+    `retrieval_images` that a vocabulary tree trained on the footage's own features ranks first);
+    spatial: by GPS position (the images' EXIF)"""
+    retrieval_images: int = 20
+    """retrieval matching and loop detection: each image is matched with this many retrieved images"""
+    loop_detection: bool = False
+    """sequential matching: every LOOP_PERIOD-th frame is also matched with the `retrieval_images`
+    frames a vocabulary tree ranks first (a path that comes back over what it filmed)"""
     mapper: Literal["auto", "global", "incremental"] = "auto"
     """auto: global (GLOMAP), then incremental attempts if under 90% of the frames register"""
     max_image_size: int = 1024
@@ -76,6 +86,8 @@ class SfmConfig:
             raise FarsightError(f"focal length must be a positive number of pixels (got {self.focal_px})")
         if self.fov_deg is not None and not (np.isfinite(self.fov_deg) and 1.0 <= self.fov_deg <= 179.0):
             raise FarsightError(f"field of view must be between 1 and 179 degrees (got {self.fov_deg})")
+        if not (isinstance(self.retrieval_images, int) and 1 <= self.retrieval_images <= 10_000):
+            raise FarsightError(f"retrieval images must be 1 to 10000 (got {self.retrieval_images!r})")
         if not (isinstance(self.chunk_overlap, int) and 3 <= self.chunk_overlap <= 10_000):
             raise FarsightError(f"chunk overlap must be 3 to 10000 frames (got {self.chunk_overlap!r})")
         if self.chunk_frames is not None and not (
@@ -102,6 +114,11 @@ MAPPER_THREADS = 1
 to run (4e-12 in the poses of a 40-frame video); one thread gives the same bytes"""
 SEQUENCE_MIN_IMAGES = 40
 """below this, exhaustive matching of an image folder is cheap enough (780 pairs) to always use"""
+RETRIEVAL_MIN_IMAGES = 100
+"""auto matcher: an unordered image set of more than this many images is matched by retrieval
+(exhaustive matching grows with the square: 4950 pairs at 100 images, 44850 at 300)"""
+LOOP_PERIOD = 10
+"""loop detection: every this many frames one is queried in the vocabulary tree"""
 
 
 def looks_like_sequence(names: list[str]) -> bool:
@@ -130,7 +147,7 @@ def choose_matcher(config_matcher: str, footage: str, names: list[str]) -> str:
         return "sequential"
     if len(names) > SEQUENCE_MIN_IMAGES and looks_like_sequence(names):
         return "sequential"
-    return "exhaustive"
+    return "retrieval" if len(names) > RETRIEVAL_MIN_IMAGES else "exhaustive"
 
 
 @dataclass
@@ -375,11 +392,37 @@ def _features_and_matches(
     # the CPU matcher on several threads returns different matches from run to run: its
     # verification's RANSAC draws depend on which thread takes which pair
     verification.ransac.random_seed, matching.num_threads = config.seed, 1
+    vocabulary = None
+    if matcher == "retrieval" or (matcher == "sequential" and config.loop_detection):
+        from .retrieval import build_vocabulary
+
+        # never COLMAP's default tree: it would be downloaded
+        vocabulary = build_vocabulary(Path(db), Path(db).parent / "vocabulary.bin", config.seed)
+        seconds["vocabulary"] = vocabulary.seconds
+        t0 = time.perf_counter()
     if matcher == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = config.overlap
         pairing.quadratic_overlap = False
+        if vocabulary is not None:
+            pairing.loop_detection = True
+            pairing.loop_detection_period = LOOP_PERIOD
+            pairing.loop_detection_num_images = config.retrieval_images
+            pairing.vocab_tree_path = str(vocabulary.path)
+            pairing.num_threads = 1  # the retrievals' order, and so the database's, from run to run
         pycolmap.match_sequential(
+            db,
+            matching_options=matching,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
+    elif matcher == "retrieval":
+        pairing = pycolmap.VocabTreePairingOptions()
+        pairing.num_images = config.retrieval_images
+        pairing.vocab_tree_path = str(vocabulary.path)
+        pairing.num_threads = 1
+        pycolmap.match_vocabtree(
             db,
             matching_options=matching,
             pairing_options=pairing,
