@@ -263,3 +263,48 @@ def test_an_unordered_set_matched_by_retrieval_registers_like_the_sequence(foota
             assert max(gaps) > MATCHED and (db.parent / "vocabulary.bin").exists()
         else:
             assert max(gaps) == MATCHED and not (db.parent / "vocabulary.bin").exists()
+
+
+# --- matching spread over the executors (sfm_matching.py)
+
+
+def _rows(db) -> dict:
+    """Every pair's raw matches and two-view geometry in a database, as bytes by image names."""
+    import pycolmap
+
+    database = pycolmap.Database.open(str(db))
+    try:
+        names = {im.image_id: im.name for im in database.read_all_images()}
+        rows = {}
+        for pair_id, m in zip(*database.read_all_matches(), strict=True):
+            rows[("matches", *(names[i] for i in pycolmap.pair_id_to_image_pair(pair_id)))] = m.tobytes()
+        for pair_id, g in zip(*database.read_two_view_geometries(), strict=True):
+            parts = [str(g.config).encode(), g.inlier_matches.tobytes()]
+            parts += [b"-" if x is None else x.tobytes() for x in (g.F, g.E, g.H)]
+            rows[("geometry", *(names[i] for i in pycolmap.pair_id_to_image_pair(pair_id)))] = b"|".join(parts)
+    finally:
+        database.close()
+    return rows
+
+
+@pytest.mark.slow
+def test_matching_in_batches_on_two_workers_writes_the_rows_of_one_process(footage, tmp_path):
+    """Sequential and exhaustive pairs matched as batches in worker processes: the same matches and
+    geometries, byte for byte, as one process over every pair (the mapper reads nothing else)."""
+    from farsight_data.reconstruct.sfm import build_database
+
+    root, images, names, truth = footage
+    config = SfmConfig(overlap=MATCHED)
+    for matcher, frames in (("sequential", names), ("exhaustive", names[:21])):
+        serial, batched = tmp_path / f"{matcher}1.db", tmp_path / f"{matcher}2.db"
+        build_database(serial, images, frames, matcher, config)
+        seconds = build_database(batched, images, frames, matcher, config, None, Execution(workers=2))
+        assert "match" in seconds
+        one, two = _rows(serial), _rows(batched)
+        pairs = {k[1:] for k in one}
+        if matcher == "sequential":  # every neighbouring pair matches: all 339 have their rows
+            assert len(pairs) == len(frames) * MATCHED - MATCHED * (MATCHED + 1) // 2
+        else:  # of the 210, the frames far apart along the flight share no features (measured: 193)
+            assert len(pairs) > 150
+        assert one == two
+        assert not any(p.name.endswith(".match") for p in tmp_path.iterdir())  # the batches' copies go

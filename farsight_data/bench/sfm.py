@@ -222,6 +222,8 @@ def _route_name(route: str) -> str:
 
 
 MATCHING_LENGTHS = (100, 300)
+BATCHED_LENGTH = 300
+"""the circuit whose sequential matching is timed in batches on 1 and 2 workers"""
 EXHAUSTIVE_UP_TO = 100
 """exhaustive matching is measured up to this many frames (4950 pairs; 300 frames are 44850)"""
 
@@ -282,10 +284,48 @@ def case_matching(name: str, work: Path) -> dict:
     }
 
 
+@case("sfm-batched")
+def case_batched(name: str, work: Path) -> dict:
+    """The circuit's database (features, sequential matches) built with matching in batches on
+    WORKERS processes, name N:WORKERS (1: one process over every pair, as before batches): the
+    seconds of each step and a digest of every pair's match and geometry rows."""
+    import hashlib
+
+    import pycolmap
+
+    from ..executors import Execution
+    from ..reconstruct.sfm import build_database
+
+    n_text, workers_text = name.split(":")
+    n, workers = int(n_text), int(workers_text)
+    root, names = _film(work, n)
+    db = root / f"batched{workers}" / "database.db"
+    shutil.rmtree(db.parent, ignore_errors=True)
+    db.parent.mkdir(parents=True)
+    seconds = build_database(
+        db, root / "images", names, "sequential", _config(), None, Execution(workers=workers)
+    )
+    digest = hashlib.sha256()
+    database = pycolmap.Database.open(str(db))
+    try:
+        for pair_id, m in zip(*database.read_all_matches(), strict=True):
+            digest.update(f"{pair_id}".encode() + m.tobytes())
+        for pair_id, g in zip(*database.read_two_view_geometries(), strict=True):
+            digest.update(f"{pair_id}{g.config}".encode() + g.inlier_matches.tobytes())
+            for x in (g.F, g.E, g.H):
+                digest.update(b"-" if x is None else x.tobytes())
+        pairs = len(database.read_two_view_geometry_num_inliers()[0])
+    finally:
+        database.close()
+    shutil.rmtree(db.parent)
+    return {"frames": n, "workers": workers, "seconds": seconds, "pairs": pairs, "rows": digest.hexdigest()}
+
+
 @group("sfm-matching")
 def rows_matching(work: Path, lengths=MATCHING_LENGTHS) -> list[dict]:
     """Retrieval matching of an unordered set against exhaustive matching (up to EXHAUSTIVE_UP_TO
-    frames) and against the sequence's own sequential matching (the sfm group's database)."""
+    frames) and against the sequence's own sequential matching (the sfm group's database); then
+    sequential matching in batches on 2 workers against one process."""
     out = []
     for n in lengths:
         retrieval = run_one("sfm-matching", f"{n}:retrieval", work)
@@ -319,4 +359,24 @@ def rows_matching(work: Path, lengths=MATCHING_LENGTHS) -> list[dict]:
                 "bare": reference,
             }
         )
+    one, two = (run_one("sfm-batched", f"{BATCHED_LENGTH}:{w}", work, w) for w in (1, 2))
+    # the matcher "on one thread" keeps about 1.6 cores busy unpinned (matching and verification
+    # overlap): one process with both cores is what batches replace on this machine
+    free = run_one("sfm-batched", f"{BATCHED_LENGTH}:1", work)
+    same = "byte-equal" if one["rows"] == two["rows"] == free["rows"] else "DIFFERENT"
+    out.append(
+        {
+            "what": f"SfM sequential matching of the {BATCHED_LENGTH}-frame circuit (320x240, overlap 10) in "
+            "batches on 2 worker processes pinned to 2 cores, against one process on 1",
+            "figure": f"matching {one['seconds']['match']:.0f} s -> {two['seconds']['match']:.0f} s "
+            f"({two['pairs']} pairs; their match and geometry rows {same}); one process with both "
+            f"cores (as without batches) {free['seconds']['match']:.0f} s, "
+            f"{free['seconds']['match'] / two['seconds']['match']:.2f}x the batches' time",
+            "reference": f"features {one['seconds']['extract']:.0f} s (multi-threaded, not batched)",
+            "ratio": one["seconds"]["match"] / two["seconds"]["match"],
+            "target": "close to 2 (the speed-up at 2 workers)",
+            "pipeline": two,
+            "bare": one,
+        }
+    )
     return out

@@ -194,7 +194,7 @@ def run_sfm(
     seconds: dict[str, float] = {}
 
     def prepare_database(db: Path) -> dict[str, float]:
-        return build_database(db, image_dir, image_names, matcher, config, image_size)
+        return build_database(db, image_dir, image_names, matcher, config, image_size, execution)
 
     if config.chunk_frames is not None and len(image_names) > config.chunk_frames:
         if matcher != "sequential":
@@ -238,9 +238,12 @@ def build_database(
     matcher: str,
     config: SfmConfig,
     image_size: tuple[int, int] | None = None,
+    execution=None,
 ) -> dict[str, float]:
     """The SfM database of `image_names` (in the order `matcher` pairs them): images, SIFT features
-    and verified matches; returns the seconds of each step."""
+    and verified matches (sequential and exhaustive pairs in batches on `execution`'s executor
+    where it has several workers: sfm_matching.py, the same rows); returns the seconds of each
+    step."""
     import pycolmap
 
     extraction, reader = _options(pycolmap, config)
@@ -248,7 +251,9 @@ def build_database(
         reader.camera_model = "SIMPLE_PINHOLE"
         reader.camera_params = f"{config.focal(image_size[0])},{image_size[0] / 2},{image_size[1] / 2}"
     seconds: dict[str, float] = {}
-    _features_and_matches(pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds)
+    _features_and_matches(
+        pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds, None, execution
+    )
     return seconds
 
 
@@ -356,11 +361,22 @@ def _run_chunked(
 
 
 def _features_and_matches(
-    pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds, lens=None
+    pycolmap,
+    db,
+    image_dir,
+    image_names,
+    matcher,
+    reader,
+    extraction,
+    config,
+    seconds,
+    lens=None,
+    execution=None,
 ):
     """Images, SIFT features and verified matches into the database `db`: one camera for all
     frames (the reader's), or with `lens` one per image, `lens(name)` its PINHOLE intrinsics,
-    written before extraction."""
+    written before extraction. Sequential (without loop detection) and exhaustive pairs are matched
+    in batches on `execution` when it has several workers (sfm_matching.match_in_batches)."""
     t0 = time.perf_counter()
     mode = pycolmap.CameraMode.SINGLE if lens is None else pycolmap.CameraMode.PER_IMAGE
     # image ids in name order before the (multi-threaded) extraction, which would otherwise number
@@ -392,6 +408,12 @@ def _features_and_matches(
     # the CPU matcher on several threads returns different matches from run to run: its
     # verification's RANSAC draws depend on which thread takes which pair
     verification.ransac.random_seed, matching.num_threads = config.seed, 1
+    batched = _batched_pairs(matcher, image_names, config, execution)
+    if batched is not None:
+        from .sfm_matching import match_in_batches
+
+        seconds.update(match_in_batches(Path(db), batched, config.seed, execution, _workers(execution)))
+        return
     vocabulary = None
     if matcher == "retrieval" or (matcher == "sequential" and config.loop_detection):
         from .retrieval import build_vocabulary
@@ -438,6 +460,29 @@ def _features_and_matches(
             db, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
         )
     seconds["match"] = time.perf_counter() - t0
+
+
+def _workers(execution) -> int:
+    from ..executors import cores_available
+
+    return execution.workers or cores_available()
+
+
+def _batched_pairs(matcher: str, image_names: list[str], config: SfmConfig, execution):
+    """The pairs to match in batches on the executors (names), or None: match in this process (one
+    worker, few pairs, or a matcher whose pairs COLMAP chooses: retrieval, spatial, loops)."""
+    from .sfm_matching import MIN_PAIRS_PER_BATCH, exhaustive_pairs, sequential_pairs
+
+    if execution is None or (execution.backend == "local" and _workers(execution) < 2):
+        return None
+    if matcher == "sequential" and not config.loop_detection:
+        # COLMAP's sequential matcher orders the images by name (a plain string sort)
+        pairs = sequential_pairs(sorted(image_names), config.overlap)
+    elif matcher == "exhaustive":
+        pairs = exhaustive_pairs(list(image_names))
+    else:
+        return None
+    return pairs if len(pairs) >= 2 * MIN_PAIRS_PER_BATCH else None
 
 
 def run_sfm_fixed_poses(

@@ -1,0 +1,144 @@
+"""Feature matching spread over the executors: the pairs of a sequential or exhaustive matcher cut
+into batches, each batch matched on one thread as independent work (this process, worker processes
+or Ray tasks), the results written back into the one database.
+
+Why the result is the same as one process over every pair: pycolmap 4.2.1 matches and verifies
+each pair on its own, from the same seed, whatever came before it on that thread. Measured on the
+sfm bench's 300-frame circuit (2945 pairs): imported pair lists in two halves, one of them
+reversed, each in its own copy of the database, gave matches, inliers and F / E / H byte-equal to
+one `match_sequential` run on one thread; on the 29 Lund photographs also in two threads. (Two
+threads in one `match_sequential` are not safe: one run of three gave other bytes.) So a batch is
+matched with one thread in a copy of the database (`match_image_pairs` over its list of pairs), and
+its rows (matches and two-view geometries) are copied into the database in pair order; the batches
+and their split do not change a byte of what the mapper reads.
+
+A batch's copy of the database costs a file copy (67 MB at 300 frames of 320x240) against
+seconds of matching; the copies live in a folder beside the database and go when merged.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+BATCHES_PER_WORKER = 3
+"""batches per worker: the last batch to finish waits for less"""
+MIN_PAIRS_PER_BATCH = 100
+"""fewer pairs than this a batch are matched in this process (a process start costs more)"""
+
+
+def sequential_pairs(names: list[str], overlap: int) -> list[tuple[str, str]]:
+    """COLMAP's sequential pairs (linear overlap): each image with the next `overlap` in `names`'
+    order."""
+    return [(a, b) for i, a in enumerate(names) for b in names[i + 1 : i + 1 + overlap]]
+
+
+def exhaustive_pairs(names: list[str]) -> list[tuple[str, str]]:
+    return [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+
+
+@dataclass(frozen=True)
+class MatchBatch:
+    index: int
+    database: Path
+    """the database with every image's features (read only by the batch)"""
+    out_dir: Path
+    pairs: tuple[tuple[str, str], ...]
+    seed: int
+
+
+def match_batch(batch: MatchBatch) -> Path:
+    """Match and verify `batch.pairs` on one thread in a copy of the database; returns the copy."""
+    import pycolmap
+
+    batch.out_dir.mkdir(parents=True, exist_ok=True)
+    copy = batch.out_dir / f"batch_{batch.index:04d}.db"
+    partial = copy.with_name(copy.name + ".partial")
+    shutil.copyfile(batch.database, partial)
+    pair_list = batch.out_dir / f"batch_{batch.index:04d}.txt"
+    pair_list.write_text("".join(f"{a} {b}\n" for a, b in batch.pairs))
+    matching, verification, pairing = (
+        pycolmap.FeatureMatchingOptions(),
+        pycolmap.TwoViewGeometryOptions(),
+        pycolmap.ImportedPairingOptions(),
+    )
+    matching.num_threads = 1
+    verification.ransac.random_seed = batch.seed
+    pairing.match_list_path = str(pair_list)
+    pycolmap.match_image_pairs(
+        partial,
+        matching_options=matching,
+        pairing_options=pairing,
+        verification_options=verification,
+        device=pycolmap.Device.cpu,
+    )
+    os.replace(partial, copy)
+    return copy
+
+
+def match_in_batches(
+    database: Path, pairs: list[tuple[str, str]], seed: int, execution, workers: int
+) -> dict[str, float]:
+    """Match `pairs` (image names) into `database` as batches on `execution`'s executor (at most
+    `workers` at once); returns {"match": seconds}."""
+    import pycolmap
+    from tqdm import tqdm
+
+    from ..executors import map_jobs
+
+    t0 = time.perf_counter()
+    database = Path(database)
+    count = max(1, min(workers * BATCHES_PER_WORKER, len(pairs) // MIN_PAIRS_PER_BATCH))
+    bounds = [round(k * len(pairs) / count) for k in range(count + 1)]
+    work = database.parent / f".{database.name}.match"
+    shutil.rmtree(work, ignore_errors=True)
+    batches = [
+        MatchBatch(k, database, work, tuple(pairs[bounds[k] : bounds[k + 1]]), seed) for k in range(count)
+    ]
+    bar = tqdm(
+        total=count,
+        unit="batch",
+        desc="sfm matching",
+        disable=None if execution.progress is None else not execution.progress,
+    )
+    copies = []
+    try:
+        for copy in map_jobs(
+            match_batch, batches, execution.backend, workers, execution.ray_address, "sfm matching"
+        ):
+            copies.append(copy)
+            bar.update(1)
+        bar.close()
+        _merge_rows(pycolmap, database, sorted(copies))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    log.info("sfm matching: %d pairs in %d batches", len(pairs), count)
+    return {"match": time.perf_counter() - t0}
+
+
+def _merge_rows(pycolmap, database: Path, copies: list[Path]) -> None:
+    """Every batch's matches and two-view geometries into `database`, in pair order (the image ids
+    are the database's own: the copies were made after the images were imported)."""
+    matches, geometries = {}, {}
+    for copy in copies:
+        db = pycolmap.Database.open(str(copy))
+        try:
+            matches.update(zip(*db.read_all_matches(), strict=True))
+            geometries.update(zip(*db.read_two_view_geometries(), strict=True))
+        finally:
+            db.close()
+    db = pycolmap.Database.open(str(database))
+    try:
+        with pycolmap.DatabaseTransaction(db):
+            for pair_id in sorted(matches):
+                db.write_matches(*pycolmap.pair_id_to_image_pair(pair_id), matches[pair_id])
+            for pair_id in sorted(geometries):
+                db.write_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), geometries[pair_id])
+    finally:
+        db.close()
