@@ -12,8 +12,9 @@ matched with one thread in a copy of the database (`match_image_pairs` over its 
 its rows (matches and two-view geometries) are copied into the database in pair order; the batches
 and their split do not change a byte of what the mapper reads.
 
-A batch's copy of the database costs a file copy (67 MB at 300 frames of 320x240) against
-seconds of matching; the copies live in a folder beside the database and go when merged.
+A batch's database holds the whole database but the features of other images (SQLite's own schema
+and rows copied: image ids, cameras, rigs and frames are the database's), so it grows with the
+batch, not with the footage; the batches live in a folder beside the database and go when merged.
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ log = logging.getLogger(__name__)
 
 BATCHES_PER_WORKER = 3
 """batches per worker: the last batch to finish waits for less"""
+FEATURE_TABLES = ("keypoints", "descriptors")
+"""the database's tables of per-image features (COLMAP's schema): a batch copies only its images'"""
 MIN_PAIRS_PER_BATCH = 100
 """fewer pairs than this a batch are matched in this process (a process start costs more)"""
 
@@ -60,7 +63,8 @@ def match_batch(batch: MatchBatch) -> Path:
     batch.out_dir.mkdir(parents=True, exist_ok=True)
     copy = batch.out_dir / f"batch_{batch.index:04d}.db"
     partial = copy.with_name(copy.name + ".partial")
-    shutil.copyfile(batch.database, partial)
+    partial.unlink(missing_ok=True)
+    _batch_database(batch.database, partial, {name for pair in batch.pairs for name in pair})
     pair_list = batch.out_dir / f"batch_{batch.index:04d}.txt"
     pair_list.write_text("".join(f"{a} {b}\n" for a, b in batch.pairs))
     matching, verification, pairing = (
@@ -80,6 +84,50 @@ def match_batch(batch: MatchBatch) -> Path:
     )
     os.replace(partial, copy)
     return copy
+
+
+def _batch_database(database: Path, out: Path, names: set[str]) -> None:
+    """A database at `out` with everything of `database` but the keypoints and descriptors of the
+    images outside `names` (a batch needs only its own images' features: a copy of the whole
+    database grows with the footage). SQLite's own schema text and rows are copied, so image ids,
+    cameras, rigs and frames are the database's."""
+    import sqlite3
+
+    src = sqlite3.connect(f"file:{database}?mode=ro", uri=True)
+    try:
+        schema = [
+            sql
+            for (sql,) in src.execute(
+                "SELECT sql FROM sqlite_master WHERE sql IS NOT NULL AND name NOT LIKE 'sqlite_%' "
+                "ORDER BY rowid"
+            )
+        ]
+        tables = [
+            t
+            for (t,) in src.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'"
+            )
+        ]
+        version = src.execute("PRAGMA user_version").fetchone()[0]
+        keep = [(i,) for i, n in src.execute("SELECT image_id, name FROM images") if n in names]
+    finally:
+        src.close()
+    dst = sqlite3.connect(out)
+    try:
+        for sql in schema:
+            dst.execute(sql)
+        dst.execute(f"PRAGMA user_version = {int(version)}")
+        dst.execute("ATTACH DATABASE ? AS source", (str(database),))
+        dst.execute("CREATE TEMP TABLE batch_images (image_id INTEGER PRIMARY KEY)")
+        dst.executemany("INSERT INTO batch_images VALUES (?)", keep)
+        for table in tables:
+            where = (
+                " WHERE image_id IN (SELECT image_id FROM batch_images)" if table in FEATURE_TABLES else ""
+            )
+            dst.execute(f'INSERT INTO main."{table}" SELECT * FROM source."{table}"{where}')
+        dst.commit()
+    finally:
+        dst.close()
 
 
 def match_in_batches(
