@@ -276,12 +276,16 @@ def _rows(db) -> dict:
     try:
         names = {im.image_id: im.name for im in database.read_all_images()}
         rows = {}
+
+        def pair(pair_id) -> tuple[str, str]:
+            return tuple(names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
+
         for pair_id, m in zip(*database.read_all_matches(), strict=True):
-            rows[("matches", *(names[i] for i in pycolmap.pair_id_to_image_pair(pair_id)))] = m.tobytes()
+            rows[("matches", *pair(pair_id))] = m.tobytes()
         for pair_id, g in zip(*database.read_two_view_geometries(), strict=True):
             parts = [str(g.config).encode(), g.inlier_matches.tobytes()]
             parts += [b"-" if x is None else x.tobytes() for x in (g.F, g.E, g.H)]
-            rows[("geometry", *(names[i] for i in pycolmap.pair_id_to_image_pair(pair_id)))] = b"|".join(parts)
+            rows[("geometry", *pair(pair_id))] = b"|".join(parts)
     finally:
         database.close()
     return rows

@@ -492,11 +492,13 @@ def run_sfm_fixed_poses(
     footage: str,
     config: SfmConfig,
     cameras: dict[str, PosedCamera],
+    execution=None,
 ) -> SfmResult:
-    """Features and matches as in run_sfm, then points triangulated with every camera held at its
-    known pose and pinhole intrinsics (an Earth Studio export; by image name): the model is in the
-    poses' own frame, metric, with no mapping and no scale to fix. Frames of one lens share one
-    database camera; where the lens changes (a tour that zooms) every image has its own."""
+    """Features and matches as in run_sfm (matching in batches on `execution`'s workers), then
+    points triangulated with every camera held at its known pose and pinhole intrinsics (an Earth
+    Studio export; by image name): the model is in the poses' own frame, metric, with no mapping
+    and no scale to fix. Frames of one lens share one database camera; where the lens changes (a
+    tour that zooms) every image has its own."""
     import pycolmap
 
     missing = sorted(set(image_names) - set(cameras))
@@ -515,7 +517,17 @@ def run_sfm_fixed_poses(
         reader.camera_params = ",".join(repr(float(v)) for v in (i.fx, i.fy, i.cx, i.cy))
         lens = None if len(lenses) == 1 else (lambda name: cameras[name].intrinsics)
         _features_and_matches(
-            pycolmap, db, image_dir, image_names, matcher, reader, extraction, config, seconds, lens
+            pycolmap,
+            db,
+            image_dir,
+            image_names,
+            matcher,
+            reader,
+            extraction,
+            config,
+            seconds,
+            lens,
+            execution,
         )
         t0 = time.perf_counter()
         rec = reconstruction_at_poses(db, cameras)

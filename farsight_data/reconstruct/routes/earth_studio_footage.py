@@ -70,8 +70,8 @@ class EarthStudioFootageRoute(FootageRoute):
         execution: Execution,
         image_hashes: dict[str, str],
     ) -> None:
-        """Points triangulated at the export's poses (one process: no chunks, so the frames'
-        hashes are not needed here)."""
+        """Points triangulated at the export's poses (no chunks, so the frames' hashes are not
+        needed here; the matching runs in batches on `execution`'s workers)."""
         from ..sfm import run_sfm_fixed_poses
 
         times = [f.time_s for f in frame_set.frames] if frame_set.footage == "video" else None
@@ -79,7 +79,13 @@ class EarthStudioFootageRoute(FootageRoute):
         cameras = self.export.cameras(self.origin)
         by_name = {n: cameras[i] for n, i in zip(frame_set.names, index, strict=True)}
         result = run_sfm_fixed_poses(
-            frame_set.image_dir, frame_set.names, sfm_dir, frame_set.footage, self.config.sfm, by_name
+            frame_set.image_dir,
+            frame_set.names,
+            sfm_dir,
+            frame_set.footage,
+            self.config.sfm,
+            by_name,
+            execution,
         )
         fys = sorted({c.intrinsics.fy for c in by_name.values()})
         lens = f"fy {fys[0]:.1f} px" if len(fys) == 1 else f"a zoom: fy {fys[0]:.1f}-{fys[-1]:.1f} px"
