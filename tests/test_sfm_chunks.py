@@ -211,6 +211,24 @@ def test_the_vocabulary_size_and_its_training_sample():
     assert len(training_sample(images, limit=10**6)) == 5000  # all of them when they fit
 
 
+def test_a_set_with_too_few_features_for_a_vocabulary_is_one_clear_error(tmp_path):
+    import pycolmap
+    from PIL import Image
+
+    from farsight_data.reconstruct.retrieval import build_vocabulary
+
+    rng = np.random.default_rng(0)
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(3):
+        Image.fromarray(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)).save(images / f"{k}.png")
+    db = tmp_path / "database.db"
+    pycolmap.extract_features(db, images, device=pycolmap.Device.cpu)
+    with pytest.raises(FarsightError, match="too few to train a vocabulary.*--matcher exhaustive"):
+        build_vocabulary(db, tmp_path / "vocabulary.bin", 0)
+    assert not list(tmp_path.glob("vocabulary.bin*"))  # nothing that looks like a tree
+
+
 @pytest.mark.slow
 def test_an_unordered_set_matched_by_retrieval_registers_like_the_sequence(footage, tmp_path):
     """The fly-over's frames under names that say nothing of their order: retrieval matching (its

@@ -405,8 +405,8 @@ def _features_and_matches(
     seconds["extract"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     verification, matching = pycolmap.TwoViewGeometryOptions(), pycolmap.FeatureMatchingOptions()
-    # the CPU matcher on several threads returns different matches from run to run: its
-    # verification's RANSAC draws depend on which thread takes which pair
+    # one thread: the CPU matcher on several gave other bytes in one run of three (a 300-frame
+    # circuit); each pair on its own is matched alike in any order (sfm_matching.py)
     verification.ransac.random_seed, matching.num_threads = config.seed, 1
     batched = _batched_pairs(matcher, image_names, config, execution)
     if batched is not None:
