@@ -29,8 +29,12 @@ from ..errors import FarsightError
 
 log = logging.getLogger(__name__)
 
-MAX_TRAINING_DESCRIPTORS = 250_000
-"""the tree is trained on at most this many descriptors, sampled evenly over the images"""
+MAX_TRAINING_DESCRIPTORS = 100_000
+"""the tree is trained on at most this many descriptors, sampled evenly over the images (1024
+words). On the bench's 300-frame circuit 250k (2048 words) / 100k / 50k (512) built in 59 / 13 /
+3.5 s and gave the same matching: 2972 / 2984 / 3015 pairs verified, 300/300 registered, centres
+0.116% / 0.120% / 0.110% of the extent from the truth; on the Lund photographs 256 words lost a
+quarter of the strongest pairs (below), so not fewer than 1024"""
 DESCRIPTORS_PER_WORD = 64
 """training descriptors per visual word (faiss wants at least 39 per centroid)"""
 MIN_WORDS, MAX_WORDS = 256, 8192
@@ -90,7 +94,7 @@ def build_vocabulary(database: Path, out_path: Path, seed: int) -> Vocabulary:
         per_image = [db.read_descriptors(image.image_id).data for image in db.read_all_images()]
     finally:
         db.close()
-    sample = training_sample(per_image)
+    sample = training_sample(per_image, MAX_TRAINING_DESCRIPTORS)
     words = word_count(len(sample))
     if len(sample) < MIN_WORDS * 39:
         raise FarsightError(
