@@ -171,22 +171,22 @@ def match_in_batches(
 
 
 def _merge_rows(pycolmap, database: Path, copies: list[Path]) -> None:
-    """Every batch's matches and two-view geometries into `database`, in pair order (the image ids
-    are the database's own: the copies were made after the images were imported)."""
-    matches, geometries = {}, {}
-    for copy in copies:
-        db = pycolmap.Database.open(str(copy))
-        try:
-            matches.update(zip(*db.read_all_matches(), strict=True))
-            geometries.update(zip(*db.read_two_view_geometries(), strict=True))
-        finally:
-            db.close()
+    """Every batch's matches and two-view geometries into `database`, one batch's rows in memory at
+    a time (both tables are keyed by pair id, so the order of writing does not show; the image ids
+    are the database's own, copied with its images)."""
     db = pycolmap.Database.open(str(database))
     try:
-        with pycolmap.DatabaseTransaction(db):
-            for pair_id in sorted(matches):
-                db.write_matches(*pycolmap.pair_id_to_image_pair(pair_id), matches[pair_id])
-            for pair_id in sorted(geometries):
-                db.write_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), geometries[pair_id])
+        for copy in copies:
+            batch = pycolmap.Database.open(str(copy))
+            try:
+                matches = dict(zip(*batch.read_all_matches(), strict=True))
+                geometries = dict(zip(*batch.read_two_view_geometries(), strict=True))
+            finally:
+                batch.close()
+            with pycolmap.DatabaseTransaction(db):
+                for pair_id in sorted(matches):
+                    db.write_matches(*pycolmap.pair_id_to_image_pair(pair_id), matches[pair_id])
+                for pair_id in sorted(geometries):
+                    db.write_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), geometries[pair_id])
     finally:
         db.close()
