@@ -537,3 +537,96 @@ def test_the_depth_range_reaches_sparse_points_other_views_found_in_the_frustum(
     assert far_all == far
     assert near_all == pytest.approx(10.0)  # the points at 20 m ahead; not those beside or behind
     assert _depth_range(view, np.concatenate([own, others[10:]]), seen) == (near, far)
+
+
+def test_a_view_close_above_the_road_takes_its_nearest_frames_for_its_near_field():
+    """A car-height camera driving ahead: the ranking by shared points at a good angle prefers
+    frames 5-10 behind (the facades 20-400 m ahead want the baseline), which see the road a few
+    metres ahead of the view at a third of its size. The view's near field (its frustum's nearest
+    sparse points) then takes the two nearest frames behind it (sweep._near_field_sources), which
+    frame all of it at nearly its own scale; the view is named a near-field one (its ground family
+    is swept whatever its reach). Sideways motion (an orbit), whose ranked sources see the near
+    field at its own scale, keeps the ranking and names no view."""
+    from farsight_data.reconstruct.sweep import SweepConfig, source_plan
+
+    rng = np.random.default_rng(3)
+    facades = rng.uniform([-40, 20, 0], [40, 400, 30], (6000, 3))
+    road = np.column_stack([rng.uniform(-3, 3, 600), rng.uniform(3, 60, 600), np.zeros(600)])
+    points = np.vstack([facades, road])
+    views = _views([look_pose(np.array([0.0, 2.0 * k, 2.0]), np.radians(90)) for k in range(16)])
+    reach = np.r_[rng.uniform(20, 200, len(facades)), np.full(len(road), 12.0)]
+    seen = _in_view(views, points, reach=reach)
+    picked, near = source_plan(views, points, seen, SweepConfig())
+    for k in range(3, 16):
+        name = f"v{k:02d}"
+        assert name in near, (name, picked[name])
+        assert picked[name][:2] == [f"v{k - 1:02d}", f"v{k - 2:02d}"], (name, picked[name])
+        assert len(picked[name]) == 4
+        # the rest from the ranking, one of them ahead where the view has frames enough ahead
+        # (the last ones see too little parallax in the next two or three)
+        if k <= 12:
+            assert any(int(n[1:]) > k for n in picked[name][2:]), (name, picked[name])
+
+    # an orbit around a block: its ranked sources see the near field at its own scale
+    block = rng.uniform([-60, -60, 0], [60, 60, 40], (4000, 3))
+    orbit = []
+    for k in range(12):
+        a = np.radians(4.0 * k)
+        centre = np.array([250 * np.cos(a), 250 * np.sin(a), 120.0])
+        to = -centre
+        orbit.append(look_pose(centre, np.arctan2(to[1], to[0]), np.arctan2(to[2], np.linalg.norm(to[:2]))))
+    views = _views(orbit)
+    picked, near = source_plan(views, block, _in_view(views, block), SweepConfig())
+    assert near == set() and all(len(v) >= 2 for v in picked.values()), picked
+
+
+def test_a_near_field_view_sweeps_its_ground_family_whatever_its_reach(tiny_city, monkeypatch):
+    """The car's view of tests' street motion: sparse points on the road bring the fronto planes'
+    near bound to it, so the ground family, which reaches no nearer, is skipped (FAMILY_REACH);
+    a view named a near-field one (source_plan) sweeps it anyway, with the wide windows of a
+    ground-sweeping view: one ground plane fits the road over a whole window at its grazing
+    angle, no fronto plane does (the road's coverage and share within 5% measured 0.917 / 0.835
+    without, 1.000 / 1.000 with)."""
+    from farsight_data.reconstruct import sweep
+    from farsight_data.reconstruct.dense import _depth_range
+    from farsight_data.reconstruct.sweep import SweepConfig, choose_sources, sweep_depth
+
+    rgb, depth = _film(tiny_city, MOTIONS["street"])
+    views = _views(MOTIONS["street"])
+    names = sorted(views)
+    P, visible = _sparse(views, depth)
+    config = SweepConfig()
+    ref = names[3]
+    sources = [(views[n], rgb[names.index(n)]) for n in choose_sources(views, P, visible, config)[ref]]
+    swept = []
+    scorer = sweep._Scorer
+
+    def spy(ref_grid, plane_view, best_of, config):
+        swept.append(plane_view)
+        return scorer(ref_grid, plane_view, best_of, config)
+
+    monkeypatch.setattr(sweep, "_Scorer", spy)
+    truth = _truth_on_grid(depth[3])
+    road = np.zeros_like(truth, bool)
+    road[int(0.6 * truth.shape[0]) :] = True
+    road &= truth > 0
+    figures = {}
+    for near_field in (False, True):
+        swept.clear()
+        d, _ = sweep_depth(
+            views[ref],
+            rgb[3],
+            sources,
+            _depth_range(views[ref], P, visible[ref]),
+            config,
+            P[visible[ref]],
+            np.array([0.0, 0.0, 1.0]),
+            near_field=near_field,
+        )
+        assert swept and all(p == near_field for p in swept), (near_field, swept)
+        both = road & (d > 0)
+        rel = np.abs(d[both] - truth[both]) / truth[both]
+        figures[near_field] = (both.sum() / road.sum(), float(np.mean(rel < 0.05)))
+    print("road (lower 40%): coverage, within 5% without / with the ground family:", figures)
+    assert figures[True][0] >= 0.98 and figures[True][1] >= 0.98
+    assert figures[True][1] > figures[False][1] + 0.1

@@ -46,9 +46,9 @@ from .free_space import FreeSpaceConfig, carve_mesh, consistent_maps, seen_throu
 from .stereo import StereoConfig, choose_neighbours, depth_normals, view_depth
 from .sweep import (
     SweepConfig,
-    choose_sources,
     ground_heights,
     shared_ground_heights,
+    source_plan,
     sweep_depth,
     working_scale,
 )
@@ -160,6 +160,9 @@ class ViewJob:
     """the reconstruction's up in the model frame (sweep's ground and side planes)"""
     ground: tuple[float, float] | None = None
     """the heights under the view its ground planes span (sweep.shared_ground_heights)"""
+    near_field: bool = False
+    """the view's near field took sources of its own (sweep.source_plan): its ground family is
+    swept whatever its reach"""
 
 
 def load_workspace(workspace: Path):
@@ -207,12 +210,12 @@ def plan_views(
     config.method: "sweep" or "sgbm"; up: the reconstruction's up (model frame), if known."""
     views, points, visible = load_workspace(workspace)
     method = "sgbm" if config.method == "sgbm" else "sweep"
+    settings = config.stereo if method == "sgbm" else config.sweep
+    near_field: set[str] = set()
     if method == "sgbm":
-        settings = config.stereo
         partners = choose_neighbours(views, points, visible, settings)
     else:
-        settings = config.sweep
-        partners = choose_sources(views, points, visible, settings)
+        partners, near_field = source_plan(views, points, visible, settings)
     up_t = None if up is None else tuple(float(x) for x in np.asarray(up) / np.linalg.norm(up))
     heights = {}
     if method == "sweep" and "ground" in settings.families and up_t is not None:
@@ -234,6 +237,8 @@ def plan_views(
         if method == "sweep" and set(settings.families) != {"fronto"}:
             identity["up"] = up_t
             identity["ground"] = None if ground is None else [round(x, 9) for x in ground]
+            if name in near_field:
+                identity["near_field"] = True
         jobs.append(
             ViewJob(
                 str(workspace),
@@ -245,6 +250,7 @@ def plan_views(
                 points[visible[name]] if method == "sweep" else None,
                 up_t,
                 ground,
+                name in near_field,
             )
         )
     return jobs, alone
@@ -264,7 +270,15 @@ def compute_view(job: ViewJob) -> tuple[str, np.ndarray, np.ndarray]:
     neighbours = [(v, _read_rgb(images / v.name)) for v in job.neighbours]
     if isinstance(job.config, SweepConfig):
         depth, _ = sweep_depth(
-            job.view, ref_image, neighbours, job.depth_range, job.config, job.points, job.up, job.ground
+            job.view,
+            ref_image,
+            neighbours,
+            job.depth_range,
+            job.config,
+            job.points,
+            job.up,
+            job.ground,
+            job.near_field,
         )
     else:
         depth = view_depth(job.view, ref_image, neighbours, job.depth_range, job.config)

@@ -5,7 +5,7 @@ rectification to rows (stereo.py's SGBM route) degenerates. A plane sweep needs 
 for a plane of the reference camera, every source image maps into the reference view by one
 homography, whatever the relative motion.
 
-For a reference view and its source views (`choose_sources`):
+For a reference view and its source views (`source_plan`):
 
 1. coarse sweep at `coarse_scale` of the working size, one per plane family (`families`): planes
    n.X = 1 / sigma of the reference camera, fronto-parallel by default (sigma = inverse depth),
@@ -151,14 +151,28 @@ def choose_sources(
     visible: dict[str, np.ndarray],
     config: SweepConfig,
 ) -> dict[str, list[str]]:
+    """For every view, up to `config.sources` source views (source_plan without its near-field
+    views)."""
+    return source_plan(views, points, visible, config)[0]
+
+
+def source_plan(
+    views: dict[str, PosedCamera],
+    points: np.ndarray,
+    visible: dict[str, np.ndarray],
+    config: SweepConfig,
+) -> tuple[dict[str, list[str]], set[str]]:
     """For every view, up to `config.sources` source views, any direction of motion: the views
     sharing the most sparse points at a useful triangulation angle (median over the shared points
     in [min, max]_triangulation_deg, the score highest at good_triangulation_deg), at a similar distance
     from them (max_scale_change; max_scale_change_alone for a view with none within that) and
-    facing roughly the same way. A view with none gets an empty list.
+    facing roughly the same way. A view with none gets an empty list. A view whose near field
+    those sources all see at another scale (a camera close above the road, moving ahead) takes
+    its nearest neighbours for it (_near_field_sources); the second value names those views.
 
     points: (P, 3) sparse points (model frame); visible: view name -> indices of the points it sees."""
     out: dict[str, list[str]] = {}
+    near_views: set[str] = set()
     names = sorted(views)
     sets = {n: np.asarray(visible.get(n, np.zeros(0, np.int64)), np.int64) for n in names}
     cos_view = np.cos(np.radians(config.max_view_angle_deg))
@@ -197,7 +211,110 @@ def choose_sources(
         ranked = ranked or farther
         ranked.sort(key=lambda t: (-t[0], t[1]))
         out[name] = _with_views_behind(ranked, config)
-    return out
+        if not out[name]:
+            continue
+        near = _near_field_sources(
+            view, _nearest_points(view, points), points[seen], views, out[name], config
+        )
+        if near:
+            near_views.add(name)
+            ahead = [o for _, o, b in ranked if not b and o not in near][:1]
+            rest = ahead + [o for _, o, _ in ranked if o not in near and o not in ahead]
+            out[name] = near + rest[: config.sources - len(near)]
+    return out, near_views
+
+
+NEAR_FIELD_POINTS = 10
+"""a view's near field: the nearest this many sparse points in its frustum"""
+NEAR_FIELD_DEPTH = 0.5
+"""a near field takes sources of its own only where its median depth is below this share of the
+median depth of what the view sees: measured 0.04-0.44 on the street drive (the road 4-10 m
+ahead of a car, the facades 20-200 m away) and 0.10-0.49 on the forward drone flight (the
+ground under the lower edge); an approach towards a block (tests/test_sweep.py) sees its
+nearest points at 0.73-0.94 of the rest, where the ranking's sources see them at their scale"""
+
+
+def _nearest_points(view: PosedCamera, points: np.ndarray) -> np.ndarray:
+    """The view's near field: the nearest NEAR_FIELD_POINTS sparse points inside its frustum (none
+    with fewer), whichever views found them (SIFT finds little on the road under a car in the view
+    itself, more in the frames before it; a share of them would lie on the facades beyond)."""
+    p = (points - view.centre) @ view.R.T
+    ahead = p[:, 2] > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = p[ahead] @ view.K.T
+        u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+    framed = (u >= 0) & (u < view.width) & (v >= 0) & (v < view.height)
+    inside = points[ahead][framed]
+    if len(inside) < NEAR_FIELD_POINTS:
+        return inside[:0]
+    z = p[ahead][framed, 2]
+    return inside[np.argsort(z, kind="stable")[:NEAR_FIELD_POINTS]]
+
+
+def _near_field_sources(
+    view: PosedCamera,
+    near: np.ndarray,
+    seen_points: np.ndarray,
+    views: dict[str, PosedCamera],
+    chosen: list[str],
+    config,
+) -> list[str]:
+    """The `best_of` views nearest in scale to `view` over its near field (`near`), where that
+    lies nearer than NEAR_FIELD_DEPTH of the median depth of the points the view sees
+    (`seen_points`) and fewer than `best_of` of its `chosen` sources see it within
+    max_scale_change; else [] (the ranking serves it). Under a car-height camera moving ahead
+    the near field is the road a few metres in front, and the sources the ranking prefers (the
+    views that share the most facade points at a good angle, 5-10 frames behind) see it at a
+    third of the size, or not at all: the nearest frames behind see it at nearly its own scale,
+    at a wide angle. A candidate must face the same way (max_view_angle_deg), frame at least
+    half the near points, and see them at a triangulation angle in
+    [min, max]_triangulation_deg and a scale change within max_scale_change_alone; those
+    farther from the near points first (they frame all of the near field that the view does:
+    one nearer has lost its lower edge), each the nearest in scale."""
+    if len(near) == 0 or len(seen_points) == 0:
+        return []
+    depth = float(np.median((near - view.centre) @ view.axis))
+    if depth > NEAR_FIELD_DEPTH * float(np.median((seen_points - view.centre) @ view.axis)):
+        return []  # the near field lies with the rest of the scene: the ranking's scale serves it
+    a = near - view.centre
+    da = np.linalg.norm(a, axis=1)
+
+    def measure(other: PosedCamera) -> tuple[float, float, float, bool]:
+        """(share of the near points framed by `other`, median scale change, median angle,
+        whether `other` is nearer to them)."""
+        b = near - other.centre
+        db = np.linalg.norm(b, axis=1)
+        cam = b @ other.R.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = cam @ other.K.T
+            u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        framed = (cam[:, 2] > 0) & (u >= 0) & (u < other.width) & (v >= 0) & (v < other.height)
+        ratio = float(np.median(db / np.maximum(da, 1e-12)))
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(da * db, 1e-12)
+        angle = float(np.degrees(np.arccos(np.clip(np.median(cos), -1.0, 1.0))))
+        return float(framed.mean()), max(ratio, 1.0 / max(ratio, 1e-12)), angle, ratio < 1.0
+
+    served = 0
+    for o in chosen:
+        framed, change, _, _ = measure(views[o])
+        served += framed >= 0.5 and change <= config.max_scale_change
+    if served >= config.best_of:
+        return []
+    cos_view = np.cos(np.radians(config.max_view_angle_deg))
+    candidates = []
+    for other in sorted(views):
+        ov = views[other]
+        if ov is view or float(view.axis @ ov.axis) < cos_view:
+            continue
+        framed, change, angle, nearer = measure(ov)
+        if (
+            framed >= 0.5
+            and change <= config.max_scale_change_alone
+            and config.min_triangulation_deg <= angle <= config.max_triangulation_deg
+        ):
+            candidates.append((nearer, change, other))
+    candidates.sort()
+    return [o for _, _, o in candidates[: config.best_of]]
 
 
 def _with_views_behind(ranked: list[tuple[float, str, bool]], config: SweepConfig) -> list[str]:
@@ -434,6 +551,7 @@ def sweep_depth(
     points: np.ndarray | None = None,
     up: np.ndarray | None = None,
     ground: tuple[float, float] | None = None,
+    near_field: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(depth (h, w) float32 at the working size, model units, 0 = none; score (h, w) float32).
 
@@ -441,7 +559,8 @@ def sweep_depth(
     points: (P, 3) the sparse points `ref` sees (model frame) and up: (3,) the reconstruction's up
     (model frame), which place the ground and side plane families (fronto only without them);
     ground: the heights under `ref` its ground family spans (shared_ground_heights; None: from
-    `points`)."""
+    `points`); near_field: the view's near field took sources of its own (source_plan: a camera
+    close above the ground), so its ground and side families are swept whatever their reach."""
     import cv2
 
     W, H = working_size(ref, config.max_size)
@@ -474,7 +593,17 @@ def sweep_depth(
     Kr, Ks, imgs, ref_grid = level(cw, ch)
     points_cam = np.zeros((0, 3)) if points is None else (points - ref.centre) @ ref.R.T
     best, rho0, drho0, planar, plane_view, nearest = _coarse_sweep(
-        ref, (Kr, Ks, imgs, ref_grid), (cw, ch), rel, best_of, points_cam, up, depth_range, config, ground
+        ref,
+        (Kr, Ks, imgs, ref_grid),
+        (cw, ch),
+        rel,
+        best_of,
+        points_cam,
+        up,
+        depth_range,
+        config,
+        ground,
+        near_field,
     )
     # 2. refinement up the pyramid (each level twice the last, the working size last): per-pixel
     # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
@@ -501,11 +630,23 @@ def sweep_depth(
 
 
 def _coarse_sweep(
-    ref, level, size, rel, best_of, points_cam, up, depth_range, config: SweepConfig, ground=None
+    ref,
+    level,
+    size,
+    rel,
+    best_of,
+    points_cam,
+    up,
+    depth_range,
+    config: SweepConfig,
+    ground=None,
+    near_field: bool = False,
 ):
     """(best score, inverse depth, its step, whether a ground or side plane won: per pixel of the
     coarse level; whether the view sweeps a ground or side family; the nearest depth swept).
-    Every plane family is swept (fronto, and the ground and sides where they reach nearer), each
+    Every plane family is swept (fronto, and the ground and sides where they reach nearer or the
+    view is a near-field one: a camera close above a road sees it at a grazing angle, which one
+    ground plane fits over a whole window and no fronto plane does), each
     pixel taking the best plane of the best family, strictly inside that family's range. A view
     that sweeps a ground or side family (a road under a car-height camera) is matched with the
     wider plane_view_window and plane_view_aggregate throughout: its families' scores are
@@ -528,7 +669,7 @@ def _coarse_sweep(
         # a ground or side family reaches as near as its planes come inside the image: the road
         # under a car-height camera is nearer than any sparse point (those lie on the facades)
         fam_near = near if name == "fronto" else _family_near(nr, lo, hi, near)
-        if name != "fronto" and fam_near > FAMILY_REACH * near:
+        if name != "fronto" and not near_field and fam_near > FAMILY_REACH * near:
             continue  # the fronto planes already reach all it would: sweeping it costs and gains little
         families.append((name, n, lo, hi, nr, fam_near))
     plane_view = len(families) > 1
