@@ -243,14 +243,18 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     by the sparse points, never reach it; the ground family is swept in such a view
     (sweep.FAMILY_REACH) and carries the road, with the wider windows of such a view
     (plane_view_window, plane_aggregate), from at least two sources behind the view, over a
-    ground band its sources share (sweep._with_views_behind, shared_ground_heights). Measured at
-    320x240, 24 frames (a reproducible build: the same figures every run): coverage 0.916 (0.58 at
-    the first frame), median 2.13%, 0.752 within 5% (the issue's 0.90 is not met: near the end of
-    the street, at the epipole, there is little parallax, and the road under the first frames is
-    seen by no earlier one), texture 27.4 dB; the road's median error 2.86%, 0.736 within 5%
-    (before the sources behind and the shared band, on the old encoder's film: 2.60% / 0.621, the
-    road 5.9% / 0.45; with the aerial view's 5-pixel windows the road was at 5.1%, with the
-    fronto planes only a Poisson surface far under the street, 157%)."""
+    ground band its sources share (sweep._with_views_behind, shared_ground_heights); a view whose
+    near field (the road a few metres ahead) its ranked sources see at another scale takes the
+    two frames nearest in scale over it and sweeps its ground family whatever its reach
+    (sweep.source_plan). Measured at 320x240, 24 frames (a reproducible build: the same figures
+    every run): coverage 0.942 (0.76 at the first frame), median 2.01%, 0.792 within 5% (the
+    issue's 0.90 is not met: near the end of the street, at the epipole, there is little
+    parallax, and the road under the first frames is seen by no earlier one), texture 27.7 dB;
+    the road's median error 2.59%, 0.800 within 5% (before the near field's sources: 0.916 /
+    2.13% / 0.752, the road 2.86% / 0.736; before the sources behind and the shared band, on the
+    old encoder's film: 2.60% / 0.621, the road 5.9% / 0.45; with the aerial view's 5-pixel
+    windows the road was at 5.1%, with the fronto planes only a Poisson surface far under the
+    street, 157%)."""
     from farsight_data.city import TrajectorySpec
     from farsight_data.reconstruct.frames import encode_video
     from farsight_data.render.procedural import ProceduralCityConfig, generate_city
@@ -287,13 +291,14 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     print("source cameras:", agreement.line())
     assert agreement.coverage.mean() >= 0.9
     assert agreement.median_rel <= 0.032
-    assert agreement.within5 >= 0.66
+    assert agreement.within5 >= 0.77
     road = [(f.semantics == 1) & (f.depth_m > 0) & (d > 0) for f, d in zip(frames, built, strict=True)]
     rel = np.concatenate(
         [np.abs(d[m] - f.depth_m[m]) / f.depth_m[m] for f, d, m in zip(frames, built, road, strict=True)]
     )
     print(f"road: median {np.median(rel):.4f}, within 5% {np.mean(rel < 0.05):.3f}")
     assert np.median(rel) <= 0.045
+    assert np.mean(rel < 0.05) >= 0.77
     psnr = source_frame_psnr(built_city)
     print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
     assert np.mean(psnr) >= 24.0
