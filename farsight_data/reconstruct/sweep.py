@@ -173,6 +173,7 @@ def source_plan(
     points: (P, 3) sparse points (model frame); visible: view name -> indices of the points it sees."""
     out: dict[str, list[str]] = {}
     near_views: set[str] = set()
+    layout = (sorted(views), np.array([views[n].centre for n in sorted(views)]).reshape(-1, 3))
     names = sorted(views)
     sets = {n: np.asarray(visible.get(n, np.zeros(0, np.int64)), np.int64) for n in names}
     cos_view = np.cos(np.radians(config.max_view_angle_deg))
@@ -214,7 +215,7 @@ def source_plan(
         if not out[name]:
             continue
         near = _near_field_sources(
-            view, _nearest_points(view, points), points[seen], views, out[name], config
+            view, _nearest_points(view, points), points[seen], views, layout, out[name], config
         )
         if near:
             near_views.add(name)
@@ -256,13 +257,15 @@ def _near_field_sources(
     near: np.ndarray,
     seen_points: np.ndarray,
     views: dict[str, PosedCamera],
+    layout: tuple[list[str], np.ndarray],
     chosen: list[str],
     config,
 ) -> list[str]:
     """The `best_of` views nearest in scale to `view` over its near field (`near`), where that
     lies nearer than NEAR_FIELD_DEPTH of the median depth of the points the view sees
     (`seen_points`) and fewer than `best_of` of its `chosen` sources see it within
-    max_scale_change; else [] (the ranking serves it). Under a car-height camera moving ahead
+    max_scale_change; else [] (the ranking serves it). layout: every view's name, sorted, and
+    (N, 3) centre. Under a car-height camera moving ahead
     the near field is the road a few metres in front, and the sources the ranking prefers (the
     views that share the most facade points at a good angle, 5-10 frames behind) see it at a
     third of the size, or not at all: the nearest frames behind see it at nearly its own scale,
@@ -301,8 +304,13 @@ def _near_field_sources(
     if served >= config.best_of:
         return []
     cos_view = np.cos(np.radians(config.max_view_angle_deg))
+    names, centres = layout
+    # a view farther from the view's centre than (1 + max_scale_change_alone) x its farthest near
+    # point sees every near point beyond that scale change: only those within are measured
+    reach = (1.0 + config.max_scale_change_alone) * float(da.max())
+    close = np.flatnonzero(np.linalg.norm(centres - view.centre, axis=1) <= reach)
     candidates = []
-    for other in sorted(views):
+    for other in (names[i] for i in close):
         ov = views[other]
         if ov is view or float(view.axis @ ov.axis) < cos_view:
             continue
