@@ -173,8 +173,8 @@ def source_plan(
     points: (P, 3) sparse points (model frame); visible: view name -> indices of the points it sees."""
     out: dict[str, list[str]] = {}
     near_views: set[str] = set()
-    layout = (sorted(views), np.array([views[n].centre for n in sorted(views)]).reshape(-1, 3))
     names = sorted(views)
+    layout = (names, np.array([views[n].centre for n in names]).reshape(-1, 3))
     sets = {n: np.asarray(visible.get(n, np.zeros(0, np.int64)), np.int64) for n in names}
     cos_view = np.cos(np.radians(config.max_view_angle_deg))
     for name in names:
@@ -265,15 +265,16 @@ def _near_field_sources(
     lies nearer than NEAR_FIELD_DEPTH of the median depth of the points the view sees
     (`seen_points`) and fewer than `best_of` of its `chosen` sources see it within
     max_scale_change; else [] (the ranking serves it). layout: every view's name, sorted, and
-    (N, 3) centre. Under a car-height camera moving ahead
-    the near field is the road a few metres in front, and the sources the ranking prefers (the
-    views that share the most facade points at a good angle, 5-10 frames behind) see it at a
-    third of the size, or not at all: the nearest frames behind see it at nearly its own scale,
-    at a wide angle. A candidate must face the same way (max_view_angle_deg), frame at least
-    half the near points, and see them at a triangulation angle in
-    [min, max]_triangulation_deg and a scale change within max_scale_change_alone; those
-    farther from the near points first (they frame all of the near field that the view does:
-    one nearer has lost its lower edge), each the nearest in scale."""
+    (N, 3) centre.
+
+    Under a car-height camera moving ahead the near field is the road a few metres in front, and
+    the sources the ranking prefers (the views that share the most facade points at a good angle,
+    5-10 frames behind) see it at a third of the size, or not at all: the nearest frames behind
+    see it at nearly its own scale, at a wide angle. A candidate must face the same way
+    (max_view_angle_deg), frame at least half the near points, and see them at a triangulation
+    angle in [min, max]_triangulation_deg and a scale change within max_scale_change_alone;
+    those farther from the near points first (they frame all of the near field that the view
+    does: one nearer has lost its lower edge), each the nearest in scale."""
     if len(near) == 0 or len(seen_points) == 0:
         return []
     depth = float(np.median((near - view.centre) @ view.axis))
@@ -305,8 +306,9 @@ def _near_field_sources(
         return []
     cos_view = np.cos(np.radians(config.max_view_angle_deg))
     names, centres = layout
-    # a view farther from the view's centre than (1 + max_scale_change_alone) x its farthest near
-    # point sees every near point beyond that scale change: only those within are measured
+    # a view farther from this one's centre than (1 + max_scale_change_alone) x its farthest near
+    # point sees every near point (and so their median) beyond that scale change: only the views
+    # within are measured
     reach = (1.0 + config.max_scale_change_alone) * float(da.max())
     close = np.flatnonzero(np.linalg.norm(centres - view.centre, axis=1) <= reach)
     candidates = []
