@@ -403,17 +403,16 @@ def _features_and_matches(
         device=pycolmap.Device.cpu,
     )
     seconds["extract"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    verification, matching = pycolmap.TwoViewGeometryOptions(), pycolmap.FeatureMatchingOptions()
-    # one thread: the CPU matcher on several gave other bytes in one run of three (a 300-frame
-    # circuit); each pair on its own is matched alike in any order (sfm_matching.py)
-    verification.ransac.random_seed, matching.num_threads = config.seed, 1
     batched = _batched_pairs(matcher, image_names, config, execution)
     if batched is not None:
         from .sfm_matching import match_in_batches
 
         seconds.update(match_in_batches(Path(db), batched, config.seed, execution, _workers(execution)))
         return
+    from .sfm_matching import matcher_options
+
+    t0 = time.perf_counter()
+    matching, verification = matcher_options(pycolmap, config.seed)
     vocabulary = None
     if matcher == "retrieval" or (matcher == "sequential" and config.loop_detection):
         from .retrieval import build_vocabulary

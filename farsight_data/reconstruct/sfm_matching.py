@@ -56,6 +56,16 @@ class MatchBatch:
     seed: int
 
 
+def matcher_options(pycolmap, seed: int):
+    """(FeatureMatchingOptions, TwoViewGeometryOptions) of every matcher: one thread (the CPU
+    matcher on several gave other bytes in one run of three on a 300-frame circuit; each pair on
+    its own is matched alike in any order) and the RANSAC seed."""
+    matching, verification = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
+    matching.num_threads = 1
+    verification.ransac.random_seed = seed
+    return matching, verification
+
+
 def match_batch(batch: MatchBatch) -> Path:
     """Match and verify `batch.pairs` on one thread in a copy of the database; returns the copy."""
     import pycolmap
@@ -67,13 +77,8 @@ def match_batch(batch: MatchBatch) -> Path:
     _batch_database(batch.database, partial, {name for pair in batch.pairs for name in pair})
     pair_list = batch.out_dir / f"batch_{batch.index:04d}.txt"
     pair_list.write_text("".join(f"{a} {b}\n" for a, b in batch.pairs))
-    matching, verification, pairing = (
-        pycolmap.FeatureMatchingOptions(),
-        pycolmap.TwoViewGeometryOptions(),
-        pycolmap.ImportedPairingOptions(),
-    )
-    matching.num_threads = 1
-    verification.ransac.random_seed = batch.seed
+    matching, verification = matcher_options(pycolmap, batch.seed)
+    pairing = pycolmap.ImportedPairingOptions()
     pairing.match_list_path = str(pair_list)
     pycolmap.match_image_pairs(
         partial,
