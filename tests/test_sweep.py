@@ -630,3 +630,63 @@ def test_a_near_field_view_sweeps_its_ground_family_whatever_its_reach(tiny_city
     print("road (lower 40%): coverage, within 5% without / with the ground family:", figures)
     assert figures[True][0] >= 0.98 and figures[True][1] >= 0.98
     assert figures[True][1] > figures[False][1] + 0.1
+
+
+def _noise(seed: int, n: int = 400) -> np.ndarray:
+    import cv2
+
+    g = np.random.default_rng(seed).uniform(0, 255, (n, n)).astype(np.float32)
+    return cv2.GaussianBlur(g, (0, 0), 1.5)
+
+
+def _film_square(view, front, back):
+    """(RGB, depth) of a 4 m square 10 m ahead (world x = 10, its centre on the x axis) before a
+    wall at x = 20, each textured by its own noise (5 cm texels), cast per pixel."""
+    import cv2
+
+    v, u = np.mgrid[0 : view.height, 0 : view.width].astype(np.float64)
+    rays = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1) @ np.linalg.inv(view.K).T @ view.R
+    grey = np.zeros(u.shape, np.float32)
+    depth = np.zeros(u.shape)
+    for x, tex, square in ((20.0, back, False), (10.0, front, True)):
+        t = (x - view.centre[0]) / rays[..., 0]
+        p = view.centre + rays * t[..., None]
+        hit = (np.abs(p[..., 1]) < 2.0) & (np.abs(p[..., 2]) < 2.0) if square else np.ones(u.shape, bool)
+        mx = (p[..., 1] / 0.05 + tex.shape[1] / 2).astype(np.float32)
+        my = (p[..., 2] / 0.05 + tex.shape[0] / 2).astype(np.float32)
+        sample = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        grey[hit] = sample[hit]
+        depth[hit] = (t * (rays @ view.axis))[hit]
+    return np.repeat(np.clip(grey, 0, 255).astype(np.uint8)[..., None], 3, -1), depth
+
+
+def test_the_background_beside_a_silhouette_keeps_its_own_depth():
+    """A window straddling a foreground edge matches the foreground, so the coarse sweep draws
+    the foreground out over the background beside it; the silhouette pass gives those pixels their
+    own depth back. Measured (320x240, a square 10 m ahead of a wall at 20 m, 4 sources beside):
+    background pixels given the square's depth 183 without the pass, 29 with it; within 5% 0.986
+    -> 0.996."""
+    from farsight_data.reconstruct.sweep import SweepConfig, sweep_depth
+
+    front, back = _noise(1), _noise(2)
+    views = [
+        PosedCamera.from_cam_to_world(SMALL, look_pose(np.array([0.0, y, 0.0]), 0.0), f"v{k}")
+        for k, y in enumerate((-0.8, -0.4, 0.0, 0.4, 0.8))
+    ]
+    films = [_film_square(v, front, back) for v in views]
+    sources = [(views[k], films[k][0]) for k in (0, 1, 3, 4)]
+    truth = _truth_on_grid(films[2][1])
+    figures = {}
+    for radii in ((), SweepConfig().silhouette_radii):
+        depth, _ = sweep_depth(
+            views[2], films[2][0], sources, (5.0, 40.0), SweepConfig(silhouette_radii=radii)
+        )
+        both = (truth > 0) & (depth > 0)
+        fattened = both & (truth > 15.0) & (np.abs(depth - 10.0) < 1.0)
+        within5 = np.mean(np.abs(depth[both] - truth[both]) < 0.05 * truth[both])
+        figures[bool(radii)] = (int(fattened.sum()), float(within5), both.sum() / (truth > 0).sum())
+    print(figures)
+    (fat_off, within_off, cover_off), (fat_on, within_on, cover_on) = figures[False], figures[True]
+    assert fat_off >= 100, "the scene shows the fattening the pass is for"
+    assert fat_on <= fat_off / 3
+    assert within_on > within_off and cover_on == cover_off

@@ -87,6 +87,10 @@ class SweepConfig:
     plane of those families is exact over a whole road, so a wide filter costs no detail there"""
     refine_samples: int = 7
     """per-pixel depth samples of the refinement (odd), over one coarse plane step either side"""
+    silhouette_radii: tuple[int, ...] = (3, 6, 10)
+    """the working-size pixels a pixel near a depth jump looks left, right, up and down for its
+    neighbours' depths (_silhouettes: the fattening of foreground edges, up to the coarse support's
+    half-width, 9 pixels at the defaults); () turns the pass off"""
     min_score: float = 0.3
     """a pixel's best (aggregated) score must be at least this"""
     min_texture: float = 1.0
@@ -105,6 +109,10 @@ class SweepConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1 and v % 2 == 1):
                 raise FarsightError(f"sweep {name} must be an odd positive integer (got {v!r})")
+        if not all(isinstance(r, int) and r >= 1 for r in self.silhouette_radii):
+            raise FarsightError(
+                f"sweep silhouette_radii must be positive integers (got {self.silhouette_radii!r})"
+            )
         if not (1 <= self.best_of <= self.sources):
             raise FarsightError(f"sweep best_of must be between 1 and sources (got {self.best_of})")
         if not (0.1 <= self.coarse_scale <= 1.0):
@@ -619,14 +627,26 @@ def sweep_depth(
     # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
     ok0 = drho0 > 0
     best_score = best  # the coarse score, where the coarse level is the working size itself
-    size = (cw, ch)
+    size, working = (cw, ch), None
     while size != (W, H):
         size = (W, H) if size[0] * 2 >= W else (size[0] * 2, int(round(size[1] * 2)))
         ok0 = cv2.resize(ok0.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
         rho0 = cv2.resize(rho0, size, interpolation=cv2.INTER_NEAREST)
         drho0 = cv2.resize(drho0, size, interpolation=cv2.INTER_NEAREST)
         planar = cv2.resize(planar.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-        rho0, best_score, drho0 = _refine(level(*size), rel, rho0, drho0, planar, plane_view, best_of, config)
+        working = level(*size)
+        rho0, best_score, drho0 = _refine(working, rel, rho0, drho0, planar, plane_view, best_of, config)
+    # 3. silhouettes: the background next to a foreground edge takes its own depth back
+    rho0 = _silhouettes(
+        working if working is not None else level(W, H),
+        rel,
+        rho0,
+        ok0 & (rho0 > 0),
+        planar,
+        plane_view,
+        best_of,
+        config,
+    )
     image = (
         ref_image
         if (W, H) == (ref.width, ref.height)
@@ -738,32 +758,30 @@ def _family_near(nr: np.ndarray, lo: float, hi: float, near: float) -> float:
     return float(np.clip(1.0 / top, near * FAMILY_NEAR_FLOOR, near))
 
 
-def _refine(level, rel, rho0, drho0, planar, plane_view: bool, best_of: int, config: SweepConfig):
-    """One refinement level: `refine_samples` inverse depths per pixel over rho0 +- drho0 (each
-    source sampled by cv2.remap at the pixel's own projection), the best by score (with the coarse
-    sweep's window, `plane_view`, aggregated over plane_aggregate where `planar`: a ground or side
-    plane won there), a parabola through it and its neighbours. Returns (rho, its score, the next
-    level's half-range: two sample spacings)."""
-    import cv2
+class _PixelWarp:
+    """The sources sampled on the reference's grid at a per-pixel inverse depth (each by cv2.remap
+    at the pixel's own projection; outside a source or behind it: -1, as _Zncc expects)."""
 
-    Kr, Ks, imgs, ref_grid = level
-    H, W = rho0.shape
-    scorer = _Scorer(ref_grid, plane_view, best_of, config)
-    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(Kr).T
-    proj = []
-    for (R, t), Ks_ in zip(rel, Ks, strict=True):
-        # source pixel of inverse depth rho: (a_xy + rho b_xy) / (a_z + rho b_z)
-        a = (rays @ (Ks_ @ R).T).astype(np.float32)
-        b = (Ks_ @ t).astype(np.float32)
-        proj.append((np.ascontiguousarray(a[..., 0]), np.ascontiguousarray(a[..., 1]), a[..., 2].copy(), b))
-    offsets = np.linspace(-1.0, 1.0, config.refine_samples).astype(np.float32)
-    m = len(offsets)
-    samples = np.empty((m, H, W), np.float32)
-    for j, off in enumerate(offsets):
-        rho = rho0 + off * drho0
+    def __init__(self, level, rel, size: tuple[int, int]):
+        Kr, Ks, imgs, _ = level
+        W, H = size
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(Kr).T
+        self.imgs = imgs
+        self.proj = []
+        for (R, t), Ks_ in zip(rel, Ks, strict=True):
+            # source pixel of inverse depth rho: (a_xy + rho b_xy) / (a_z + rho b_z)
+            a = (rays @ (Ks_ @ R).T).astype(np.float32)
+            b = (Ks_ @ t).astype(np.float32)
+            self.proj.append(
+                (np.ascontiguousarray(a[..., 0]), np.ascontiguousarray(a[..., 1]), a[..., 2].copy(), b)
+            )
+
+    def __call__(self, rho: np.ndarray) -> list[np.ndarray]:
+        import cv2
+
         warped = []
-        for (ax, ay, az, b), img in zip(proj, imgs, strict=True):
+        for (ax, ay, az, b), img in zip(self.proj, self.imgs, strict=True):
             z = az + rho * b[2]
             behind = z <= 1e-6
             with np.errstate(divide="ignore", invalid="ignore"):  # z = 0: behind, set below
@@ -781,7 +799,23 @@ def _refine(level, rel, rho0, drho0, planar, plane_view: bool, best_of: int, con
                     borderValue=-1.0,
                 )
             )
-        samples[j] = scorer(warped, planar)
+        return warped
+
+
+def _refine(level, rel, rho0, drho0, planar, plane_view: bool, best_of: int, config: SweepConfig):
+    """One refinement level: `refine_samples` inverse depths per pixel over rho0 +- drho0 (each
+    source sampled at the pixel's own projection, _PixelWarp), the best by score (with the coarse
+    sweep's window, `plane_view`, aggregated over plane_aggregate where `planar`: a ground or side
+    plane won there), a parabola through it and its neighbours. Returns (rho, its score, the next
+    level's half-range: two sample spacings)."""
+    H, W = rho0.shape
+    scorer = _Scorer(level[3], plane_view, best_of, config)
+    warp = _PixelWarp(level, rel, (W, H))
+    offsets = np.linspace(-1.0, 1.0, config.refine_samples).astype(np.float32)
+    m = len(offsets)
+    samples = np.empty((m, H, W), np.float32)
+    for j, off in enumerate(offsets):
+        samples[j] = scorer(warp(rho0 + off * drho0), planar)
     j = np.argmax(samples, axis=0)
     jj = np.clip(j, 1, m - 2)
     rows, cols = np.indices((H, W))
@@ -792,3 +826,57 @@ def _refine(level, rel, rho0, drho0, planar, plane_view: bool, best_of: int, con
     pos = jj + np.clip(delta, -0.5, 0.5)
     rho = rho0 + (pos / (m - 1) * 2.0 - 1.0).astype(np.float32) * drho0
     return rho, samples[j, rows, cols], drho0 * np.float32(4.0 / (m - 1))
+
+
+SILHOUETTE_JUMP = 0.1
+"""a pixel is near a silhouette where the inverse depths within the largest of
+`silhouette_radii` of it differ by more than this share"""
+
+
+def _silhouettes(level, rel, rho, ok, planar, plane_view: bool, best_of: int, config: SweepConfig):
+    """Undo the fattening of foreground silhouettes (a tower's edge drawn over the street or the
+    tower behind it). A window straddling an edge matches the textured foreground best, so the
+    coarse sweep's support (window + aggregate at half the working size: 9 working pixels either
+    side at the defaults) carries the foreground's depth out over the background, and refinement,
+    which searches around that depth, keeps it. Each pixel near a depth jump (SILHOUETTE_JUMP over
+    the largest radius), not held by a ground or side plane (those fit a whole window exactly),
+    tries the inverse depths of the pixels `silhouette_radii` away left, right, up and down, each
+    scored by the view's own ZNCC window without aggregation (a window centred on a background
+    pixel a few pixels from the edge lies mostly on the background), and keeps the best of its own
+    and theirs. rho: (H, W) at the working size; ok: where it holds a depth."""
+    import cv2
+
+    radii = [r for r in config.silhouette_radii if r > 0]
+    if not radii or not ok.any():
+        return rho
+    H, W = rho.shape
+    zncc = _Zncc(level[3], config.plane_view_window if plane_view else config.window)
+    warp = _PixelWarp(level, rel, (W, H))
+
+    def score(r: np.ndarray) -> np.ndarray:
+        return _best_of([zncc(w) for w in warp(r)], best_of)
+
+    kernel = np.ones((2 * max(radii) + 1,) * 2, np.uint8)
+    top = cv2.dilate(np.where(ok, rho, 0.0).astype(np.float32), kernel)
+    bottom = cv2.erode(np.where(ok, rho, 1e30).astype(np.float32), kernel)  # 1e30: no depth
+    change = ok & ~planar & (top > bottom * (1.0 + SILHOUETTE_JUMP))
+    if not change.any():
+        return rho
+    held = np.where(ok, rho, 0.0).astype(np.float32)
+    best = score(held)
+    out = held.copy()
+    for r in radii:
+        for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r)):
+            if abs(dx) >= W or abs(dy) >= H:
+                continue
+            # candidate[y, x] = held[y + dy, x + dx] (0 beyond the map)
+            candidate = np.zeros_like(held)
+            candidate[max(-dy, 0) : H - max(dy, 0), max(-dx, 0) : W - max(dx, 0)] = held[
+                max(dy, 0) : H - max(-dy, 0), max(dx, 0) : W - max(-dx, 0)
+            ]
+            tried = change & (candidate > 0)
+            s = score(np.where(tried, candidate, held))
+            take = tried & (s > best)
+            best[take] = s[take]
+            out[take] = candidate[take]
+    return np.where(ok, out, rho).astype(np.float32)
