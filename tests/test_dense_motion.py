@@ -90,8 +90,9 @@ def test_dense_city_from_a_forward_drone_flight(flight):
         built = [r.render(FLIGHT[k]).depth_m for k in keys]
     agreement = depth_agreement([frames[k].depth_m for k in keys], built)
     print("source cameras:", agreement.line())
-    # measured at 320x240 (reproducible): coverage 0.914 (0.70 at the first frame, the edge of what
-    # the flight saw), median 1.40%, 0.765 within 5% (the 0.90 is not met: beyond 200 m one pixel of
+    # measured at 320x240 (reproducible): coverage 0.932 (0.735 at the first frame, the edge of what
+    # the flight saw), median 1.44%, 0.770 within 5% (0.914 / 1.40% / 0.765 before the silhouette
+    # pass, sweep._silhouettes; the 0.90 is not met: beyond 200 m one pixel of
     # parallax over these 5-15 m baselines is 5-10% of the depth; at 640x480 the same flight gives
     # 0.98 / 0.40% / 0.85)
     assert agreement.coverage.mean() >= 0.88
@@ -100,7 +101,7 @@ def test_dense_city_from_a_forward_drone_flight(flight):
     assert agreement.spurious < 0.03
     psnr = source_frame_psnr(city)
     print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
-    assert np.mean(psnr) >= 23.0  # measured 25.35 dB (target 24)
+    assert np.mean(psnr) >= 23.0  # measured 25.47 dB (target 24)
 
 
 # A coast: the same city with the sea south of y = -40 at z = 2 m (what the city has there is under
@@ -247,10 +248,11 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     near field (the road a few metres ahead) its ranked sources see at another scale takes the
     two frames nearest in scale over it and sweeps its ground family whatever its reach
     (sweep.source_plan). Measured at 320x240, 24 frames (a reproducible build: the same figures
-    every run): coverage 0.942 (0.76 at the first frame), median 2.01%, 0.792 within 5% (the
+    every run): coverage 0.947 (0.77 at the first frame), median 1.93%, 0.810 within 5% (the
     issue's 0.90 is not met: near the end of the street, at the epipole, there is little
-    parallax, and the road under the first frames is seen by no earlier one), texture 27.7 dB;
-    the road's median error 2.59%, 0.800 within 5% (before the near field's sources: 0.916 /
+    parallax, and the road under the first frames is seen by no earlier one), texture 27.9 dB;
+    the road's median error 2.56%, 0.809 within 5% (before the silhouette pass: 0.942 / 2.01% /
+    0.792, the road 2.59% / 0.800; before the near field's sources: 0.916 /
     2.13% / 0.752, the road 2.86% / 0.736; before the sources behind and the shared band, on the
     old encoder's film: 2.60% / 0.621, the road 5.9% / 0.45; with the aerial view's 5-pixel
     windows the road was at 5.1%, with the fronto planes only a Poisson surface far under the
