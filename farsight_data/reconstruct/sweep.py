@@ -24,7 +24,11 @@ For a reference view and its source views (`source_plan`):
    (per-pixel hypotheses: each source is sampled by `cv2.remap` at the pixel's own projection, so
    neighbouring pixels follow the coarse surface, slanted or not), scored the same way; a parabola
    through the best score and its neighbours places the depth between samples.
-3. kept where the best score is at least `min_score`, the texture is not flat (`min_texture`) and the
+3. silhouettes (`silhouette_radii`): a pixel near a depth jump that no ground or side plane holds
+   tries the depths of the pixels a few pixels left, right, up and down, scored by the view's own
+   window alone, and keeps the best: the coarse support draws a foreground edge out over the
+   background by up to its half-width, and the refinement keeps what the coarse level chose.
+4. kept where the best score is at least `min_score`, the texture is not flat (`min_texture`) and the
    coarse answer is not at an end of its range (no minimum inside it).
 
 Depth is z along the optical axis in the model's units, on COLMAP's map grid (colmap_io): map[row,
