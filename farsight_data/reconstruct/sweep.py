@@ -631,7 +631,7 @@ def sweep_depth(
     # hypotheses around the level below's answer, brought up nearest (no value between surfaces)
     ok0 = drho0 > 0
     best_score = best  # the coarse score, where the coarse level is the working size itself
-    size, working = (cw, ch), None
+    size, working = (cw, ch), (Kr, Ks, imgs, ref_grid)
     while size != (W, H):
         size = (W, H) if size[0] * 2 >= W else (size[0] * 2, int(round(size[1] * 2)))
         ok0 = cv2.resize(ok0.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
@@ -639,18 +639,13 @@ def sweep_depth(
         drho0 = cv2.resize(drho0, size, interpolation=cv2.INTER_NEAREST)
         planar = cv2.resize(planar.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
         working = level(*size)
-        rho0, best_score, drho0 = _refine(working, rel, rho0, drho0, planar, plane_view, best_of, config)
-    # 3. silhouettes: the background next to a foreground edge takes its own depth back
-    rho0 = _silhouettes(
-        working if working is not None else level(W, H),
-        rel,
-        rho0,
-        ok0 & (rho0 > 0),
-        planar,
-        plane_view,
-        best_of,
-        config,
-    )
+        warp = _PixelWarp(working, rel, size)
+        rho0, best_score, drho0 = _refine(working[3], warp, rho0, drho0, planar, plane_view, best_of, config)
+    # 3. silhouettes: the background next to a foreground edge takes its own depth back (the
+    # last refinement's warp where there was one: the same level)
+    if size == (cw, ch):
+        warp = _PixelWarp(working, rel, size)
+    rho0 = _silhouettes(working[3], warp, rho0, ok0 & (rho0 > 0), planar, plane_view, best_of, config)
     image = (
         ref_image
         if (W, H) == (ref.width, ref.height)
@@ -806,15 +801,14 @@ class _PixelWarp:
         return warped
 
 
-def _refine(level, rel, rho0, drho0, planar, plane_view: bool, best_of: int, config: SweepConfig):
+def _refine(ref_grid, warp, rho0, drho0, planar, plane_view: bool, best_of: int, config: SweepConfig):
     """One refinement level: `refine_samples` inverse depths per pixel over rho0 +- drho0 (each
-    source sampled at the pixel's own projection, _PixelWarp), the best by score (with the coarse
-    sweep's window, `plane_view`, aggregated over plane_aggregate where `planar`: a ground or side
-    plane won there), a parabola through it and its neighbours. Returns (rho, its score, the next
-    level's half-range: two sample spacings)."""
+    source sampled at the pixel's own projection by `warp`, the level's _PixelWarp), the best by
+    score against `ref_grid` (with the coarse sweep's window, `plane_view`, aggregated over
+    plane_aggregate where `planar`: a ground or side plane won there), a parabola through it and
+    its neighbours. Returns (rho, its score, the next level's half-range: two sample spacings)."""
     H, W = rho0.shape
-    scorer = _Scorer(level[3], plane_view, best_of, config)
-    warp = _PixelWarp(level, rel, (W, H))
+    scorer = _Scorer(ref_grid, plane_view, best_of, config)
     offsets = np.linspace(-1.0, 1.0, config.refine_samples).astype(np.float32)
     m = len(offsets)
     samples = np.empty((m, H, W), np.float32)
@@ -837,7 +831,7 @@ SILHOUETTE_JUMP = 0.1
 `silhouette_radii` of it differ by more than this share"""
 
 
-def _silhouettes(level, rel, rho, ok, planar, plane_view: bool, best_of: int, config: SweepConfig):
+def _silhouettes(ref_grid, warp, rho, ok, planar, plane_view: bool, best_of: int, config: SweepConfig):
     """Undo the fattening of foreground silhouettes (a tower's edge drawn over the street or the
     tower behind it). A window straddling an edge matches the textured foreground best, so the
     coarse sweep's support (window + aggregate at half the working size: 9 working pixels either
@@ -847,15 +841,16 @@ def _silhouettes(level, rel, rho, ok, planar, plane_view: bool, best_of: int, co
     tries the inverse depths of the pixels `silhouette_radii` away left, right, up and down, each
     scored by the view's own ZNCC window without aggregation (a window centred on a background
     pixel a few pixels from the edge lies mostly on the background), and keeps the best of its own
-    and theirs. rho: (H, W) at the working size; ok: where it holds a depth."""
+    and theirs. rho: (H, W) at the working size; ok: where it holds a depth; warp: the working
+    level's _PixelWarp, ref_grid its reference image. A pixel's score stays the refinement's (its
+    min_score test too)."""
     import cv2
 
-    radii = [r for r in config.silhouette_radii if r > 0]
+    radii = config.silhouette_radii
     if not radii or not ok.any():
         return rho
     H, W = rho.shape
-    zncc = _Zncc(level[3], config.plane_view_window if plane_view else config.window)
-    warp = _PixelWarp(level, rel, (W, H))
+    zncc = _Zncc(ref_grid, config.plane_view_window if plane_view else config.window)
 
     def score(r: np.ndarray) -> np.ndarray:
         return _best_of([zncc(w) for w in warp(r)], best_of)
@@ -866,9 +861,9 @@ def _silhouettes(level, rel, rho, ok, planar, plane_view: bool, best_of: int, co
     change = ok & ~planar & (top > bottom * (1.0 + SILHOUETTE_JUMP))
     if not change.any():
         return rho
-    held = np.where(ok, rho, 0.0).astype(np.float32)
+    held = np.where(ok, rho, 0.0).astype(np.float32)  # scored: no stray value beside a depth
     best = score(held)
-    out = held.copy()
+    out = rho.copy()
     for r in radii:
         for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r)):
             if abs(dx) >= W or abs(dy) >= H:
@@ -883,4 +878,4 @@ def _silhouettes(level, rel, rho, ok, planar, plane_view: bool, best_of: int, co
             take = tried & (s > best)
             best[take] = s[take]
             out[take] = candidate[take]
-    return np.where(ok, out, rho).astype(np.float32)
+    return out
