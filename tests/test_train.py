@@ -269,9 +269,10 @@ def test_each_model_trains_at_its_native_size_when_none_is_given(tiny_dataset, t
 
 # steps of the learning test per model (batch 4, 38 training frames of two varied cities); the
 # auto-encoders at their native 60x18 with the quick hidden sizes above. Measured here (abs_rel, ours
-# against the per-pixel median's): cnn 1.16 / 1.67 at 200 steps, cgan 0.47 / 1.67 at 200,
-# mae-full 1.03 / 1.59, mae-flat 1.11 / 1.59, rgb2sd 0.80 / 1.59, rgb2d 1.10 / 1.59 at 300.
-LEARN_STEPS = {"cnn": 200, "cgan": 150, "mae-flat": 300, "mae-full": 300, "rgb2sd": 300, "rgb2d": 300}
+# against the per-pixel median's): cnn 0.78 / 1.67 at 100 steps (1.16 at 200), cgan 0.53 / 1.67 at
+# 75 (0.47 at 200), mae-full 1.03 / 1.59, mae-flat 1.11 / 1.59, rgb2sd 0.80 / 1.59, rgb2d 1.10 / 1.59
+# at 300.
+LEARN_STEPS = {"cnn": 100, "cgan": 75, "mae-flat": 300, "mae-full": 300, "rgb2sd": 300, "rgb2d": 300}
 
 
 @pytest.mark.parametrize("name", sorted(LEARN_STEPS))
