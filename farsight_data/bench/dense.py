@@ -50,13 +50,38 @@ def _dense_poses(motion: str, truth_dir: Path):
     return orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0), "cameras"
 
 
+def _timed_build(out: Path, sources, config) -> tuple[object, float]:
+    """(build_city's summary, its seconds) with one worker: what _build_alone runs in its process."""
+    from ..reconstruct.build_city import Execution, build_city
+
+    t0 = time.perf_counter()
+    summary = build_city(out, sources, config, execution=Execution(workers=1))
+    return summary, time.perf_counter() - t0
+
+
+def _build_alone(out: Path, sources, config) -> tuple[object, float, float]:
+    """(summary, seconds, peak resident MB) of build_city with one worker in a fresh process, as
+    `farsight build-city` runs: its peak is the build's own, not the filming's (the true city, its
+    renderer and the true depth maps this process holds: the Earth Studio approach's build peaked
+    at 4223 MB in this process, 3302 MB alone). The seconds are the build's, without the
+    process's start."""
+    import multiprocessing
+    import resource
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        summary, seconds = pool.submit(_timed_build, out, sources, config).result()
+    # the pool's process has been joined: RUSAGE_CHILDREN holds its peak (this case's only child)
+    return summary, seconds, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+
+
 def _built_city_figures(
     city_dir: Path, summary, seconds: float, build_peak_mb: float, frames: int, agreement, psnr
 ) -> dict:
     """The figures a dense closed-loop case reports: build time, the summary's lines, the mesh
-    stage's dense record, depth agreement with the truth, texture PSNR, peak memory (the build's:
-    this process's peak when build_city returned, which the filming before it stays far below;
-    the checks after it render the built city and peak higher on their own)."""
+    stage's dense record, depth agreement with the truth, texture PSNR, peak memory (the build's
+    own, _build_alone; and this process's, which filmed and checked the city: its renders of the
+    true and the built city)."""
     import numpy as np
 
     mesh_stage = json.loads((city_dir / "mesh_work" / "stage.json").read_text())
@@ -86,7 +111,7 @@ def _case_dense(name: str, work: Path) -> dict:
     import shutil
 
     from ..city import load_city
-    from ..reconstruct.build_city import BuildCityConfig, BuildSources, Execution, build_city
+    from ..reconstruct.build_city import BuildCityConfig, BuildSources
     from ..reconstruct.frames import FramesConfig, encode_video
     from ..reconstruct.quality import depth_agreement, source_frame_psnr
     from ..reconstruct.sfm import SfmConfig
@@ -105,11 +130,7 @@ def _case_dense(name: str, work: Path) -> dict:
     video = encode_video([f.rgb for f in frames], root / "orbit.mp4", 10)
     seeds = _orbit_seeds(root / "seeds.toml", poses, (0, 20, 40, 59))
     config = BuildCityConfig(frames=FramesConfig(fps=10), sfm=SfmConfig(focal_px=420.0), up=up)
-    t0 = time.perf_counter()
-    summary = build_city(
-        root / "city", BuildSources(seeds, video=video), config, execution=Execution(workers=1)
-    )
-    seconds, build_peak_mb = time.perf_counter() - t0, peak_rss_mb()
+    summary, seconds, build_peak_mb = _build_alone(root / "city", BuildSources(seeds, video=video), config)
     city = load_city(root / "city")
     with CityRenderer(city, RenderConfig()) as r:
         built = [r.render(poses[k]).depth_m for k in range(0, DENSE_FRAMES, 3)]
@@ -160,7 +181,7 @@ def _case_dense_earth_studio(name: str, work: Path) -> dict:
 
     from ..city import load_city
     from ..geo.geodesy import GeoPoint
-    from ..reconstruct.build_city import BuildCityConfig, BuildSources, Execution, build_city
+    from ..reconstruct.build_city import BuildCityConfig, BuildSources
     from ..reconstruct.earth_studio import write_export
     from ..reconstruct.quality import depth_agreement, source_frame_psnr
     from ..render.camera import Intrinsics, PosedCamera
@@ -187,14 +208,8 @@ def _case_dense_earth_studio(name: str, work: Path) -> dict:
     tracks = {s: np.asarray(truth.seeds[s].world) for s in sorted(truth.seeds)[:2]}
     cameras = [PosedCamera.from_cam_to_world(render.intrinsics, p) for p in poses]
     export = write_export(root / "export.json", cameras, GeoPoint(*ES_ORIGIN), track_points=tracks)
-    t0 = time.perf_counter()
-    summary = build_city(
-        root / "city",
-        BuildSources(images=root / "images", earth_studio=export),
-        BuildCityConfig(),
-        execution=Execution(workers=1),
-    )
-    seconds, build_peak_mb = time.perf_counter() - t0, peak_rss_mb()
+    sources = BuildSources(images=root / "images", earth_studio=export)
+    summary, seconds, build_peak_mb = _build_alone(root / "city", sources, BuildCityConfig())
     city = load_city(root / "city")
     with CityRenderer(city, render) as r:
         built = [r.render(poses[k]).depth_m for k in checked]
