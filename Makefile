@@ -10,7 +10,8 @@ DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1 libosmesa6 l
 DEMO_DIR ?= out/demo
 PYTEST_ARGS ?=
 # pytest-xdist processes for `make test`: each test file runs whole in one of them (its module
-# fixtures built once); 2 fits the 2-core CI machine
+# fixtures built once), the longest files first (tests/conftest.py LONGEST_FIRST); 2 fits the
+# 2-core CI machine
 TEST_WORKERS ?= 2
 
 .PHONY: help setup system-deps demo test lint bench clean
@@ -42,7 +43,7 @@ demo: setup  ## the demo recipe: four varied procedural cities rendered, cnn/cga
 	@echo "demo: report $(DEMO_DIR)/reports/summary/report.md, contact sheet $(DEMO_DIR)/contact_sheet.png"
 
 test: setup  ## run the test suite (CPU only; test files spread over TEST_WORKERS processes)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder $(PYTEST_ARGS)
 
 lint: setup  ## ruff
 	$(VENV)/bin/ruff check farsight_data tests

@@ -13,6 +13,29 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 from farsight_data.city import City, ReferencePoint, TrajectorySpec, write_city  # noqa: E402
 from farsight_data.reconstruct.frames import encode_video  # noqa: E402, F401  (the tests' films)
 
+LONGEST_FIRST = (
+    "test_dense",
+    "test_sfm_chunks",
+    "test_train",
+    "test_build_city",
+    "test_dense_motion",
+    "test_earth_studio",
+    "test_hostile",
+    "test_tiles",
+    "test_pipeline",
+)
+"""the test files that take longest on the 2-core machine (pytest --durations, 2026-12-24: 420 s
+down to 95 s of the suite's 2210), run first. `make test` gives each xdist worker whole files
+(--dist loadfile, in collection order: --no-loadscope-reorder), and a long file started last
+leaves the other worker idle at the end: on the measured times the two workers' loads come out
+1102 / 1108 s this way, 1152 s at worst in xdist's own order (most tests first). Only the order
+of files changes; a file's tests keep theirs."""
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: the rest as collected
+
 
 def grid_quad(origin, edge_u, edge_v, max_edge_m: float = 25.0):
     """A planar quad origin + s*edge_u + t*edge_v (s, t in [0, 1]) cut into cells of at most max_edge_m."""
