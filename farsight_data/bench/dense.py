@@ -50,29 +50,32 @@ def _dense_poses(motion: str, truth_dir: Path):
     return orbit_poses(DENSE_FRAMES, radius_m=220.0, height_m=130.0, arc_deg=150.0), "cameras"
 
 
-def _timed_build(out: Path, sources, config) -> tuple[object, float]:
-    """(build_city's summary, its seconds) with one worker: what _build_alone runs in its process."""
+def _timed_build(out: Path, sources, config) -> tuple[object, float, float]:
+    """(build_city's summary, its seconds, its peak resident MB) with one worker: what
+    _build_alone runs in its process. The peak is this process's, or that of a process the build
+    started, whichever is larger."""
+    import resource
+
     from ..reconstruct.build_city import Execution, build_city
 
     t0 = time.perf_counter()
     summary = build_city(out, sources, config, execution=Execution(workers=1))
-    return summary, time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    usage = (resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return summary, seconds, max(usage) / 1024.0
 
 
 def _build_alone(out: Path, sources, config) -> tuple[object, float, float]:
     """(summary, seconds, peak resident MB) of build_city with one worker in a fresh process, as
     `farsight build-city` runs: its peak is the build's own, not the filming's (the true city, its
     renderer and the true depth maps this process holds: the Earth Studio approach's build peaked
-    at 4223 MB in this process, 3302 MB alone). The seconds are the build's, without the
-    process's start."""
+    at 4223 MB in this process on 2026-12-22, at 3617 MB alone on 2026-12-24). The seconds are the
+    build's, without the process's start."""
     import multiprocessing
-    import resource
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        summary, seconds = pool.submit(_timed_build, out, sources, config).result()
-    # the pool's process has been joined: RUSAGE_CHILDREN holds its peak (this case's only child)
-    return summary, seconds, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+        return pool.submit(_timed_build, out, sources, config).result()
 
 
 def _built_city_figures(
