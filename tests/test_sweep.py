@@ -663,9 +663,11 @@ def _film_square(view, front, back):
 def test_the_background_beside_a_silhouette_keeps_its_own_depth():
     """A window straddling a foreground edge matches the foreground, so the coarse sweep draws
     the foreground out over the background beside it; the silhouette pass gives those pixels their
-    own depth back. Measured (320x240, a square 10 m ahead of a wall at 20 m, 4 sources beside):
-    background pixels given the square's depth 183 without the pass, 29 with it; within 5% 0.986
-    -> 0.996."""
+    own depth back, its second round the pixels beside them, and shiftable windows (an option)
+    score a pixel by a support on its own side. Measured (320x240, a square 10 m ahead of a wall
+    at 20 m, 4 sources beside; background pixels given the square's depth, within 5%): neither
+    183, 0.986; shiftable windows alone 172, 0.995; one round of the pass 29, 0.996; two (the
+    defaults) 8, 0.998; two with shiftable windows 3, 0.999."""
     from farsight_data.reconstruct.sweep import SweepConfig, sweep_depth
 
     front, back = _noise(1), _noise(2)
@@ -676,17 +678,44 @@ def test_the_background_beside_a_silhouette_keeps_its_own_depth():
     films = [_film_square(v, front, back) for v in views]
     sources = [(views[k], films[k][0]) for k in (0, 1, 3, 4)]
     truth = _truth_on_grid(films[2][1])
+    settings = {
+        "neither": SweepConfig(silhouette_radii=(), shift_window=1),
+        "shift": SweepConfig(silhouette_radii=(), shift_window=5),
+        "one round": SweepConfig(silhouette_rounds=1),
+        "defaults": SweepConfig(),
+        "defaults and shift": SweepConfig(shift_window=5),
+    }
     figures = {}
-    for radii in ((), SweepConfig().silhouette_radii):
-        depth, _ = sweep_depth(
-            views[2], films[2][0], sources, (5.0, 40.0), SweepConfig(silhouette_radii=radii)
-        )
+    for name, config in settings.items():
+        depth, _ = sweep_depth(views[2], films[2][0], sources, (5.0, 40.0), config)
         both = (truth > 0) & (depth > 0)
         fattened = both & (truth > 15.0) & (np.abs(depth - 10.0) < 1.0)
         within5 = np.mean(np.abs(depth[both] - truth[both]) < 0.05 * truth[both])
-        figures[bool(radii)] = (int(fattened.sum()), float(within5), both.sum() / (truth > 0).sum())
+        figures[name] = (int(fattened.sum()), float(within5), both.sum() / (truth > 0).sum())
     print(figures)
-    (fat_off, within_off, cover_off), (fat_on, within_on, cover_on) = figures[False], figures[True]
-    assert fat_off >= 100, "the scene shows the fattening the pass is for"
-    assert fat_on <= fat_off / 3
-    assert within_on > within_off and cover_on == cover_off
+    fat = {k: v[0] for k, v in figures.items()}
+    within = {k: v[1] for k, v in figures.items()}
+    assert fat["neither"] >= 100, "the scene shows the fattening the pass is for"
+    assert fat["one round"] <= fat["neither"] / 3
+    assert fat["defaults"] <= fat["one round"] / 2
+    assert fat["defaults and shift"] < fat["defaults"]
+    assert within["shift"] > within["neither"] and within["defaults"] > within["one round"]
+    assert len({v[2] for v in figures.values()}) == 1, "the same pixels keep a depth"
+
+
+def test_zncc_of_a_flat_bright_window_stays_in_range():
+    """A flat window at a bright level (sky near 230 grey levels, a third of a level of noise,
+    rounded as a frame is) scores near 0, never beyond +-1; float32 box sums of E[x^2] - E[x]^2
+    left its variance within rounding of zero, and a 1e-6 floor let it score up to +-14. Texture
+    at the same level still matches."""
+    from farsight_data.reconstruct.sweep import _Zncc
+
+    rng = np.random.default_rng(0)
+    flat_ref = np.round(230.0 + rng.normal(0.0, 0.3, (64, 64))).astype(np.float32)
+    flat_src = np.round(230.0 + rng.normal(0.0, 0.3, (64, 64))).astype(np.float32)
+    score = _Zncc(flat_ref, 5)(flat_src)
+    assert np.abs(score).max() <= 1.0
+    assert np.abs(score[4:-4, 4:-4]).mean() < 0.1
+    textured = np.clip(200.0 + rng.normal(0.0, 20.0, (64, 64)), 0, 255).astype(np.float32)
+    noisy = textured + rng.normal(0.0, 2.0, textured.shape).astype(np.float32)
+    assert _Zncc(textured, 5)(noisy)[4:-4, 4:-4].mean() > 0.95

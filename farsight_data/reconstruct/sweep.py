@@ -14,7 +14,8 @@ For a reference view and its source views (`source_plan`):
    source). Each source is warped by the plane's homography H = K_s (R + sigma t n^T) K_r^-1 and
    compared with the reference by windowed ZNCC; a pixel's score at a plane is the mean of its
    best `best_of` sources (a surface occluded in one source still matches in the others),
-   box-filtered over `aggregate` pixels. The best plane of the best family wins. A view that
+   box-filtered over `aggregate` pixels (and, as an option, `shift_window`: the best over the
+   pixels around, shiftable windows). The best plane of the best family wins. A view that
    sweeps the ground or side family (the road under a car-height camera) matches with wider
    windows (`plane_view_window`, `plane_view_aggregate`, and `plane_aggregate` over the pixels a
    ground or side plane holds): weakly textured asphalt at a grazing angle needs them, and one
@@ -24,10 +25,11 @@ For a reference view and its source views (`source_plan`):
    (per-pixel hypotheses: each source is sampled by `cv2.remap` at the pixel's own projection, so
    neighbouring pixels follow the coarse surface, slanted or not), scored the same way; a parabola
    through the best score and its neighbours places the depth between samples.
-3. silhouettes (`silhouette_radii`): a pixel near a depth jump that no ground or side plane holds
-   tries the depths of the pixels a few pixels left, right, up and down, scored by the view's own
-   window alone, and keeps the best: the coarse support draws a foreground edge out over the
-   background by up to its half-width, and the refinement keeps what the coarse level chose.
+3. silhouettes (`silhouette_radii`, `silhouette_rounds` times): a pixel near a depth jump that no
+   ground or side plane holds tries the depths of the pixels a few pixels left, right, up and down,
+   scored by the view's own window alone, and keeps the best: the coarse support draws a
+   foreground edge out over the background by up to its half-width, and the refinement keeps what
+   the coarse level chose.
 4. kept where the best score is at least `min_score`, the texture is not flat (`min_texture`) and the
    coarse answer is not at an end of its range (no minimum inside it).
 
@@ -89,12 +91,24 @@ class SweepConfig:
     plane_aggregate: int = 15
     """box filter over the score of the pixels a ground or side plane holds (odd; 1 = none): one
     plane of those families is exact over a whole road, so a wide filter costs no detail there"""
+    shift_window: int = 1
+    """shiftable windows in the coarse sweep (odd; 1 = none, the default): a pixel's aggregated
+    fronto score at a plane is the best of those of the pixels up to (shift_window - 1) / 2 away,
+    whose supports (window + aggregate) still hold it, so a pixel beside a foreground edge is
+    scored by a support on its own side rather than one straddling the edge (which the textured
+    foreground wins). Off by default: at 5 it gained the Earth Studio approach's raw maps 0.5-1.8
+    points within 5% and cost slanted surfaces (a facade along a street seen at a grazing angle
+    takes a neighbour's depth): street drive median 1.02% -> 1.09%, within 5% 0.889 -> 0.881"""
     refine_samples: int = 7
     """per-pixel depth samples of the refinement (odd), over one coarse plane step either side"""
     silhouette_radii: tuple[int, ...] = (3, 6, 10)
     """the working-size pixels a pixel near a depth jump looks left, right, up and down for its
     neighbours' depths (_silhouettes: the fattening of foreground edges, up to the coarse support's
     half-width, 9 pixels at the defaults); () turns the pass off"""
+    silhouette_rounds: int = 2
+    """times the silhouette pass runs (each round, a pixel whose neighbour took the background's
+    depth back in the last can take it in turn: a fattened band wider than the radii shrinks from
+    its edge); 0 turns it off"""
     min_score: float = 0.3
     """a pixel's best (aggregated) score must be at least this"""
     min_texture: float = 1.0
@@ -108,7 +122,14 @@ class SweepConfig:
     def __post_init__(self):
         from ..errors import FarsightError
 
-        odd = ("window", "aggregate", "plane_view_window", "plane_view_aggregate", "plane_aggregate")
+        odd = (
+            "window",
+            "aggregate",
+            "plane_view_window",
+            "plane_view_aggregate",
+            "plane_aggregate",
+            "shift_window",
+        )
         for name in (*odd, "refine_samples"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1 and v % 2 == 1):
@@ -116,6 +137,10 @@ class SweepConfig:
         if not all(isinstance(r, int) and r >= 1 for r in self.silhouette_radii):
             raise FarsightError(
                 f"sweep silhouette_radii must be positive integers (got {self.silhouette_radii!r})"
+            )
+        if not (isinstance(self.silhouette_rounds, int) and self.silhouette_rounds >= 0):
+            raise FarsightError(
+                f"sweep silhouette_rounds must be a non-negative integer (got {self.silhouette_rounds!r})"
             )
         if not (1 <= self.best_of <= self.sources):
             raise FarsightError(f"sweep best_of must be between 1 and sources (got {self.best_of})")
@@ -372,10 +397,18 @@ def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
 _HALF = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
 
 
+VARIANCE_FLOOR = 1.0
+"""ZNCC's window variances (grey levels squared, 0-255 images) are taken as at least this: a window
+whose intensities vary by under a grey level carries nothing to match, and its variance, E[x^2] -
+E[x]^2 in float32 box sums, is within rounding of zero at bright levels (a flat sky near 230 grey
+levels with a third of a level of noise scored up to +-14 with a floor of 1e-6)"""
+
+
 class _Zncc:
-    """Windowed ZNCC of a reference image against images sampled on its grid. Samples from outside
-    the source are -1 in the image (OpenCV's box filter runs sums along rows, so one NaN would spoil
-    the rest of the row): a pixel whose own sample is outside scores -1."""
+    """Windowed ZNCC of a reference image against images sampled on its grid, in [-1, 1]. Samples
+    from outside the source are -1 in the image (OpenCV's box filter runs sums along rows, so one
+    NaN would spoil the rest of the row): a pixel whose own sample is outside scores -1. Window
+    variances are floored at VARIANCE_FLOOR, so a flat window scores near 0."""
 
     def __init__(self, ref: np.ndarray, window: int):
         import cv2
@@ -385,7 +418,7 @@ class _Zncc:
         self.ref = ref
         self.mean = cv2.blur(ref, self.k)
         var = cv2.blur(ref * ref, self.k) - self.mean * self.mean
-        self.std = np.sqrt(np.maximum(var, 1e-6)).astype(np.float32)
+        self.std = np.sqrt(np.maximum(var, VARIANCE_FLOOR)).astype(np.float32)
 
     def __call__(self, img: np.ndarray) -> np.ndarray:
         blur = self.cv2.blur
@@ -396,10 +429,11 @@ class _Zncc:
         var -= m * m
         cov = blur(img * self.ref, self.k)
         cov -= m * self.mean
-        np.maximum(var, 1e-6, out=var)
+        np.maximum(var, VARIANCE_FLOOR, out=var)
         np.sqrt(var, out=var)
         var *= self.std
         cov /= var
+        np.clip(cov, -1.0, 1.0, out=cov)  # the box sums' rounding, left at a window's edge of the floor
         cov[outside] = -1.0
         return cov
 
@@ -414,9 +448,13 @@ class _Scorer:
         self.best_of = best_of
         self.aggregate = config.plane_view_aggregate if plane_view else config.aggregate
         self.plane_aggregate = config.plane_aggregate
+        self.shift = np.ones((config.shift_window,) * 2, np.uint8) if config.shift_window > 1 else None
 
     def __call__(self, warped: list[np.ndarray], planar: bool | np.ndarray = False) -> np.ndarray:
-        """planar: whether (per pixel, or for all) a ground or side plane holds the pixel."""
+        """planar: whether (per pixel, or for all) a ground or side plane holds the pixel. For all
+        (one plane of the coarse sweep for every pixel), a fronto plane's score is taken over
+        shiftable windows (SweepConfig.shift_window); per pixel (the refinement's hypotheses, which
+        differ from pixel to pixel), never."""
         import cv2
 
         s = _best_of([self.zncc(w) for w in warped], self.best_of)
@@ -425,7 +463,10 @@ class _Scorer:
             return cv2.blur(s, (k, k)) if k > 1 else s
 
         if isinstance(planar, bool):
-            return box(self.plane_aggregate if planar else self.aggregate)
+            if planar:
+                return box(self.plane_aggregate)
+            narrow = box(self.aggregate)
+            return cv2.dilate(narrow, self.shift) if self.shift is not None else narrow
         narrow = box(self.aggregate)
         return np.where(planar, box(self.plane_aggregate), narrow) if planar.any() else narrow
 
@@ -645,7 +686,8 @@ def sweep_depth(
     # last refinement's warp where there was one: the same level)
     if size == (cw, ch):
         warp = _PixelWarp(working, rel, size)
-    rho0 = _silhouettes(working[3], warp, rho0, ok0 & (rho0 > 0), planar, plane_view, best_of, config)
+    for _ in range(config.silhouette_rounds):
+        rho0 = _silhouettes(working[3], warp, rho0, ok0 & (rho0 > 0), planar, plane_view, best_of, config)
     image = (
         ref_image
         if (W, H) == (ref.width, ref.height)
