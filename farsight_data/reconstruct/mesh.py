@@ -214,10 +214,28 @@ def labelled_scene(mesh_model, labels: np.ndarray):
 
     scene = trimesh.Scene()
     classes = {}
+    faces, vertices = np.asarray(mesh_model.faces), np.asarray(mesh_model.vertices)
+    visual = mesh_model.visual
+    uv = getattr(visual, "uv", None) if visual.kind == "texture" else None
     for c in sorted(set(labels.tolist())):
         name = CLASS_GEOMETRY.get(c, "mesh")
-        # the classes share the mesh's texture (one image in the GLB, not a copy per class)
-        part = mesh_model.submesh([np.flatnonzero(labels == c)], append=True, copy_material=False)
+        # what Trimesh.submesh gives (vertices in np.unique's order, the same GLB bytes) without
+        # its working copies: a 3.2M-face textured city (per-face vertices) took 1.1 GB more
+        # through submesh, 0.4 GB this way, at the build's peak
+        picked = labels == c
+        used, inverse = np.unique(faces[picked], return_inverse=True)
+        if uv is not None:
+            # the classes share the mesh's texture (one image in the GLB, not a copy per class)
+            part_visual = trimesh.visual.TextureVisuals(uv=uv[used], material=visual.material)
+        else:
+            part_visual = visual.face_subset(np.flatnonzero(picked))
+        part = trimesh.Trimesh(
+            vertices[used],
+            inverse.reshape(-1, 3),
+            visual=part_visual,
+            process=False,
+            metadata=dict(mesh_model.metadata),
+        )
         scene.add_geometry(part, geom_name=name, node_name=name)
         classes[name] = int(c)
     return scene, classes
