@@ -486,6 +486,45 @@ def test_user_labels_per_face_and_per_part(tmp_path):
         user_labels(tmp_path / "bad.json", parts)
 
 
+def test_labelled_scene_gives_the_bytes_of_trimesh_submesh():
+    """mesh.labelled_scene cuts each class's part from the mesh itself (Trimesh.submesh's working
+    copies took 1.1 GB more on a 3.2M-face city); the GLB must stay what submesh gave, for a
+    textured mesh (one shared texture) and for one coloured per vertex."""
+    import io
+
+    import trimesh
+    from PIL import Image
+
+    from farsight_data.reconstruct.mesh import CLASS_GEOMETRY, labelled_scene
+
+    rng = np.random.default_rng(3)
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    # per-face vertices, as a textured city's atlas has them
+    vertices = sphere.vertices[sphere.faces].reshape(-1, 3)
+    faces = np.arange(len(vertices)).reshape(-1, 3)
+    uv = rng.random((len(vertices), 2))
+    image = Image.fromarray(rng.integers(0, 255, (16, 16, 3), dtype=np.uint8))
+    material = trimesh.visual.material.SimpleMaterial(image=image)
+    textured = trimesh.Trimesh(
+        vertices, faces, visual=trimesh.visual.TextureVisuals(uv=uv, material=material), process=False
+    )
+    coloured = trimesh.Trimesh(sphere.vertices, sphere.faces, process=False)
+    coloured.visual.vertex_colors = rng.integers(0, 255, (len(sphere.vertices), 4), dtype=np.uint8)
+    classes = sorted(CLASS_GEOMETRY)[:3]
+    for mesh in (textured, coloured):
+        labels = rng.choice(classes, len(mesh.faces))
+        scene, names = labelled_scene(mesh, labels)
+        reference = trimesh.Scene()
+        for c in sorted(set(labels.tolist())):
+            part = mesh.submesh([np.flatnonzero(labels == c)], append=True, copy_material=False)
+            reference.add_geometry(part, geom_name=CLASS_GEOMETRY[c], node_name=CLASS_GEOMETRY[c])
+        assert names == {CLASS_GEOMETRY[c]: int(c) for c in set(labels.tolist())}
+        ours, theirs = io.BytesIO(), io.BytesIO()
+        scene.export(ours, file_type="glb")
+        reference.export(theirs, file_type="glb")
+        assert ours.getvalue() == theirs.getvalue()
+
+
 def test_image_folders_that_are_sequences_are_matched_sequentially():
     from farsight_data.reconstruct.sfm import choose_matcher, looks_like_sequence
 
