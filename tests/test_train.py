@@ -69,6 +69,7 @@ def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, 
         assert labels.shape == (1, h, w) and labels.min() >= 0 and labels.max() <= 4
     run = json.loads((tmp_path / "run" / "config.json").read_text())
     assert run["train"]["model"] == name and run["split"] == {"train": 12, "test": 12}
+    assert run["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
 
 
 # loss falls by at least this factor in 60 steps when overfitting 4 frames (CPU: ~4 s per model); each
