@@ -227,8 +227,8 @@ def _write_run_files(out_dir, config, data_dirs, split, size, device, ctx) -> No
             "model_config": to_dict(models.config_class(config.model)(**config.model_config)),
             "versions": package_versions(),
             "device": str(device),
-            # CPU torch picks its kernels by the CPU (AVX2, AVX-512, ...): the same data and seed
-            # train to other weights on another CPU, so a run says which it had
+            # CPU torch picks its kernels by the CPU (AVX2, AVX-512, ...), so the same data and
+            # seed may train to other weights on another CPU: a run says which it had
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "processes": ctx.world_size,
         },
