@@ -59,6 +59,21 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def machine_info() -> dict[str, Any]:
+    """The machine an output was made on: the same code, inputs and seed give the same bytes on one
+    machine, but llvmpipe's rasteriser and CPU torch pick their code paths by the CPU, so an output
+    says which CPU made it (what is unknown is left out)."""
+    info: dict[str, Any] = {"arch": platform.machine(), "cores": os.cpu_count()}
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
+            if line.startswith("model name"):
+                info["cpu"] = line.partition(":")[2].strip()
+                break
+    if "cpu" not in info and platform.processor():
+        info["cpu"] = platform.processor()
+    return {k: v for k, v in info.items() if v}
+
+
 @contextlib.contextmanager
 def atomic_path(final: Path) -> Iterator[Path]:
     """Yield a temporary path beside `final`; on success rename it to `final`, on failure remove it."""

@@ -6,9 +6,11 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
 from farsight_data.cli import main
+from farsight_data.fileio import machine_info
 from farsight_data.learn.metrics import DepthAccumulator, semantic_metrics
 
 
@@ -146,6 +148,8 @@ def test_eval_of_a_run_writes_the_report(short_run, tiny_dataset, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["methods"]) == {"cnn (cnn)", "median", "pixel-median", "ground-plane"}
     assert metrics["split"]["test"] == 12 and metrics["resolution"] == [64, 48]
+    capability = torch.backends.cpu.get_cpu_capability()
+    assert metrics["machine"] == {**machine_info(), "torch_cpu_capability": capability}
     for r in metrics["methods"].values():
         assert set(r["images"]) >= {"abs_rel", "rmse", "si_mse", "si_log_rmse", "delta1", "delta2", "delta3"}
         assert set(r["ranges"]) == {"0-10", "10-100", "100-250", "250-500", "500-1000", "0-80", "0-250"}

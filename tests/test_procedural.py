@@ -7,6 +7,7 @@ import trimesh
 
 from farsight_data.city import load_city
 from farsight_data.errors import FarsightError
+from farsight_data.fileio import machine_info
 from farsight_data.geo.geodesy import GeoPoint, geodetic_to_enu
 from farsight_data.render.procedural import STYLES, ProceduralCityConfig, generate_city
 from farsight_data.render.renderer import load_city_meshes
@@ -42,6 +43,7 @@ def test_same_seed_same_bytes_other_seed_other_city(tmp_path):
     a, b, c = ((tmp_path / n / "mesh.glb").read_bytes() for n in "abc")
     assert a == b and a != c
     ja, jb = (json.loads((tmp_path / n / "city.json").read_text()) for n in "ab")
+    assert ja["provenance"]["machine"] == machine_info()
     ja["provenance"].pop("versions"), jb["provenance"].pop("versions")
     assert ja == jb
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from farsight_data.dataset.shards import DatasetReader
+from farsight_data.fileio import machine_info
 from farsight_data.render import render_trajectory as rt
 from farsight_data.render.render_trajectory import Execution, RenderTrajectoryConfig, render_trajectories
 from farsight_data.semantics import BUILDING, GROUND, SKY
@@ -21,6 +22,7 @@ def test_dataset_contract(tiny_dataset):
     names = [s["file"] for s in info["shards"]]
     assert "shards/highrise-west-center-00000.tar" in names and len(names) == 8  # 4 trajectories x 2 shards
     assert info["provenance"]["versions"]["pyrender"] and info["identity"]["config"]["seed"] == 1
+    assert info["provenance"]["machine"] == machine_info() and machine_info()["cores"] >= 1
     reader = DatasetReader(tiny_dataset)
     assert len(reader) == 24 and len(reader.keys()) == 24
     s = reader.get("highrise-west-center-00003")

@@ -12,6 +12,7 @@ from click.testing import CliRunner
 from farsight_data import models
 from farsight_data.cli import main
 from farsight_data.errors import FarsightError
+from farsight_data.fileio import machine_info
 from farsight_data.learn.train import TrainConfig, read_log, train
 from farsight_data.models.checkpoint import load_checkpoint
 from farsight_data.models.losses import expected_depth, scale_invariant_log_loss
@@ -70,6 +71,7 @@ def test_every_registered_model_trains_two_steps_and_its_checkpoint_loads(name, 
     run = json.loads((tmp_path / "run" / "config.json").read_text())
     assert run["train"]["model"] == name and run["split"] == {"train": 12, "test": 12}
     assert run["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert run["machine"] == machine_info()
 
 
 # loss falls by at least this factor in 60 steps when overfitting 4 frames (CPU: ~4 s per model); each

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FarsightError
-from ..fileio import atomic_path, nan_to_null, package_versions, read_json, write_json_atomic
+from ..fileio import atomic_path, machine_info, nan_to_null, package_versions, read_json, write_json_atomic
 from .metrics import FAR_BANDS, NAMES, RANGE_CAPS_M, RANGES_M, DepthAccumulator, semantic_metrics
 
 BASELINES = ("median", "pixel-median", "ground-plane")
@@ -175,6 +175,8 @@ class EvalSummary:
 
 def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSummary:
     """Score a run or prediction files on `data_dirs` into `out_dir`; see the module doc."""
+    import torch
+
     from .data import DepthFrames, keys_by_city, parse_split
 
     run, predictions, split, seed, inputs = (
@@ -262,6 +264,7 @@ def evaluate(data_dirs: list[Path], out_dir: Path, config: EvalConfig) -> EvalSu
         "resolution": list(size),
         "command": command,
         "versions": package_versions(),
+        "machine": {**machine_info(), "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()},
     }
     write_json_atomic(out_dir / "metrics.json", nan_to_null(metrics))
     curves = {n: b for n, b in binned.items() if b}

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..config import to_dict
 from ..errors import FarsightError
-from ..fileio import atomic_path, package_versions, write_json_atomic
+from ..fileio import atomic_path, machine_info, package_versions, write_json_atomic
 from ..models.checkpoint import load_checkpoint, save_checkpoint
 from ..untrusted import read_text
 
@@ -230,6 +230,7 @@ def _write_run_files(out_dir, config, data_dirs, split, size, device, ctx) -> No
             # CPU torch picks its kernels by the CPU (AVX2, AVX-512, ...), so the same data and
             # seed may train to other weights on another CPU: a run says which it had
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "machine": machine_info(),
             "processes": ctx.world_size,
         },
     )

@@ -31,7 +31,7 @@ from ..city import City, write_city
 from ..config import to_dict
 from ..errors import FarsightError
 from ..executors import Execution
-from ..fileio import package_versions, read_json, sha256_file, write_json_atomic
+from ..fileio import machine_info, package_versions, read_json, sha256_file, write_json_atomic
 from ..geo.align import AlignConfig
 from ..geo.geodesy import GeoPoint
 from ..geo.seeds import load_seeds
@@ -218,6 +218,7 @@ def build_city(
             "seeds_file": seeds_record,
             **route.provenance(),
             "versions": package_versions(),
+            "machine": machine_info(),
         },
     )
     write_city(city)

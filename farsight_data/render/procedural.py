@@ -22,7 +22,7 @@ from .. import semantics as sem
 from ..city import City, ReferencePoint, TrajectorySpec, write_city
 from ..config import to_dict
 from ..errors import FarsightError
-from ..fileio import atomic_dir, package_versions
+from ..fileio import atomic_dir, machine_info, package_versions
 from ..geo.geodesy import GeoPoint, enu_to_geodetic
 from . import textures as tex
 
@@ -1075,6 +1075,7 @@ def generate_city(config: ProceduralCityConfig, out_dir: Path, overwrite: bool =
                 "triangles": n_tris,
                 "inputs": [],
                 "versions": package_versions(),
+                "machine": machine_info(),
             },
         )
         write_city(city)

@@ -34,6 +34,7 @@ from ..executors import Execution
 from ..fileio import (
     atomic_path,
     check_writable_dir,
+    machine_info,
     package_versions,
     read_json,
     sha256_file,
@@ -585,6 +586,7 @@ def _write_dataset(
             "city_provenance": city.provenance,
             "seed": config.seed,
             "versions": package_versions(),
+            "machine": machine_info(),
         },
     }
     write_json_atomic(out_dir / DATASET_JSON, dataset)
