@@ -1,6 +1,6 @@
 import numpy as np
 
-from farsight_data.render.camera import Intrinsics, look_pose, opencv_to_opengl, project
+from farsight_data.render.camera import Intrinsics, camera_channels, look_pose, opencv_to_opengl, project
 
 
 def test_look_pose_is_a_right_handed_opencv_frame():
@@ -98,3 +98,24 @@ def test_colmap_images_become_posed_cameras():
                 assert np.allclose(uv, p.xy, atol=1e-6), (uv, p.xy)
                 checked += 1
     assert checked > 50
+
+
+def test_camera_channels_by_hand():
+    # 64x48, f = 100 px, the axis through the centre of pixel (31, 23); 10 m up, pitched 10 deg down
+    K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]])
+    pitch = np.radians(-10.0)
+    ch = camera_channels(K, look_pose(np.array([5.0, -3.0, 10.0]), 0.7, pitch), 64, 48)
+    assert ch.shape == (2, 48, 64) and ch.dtype == np.float32
+    up, ground = ch[0], 10.0 ** (3.0 * ch[1].astype(np.float64))
+    # on the axis: the ray 10 deg below the horizon, the plane z = 0 at 10 / sin(10 deg) along it
+    assert np.isclose(up[23, 31], np.sin(pitch), atol=1e-6)
+    assert np.isclose(ground[23, 31], 10.0 / np.sin(np.radians(10.0)), rtol=1e-5)
+    # the bottom row (centres at v = 47.5): 10 deg + atan(24 / 100) below the horizon; z-depth =
+    # range x cos(the angle off the axis)
+    off = np.arctan(24.0 / 100.0)
+    assert np.isclose(ground[47, 31], 10.0 / np.sin(np.radians(10.0) + off) * np.cos(off), rtol=1e-5)
+    # the top row (v = 0.5) looks atan(23 / 100) - 10 deg = 2.95 deg above the horizon: no ground
+    assert up[0, 31] > 0 and ch[1, 0, 31] == 1.0
+    assert np.isclose(up[0, 31], np.sin(np.arctan(23.0 / 100.0) + pitch), atol=1e-6)
+    # no roll: left and right mirror each other
+    assert np.allclose(ch[:, :, :31], ch[:, :, 32:63][:, :, ::-1], atol=1e-6)

@@ -139,6 +139,47 @@ def short_run(tiny_dataset, tmp_path_factory):
     return out
 
 
+def test_a_cnn_with_camera_input_gets_the_pose_in_training_and_in_eval(tiny_dataset, tmp_path):
+    from farsight_data.errors import FarsightError
+    from farsight_data.learn.data import DepthFrames, _flip_draw
+    from farsight_data.learn.train import TrainConfig, train
+    from farsight_data.models import load_run_model
+    from farsight_data.render.camera import camera_channels
+
+    run = tmp_path / "run"
+    config = TrainConfig(
+        model="cnn",
+        model_config={"camera_input": True},
+        split="random:0.5",
+        width=64,
+        height=48,
+        batch_size=2,
+        max_steps=2,
+    )
+    train([tiny_dataset], run, config, progress=False)  # the model refuses a batch without them
+    model = load_run_model(run)
+    assert model.needs_camera
+    frames = DepthFrames([tiny_dataset], None, (64, 48), augment=True, seed=0, camera=True)
+    flipped = [i for i, it in enumerate(frames.items) if _flip_draw(0, 0, it["key"])]
+    kept = [i for i, it in enumerate(frames.items) if not _flip_draw(0, 0, it["key"])]
+    for i, flip in ((flipped[0], True), (kept[0], False)):
+        item, raw = frames[i], frames.items[i]
+        want = torch.from_numpy(camera_channels(raw["K"].numpy(), raw["cam_to_world"].numpy(), 64, 48))
+        assert torch.equal(item["camera"], want.flip(-1) if flip else want)  # flipped with the image
+    with torch.no_grad():
+        given = model.predict_depth(item["rgb"][None], item["camera"][None])
+        other = model.predict_depth(item["rgb"][None], torch.zeros_like(item["camera"][None]))
+    assert not torch.allclose(given, other)  # it reads them
+    with pytest.raises(FarsightError, match="camera_input"):
+        model.predict_depth(item["rgb"][None])
+    out = tmp_path / "report"
+    args = ["eval", "--run", str(run), "--data", str(tiny_dataset), "--out", str(out), "--baselines", ""]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    scored = json.loads((out / "metrics.json").read_text())["methods"]["cnn (run)"]
+    assert scored["images"]["abs_rel"] > 0
+
+
 def test_eval_of_a_run_writes_the_report(short_run, tiny_dataset, tmp_path):
     out = tmp_path / "report"
     result = CliRunner().invoke(

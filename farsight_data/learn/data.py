@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from ..dataset.shards import DatasetReader, decode_sample, read_shard_members
 from ..errors import FarsightError
+from ..render.camera import camera_channels
 
 
 @dataclass(frozen=True)
@@ -70,7 +71,9 @@ def _flip_draw(seed: int, epoch: int, key: str) -> bool:
 class DepthFrames(torch.utils.data.Dataset):
     """Frames of dataset directories as tensors at `size` (width, height); decoded once, kept in memory.
 
-    Item: rgb (3, H, W) in [0, 1], depth (1, H, W) metres, valid (1, H, W) bool, semantics (H, W) int64.
+    Item: rgb (3, H, W) in [0, 1], depth (1, H, W) metres, valid (1, H, W) bool, semantics (H, W)
+    int64, K and cam_to_world; with `camera`, also camera (2, H, W) (render.camera.camera_channels, made per
+    access and flipped with the image).
     """
 
     def __init__(
@@ -80,8 +83,10 @@ class DepthFrames(torch.utils.data.Dataset):
         size: tuple[int, int],
         augment: bool = False,
         seed: int = 0,
+        camera: bool = False,
     ) -> None:
         self.size, self.augment, self.seed, self.epoch = size, augment, seed, 0
+        self.camera = camera
         self.readers = [DatasetReader(d) for d in directories]
         wanted = None if keys is None else set(keys)
         self.items: list[dict[str, torch.Tensor | str]] = []
@@ -123,6 +128,9 @@ class DepthFrames(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         item = self.items[i]
+        if self.camera:
+            K, pose = item["K"].numpy(), item["cam_to_world"].numpy()
+            item = {**item, "camera": torch.from_numpy(camera_channels(K, pose, *self.size))}
         if self.augment and _flip_draw(self.seed, self.epoch, item["key"]):
             item = {
                 k: (

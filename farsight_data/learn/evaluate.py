@@ -30,6 +30,7 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
     import torch
 
     from ..models import load_run_model, read_run_info
+    from ..render.camera import camera_channels
 
     info = read_run_info(run_dir)
     model = load_run_model(run_dir, info)
@@ -57,7 +58,12 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
                     **({"semantics": res["semantics"][0].numpy()} if "semantics" in res else {}),
                 }
             if "depth" in model.predicts:
-                out["depth"] = model.predict_depth(item["rgb"][None])[0, 0].numpy()
+                camera = None
+                if model.needs_camera:  # the pose's view of the ground, at the scored resolution
+                    w, h = item["rgb"].shape[-1], item["rgb"].shape[-2]
+                    K, pose = item["K"].numpy(), item["cam_to_world"].numpy()
+                    camera = torch.from_numpy(camera_channels(K, pose, w, h))[None]
+                out["depth"] = model.predict_depth(item["rgb"][None], camera)[0, 0].numpy()
             if "semantics" in model.predicts:
                 out["semantics"] = model.predict_semantics(item["rgb"][None])[0].numpy()
         return out
@@ -99,17 +105,14 @@ def _baselines(train_frames, names) -> dict[str, Callable]:
     if "pixel-median" in names:
         out["pixel-median"] = lambda item: {"depth": per_pixel.astype(np.float32)}
     if "ground-plane" in names:
-        from ..render.camera import pixel_rays
+        from ..render.camera import ground_plane_depth
 
         def ground(item) -> np.ndarray:
-            # the ground z = 0 world plane seen from the camera's pose: z-depth h / (-dir_z) below the horizon
-            K, pose = item["K"].numpy(), item["cam_to_world"].numpy()
+            # the ground z = 0 world plane seen from the camera's pose; the median above the horizon
             h, w = item["depth"].shape[1:]
-            dz = (pixel_rays(K, w, h).reshape(-1, 3) @ pose[:3, :3].T)[:, 2]
-            height = pose[2, 3]
-            with np.errstate(divide="ignore"):
-                depth = np.where(dz < -1e-6, height / -dz, median)
-            return {"depth": np.clip(depth, 0.1, 1000.0).reshape(h, w).astype(np.float32)}
+            depth = ground_plane_depth(item["K"].numpy(), item["cam_to_world"].numpy(), w, h)
+            depth = np.where(np.isfinite(depth), depth, median)
+            return {"depth": np.clip(depth, 0.1, 1000.0).astype(np.float32)}
 
         out["ground-plane"] = ground
     return out

@@ -158,7 +158,14 @@ def train(
     if ctx.enabled and device.type == "cuda":
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     model = model.to(device)
-    data = DepthFrames(data_dirs, split.train, size, augment=config.augment, seed=config.seed)
+    data = DepthFrames(
+        data_dirs,
+        split.train,
+        size,
+        augment=config.augment,
+        seed=config.seed,
+        camera=getattr(model, "needs_camera", False),
+    )
     steps_per_epoch = len(_batches(len(data), config.batch_size, config.seed, 0))
     per_stage = config.max_steps if config.max_steps is not None else config.epochs * steps_per_epoch
     stages = tuple(config.stages) or (None,)
@@ -287,7 +294,7 @@ def _loop(
             items = [data[int(i)] for i in idx[ctx.rank :: ctx.world_size]]
             batch = {
                 k: torch.stack([it[k] for it in items]).to(device)
-                for k in ("rgb", "depth", "valid", "semantics")
+                for k in ("rgb", "depth", "valid", "semantics") + (("camera",) if data.camera else ())
             }
             t_step = time.perf_counter()
             terms = model.train_step(batch)

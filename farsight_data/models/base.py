@@ -22,6 +22,9 @@ class DepthModel(nn.Module):
     """(width, height) it trains and is evaluated at when no size is given"""
     predicts: tuple[str, ...] = ("depth",)
     """what predict_<x> methods the model offers: depth (predict_depth), semantics (predict_semantics)"""
+    needs_camera = False
+    """whether its batches and predict_depth take the camera channels besides RGB
+    (render.camera.camera_channels: the pose's view of the ground; cnn with camera_input)"""
     takes_partial_inputs = False
     """whether it estimates from inputs besides RGB (mae-*: eval --inputs; models/mae.py)"""
     stage_names: tuple[str, ...] = ()
@@ -61,8 +64,9 @@ class DepthModel(nn.Module):
         """One update on a batch; returns the loss terms (floats) for the log."""
         raise NotImplementedError
 
-    def predict_depth(self, rgb: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) in [0, 1] -> (B, 1, H, W) depth in metres."""
+    def predict_depth(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, 1, H, W) depth in metres; `camera` (B, 2, H, W): the
+        camera channels, for a model that needs_camera (others ignore it)."""
         raise NotImplementedError
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:

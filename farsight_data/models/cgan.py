@@ -161,7 +161,7 @@ class DepthPix2Pix(DepthModel):
         x = F.pad(rgb * 2 - 1, (0, pw, 0, ph), mode="reflect") if ph or pw else rgb * 2 - 1
         return self.generator(x)[..., :h, :w]
 
-    def predict_depth(self, rgb):
+    def predict_depth(self, rgb, camera=None):
         return self.decode(self._generate(rgb))
 
     def optimizers(self):

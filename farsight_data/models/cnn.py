@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..errors import FarsightError
+from ..render.camera import CAMERA_CHANNELS
 from . import register
 from .base import DepthModel
 from .losses import expected_depth, range_balance_weights, scale_invariant_log_loss
@@ -38,6 +40,11 @@ class CnnConfig:
     """level the loss over the depth bands 0-10, 10-100, 100-250, 250-500 and 500-1000 m: a pixel
     weighs (its band's share of the batch's pixels)^-range_balance; 0: every pixel alike, 1: every
     band alike (losses.range_balance_weights)"""
+    camera_input: bool = False
+    """also give the network the camera channels (render.camera.camera_channels: each pixel's ray
+    height component and the ground plane's depth along it, from the pose and intrinsics every
+    sample records): what the ground-plane baseline knows. Off: the paper's monocular RGB input;
+    a model trained with it needs the camera's height and pitch at test time too"""
     width: int = 32
     """channels of the first layer (doubles with depth)"""
     optimizer: Literal["adam", "sgd"] = "adam"
@@ -69,15 +76,17 @@ class BinnedMultiScaleCNN(DepthModel):
     def __init__(self, config: CnnConfig, size: tuple[int, int], lr: float | None = None) -> None:
         super().__init__(config, size, lr)
         c = config.width
+        self.needs_camera = config.camera_input
+        cin = 3 + (CAMERA_CHANNELS if config.camera_input else 0)
         self.coarse = nn.Sequential(
-            _block(3, c, 2),
+            _block(cin, c, 2),
             _block(c, 2 * c, 2),
             _block(2 * c, 4 * c, 2),
             _block(4 * c, 8 * c, 2),
             _block(8 * c, 8 * c, 2),
         )
         self.global_fc = nn.Sequential(nn.Linear(8 * c, 8 * c), nn.ReLU(inplace=True))
-        self.fine = nn.Sequential(_block(3, c, 2), _block(c, 2 * c, 2), _block(2 * c, 2 * c, 1))
+        self.fine = nn.Sequential(_block(cin, c, 2), _block(c, 2 * c, 2), _block(2 * c, 2 * c, 1))
         self.head = nn.Sequential(
             _block(2 * c + 8 * c, 4 * c, 1), _block(4 * c, 4 * c, 1), nn.Conv2d(4 * c, config.n_bins, 1)
         )
@@ -89,8 +98,15 @@ class BinnedMultiScaleCNN(DepthModel):
         else:
             self._opt = torch.optim.Adam(params, lr=rate)
 
-    def logits(self, rgb: torch.Tensor) -> torch.Tensor:
+    def logits(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
         x = rgb - 0.5
+        if self.needs_camera:
+            if camera is None:
+                raise FarsightError(
+                    "this cnn was trained with camera_input: give it the camera channels "
+                    "(render.camera.camera_channels) besides the RGB"
+                )
+            x = torch.cat([x, camera.to(x.dtype)], dim=1)
         coarse = self.coarse(x)
         g = self.global_fc(coarse.mean(dim=(2, 3)))[:, :, None, None]
         fine = self.fine(x)
@@ -98,18 +114,18 @@ class BinnedMultiScaleCNN(DepthModel):
         out = self.head(torch.cat([fine, coarse_up], dim=1))
         return F.interpolate(out, size=rgb.shape[-2:], mode="bilinear", align_corners=False)
 
-    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        return expected_depth(self.logits(rgb), self.centres)
+    def forward(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
+        return expected_depth(self.logits(rgb, camera), self.centres)
 
-    def predict_depth(self, rgb: torch.Tensor) -> torch.Tensor:
-        return self(rgb)
+    def predict_depth(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
+        return self(rgb, camera)
 
     def optimizers(self):
         return {"main": self._opt}
 
     def train_step(self, batch):
         self.train()
-        pred = self(batch["rgb"])
+        pred = self(batch["rgb"], batch.get("camera"))
         balance = self.config.range_balance
         weight = range_balance_weights(batch["depth"], batch["valid"], balance) if balance else None
         loss = scale_invariant_log_loss(pred, batch["depth"], batch["valid"], self.config.lam, weight=weight)

@@ -345,7 +345,7 @@ class MultiModalAE(DepthModel):
             res["semantics"] = torch.tensor(MASK_CLASSES)[out["sem"].argmax(1)]
         return res
 
-    def predict_depth(self, rgb):
+    def predict_depth(self, rgb, camera=None):
         return self.predict({"rgb": rgb})["depth"]
 
     def predict_semantics(self, rgb):

@@ -90,6 +90,7 @@ class ConsistentSegmentation(DepthModel):
         self._depth_model = None
         if config.depth_source == "run":  # with its depth_run (SegConfig checks)
             self._depth_model = _frozen_depth(config.depth_run)
+            self.needs_camera = self._depth_model.needs_camera  # its batches feed the depth run
 
     def logits(self, rgb):
         x = rgb - 0.5
@@ -119,7 +120,7 @@ class ConsistentSegmentation(DepthModel):
         ce = F.cross_entropy(logits, target, ignore_index=-100)
         if self._depth_model is not None:
             with torch.no_grad():
-                depth = self._depth_model.predict_depth(batch["rgb"])
+                depth = self._depth_model.predict_depth(batch["rgb"], batch.get("camera"))
         else:
             depth = batch["depth"]
         cons = consistency_loss(torch.softmax(logits, 1), log_depth(depth), self.config.consistency)

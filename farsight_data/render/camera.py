@@ -146,6 +146,32 @@ def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
     return uv1 @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
 
 
+def ground_plane_depth(K: np.ndarray, cam_to_world: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W) z-depth camera height / -(the ray's world-up component) of each pixel whose ray points
+    down: where it meets the world plane z = 0 (a procedural city's ground); inf where the ray runs
+    level or upwards. A camera below the plane gets negative depths (callers clip)."""
+    pose = np.asarray(cam_to_world, dtype=np.float64)
+    dz = (pixel_rays(K, width, height).reshape(-1, 3) @ pose[:3, :3].T)[:, 2]  # rays with z = 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(dz < -1e-6, pose[2, 3] / -dz, np.inf).reshape(height, width)
+
+
+CAMERA_CHANNELS = 2
+"""channels of camera_channels"""
+
+
+def camera_channels(K: np.ndarray, cam_to_world: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(2, H, W) float32: what a camera's pose and intrinsics say about each pixel before the image
+    is seen: the world-up component of its unit ray (the horizon and the roll), and
+    log10(the depth of the plane z = 0 along it, clipped to 0.1-1000 m) / 3, 1 where the ray never
+    meets it. The ground-plane baseline's knowledge (the camera's height and pitch), as a model's
+    input (cnn camera_input)."""
+    rays = pixel_rays(K, width, height) @ np.asarray(cam_to_world, dtype=np.float64)[:3, :3].T
+    up = rays[..., 2] / np.linalg.norm(rays, axis=-1)
+    ground = np.clip(ground_plane_depth(K, cam_to_world, width, height), 0.1, 1000.0)
+    return np.stack([up, np.log10(ground) / 3.0]).astype(np.float32)
+
+
 def opencv_to_opengl(cam_to_world: np.ndarray) -> np.ndarray:
     """(4, 4) OpenCV cam_to_world -> the OpenGL/pyrender camera pose (looks down -z, y up)."""
     return np.asarray(cam_to_world, dtype=np.float64) @ _CV_TO_GL
