@@ -10,6 +10,7 @@ which spend resolution where relative error is hardest.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -45,6 +46,10 @@ class CnnConfig:
     height component and the ground plane's depth along it, from the pose and intrinsics every
     sample records): what the ground-plane baseline knows. Off: the paper's monocular RGB input;
     a model trained with it needs the camera's height and pitch at test time too"""
+    ground_prior: bool = False
+    """bias each pixel's bins towards the ground plane's depth along its ray: logit_k -=
+    a (ln c_k - ln g)^2, the strength a >= 0 one more output of the head (a per-pixel gate: large
+    where the pixel is ground, 0 where it is not); implies camera_input"""
     width: int = 32
     """channels of the first layer (doubles with depth)"""
     optimizer: Literal["adam", "sgd"] = "adam"
@@ -76,8 +81,8 @@ class BinnedMultiScaleCNN(DepthModel):
     def __init__(self, config: CnnConfig, size: tuple[int, int], lr: float | None = None) -> None:
         super().__init__(config, size, lr)
         c = config.width
-        self.needs_camera = config.camera_input
-        cin = 3 + (CAMERA_CHANNELS if config.camera_input else 0)
+        self.needs_camera = config.camera_input or config.ground_prior
+        cin = 3 + (CAMERA_CHANNELS if self.needs_camera else 0)
         self.coarse = nn.Sequential(
             _block(cin, c, 2),
             _block(c, 2 * c, 2),
@@ -87,8 +92,9 @@ class BinnedMultiScaleCNN(DepthModel):
         )
         self.global_fc = nn.Sequential(nn.Linear(8 * c, 8 * c), nn.ReLU(inplace=True))
         self.fine = nn.Sequential(_block(cin, c, 2), _block(c, 2 * c, 2), _block(2 * c, 2 * c, 1))
+        outputs = config.n_bins + int(config.ground_prior)  # the bins' logits (and the prior's gate)
         self.head = nn.Sequential(
-            _block(2 * c + 8 * c, 4 * c, 1), _block(4 * c, 4 * c, 1), nn.Conv2d(4 * c, config.n_bins, 1)
+            _block(2 * c + 8 * c, 4 * c, 1), _block(4 * c, 4 * c, 1), nn.Conv2d(4 * c, outputs, 1)
         )
         self.register_buffer("centres", bin_centres(config))
         params = self.parameters()
@@ -103,7 +109,7 @@ class BinnedMultiScaleCNN(DepthModel):
         if self.needs_camera:
             if camera is None:
                 raise FarsightError(
-                    "this cnn was trained with camera_input: give it the camera channels "
+                    "this cnn was trained with camera_input (or ground_prior): give it the camera channels "
                     "(render.camera.camera_channels) besides the RGB"
                 )
             x = torch.cat([x, camera.to(x.dtype)], dim=1)
@@ -112,7 +118,13 @@ class BinnedMultiScaleCNN(DepthModel):
         fine = self.fine(x)
         coarse_up = F.interpolate(coarse + g, size=fine.shape[-2:], mode="bilinear", align_corners=False)
         out = self.head(torch.cat([fine, coarse_up], dim=1))
-        return F.interpolate(out, size=rgb.shape[-2:], mode="bilinear", align_corners=False)
+        out = F.interpolate(out, size=rgb.shape[-2:], mode="bilinear", align_corners=False)
+        if not self.config.ground_prior:
+            return out
+        # the prior at every pixel of the input (not the head's 1/4 resolution); its gate upsampled
+        strength = F.softplus(out[:, -1:])
+        log_ground = camera[:, 1:2].to(out.dtype) * (3.0 * math.log(10.0))  # camera_channels' scale
+        return out[:, :-1] - strength * (self.centres.log()[None, :, None, None] - log_ground) ** 2
 
     def forward(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
         return expected_depth(self.logits(rgb, camera), self.centres)
