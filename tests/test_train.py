@@ -332,22 +332,27 @@ def test_the_learning_data_is_varied(learning_datasets):
         assert inspect_dataset(d, None).template_abs_rel > 0.35
 
 
-def test_the_ground_prior_pulls_the_bins_to_the_ground_planes_depth_where_its_gate_opens():
+@pytest.mark.parametrize("name", ["cnn", "cgan"])
+def test_the_ground_prior_gives_the_ground_planes_depth_where_its_gate_opens(name):
     from farsight_data.render.camera import camera_channels, look_pose
 
     torch.manual_seed(0)
-    model = models.build("cnn", {"ground_prior": True, "bins": "log"}, (64, 48)).eval()
+    config = {"ground_prior": True, **({"bins": "log"} if name == "cnn" else {})}
+    model = models.build(name, config, (64, 48)).eval()
     assert model.needs_camera  # ground_prior implies the camera channels
     K = np.array([[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]])
     camera = torch.from_numpy(camera_channels(K, look_pose(np.array([0.0, 0.0, 20.0]), 0.0, -0.3), 64, 48))
-    rgb, gate = torch.rand(1, 3, 48, 64), model.head[-1].bias
+    rgb = torch.rand(1, 3, 48, 64)
+    gate = model.head[-1].bias if name == "cnn" else model.generator.out.bias  # the gate's channel last
     ground = 10.0 ** (3.0 * camera[1].double())
     below = torch.isfinite(ground) & (ground < 999.0)
     with torch.no_grad():
-        gate[-1] = 60.0  # open: the prior's term outweighs the network's logits
+        gate[-1] = 60.0  # open: the prior outweighs the network's own output
         opened = model.predict_depth(rgb, camera[None])[0, 0].double()
-        gate[-1] = -60.0  # shut: softplus(-60) ~ 0, the network's own bins
+        gate[-1] = -60.0  # shut: the network's own output
         shut = model.predict_depth(rgb, camera[None])[0, 0].double()
+    with pytest.raises(FarsightError, match="camera channels"):
+        model.predict_depth(rgb)
     ratio = opened[below] / ground[below]
     assert below.sum() > 1000 and float((ratio - 1).abs().max()) < 0.02
     assert float(((shut[below] / ground[below]) - 1).abs().median()) > 0.2  # not the prior by chance

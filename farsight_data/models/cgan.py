@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..errors import FarsightError
+from ..render.camera import CAMERA_CHANNELS
 from . import register
 from .base import DepthModel
 from .losses import masked_l1, range_balance_weights
@@ -52,6 +54,11 @@ class CganConfig:
     lr: float = 1e-3
     """pix2pix: 2e-4, which at a CPU run's length (a few hundred steps) leaves the U-Net far from fit"""
     beta1: float = 0.5
+    ground_prior: bool = False
+    """give the generator the camera channels (render.camera.camera_channels) and let it blend
+    its image with the ground plane's depth along each ray by a gate it learns per pixel: image
+    = s g + (1 - s) y in the target space, s = sigmoid(a second output channel). The cnn's
+    ground_prior for the GAN; needs the camera's height and pitch at test time"""
 
     def __post_init__(self) -> None:
         from ..config import check_range
@@ -76,19 +83,27 @@ def _up(cin, cout, dropout: float):
 
 
 class UNet(nn.Module):
-    def __init__(self, levels: int, ngf: int, dropout: float = 0.5, tanh_output: bool = True) -> None:
+    def __init__(
+        self,
+        levels: int,
+        ngf: int,
+        dropout: float = 0.5,
+        tanh_output: bool = True,
+        in_channels: int = 3,
+        out_channels: int = 1,
+    ) -> None:
         super().__init__()
         self.tanh_output = tanh_output
         chans = [min(ngf * 2**i, ngf * 8) for i in range(levels)]
         self.downs = nn.ModuleList(
-            [_down(3 if i == 0 else chans[i - 1], chans[i], norm=i > 0) for i in range(levels)]
+            [_down(in_channels if i == 0 else chans[i - 1], chans[i], norm=i > 0) for i in range(levels)]
         )
         ups = []
         for i in reversed(range(1, levels)):
             cin = chans[i] if i == levels - 1 else chans[i] * 2
             ups.append(_up(cin, chans[i - 1], dropout=dropout if i >= levels - 3 else 0.0))
         self.ups = nn.ModuleList(ups)
-        self.out = nn.ConvTranspose2d(chans[0] * 2, 1, 4, 2, 1)
+        self.out = nn.ConvTranspose2d(chans[0] * 2, out_channels, 4, 2, 1)
 
     def forward(self, x):
         skips = []
@@ -99,7 +114,9 @@ class UNet(nn.Module):
         for u in self.ups:
             x = torch.cat([u(x), skips.pop()], dim=1)
         y = self.out(x)
-        return torch.tanh(y) if self.tanh_output else y
+        if not self.tanh_output:
+            return y
+        return torch.cat([torch.tanh(y[:, :1]), y[:, 1:]], dim=1)  # the image; further channels raw
 
 
 class PatchGAN(nn.Module):
@@ -130,7 +147,15 @@ class PatchGAN(nn.Module):
 class DepthPix2Pix(DepthModel):
     def __init__(self, config: CganConfig, size: tuple[int, int], lr: float | None = None) -> None:
         super().__init__(config, size, lr)
-        self.generator = UNet(config.levels, config.ngf, config.dropout, config.tanh_output)
+        self.needs_camera = config.ground_prior
+        self.generator = UNet(
+            config.levels,
+            config.ngf,
+            config.dropout,
+            config.tanh_output,
+            in_channels=3 + (CAMERA_CHANNELS if config.ground_prior else 0),
+            out_channels=2 if config.ground_prior else 1,
+        )
         self.discriminator = PatchGAN(config.ndf)
         rate = lr if lr is not None else config.lr
         self._g = torch.optim.Adam(self.generator.parameters(), lr=rate, betas=(config.beta1, 0.999))
@@ -155,14 +180,27 @@ class DepthPix2Pix(DepthModel):
             return torch.exp(lo + x * (hi - lo))
         return (x * c.max_depth_m).clamp_min(1e-3)
 
-    def _generate(self, rgb: torch.Tensor) -> torch.Tensor:
+    def _generate(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
         h, w = rgb.shape[-2:]
+        x = rgb * 2 - 1
+        if self.needs_camera:
+            if camera is None:
+                raise FarsightError(
+                    "this cgan was trained with ground_prior: give it the camera channels "
+                    "(render.camera.camera_channels) besides the RGB"
+                )
+            x = torch.cat([x, camera.to(x.dtype)], dim=1)
         ph, pw = (-h) % self._multiple, (-w) % self._multiple
-        x = F.pad(rgb * 2 - 1, (0, pw, 0, ph), mode="reflect") if ph or pw else rgb * 2 - 1
-        return self.generator(x)[..., :h, :w]
+        x = F.pad(x, (0, pw, 0, ph), mode="reflect") if ph or pw else x
+        y = self.generator(x)[..., :h, :w]
+        if not self.config.ground_prior:
+            return y
+        ground = torch.pow(10.0, 3.0 * camera[:, 1:2].to(y.dtype))  # camera_channels' scale
+        gate = torch.sigmoid(y[:, 1:2])
+        return gate * self.encode(ground) + (1 - gate) * y[:, :1]
 
     def predict_depth(self, rgb, camera=None):
-        return self.decode(self._generate(rgb))
+        return self.decode(self._generate(rgb, camera))
 
     def optimizers(self):
         return {"generator": self._g, "discriminator": self._d}
@@ -171,7 +209,7 @@ class DepthPix2Pix(DepthModel):
         self.train()
         rgb, valid = batch["rgb"], batch["valid"]
         real = self.encode(batch["depth"])
-        fake = self._generate(rgb)
+        fake = self._generate(rgb, batch.get("camera"))
         # discriminator: real pairs -> 1, generated pairs -> 0
         d_real = self.discriminator(rgb, real)
         d_fake = self.discriminator(rgb, fake.detach())
