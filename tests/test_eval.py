@@ -180,6 +180,40 @@ def test_a_cnn_with_camera_input_gets_the_pose_in_training_and_in_eval(tiny_data
     assert scored["images"]["abs_rel"] > 0
 
 
+def test_an_auto_encoder_with_the_ground_prior_gets_the_pose_with_any_inputs(tiny_dataset, tmp_path):
+    """mae-full with ground_prior: the camera channels reach it in training, in eval with RGB
+    alone and in eval with other input sets (--inputs), for depth and for semantics."""
+    from farsight_data.learn.data import DepthFrames
+    from farsight_data.learn.train import TrainConfig, train
+    from farsight_data.models import load_run_model
+
+    run = tmp_path / "run"
+    config = TrainConfig(
+        model="mae-full",
+        model_config={"ground_prior": True, "hidden": 64, "semantic_code": 16},
+        split="random:0.5",
+        width=40,
+        height=30,
+        batch_size=2,
+        max_steps=2,
+    )
+    train([tiny_dataset], run, config, progress=False)  # the model refuses a batch without them
+    model = load_run_model(run)
+    assert model.needs_camera
+    item = DepthFrames([tiny_dataset], None, (40, 30), camera=True)[0]
+    with torch.no_grad():
+        given = model.predict({"rgb": item["rgb"][None], "camera": item["camera"][None]})
+        other = model.predict({"rgb": item["rgb"][None], "camera": torch.zeros_like(item["camera"][None])})
+    assert not torch.allclose(given["depth"], other["depth"])  # it reads them
+    for inputs in ([], ["--inputs", "rgb,sparse-depth"]):
+        out = tmp_path / f"report{len(inputs)}"
+        args = ["eval", "--run", str(run), "--data", str(tiny_dataset), "--out", str(out), "--baselines", ""]
+        result = CliRunner().invoke(main, args + inputs)
+        assert result.exit_code == 0, result.output
+        (scored,) = json.loads((out / "metrics.json").read_text())["methods"].values()
+        assert scored["images"]["abs_rel"] > 0
+
+
 def test_eval_of_a_run_writes_the_report(short_run, tiny_dataset, tmp_path):
     out = tmp_path / "report"
     result = CliRunner().invoke(

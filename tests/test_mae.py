@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from farsight_data import models
@@ -132,14 +133,17 @@ def test_eval_with_subsets_of_inputs(tiny_dataset, tmp_path):
     assert result.exit_code == 2 and "choose one of" in result.output
 
 
-def test_stage_wise_training_keeps_each_stage_and_freezes_what_it_should(tiny_dataset, tmp_path):
+@pytest.mark.parametrize("ground_prior", [False, True])
+def test_stage_wise_training_keeps_each_stage_and_freezes_what_it_should(
+    tiny_dataset, tmp_path, ground_prior
+):
     from farsight_data.errors import FarsightError
     from farsight_data.learn.train import TrainConfig, read_log, train
 
     stages = ("channels", "semantic", "stack", "all")
     cfg = TrainConfig(
         model="mae-full",
-        model_config={"hidden": 64, "semantic_code": 16},
+        model_config={"hidden": 64, "semantic_code": 16, "ground_prior": ground_prior},
         split="all",
         width=60,
         height=18,
@@ -160,6 +164,11 @@ def test_stage_wise_training_keeps_each_stage_and_freezes_what_it_should(tiny_da
     )
     assert not torch.equal(w["semantic"]["encoders.sem.weight"], w["channels"]["encoders.sem.weight"])
     assert not torch.equal(w["all"][enc], w["stack"][enc])
+    if ground_prior:  # the camera's encoder and the gate are new layers: trained from stack on
+        camera, gate = "encoders.camera.weight", "gate.weight"
+        assert torch.equal(w["channels"][camera], w["semantic"][camera])
+        assert not torch.equal(w["stack"][camera], w["semantic"][camera])
+        assert not torch.equal(w["stack"][gate], w["semantic"][gate])
     with __import__("pytest").raises(FarsightError, match="one stage"):
         train(
             [tiny_dataset],

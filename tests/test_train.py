@@ -332,7 +332,7 @@ def test_the_learning_data_is_varied(learning_datasets):
         assert inspect_dataset(d, None).template_abs_rel > 0.35
 
 
-@pytest.mark.parametrize("name", ["cnn", "cgan"])
+@pytest.mark.parametrize("name", ["cnn", "cgan", "mae-full", "mae-flat", "rgb2d"])
 def test_the_ground_prior_gives_the_ground_planes_depth_where_its_gate_opens(name):
     from farsight_data.render.camera import camera_channels, look_pose
 
@@ -343,13 +343,16 @@ def test_the_ground_prior_gives_the_ground_planes_depth_where_its_gate_opens(nam
     K = np.array([[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]])
     camera = torch.from_numpy(camera_channels(K, look_pose(np.array([0.0, 0.0, 20.0]), 0.0, -0.3), 64, 48))
     rgb = torch.rand(1, 3, 48, 64)
-    gate = model.head[-1].bias if name == "cnn" else model.generator.out.bias  # the gate's channel last
+    if name in ("cnn", "cgan"):  # the gate is the output's last channel
+        gate = (model.head[-1].bias if name == "cnn" else model.generator.out.bias)[-1:]
+    else:  # the auto-encoders: a gate decoder, one logit a pixel
+        gate = model.gate.bias
     ground = 10.0 ** (3.0 * camera[1].double())
     below = torch.isfinite(ground) & (ground < 999.0)
     with torch.no_grad():
-        gate[-1] = 60.0  # open: the prior outweighs the network's own output
+        gate.fill_(60.0)  # open: the prior outweighs the network's own output
         opened = model.predict_depth(rgb, camera[None])[0, 0].double()
-        gate[-1] = -60.0  # shut: the network's own output
+        gate.fill_(-60.0)  # shut: the network's own output
         shut = model.predict_depth(rgb, camera[None])[0, 0].double()
     with pytest.raises(FarsightError, match="camera channels"):
         model.predict_depth(rgb)

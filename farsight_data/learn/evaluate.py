@@ -47,25 +47,25 @@ def _run_predictor(run_dir: Path, inputs: str | None = None):
 
     def predict(item) -> dict[str, np.ndarray]:
         out = {}
+        camera = None
+        if model.needs_camera:  # the pose's view of the ground, at the scored resolution
+            w, h = item["rgb"].shape[-1], item["rgb"].shape[-2]
+            K, pose = item["K"].numpy(), item["cam_to_world"].numpy()
+            camera = torch.from_numpy(camera_channels(K, pose, w, h))[None]
         with torch.no_grad():
             if inputs is not None:
                 from ..models.mae import evaluation_batch
 
                 batch, given = evaluation_batch(item, inputs)
-                res = model.predict(batch, given)
+                res = model.predict({**batch, "camera": camera}, given)
                 return {
                     "depth": res["depth"][0, 0].numpy(),
                     **({"semantics": res["semantics"][0].numpy()} if "semantics" in res else {}),
                 }
             if "depth" in model.predicts:
-                camera = None
-                if model.needs_camera:  # the pose's view of the ground, at the scored resolution
-                    w, h = item["rgb"].shape[-1], item["rgb"].shape[-2]
-                    K, pose = item["K"].numpy(), item["cam_to_world"].numpy()
-                    camera = torch.from_numpy(camera_channels(K, pose, w, h))[None]
                 out["depth"] = model.predict_depth(item["rgb"][None], camera)[0, 0].numpy()
             if "semantics" in model.predicts:
-                out["semantics"] = model.predict_semantics(item["rgb"][None])[0].numpy()
+                out["semantics"] = model.predict_semantics(item["rgb"][None], camera)[0].numpy()
         return out
 
     return info.model, predict, size, info

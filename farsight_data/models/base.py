@@ -24,7 +24,8 @@ class DepthModel(nn.Module):
     """what predict_<x> methods the model offers: depth (predict_depth), semantics (predict_semantics)"""
     needs_camera = False
     """whether its batches and predict_depth take the camera channels besides RGB
-    (render.camera.camera_channels: the pose's view of the ground; cnn with camera_input)"""
+    (render.camera.camera_channels: the pose's view of the ground; cnn with camera_input, any
+    depth model with ground_prior)"""
     takes_partial_inputs = False
     """whether it estimates from inputs besides RGB (mae-*: eval --inputs; models/mae.py)"""
     stage_names: tuple[str, ...] = ()
@@ -67,6 +68,11 @@ class DepthModel(nn.Module):
     def predict_depth(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, 1, H, W) depth in metres; `camera` (B, 2, H, W): the
         camera channels, for a model that needs_camera (others ignore it)."""
+        raise NotImplementedError
+
+    def predict_semantics(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, H, W) class ids, for a model that predicts semantics;
+        `camera` as for predict_depth."""
         raise NotImplementedError
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:

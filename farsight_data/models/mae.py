@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import FarsightError
+from ..render.camera import CAMERA_CHANNELS
 from . import register
 from .base import DepthModel
 from .losses import masked_mean
@@ -92,6 +93,12 @@ class MaeConfig:
     """the depth that encodes as 0 (a missing or unknown depth reads as this)"""
     train_sparse_depth: bool = False
     """also train with depth given only at Shi-Tomasi corners (a fifth missing-modality mode)"""
+    ground_prior: bool = False
+    """give the encoder the camera channels (render.camera.camera_channels; never corrupted or
+    missing: the pose is known) and blend the depth decoder's output with the ground plane's depth
+    along each ray by a gate it learns per pixel: depth channel = s g + (1 - s) y, s = sigmoid(a
+    gate decoder). The cnn's and cgan's ground_prior for the auto-encoders; needs the camera's
+    height and pitch at test time"""
     lr: float = 1e-3
 
 
@@ -133,6 +140,7 @@ class MultiModalAE(DepthModel):
 
     def __init__(self, config: MaeConfig, size: tuple[int, int], lr: float | None = None) -> None:
         super().__init__(config, size, lr)
+        self.needs_camera = config.ground_prior
         w, h = size
         if w * h > self.max_pixels:
             raise FarsightError(
@@ -151,12 +159,17 @@ class MultiModalAE(DepthModel):
                     enc["sem"] = nn.Linear(5 * sc, hid)
                 else:
                     enc[m] = nn.Linear(chans[m] * n, hid)
+            if self.needs_camera:
+                enc["camera"] = nn.Linear(CAMERA_CHANNELS * n, hid)
             self.encoders = nn.ModuleDict(enc)
-            self.shared = nn.Linear(hid * len(self.inputs), hid)
+            self.shared = nn.Linear(hid * (len(self.inputs) + self.needs_camera), hid)
         else:
-            self.encoders = nn.ModuleDict({"all": nn.Linear(sum(chans[m] for m in self.inputs) * n, hid)})
+            flat = sum(chans[m] for m in self.inputs) + (CAMERA_CHANNELS if self.needs_camera else 0)
+            self.encoders = nn.ModuleDict({"all": nn.Linear(flat * n, hid)})
             self.shared = nn.Linear(hid, hid)
         self.decoders = nn.ModuleDict({m: nn.Linear(hid, chans[m] * n) for m in self.outputs})
+        if self.needs_camera:
+            self.gate = nn.Linear(hid, n)  # the ground prior's per-pixel gate (logits)
         if self.shared_per_modality:
             # temporary decoders of the stage-wise pre-training (one per channel auto-encoder)
             pre = {m: nn.Linear(hid, chans[m] * n) for m in self.inputs if m != "sem"}
@@ -167,11 +180,23 @@ class MultiModalAE(DepthModel):
         self.stage = "all"
         self._opt = torch.optim.Adam(self.parameters(), lr=lr if lr is not None else config.lr)
 
-    def encode(self, x: dict[str, torch.Tensor]) -> torch.Tensor:
+    def _camera(self, camera: torch.Tensor | None) -> torch.Tensor | None:
+        if not self.needs_camera:
+            return None
+        if camera is None:
+            raise FarsightError(
+                f"this {self.registry_name} was trained with ground_prior: give it the camera channels "
+                "(render.camera.camera_channels) besides the RGB"
+            )
+        return camera.float()
+
+    def encode(self, x: dict[str, torch.Tensor], camera: torch.Tensor | None = None) -> torch.Tensor:
         b = next(iter(x.values())).shape[0]
+        camera = self._camera(camera)
         if not self.shared_per_modality:
-            flat = torch.cat([x[m].reshape(b, -1) for m in self.inputs], dim=1)
-            return F.relu(self.shared(F.relu(self.encoders["all"](flat))))
+            parts = [x[m].reshape(b, -1) for m in self.inputs]
+            parts += [camera.reshape(b, -1)] if camera is not None else []
+            return F.relu(self.shared(F.relu(self.encoders["all"](torch.cat(parts, dim=1)))))
         codes = []
         for m in self.inputs:
             if m == "sem":
@@ -182,16 +207,24 @@ class MultiModalAE(DepthModel):
                 codes.append(F.relu(self.encoders["sem"](torch.cat(masks, dim=1))))
             else:
                 codes.append(F.relu(self.encoders[m](x[m].reshape(b, -1))))
+        if camera is not None:
+            codes.append(F.relu(self.encoders["camera"](camera.reshape(b, -1))))
         return F.relu(self.shared(torch.cat(codes, dim=1)))
 
-    def forward(self, x: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def forward(
+        self, x: dict[str, torch.Tensor], camera: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
         b = next(iter(x.values())).shape[0]
         h, w = self.size[1], self.size[0]
-        code = self.encode(x)
+        code = self.encode(x, camera)
         out = {}
         for m, dec in self.decoders.items():
             y = dec(code).reshape(b, -1, h, w)
             out[m] = y if m == "depth" else torch.sigmoid(y)  # linear decoder for depth
+        if self.needs_camera:  # the ground prior: blend with the ground plane's depth channel
+            ground = torch.pow(10.0, 3.0 * camera[:, 1:2].float())  # camera_channels' scale
+            gate = torch.sigmoid(self.gate(code).reshape(b, 1, h, w))
+            out["depth"] = gate * encode_depth(ground, self.config) + (1 - gate) * out["depth"]
         return out
 
     def _inputs(self, mods, mode: str, corrupt: bool, gen: torch.Generator | None = None):
@@ -242,10 +275,10 @@ class MultiModalAE(DepthModel):
         trainable = {
             "channels": lambda n: (
                 n.startswith(("encoders.", "pre_decoders."))
-                and not n.startswith(("encoders.sem.", "pre_decoders.sem."))
+                and not n.startswith(("encoders.sem.", "pre_decoders.sem.", "encoders.camera."))
             ),
             "semantic": lambda n: n.startswith(("encoders.sem.", "pre_decoders.sem.")),
-            "stack": lambda n: n.startswith(("shared.", "decoders.")),
+            "stack": lambda n: n.startswith(("shared.", "decoders.", "gate.", "encoders.camera.")),
             "all": lambda n: not n.startswith("pre_decoders."),
         }[stage]
         for name, p in self.named_parameters():
@@ -304,7 +337,7 @@ class MultiModalAE(DepthModel):
         terms = (
             self._pretrain_loss(x, mods)
             if self.stage in ("channels", "semantic")
-            else self.loss(self(x), mods)
+            else self.loss(self(x, batch.get("camera")), mods)
         )
         loss = sum(terms.values())
         self._opt.zero_grad(set_to_none=True)
@@ -321,7 +354,8 @@ class MultiModalAE(DepthModel):
         """Estimate from the inputs in `given`: rgb, sem, depth (all of it), partial-sem (ground and
         object masks only), sparse-depth (depth where batch["sparse_mask"] is 1), noisy-sparse-depth
         (the same, with depth multiplied by batch["depth_noise"], as from visual odometry). Missing
-        inputs are zero."""
+        inputs are zero. A model with ground_prior takes batch["camera"] as well (not an input
+        that can be missing: the pose is known)."""
         if "noisy-sparse-depth" in given:
             batch = {**batch, "depth": batch["depth"] * batch["depth_noise"]}
         mods = modalities(batch, self.config) if "depth" in batch else {"rgb": batch["rgb"]}
@@ -337,7 +371,7 @@ class MultiModalAE(DepthModel):
             x["depth"] = x["depth"] * batch["sparse_mask"]
         if "sem" in x and "partial-sem" in given:
             x["sem"][:, 2:] = 0.0  # keep ground (0) and object (1) masks only
-        out = self(x)
+        out = self(x, batch.get("camera"))
         res = {}
         if "depth" in out:
             res["depth"] = decode_depth(out["depth"], self.config)
@@ -346,10 +380,10 @@ class MultiModalAE(DepthModel):
         return res
 
     def predict_depth(self, rgb, camera=None):
-        return self.predict({"rgb": rgb})["depth"]
+        return self.predict({"rgb": rgb, "camera": camera})["depth"]
 
-    def predict_semantics(self, rgb):
-        return self.predict({"rgb": rgb})["semantics"]
+    def predict_semantics(self, rgb, camera=None):
+        return self.predict({"rgb": rgb, "camera": camera})["semantics"]
 
 
 @register("mae-flat", MaeConfig)

@@ -106,8 +106,8 @@ class ConsistentSegmentation(DepthModel):
         up = F.interpolate(d1, size=rgb.shape[-2:], mode="bilinear", align_corners=False)
         return self.out(torch.cat([up, x], 1))
 
-    def predict_semantics(self, rgb):
-        return self.logits(rgb).argmax(1)
+    def predict_semantics(self, rgb, camera=None):
+        return self.logits(rgb).argmax(1)  # the camera feeds only its depth run, in training
 
     def optimizers(self):
         return {"main": self._opt}
