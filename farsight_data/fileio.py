@@ -25,6 +25,7 @@ _TRACKED_PACKAGES = (
     "PyOpenGL",
     "openexr",
     "pillow",
+    "opencv-python-headless",
     "webdataset",
     "pyproj",
     "embreex",

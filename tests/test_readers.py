@@ -200,3 +200,23 @@ def test_city_mesh_opens_in_trimesh_and_open3d_with_textures(tiny_city):
     assert np.allclose(mesh.get_max_bound(), scene.bounds[1], atol=1e-3)
     texture = np.asarray(mesh.textures[0])
     assert texture.ndim == 3 and texture.std() > 0  # real pixels, not a blank placeholder
+
+
+def test_a_samples_images_decode_to_the_arrays_it_was_given():
+    """The PNG members are lossless, in RGB order (not OpenCV's BGR), and the same bytes each time."""
+    from PIL import Image
+
+    from farsight_data.dataset.exr import decode_depth_exr
+    from farsight_data.dataset.shards import encode_sample
+
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    rgb[:24, :, 0], rgb[:24, :, 1:] = 255, 0  # a red band: a channel swap shows
+    depth = rng.uniform(0.1, 1000.0, (48, 64)).astype(np.float32)
+    sem = rng.integers(0, 6, (48, 64), dtype=np.uint8)
+    members = encode_sample(rgb, depth, sem, {"key": "k"})
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(members["rgb.png"]))), rgb)
+    decoded_sem = Image.open(io.BytesIO(members["sem.png"]))
+    assert decoded_sem.mode == "L" and np.array_equal(np.asarray(decoded_sem), sem)
+    assert np.array_equal(decode_depth_exr(members["depth.exr"]), depth)
+    assert encode_sample(rgb, depth, sem, {"key": "k"}) == members

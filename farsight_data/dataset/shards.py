@@ -40,8 +40,10 @@ from .exr import DEPTH_CHANNEL, LEGACY_DEPTH_CHANNEL, decode_depth_exr, encode_d
 DATASET_FORMAT = "farsight-dataset/1"
 SHARD_MTIME = 0  # fixed tar member time: reproducible bytes
 FORBIDDEN_IN_KEYS = "./\\ "
-# zlib level 1: 4x faster than PIL's default 6 on a 640x480 frame (19 vs 79 ms), 17% larger files;
-# encoding at level 6 cost more than rendering the frame
+# zlib level 1 with the run-length strategy, through libpng (OpenCV): on rendered 640x480 frames of
+# the full city 18 ms and 364 kB a frame, against Pillow's 30 ms and 393 kB at its level 1 and
+# 125 ms and 352 kB at its default 6 (docs/benchmarks.md); encoding at level 6 cost more than
+# rendering the frame. Lossless either way: the pixels decode the same
 PNG_COMPRESS_LEVEL = 1
 
 
@@ -61,11 +63,20 @@ def shard_name(city: str, trajectory: str, index: int) -> str:
 
 
 def _png(array: np.ndarray) -> bytes:
-    from PIL import Image
+    """PNG bytes of an (H, W, 3) uint8 RGB or (H, W) uint8 image."""
+    import cv2
 
-    buf = io.BytesIO()
-    Image.fromarray(array).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
-    return buf.getvalue()
+    image = array[..., ::-1] if array.ndim == 3 else array  # OpenCV writes BGR
+    params = [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        PNG_COMPRESS_LEVEL,
+        cv2.IMWRITE_PNG_STRATEGY,
+        cv2.IMWRITE_PNG_STRATEGY_RLE,
+    ]
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(image), params)
+    if not ok:
+        raise FarsightError(f"PNG encoding failed for an image of shape {array.shape}")
+    return data.tobytes()
 
 
 def encode_sample(
