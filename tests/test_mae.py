@@ -166,6 +166,11 @@ def test_stage_wise_training_keeps_each_stage_and_freezes_what_it_should(
     assert not torch.equal(w["all"][enc], w["stack"][enc])
     if ground_prior:  # the camera's encoder and the gate are new layers: trained from stack on
         camera, gate = "encoders.camera.weight", "gate.weight"
+        model = models.build("mae-full", cfg.model_config, (60, 18))
+        model.set_stage("channels")  # the per-channel stage leaves the camera's encoder alone
+        assert (
+            model.encoders["rgb"].weight.requires_grad and not model.encoders["camera"].weight.requires_grad
+        )
         assert torch.equal(w["channels"][camera], w["semantic"][camera])
         assert not torch.equal(w["stack"][camera], w["semantic"][camera])
         assert not torch.equal(w["stack"][gate], w["semantic"][gate])

@@ -41,7 +41,7 @@ DATASET_FORMAT = "farsight-dataset/1"
 SHARD_MTIME = 0  # fixed tar member time: reproducible bytes
 FORBIDDEN_IN_KEYS = "./\\ "
 # zlib level 1 with the run-length strategy, through libpng (OpenCV): on rendered 640x480 frames of
-# the full city 18 ms and 364 kB a frame, against Pillow's 30 ms and 393 kB at its level 1 and
+# the varied highrise city 18 ms and 364 kB a frame, against Pillow's 30 ms and 393 kB at its level 1 and
 # 125 ms and 352 kB at its default 6 (docs/benchmarks.md); encoding at level 6 cost more than
 # rendering the frame. Lossless either way: the pixels decode the same
 PNG_COMPRESS_LEVEL = 1

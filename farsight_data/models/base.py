@@ -50,6 +50,18 @@ class DepthModel(nn.Module):
         self.gradient_sync = None
         """set by the training loop when it runs on several processes: averages gradients in place"""
 
+    def camera_for(self, camera: torch.Tensor | None, option: str) -> torch.Tensor | None:
+        """`camera` for a model that needs_camera (None for one that does not); a call without it
+        is refused, naming the `option` the model was trained with."""
+        if not self.needs_camera:
+            return None
+        if camera is None:
+            raise FarsightError(
+                f"this {self.registry_name} was trained with {option}: give it the camera channels "
+                "(render.camera.camera_channels) besides the RGB"
+            )
+        return camera
+
     def set_seed(self, seed: int) -> None:
         self.rng = torch.Generator().manual_seed(int(seed))
 

@@ -21,8 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import FarsightError
-from ..render.camera import CAMERA_CHANNELS
+from ..render.camera import CAMERA_CHANNELS, ground_log_depth
 from . import register
 from .base import DepthModel
 from .losses import masked_l1, range_balance_weights
@@ -183,19 +182,15 @@ class DepthPix2Pix(DepthModel):
     def _generate(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
         h, w = rgb.shape[-2:]
         x = rgb * 2 - 1
-        if self.needs_camera:
-            if camera is None:
-                raise FarsightError(
-                    "this cgan was trained with ground_prior: give it the camera channels "
-                    "(render.camera.camera_channels) besides the RGB"
-                )
+        camera = self.camera_for(camera, "ground_prior")
+        if camera is not None:
             x = torch.cat([x, camera.to(x.dtype)], dim=1)
         ph, pw = (-h) % self._multiple, (-w) % self._multiple
         x = F.pad(x, (0, pw, 0, ph), mode="reflect") if ph or pw else x
         y = self.generator(x)[..., :h, :w]
         if not self.config.ground_prior:
             return y
-        ground = torch.pow(10.0, 3.0 * camera[:, 1:2].to(y.dtype))  # camera_channels' scale
+        ground = torch.exp(ground_log_depth(camera.to(y.dtype)))
         gate = torch.sigmoid(y[:, 1:2])
         return gate * self.encode(ground) + (1 - gate) * y[:, :1]
 

@@ -10,7 +10,6 @@ which spend resolution where relative error is hardest.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -19,8 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import FarsightError
-from ..render.camera import CAMERA_CHANNELS
+from ..render.camera import CAMERA_CHANNELS, ground_log_depth
 from . import register
 from .base import DepthModel
 from .losses import expected_depth, range_balance_weights, scale_invariant_log_loss
@@ -106,12 +104,8 @@ class BinnedMultiScaleCNN(DepthModel):
 
     def logits(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:
         x = rgb - 0.5
-        if self.needs_camera:
-            if camera is None:
-                raise FarsightError(
-                    "this cnn was trained with camera_input (or ground_prior): give it the camera channels "
-                    "(render.camera.camera_channels) besides the RGB"
-                )
+        camera = self.camera_for(camera, "camera_input (or ground_prior)")
+        if camera is not None:
             x = torch.cat([x, camera.to(x.dtype)], dim=1)
         coarse = self.coarse(x)
         g = self.global_fc(coarse.mean(dim=(2, 3)))[:, :, None, None]
@@ -123,7 +117,7 @@ class BinnedMultiScaleCNN(DepthModel):
             return out
         # the prior at every pixel of the input (not the head's 1/4 resolution); its gate upsampled
         strength = F.softplus(out[:, -1:])
-        log_ground = camera[:, 1:2].to(out.dtype) * (3.0 * math.log(10.0))  # camera_channels' scale
+        log_ground = ground_log_depth(camera.to(out.dtype))
         return out[:, :-1] - strength * (self.centres.log()[None, :, None, None] - log_ground) ** 2
 
     def forward(self, rgb: torch.Tensor, camera: torch.Tensor | None = None) -> torch.Tensor:

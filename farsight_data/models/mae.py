@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import FarsightError
-from ..render.camera import CAMERA_CHANNELS
+from ..render.camera import CAMERA_CHANNELS, ground_log_depth
 from . import register
 from .base import DepthModel
 from .losses import masked_mean
@@ -180,19 +180,10 @@ class MultiModalAE(DepthModel):
         self.stage = "all"
         self._opt = torch.optim.Adam(self.parameters(), lr=lr if lr is not None else config.lr)
 
-    def _camera(self, camera: torch.Tensor | None) -> torch.Tensor | None:
-        if not self.needs_camera:
-            return None
-        if camera is None:
-            raise FarsightError(
-                f"this {self.registry_name} was trained with ground_prior: give it the camera channels "
-                "(render.camera.camera_channels) besides the RGB"
-            )
-        return camera.float()
-
     def encode(self, x: dict[str, torch.Tensor], camera: torch.Tensor | None = None) -> torch.Tensor:
         b = next(iter(x.values())).shape[0]
-        camera = self._camera(camera)
+        camera = self.camera_for(camera, "ground_prior")
+        camera = camera.float() if camera is not None else None
         if not self.shared_per_modality:
             parts = [x[m].reshape(b, -1) for m in self.inputs]
             parts += [camera.reshape(b, -1)] if camera is not None else []
@@ -222,7 +213,7 @@ class MultiModalAE(DepthModel):
             y = dec(code).reshape(b, -1, h, w)
             out[m] = y if m == "depth" else torch.sigmoid(y)  # linear decoder for depth
         if self.needs_camera:  # the ground prior: blend with the ground plane's depth channel
-            ground = torch.pow(10.0, 3.0 * camera[:, 1:2].float())  # camera_channels' scale
+            ground = torch.exp(ground_log_depth(camera.float()))
             gate = torch.sigmoid(self.gate(code).reshape(b, 1, h, w))
             out["depth"] = gate * encode_depth(ground, self.config) + (1 - gate) * out["depth"]
         return out

@@ -3,6 +3,7 @@ pyrender's OpenGL convention. A pixel (u, v) samples the ray through (u + 0.5, v
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,6 +159,8 @@ def ground_plane_depth(K: np.ndarray, cam_to_world: np.ndarray, width: int, heig
 
 CAMERA_CHANNELS = 2
 """channels of camera_channels"""
+GROUND_LOG10_SCALE = 3.0
+"""camera_channels' second channel is log10(ground-plane depth) / this"""
 
 
 def camera_channels(K: np.ndarray, cam_to_world: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -169,7 +172,14 @@ def camera_channels(K: np.ndarray, cam_to_world: np.ndarray, width: int, height:
     rays = pixel_rays(K, width, height) @ np.asarray(cam_to_world, dtype=np.float64)[:3, :3].T
     up = rays[..., 2] / np.linalg.norm(rays, axis=-1)
     ground = np.clip(ground_plane_depth(K, cam_to_world, width, height), 0.1, 1000.0)
-    return np.stack([up, np.log10(ground) / 3.0]).astype(np.float32)
+    return np.stack([up, np.log10(ground) / GROUND_LOG10_SCALE]).astype(np.float32)
+
+
+def ground_log_depth(channels):
+    """ln of the ground-plane depth along each ray (0.1-1000 m; 1000 above the horizon) from
+    camera_channels stacked as (..., 2, H, W), numpy or torch: (..., 1, H, W). The inverse of the
+    second channel's scale, for the models' ground priors."""
+    return channels[..., 1:2, :, :] * (GROUND_LOG10_SCALE * math.log(10.0))
 
 
 def opencv_to_opengl(cam_to_world: np.ndarray) -> np.ndarray:
