@@ -90,8 +90,9 @@ def test_dense_city_from_a_forward_drone_flight(flight):
         built = [r.render(FLIGHT[k]).depth_m for k in keys]
     agreement = depth_agreement([frames[k].depth_m for k in keys], built)
     print("source cameras:", agreement.line())
-    # measured at 320x240 (reproducible): coverage 0.932 (0.735 at the first frame, the edge of what
-    # the flight saw), median 1.44%, 0.770 within 5% (0.914 / 1.40% / 0.765 before the silhouette
+    # measured at 320x240 (reproducible): coverage 0.946 (0.745 at the first frame, the edge of what
+    # the flight saw), median 1.37%, 0.792 within 5% (0.932 / 1.44% / 0.770 before the free-space
+    # filter's far voters, free_space.voting_neighbours; 0.914 / 1.40% / 0.765 before the silhouette
     # pass, sweep._silhouettes; the 0.90 is not met: beyond 200 m one pixel of
     # parallax over these 5-15 m baselines is 5-10% of the depth; at 640x480 the same flight gives
     # 0.98 / 0.40% / 0.85)
@@ -101,7 +102,7 @@ def test_dense_city_from_a_forward_drone_flight(flight):
     assert agreement.spurious < 0.03
     psnr = source_frame_psnr(city)
     print(f"PSNR mean {np.mean(psnr):.2f} dB, min {np.min(psnr):.2f}")
-    assert np.mean(psnr) >= 23.0  # measured 25.47 dB (target 24)
+    assert np.mean(psnr) >= 23.0  # measured 25.61 dB (target 24)
 
 
 # A coast: the same city with the sea south of y = -40 at z = 2 m (what the city has there is under
@@ -170,7 +171,8 @@ def test_a_water_level_fills_the_sea_that_stereo_cannot_match(coast):
     assert sea_share > 0.2  # measured 0.23
     at_sea = depth_agreement([np.where(f[2], f[1], 0) for f in frames], [b.depth_m for b in built])
     print("sea:", at_sea.line())
-    # measured: coverage 0.963 (min 0.924), median 0.0, 0.775 within 5% (the rest: floaters over
+    # measured: coverage 0.966 (min 0.946), median 0.0, 0.835 within 5% (0.963 / 0.775 before the
+    # free-space filter's far voters; the rest: floaters over
     # the sea that three or more views matched by chance); without a water level the sea's
     # median error was 86% (a Poisson bubble over the unmatched sea), 0.0 within 5%
     assert at_sea.coverage.mean() >= 0.9
@@ -248,10 +250,12 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     near field (the road a few metres ahead) its ranked sources see at another scale takes the
     two frames nearest in scale over it and sweeps its ground family whatever its reach
     (sweep.source_plan). Measured at 320x240, 24 frames (a reproducible build: the same figures
-    every run): coverage 0.947 (0.77 at the first frame), median 1.93%, 0.810 within 5% (the
+    every run): coverage 0.947 (0.79 at the first frame), median 1.93%, 0.826 within 5% (the
     issue's 0.90 is not met: near the end of the street, at the epipole, there is little
-    parallax, and the road under the first frames is seen by no earlier one), texture 27.9 dB;
-    the road's median error 2.56%, 0.809 within 5% (before the silhouette pass: 0.942 / 2.01% /
+    parallax, and the road under the first frames is seen by no earlier one), texture 28.3 dB;
+    the road's median error 2.57%, 0.818 within 5% (before the free-space filter's far voters,
+    free_space.voting_neighbours: 0.947 / 1.93% / 0.810, the road 2.56% / 0.809; before the
+    silhouette pass: 0.942 / 2.01% /
     0.792, the road 2.59% / 0.800; before the near field's sources: 0.916 /
     2.13% / 0.752, the road 2.86% / 0.736; before the sources behind and the shared band, on the
     old encoder's film: 2.60% / 0.621, the road 5.9% / 0.45; with the aerial view's 5-pixel

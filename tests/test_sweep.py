@@ -517,6 +517,52 @@ def test_what_the_depth_maps_see_through_is_removed(tmp_path):
     assert removed == 1 and np.allclose(carved.triangles_center, [[10.0, -1.0, 0.2 - 0.1 / 3]])
 
 
+def test_views_far_back_on_a_forward_line_confirm_the_surface_far_ahead(tmp_path):
+    """A camera driving ahead, a frame every 2 m, looks at a wall 100 m ahead: the nearest views
+    see the wall from under a degree, so only the views far back along the line can confirm its
+    maps (voting_neighbours' far ones). A floater in front of the wall is then seen through; the
+    wall itself stays. A map pixel with no depth of its own says nothing even where the wall's
+    depth lies beside it (a road matched in patches, the facades far behind it in the gaps)."""
+    from farsight_data.reconstruct.colmap_io import write_map
+    from farsight_data.reconstruct.free_space import (
+        FreeSpaceConfig,
+        consistent_maps,
+        free_space_votes,
+        seen_through,
+        voting_neighbours,
+    )
+
+    intr = Intrinsics(64, 48, 40.0, 40.0, 32.0, 24.0)
+    views, files = [], []
+    for k in range(21):
+        view = PosedCamera.from_cam_to_world(intr, look_pose(np.array([-2.0 * k, 0.0, 0.0]), 0.0), f"v{k}")
+        write_map(tmp_path / f"v{k}.bin", np.full((48, 64), 100.0 + 2.0 * k, np.float32))
+        views.append(view)
+        files.append((view, tmp_path / f"v{k}.bin"))
+    centres = np.array([v.centre for v in views])
+    axes = np.array([v.axis for v in views])
+    near, far = voting_neighbours(0, centres, axes, 4)
+    assert near == [1, 2, 3, 4] and far == [5, 10, 20]  # 2-8 m back, then 10, 20 and 40 m
+    maps = consistent_maps(files, 0.02, 2.0)
+    kept = maps[0][1] > 0
+    # the wall 21 m off the axis: 0.9 degrees from 8 m back, 3.3 from 40 m back; at the epipole
+    # (under 6 m off) no view sees it from 2 degrees
+    assert kept[24, 40] and kept[24, 23] and not kept[22:26, 30:34].any()
+    assert not (consistent_maps(files[:5], 0.02, 2.0)[0][1][24, 23:41] > 0).any()  # near ones only
+    floater = np.array([[50.0, 12.0, 0.0], [100.0, 24.0, 0.0]])  # in front of the wall; on it
+    through, confirmed = free_space_votes(floater, maps, 0.05)
+    assert through[0] >= 2 and through[1] == 0 and confirmed[1] >= 2
+    assert seen_through(floater, maps, FreeSpaceConfig()).tolist() == [True, False]
+    # the floater's own pixels made holes in every map: the wall's depth beside them does not vote
+    holed = []
+    for view, depth in maps:
+        d = depth.copy()
+        u, v, w = view.K @ view.R @ (floater[0] - view.centre)
+        d[int(np.rint(v / w)), int(np.rint(u / w))] = 0.0  # on_map: map[r, c] at the point (c, r)
+        holed.append((view, d))
+    assert free_space_votes(floater[:1], holed, 0.05)[0][0] == 0
+
+
 def test_the_depth_range_reaches_sparse_points_other_views_found_in_the_frustum():
     """A view's range comes from its own sparse points (half the 1st percentile to twice the
     99th), and reaches nearer where points that only other views saw lie in its frustum nearer

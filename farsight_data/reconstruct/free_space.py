@@ -49,12 +49,14 @@ class FreeSpaceConfig:
 
 
 def _nearest_depth(depth: np.ndarray) -> np.ndarray:
-    """(H, W) float32: the smallest valid depth over each pixel's 3x3 neighbourhood, inf where
-    none of the nine has a depth."""
+    """(H, W) float32: the smallest depth over each pixel's 3x3 neighbourhood (holes left out), 0
+    where the pixel itself has none (a hole may hide a nearer surface: a road seen at a grazing
+    angle, matched in patches, with the facades far behind it in the gaps)."""
     import cv2
 
     d = np.where(depth > 0, depth, np.inf).astype(np.float32)
-    return cv2.erode(d, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    d = cv2.erode(d, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    return np.where(depth > 0, d, 0.0).astype(np.float32)
 
 
 def on_map(view: PosedCamera, points: np.ndarray, shape: tuple[int, int]):
@@ -73,14 +75,38 @@ def on_map(view: PosedCamera, points: np.ndarray, shape: tuple[int, int]):
     return idx, r[inside].astype(np.int64), c[inside].astype(np.int64), z[idx]
 
 
+def voting_neighbours(
+    i: int, centres: np.ndarray, axes: np.ndarray, neighbours: int
+) -> tuple[list[int], list[int]]:
+    """(near, far): the views that may confirm view i's map (consistent_maps). Of those facing
+    roughly its way, near: the `neighbours` nearest; far: up to as many more at doubling
+    distances (the first view at least twice as far as the nearest, the next twice as far as
+    that, ...). The far ones give the angle that the surface far ahead of a forward-moving camera
+    needs (60 m ahead, a neighbour 2 m behind sees it from under half a degree)."""
+    distance = np.linalg.norm(centres - centres[i], axis=1)
+    order = [int(j) for j in np.argsort(distance, kind="stable") if j != i and axes[j] @ axes[i] > 0.3]
+    near, far = order[:neighbours], []
+    if not near:
+        return near, far
+    reach = 2.0 * max(float(distance[near[0]]), 1e-12)
+    for j in order[neighbours:]:
+        if len(far) >= neighbours:
+            break
+        if distance[j] >= reach:
+            far.append(j)
+            reach = 2.0 * float(distance[j])
+    return near, far
+
+
 def consistent_maps(
     maps: list[tuple[PosedCamera, Path]], tolerance: float, min_angle_deg: float, neighbours: int = 4
 ) -> list[tuple[PosedCamera, np.ndarray]]:
     """Each view's depth map keeping only the pixels that another view's map agrees with (its
-    point, seen from one of the `neighbours` nearest views facing the same way, lands where that
-    view's own depth is within `tolerance`) from a direction at least `min_angle_deg` away: a
-    wrong match in one map must not vote, nor a depth the views barely constrain (near the
-    epipole of forward motion, where any far depth reprojects about where it should)."""
+    point, seen from one of its near voting_neighbours, lands where that view's own depth is within
+    `tolerance`) from a direction at least `min_angle_deg` away: a wrong match in one map must not
+    vote, nor a depth the views barely constrain (near the epipole of forward motion, where any far
+    depth reprojects about where it should). A pixel that no near view sees from that angle (the
+    surface far ahead of a camera moving forward) may be confirmed by a far one instead."""
     from .colmap_io import read_map
 
     depths = [read_map(path) for _, path in maps]
@@ -95,16 +121,20 @@ def consistent_maps(
         rays = np.column_stack([cols * view.width / w, rows * view.height / h, np.ones(len(d))])
         X = view.centre + (rays @ np.linalg.inv(view.K).T * d[:, None]) @ view.R
         agreed = np.zeros(len(d), bool)
-        order = np.argsort(np.linalg.norm(centres - view.centre, axis=1))
-        near = [j for j in order if j != i and axes[j] @ view.axis > 0.3][:neighbours]
+        near, far = voting_neighbours(i, centres, axes, neighbours)
+        checkable = np.zeros(len(d), bool)  # some near view sees the point from a wide angle
         min_cos = np.cos(np.radians(min_angle_deg))
         a = X - view.centre
         a /= np.linalg.norm(a, axis=1, keepdims=True)
-        for j in near:
+        for j in near + far:
             idx, r, c, z = on_map(views[j], X, depths[j].shape)
             other = depths[j][r, c]
             b = X[idx] - views[j].centre
             wide = np.einsum("ij,ij->i", a[idx], b) <= min_cos * np.linalg.norm(b, axis=1)
+            if j in near:
+                checkable[idx[wide]] = True
+            else:  # a far view checks only what no near one could
+                wide &= ~checkable[idx]
             agreed[idx[(other > 0) & (np.abs(other - z) <= tolerance * z) & wide]] = True
         kept = np.zeros_like(depth)
         kept[rows[agreed], cols[agreed]] = depth[rows[agreed], cols[agreed]]
@@ -124,7 +154,7 @@ def free_space_votes(
         nearest = _nearest_depth(depth)
         idx, r, c, z = on_map(view, points, depth.shape)
         beyond = nearest[r, c]
-        through[idx[np.isfinite(beyond) & (beyond > z * (1.0 + tolerance))]] += 1  # inf: no depth
+        through[idx[beyond > z * (1.0 + tolerance)]] += 1  # 0: no depth at its pixel, no vote
         own = depth[r, c]
         confirmed[idx[(own > 0) & (np.abs(own - z) <= tolerance * z)]] += 1
     return through, confirmed
