@@ -92,8 +92,8 @@ def test_dense_city_from_a_forward_drone_flight(flight):
     print("source cameras:", agreement.line())
     # measured at 320x240 (reproducible): coverage 0.946 (0.745 at the first frame, the edge of what
     # the flight saw), median 1.37%, 0.792 within 5% (0.932 / 1.44% / 0.770 before the free-space
-    # filter's far voters, free_space.voting_neighbours; 0.914 / 1.40% / 0.765 before the silhouette
-    # pass, sweep._silhouettes; the 0.90 is not met: beyond 200 m one pixel of
+    # filter's far voters and hole rule, free_space.voting_neighbours; 0.914 / 1.40% / 0.765
+    # before the silhouette pass, sweep._silhouettes; the 0.90 is not met: beyond 200 m one pixel of
     # parallax over these 5-15 m baselines is 5-10% of the depth; at 640x480 the same flight gives
     # 0.98 / 0.40% / 0.85)
     assert agreement.coverage.mean() >= 0.88
@@ -172,7 +172,7 @@ def test_a_water_level_fills_the_sea_that_stereo_cannot_match(coast):
     at_sea = depth_agreement([np.where(f[2], f[1], 0) for f in frames], [b.depth_m for b in built])
     print("sea:", at_sea.line())
     # measured: coverage 0.966 (min 0.946), median 0.0, 0.835 within 5% (0.963 / 0.775 before the
-    # free-space filter's far voters; the rest: floaters over
+    # free-space filter's far voters and hole rule; the rest: floaters over
     # the sea that three or more views matched by chance); without a water level the sea's
     # median error was 86% (a Poisson bubble over the unmatched sea), 0.0 within 5%
     assert at_sea.coverage.mean() >= 0.9
@@ -253,8 +253,8 @@ def test_dense_city_from_a_street_drive(tmp_path_factory):
     every run): coverage 0.947 (0.79 at the first frame), median 1.93%, 0.826 within 5% (the
     issue's 0.90 is not met: near the end of the street, at the epipole, there is little
     parallax, and the road under the first frames is seen by no earlier one), texture 28.3 dB;
-    the road's median error 2.57%, 0.818 within 5% (before the free-space filter's far voters,
-    free_space.voting_neighbours: 0.947 / 1.93% / 0.810, the road 2.56% / 0.809; before the
+    the road's median error 2.57%, 0.818 within 5% (before the free-space filter's far voters and
+    hole rule, free_space.voting_neighbours: 0.947 / 1.93% / 0.810, the road 2.56% / 0.809; before the
     silhouette pass: 0.942 / 2.01% /
     0.792, the road 2.59% / 0.800; before the near field's sources: 0.916 /
     2.13% / 0.752, the road 2.86% / 0.736; before the sources behind and the shared band, on the

@@ -7,12 +7,14 @@ sky's edge) or a surface Poisson invented across a gap (the bulge past a buildin
 a hull closed around the cameras of a close fly-by).
 
 Only map pixels that another view's map agrees with, from a direction at least `min_angle_deg`
-away, vote (consistent_maps): a wrong match, or a depth that forward motion leaves unconstrained,
-would carve real surfaces. A map votes for every point that lands on it: "seen through" where the
-nearest depth over the 3x3 map pixels around the point's projection is beyond the point by more
-than `tolerance` of its depth (the 3x3 minimum keeps edges and thin things, a pole or a tree,
-from being voted away by the background beside them), "confirmed" where the map's depth is within
-the tolerance; a pixel without depth (a hole: no match, not necessarily empty) says nothing. An
+away, vote (consistent_maps; the views asked are the nearest and, for what those cannot see from
+that angle, views farther along the path: voting_neighbours): a wrong match, or a depth that
+forward motion leaves unconstrained, would carve real surfaces. A map votes for every point that
+lands on it: "seen through" where the nearest depth over the 3x3 map pixels around the point's
+projection is beyond the point by more than `tolerance` of its depth (the 3x3 minimum keeps edges
+and thin things, a pole or a tree, from being voted away by the background beside them),
+"confirmed" where the map's depth is within the tolerance; where the point's own pixel has no
+depth (a hole: no match, not necessarily empty) the map says nothing, whatever lies beside it. An
 item seen through by at least `min_views` maps and by more maps than confirm it is removed. (The
 visibility rule of volumetric fusion, e.g. Merrell et al. 2007, "Real-time visibility-based
 fusion of depth maps", applied as a filter.)

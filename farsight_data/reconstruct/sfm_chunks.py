@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -106,10 +107,14 @@ def map_chunk(job: ChunkJob) -> ChunkReport:
     from .sfm import best_model
 
     t0 = time.perf_counter()
-    with atomic_dir(job.out_dir, overwrite=True) as tmp:
+    with atomic_dir(job.out_dir, overwrite=True) as tmp, tempfile.TemporaryDirectory() as scratch:
         names = list(job.chunk.names)
+        # each chunk maps from its own copy: chunks mapping at once from one SQLite file failed to
+        # open it now and then ("No registered database factory succeeded")
+        database = Path(scratch) / DATABASE
+        shutil.copyfile(job.database, database)
         rec, used = best_model(
-            pycolmap, job.database, job.image_dir, tmp, job.config, len(names), names, job.threads
+            pycolmap, database, job.image_dir, tmp, job.config, len(names), names, job.threads
         )
         registered = 0 if rec is None else rec.num_reg_images()
         if rec is not None and registered >= MIN_SHARED:
